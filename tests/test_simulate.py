@@ -1,0 +1,127 @@
+"""The conveyor world and the scripted teleoperator (simulate.py)."""
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+import simulate as sim
+
+
+@pytest.fixture(scope="module")
+def world():
+    return sim.ConveyorWorld(sim.WorldConfig())
+
+
+def test_world_renders_two_different_non_blank_views(world):
+    obs = world.reset(0)
+    for key in ("head", "wrist"):
+        img = obs[key]
+        assert img.shape == (64, 64, 3) and img.dtype == np.uint8
+        assert img.std() > 10, f"{key} view looks blank"
+    assert np.abs(obs["head"].astype(int) - obs["wrist"].astype(int)).mean() > 10
+    assert obs["state"].shape == (8,) and obs["instruction"] == sim.INSTRUCTION
+
+
+def test_image_size_is_configurable():
+    w = sim.ConveyorWorld(sim.WorldConfig(image_size=32))
+    assert w.reset(0)["head"].shape == (32, 32, 3)
+
+
+def _segmentation_boxes(world):
+    """Pixel boxes of each package from MuJoCo's segmentation render of the head camera."""
+    m = world.model
+    r = mujoco.Renderer(m, world.cfg.image_size, world.cfg.image_size)
+    r.enable_segmentation_rendering()
+    r.update_scene(world.data, camera="head")
+    seg = r.render()[..., 0]                     # (S, S) geom id per pixel, -1 for background
+    r.close()
+    out = {}
+    for k in range(world.n_packages):
+        ys, xs = np.nonzero(seg == m.geom(f"package{k}").id)
+        if len(xs) >= 4:
+            out[f"package{k}"] = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+    return out
+
+
+def test_boxes_of_visible_packages_lie_on_their_pixels(world):
+    checked = 0
+    for seed in range(3):
+        world.reset(seed)
+        for _ in range(15):     # let the packages travel into different parts of the image
+            world.step(np.append(sim.HOME_Q, 0.0))
+        boxes = {b["id"]: b for b in world.boxes()}
+        for oid, (x1, y1, x2, y2) in _segmentation_boxes(world).items():
+            box = boxes[oid]
+            assert box["visible"], f"{oid} has pixels but is marked invisible"
+            bx1, by1, bx2, by2 = box["bbox"]
+            # every pixel of the package lies inside its box (1 px slack for rasterisation) ...
+            assert bx1 - 1 <= x1 and by1 - 1 <= y1 and x2 <= bx2 + 1 and y2 <= by2 + 1, (oid, box, (x1, y1, x2, y2))
+            # ... and the box is not much larger than the pixels (an 8-corner hull of a box).
+            assert (bx2 - bx1) * (by2 - by1) <= 3.0 * (x2 - x1) * (y2 - y1) + 8
+            checked += 1
+    assert checked >= 3
+    labels = {b["label"] for b in world.boxes()}
+    assert {"basket", "arm", "gripper", "target_package"} <= labels
+
+
+def test_package_off_screen_is_invisible(world):
+    world.reset(0)
+    k = world.n_packages
+    world.data.qpos[world.pkg_qpos[0]: world.pkg_qpos[0] + 3] = (0.55, -2.0, 0.085)
+    mujoco.mj_forward(world.model, world.data)
+    box = next(b for b in world.boxes() if b["id"] == "package0")
+    assert k >= 2 and not box["visible"] and box["bbox"] is None
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_teleoperator_completes_the_cycle(seed):
+    w = sim.ConveyorWorld(render=False)
+    r = sim.run_expert_episode(w, seed, record=False)
+    assert r["success"] and r["wrong_picks"] == 0 and r["drops"] == 0
+    assert 80 <= r["frames"] <= 200
+
+
+def test_teleoperator_phases_follow_the_cycle(world):
+    r = sim.run_expert_episode(world, 4, record=True)
+    phases = r["record"]["phase"]
+    runs = [int(p) for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
+    assert runs == [0, 1, 2, 3], runs          # WAIT -> ACT -> RELEASE -> RETURN_HOME, once
+    act = r["record"]["action"]
+    assert act.shape == (len(phases), 8)
+    assert set(np.unique(act[:, 7])) <= {0.0, 1.0}
+    wait = act[phases == 0, :7]
+    assert wait.std(0).max() > 1e-3, "the operator should jitter while waiting"
+
+
+def test_same_seed_is_bit_identical_and_seeds_differ(world):
+    a = sim.run_expert_episode(world, 11, record=True)["record"]
+    b = sim.run_expert_episode(world, 11, record=True)["record"]
+    c = sim.run_expert_episode(world, 12, record=True)["record"]
+    for key in ("state", "action", "head", "wrist", "phase"):
+        assert np.array_equal(a[key], b[key]), key
+    assert a["boxes"] == b["boxes"]
+    assert len(a["action"]) != len(c["action"]) or not np.array_equal(a["head"], c["head"])
+
+
+@pytest.mark.parametrize("bad", [np.zeros(7), np.zeros(9), np.full(8, np.nan), np.append(np.zeros(7), np.inf)])
+def test_bad_action_raises_without_touching_the_simulation(world, bad):
+    world.reset(0)
+    before = (world.data.qpos.copy(), world.data.time, world.frame)
+    with pytest.raises(sim.SimulationError, match="action"):
+        world.step(bad)
+    assert np.array_equal(world.data.qpos, before[0]) and world.data.time == before[1] and world.frame == before[2]
+
+
+def test_cli_writes_summary_and_video(tmp_path):
+    import av
+
+    video = tmp_path / "demo.mp4"
+    summary = sim.main(["--episodes", "1", "--seed", "3", "--out", str(tmp_path), "--video", str(video)])
+    data = json.loads((tmp_path / "summary.json").read_text())
+    assert data["summary"] == summary and summary["episodes"] == 1
+    frames = data["episodes"][0]["frames"]
+    with av.open(str(video)) as c:
+        n = sum(1 for _ in c.decode(video=0))
+    assert n == frames
