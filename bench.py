@@ -1,0 +1,96 @@
+"""Speed benchmarks (timings live here, never in the tests).
+
+    world   control frames per second of the conveyor world (physics + both cameras), on one
+            core, replaying a recorded teleoperator episode; and the teleoperator's own rate
+            (IK + world).
+
+Usage:
+    python bench.py [--only world] [--image-size 64] [--frames 600] [--out runs/bench.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} logical cores, Python {platform.python_version()}"
+
+
+def bench_world(image_size: int, frames: int) -> dict:
+    """Frames/s of ConveyorWorld.step (20 physics substeps + head and wrist renders)."""
+    import numpy as np
+
+    import simulate as sim
+
+    world = sim.ConveyorWorld(sim.WorldConfig(image_size=image_size))
+    rec = sim.run_expert_episode(world, 0, record=True)["record"]["action"]   # (T, 8)
+    # 1. The world alone: replay the recorded actions, rendering both cameras every frame.
+    n, t0 = 0, time.perf_counter()
+    while n < frames:
+        world.reset(0)
+        for a in rec:
+            world.step(a)
+            n += 1
+    world_fps = n / (time.perf_counter() - t0)
+    # 2. Physics only (no rendering), to show where the time goes.
+    blind = sim.ConveyorWorld(sim.WorldConfig(image_size=image_size), render=False)
+    n, t0 = 0, time.perf_counter()
+    while n < frames:
+        blind.reset(0)
+        for a in rec:
+            blind.step(a)
+            n += 1
+    physics_fps = n / (time.perf_counter() - t0)
+    # 3. The scripted teleoperator driving the rendered world (IK every frame).
+    n, t0 = 0, time.perf_counter()
+    seed = 0
+    while n < frames:
+        n += sim.run_expert_episode(world, seed)["frames"]
+        seed += 1
+    expert_fps = n / (time.perf_counter() - t0)
+    return {"image_size": image_size, "world_fps": world_fps, "physics_only_fps": physics_fps,
+            "expert_fps": expert_fps, "real_time_factor": world_fps / world.cfg.control_hz,
+            "target_world_fps": 200.0}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--only", choices=["world"], default=None)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--frames", type=int, default=600)
+    p.add_argument("--cores", type=int, default=1, help="pin the process to this many cores")
+    p.add_argument("--out", type=Path, default=Path("runs/bench.json"))
+    args = p.parse_args(argv)
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, set(sorted(os.sched_getaffinity(0))[: args.cores]))
+    results = {"machine": machine(), "cores": args.cores}
+    if args.only in (None, "world"):
+        w = bench_world(args.image_size, args.frames)
+        results["world"] = w
+        print(f"world   {w['image_size']}x{w['image_size']}, both cameras, {args.cores} core(s)")
+        print(f"  world step + render : {w['world_fps']:8.1f} frames/s  (target >= 200; "
+              f"{w['real_time_factor']:.0f}x real time at 10 Hz)")
+        print(f"  physics only        : {w['physics_only_fps']:8.1f} frames/s")
+        print(f"  teleoperator + world: {w['expert_fps']:8.1f} frames/s")
+    print(f"machine: {results['machine']}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
