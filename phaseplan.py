@@ -1,0 +1,621 @@
+"""PhasePlan model: observation encoder, ordered future-phase planner, plan-conditioned
+flow-matching action expert, and the compared methods.
+
+Implements Sec. 2.2 (ordered planner, Eq. 3-4), Sec. 2.3 (plan-conditioned action
+generation, Eq. 5-7), Sec. 2.4 (two-stage training, inference Eq. 8) and the baselines and
+ablations of Sec. 3.2, on a small pi0.5-style base policy: observation prefix E(o_t), an
+action expert with adaRMSNorm time conditioning, and flow matching with pi0/pi0.5's
+conventions.
+
+Usage:
+    cfg = make_config("tiny", method="phaseplan")
+    model = PhasePlanModel(cfg)
+    params = model.set_stage(1); losses = model.compute_loss(batch, stage=1)  # {"loss", "phase"}
+    actions = model.sample_actions(batch)                                     # (B, H, d_a)
+
+Equation map:
+    Eq. (1) o_t = (I_head, I_wrist, s_t, l)            batch keys; ObservationEncoder -> X_t
+    Eq. (2) A_t = (a_{t+1}, ..., a_{t+H})              batch["actions"]; sample_actions
+    Eq. (3) Q_{t,h} = P(u_h, X_t), p = softmax(W_z Q)  OrderedPlanner
+    Eq. (4) L_phase                                    phase_loss
+    Eq. (5) e_bar = E_z^T p, e = W_Q Q + W_P e_bar     PlanConditioner.plan_feature
+    Eq. (6) (gamma, beta) = f_M(e)                     PlanConditioner.forward
+    Eq. (7) x~ = (1 + gamma) * RMSNorm(x) + beta       modulate, AdaRMSNorm, ExpertBlock
+    Eq. (8) o_t -> (Q, p) -> A_t                       PhasePlanModel.sample_actions
+    flow matching (pi0/pi0.5 convention)               sample_tau, flow_interpolate, flow_loss,
+                                                       euler_sample, ActionExpert
+
+Batch (dict of tensors): "head", "wrist" (B, 3, S, S) float in [-1, 1]; "state" (B, d_s)
+normalized; "tokens" (B, L) long and "token_mask" (B, L) bool (see tokenize); "actions"
+(B, H, d_a) normalized; "phase" (B, H) long, the labels z_{t+h}; "valid" (B, H) bool,
+False for positions past the episode end.
+
+Stages (PhasePlanModel.set_stage / compute_loss): 0 = base pretraining (E + action expert,
+L_flow, no plan), 1 = planner (L_phase on the frozen base), 2 = action adaptation (L_flow,
+plus the method's auxiliary loss). E is frozen in stages 1 and 2 for every method.
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, replace
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+PHASES = ("WAIT", "ACT", "RELEASE", "RETURN_HOME")  # phase vocabulary Z, index = label z
+METHODS = ("original", "histogram", "histogram_film", "ours_p", "phaseplan", "phase_id",
+           "unfrozen", "oracle")
+PLANNER_METHODS = ("ours_p", "phaseplan", "phase_id", "unfrozen", "oracle")  # own an OrderedPlanner
+CONDITIONED_METHODS = ("histogram_film", "phaseplan", "phase_id", "unfrozen", "oracle")
+BASE_PARTS = ("encoder", "expert")  # E + action expert: same key names in every method
+PAD, UNK = "<pad>", "<unk>"
+VOCAB = (PAD, UNK, "pick", "up", "grasp", "the", "a", "red", "white", "blue", "package",
+         "packages", "box", "from", "off", "conveyor", "belt", "and", "then", "place", "put",
+         "drop", "it", "in", "into", "on", "to", "basket", "bin", "wait", "for", "release",
+         "return", "home", "move", "ignore", "target", "sort")
+
+
+def tokenize(text, vocab=VOCAB, max_len=16):
+    """Word tokenizer: lower-case words -> indices in `vocab` (unknown words -> <unk>),
+    truncated/padded with <pad> to max_len. text: a string or a list of strings.
+    Returns ids (B, max_len) long and mask (B, max_len) bool (True = a word); B = 1 for a string."""
+    texts = [text] if isinstance(text, str) else list(text)
+    index = {w: i for i, w in enumerate(vocab)}
+    ids = torch.full((len(texts), max_len), index[PAD], dtype=torch.long)
+    for b, t in enumerate(texts):
+        words = re.findall(r"[a-z0-9]+", t.lower())[:max_len]
+        ids[b, :len(words)] = torch.tensor([index.get(w, index[UNK]) for w in words], dtype=torch.long)
+    return ids, ids != index[PAD]
+
+
+@dataclass
+class ModelConfig:
+    """Model hyper-parameters; make_config(preset, **overrides) builds one from a preset."""
+    image_size: int = 64          # side S of the square head / wrist images (pixels)
+    d_s: int = 8                  # robot-state dimension (7 joints + hand)
+    d_a: int = 8                  # action dimension (7 joint targets + hand command)
+    H: int = 16                   # action-chunk length = number of phase queries u_1..u_H
+    n_phases: int = 4             # |Z|: WAIT, ACT, RELEASE, RETURN_HOME (see PHASES)
+    vocab: tuple = VOCAB          # instruction word vocabulary (index 0 <pad>, 1 <unk>)
+    max_tokens: int = 16          # instruction length L (tokenize's max_len)
+    d_model: int = 96             # width of the encoder, planner, plan path and action expert
+    n_heads: int = 4              # attention heads in every attention layer
+    mlp_ratio: int = 4            # MLP hidden width = mlp_ratio * d_model
+    cnn_channels: int = 32        # channels of the image CNN's hidden convolutions
+    cnn_downsample: int = 4       # stride-2 convs; tokens per view = (S / 2**cnn_downsample)**2
+    enc_layers: int = 2           # transformer layers of E over [image, state, word] tokens
+    planner_layers: int = 2       # planner layers (cross-attention to X_t + MLP)
+    expert_layers: int = 3        # action-expert blocks (self-attn, cross-attn to X_t, MLP)
+    planner_queries: str = "independent"  # "independent" (no query-query attention) | "interactive"
+    planner_inputs: str = "full"  # "full" X_t | "state_language" (image tokens dropped)
+    method: str = "phaseplan"     # one of METHODS (see PhasePlanModel)
+    num_steps: int = 10           # Euler steps of the sampler (dt = -1 / num_steps)
+    time_min_period: float = 4e-3  # sinusoidal time embedding, smallest period (pi0.5)
+    time_max_period: float = 4.0   # sinusoidal time embedding, largest period (pi0.5)
+    hist_weight: float = 1.0      # weight of KL(y || p_hat) added to L_flow (`histogram`, stage 2)
+    phase_weight: float = 1.0     # weight of L_phase added to L_flow (`unfrozen`, stage 2)
+
+    def __post_init__(self):
+        assert self.method in METHODS, self.method
+        assert self.planner_queries in ("independent", "interactive"), self.planner_queries
+        assert self.planner_inputs in ("full", "state_language"), self.planner_inputs
+        assert self.image_size % 2 ** self.cnn_downsample == 0 and self.d_model % (2 * self.n_heads) == 0
+
+
+PRESETS = {
+    # tests: a few seconds on a CPU
+    "tiny": dict(image_size=16, cnn_channels=8, cnn_downsample=2, max_tokens=8, d_model=32,
+                 n_heads=2, mlp_ratio=2, enc_layers=1, planner_layers=1, expert_layers=2),
+    # the main job: trains in minutes on a 2-core CPU (64x64 images, 16 tokens per view)
+    "default": dict(),
+    # paper scale (GPU): larger images and widths
+    "paper": dict(image_size=224, cnn_channels=64, cnn_downsample=4, max_tokens=32, d_model=512,
+                  n_heads=8, enc_layers=6, planner_layers=4, expert_layers=6),
+}
+
+
+def make_config(preset="default", **overrides) -> ModelConfig:
+    """A ModelConfig from a named preset ("tiny" | "default" | "paper") with fields overridden."""
+    return replace(ModelConfig(**PRESETS[preset]), **overrides)
+
+
+def n_image_tokens(cfg) -> int:
+    """Image tokens in X_t: head + wrist views."""
+    return 2 * (cfg.image_size // 2 ** cfg.cnn_downsample) ** 2
+
+
+# ----------------------------------------------------------------------------- building blocks
+
+def rms_norm(x, eps=1e-6):
+    """RMSNorm without a learned scale (the adaRMSNorm modulation supplies it)."""
+    return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + eps)
+
+
+def modulate(x, gamma, beta):
+    # Eq. (7): x~_{t,h} = (1 + gamma_{t,h}) ⊙ RMSNorm(x_{t,h}) + beta_{t,h}   (B, H, D)
+    return (1 + gamma) * rms_norm(x) + beta
+
+
+def mlp(d_in, d_hidden, d_out):
+    return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(approximate="tanh"), nn.Linear(d_hidden, d_out))
+
+
+class Attention(nn.Module):
+    """Multi-head attention. kv(y) computes keys/values separately so a fixed context
+    (the prefix X_t) can be projected once and reused."""
+
+    def __init__(self, d, n_heads):
+        super().__init__()
+        self.n_heads = n_heads
+        self.W_q, self.W_k, self.W_v, self.W_o = (nn.Linear(d, d) for _ in range(4))
+
+    def split(self, y):  # (B, N, D) -> (B, heads, N, D / heads)
+        return y.unflatten(-1, (self.n_heads, -1)).transpose(1, 2)
+
+    def kv(self, y):
+        return self.split(self.W_k(y)), self.split(self.W_v(y))
+
+    def forward(self, x, kv, mask=None):
+        q = self.split(self.W_q(x))                                   # (B, heads, N_q, d_h)
+        k, v = kv                                                     # (B, heads, N_k, d_h)
+        scores = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])     # (B, heads, N_q, N_k)
+        if mask is not None:                                          # mask (B, N_k), True = key
+            scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
+        out = scores.softmax(-1) @ v                                  # (B, heads, N_q, d_h)
+        return self.W_o(out.transpose(1, 2).flatten(2))               # (B, N_q, D)
+
+
+class EncoderBlock(nn.Module):
+    """Pre-norm transformer layer: self-attention over all tokens, MLP."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        D = cfg.d_model
+        self.norm1, self.attn = nn.RMSNorm(D, eps=1e-6), Attention(D, cfg.n_heads)
+        self.norm2, self.mlp = nn.RMSNorm(D, eps=1e-6), mlp(D, cfg.mlp_ratio * D, D)
+
+    def forward(self, x, mask):
+        h = self.norm1(x)
+        x = x + self.attn(h, self.attn.kv(h), mask)
+        return x + self.mlp(self.norm2(x))
+
+
+# ----------------------------------------------------------------------------- E(o_t) -> X_t
+
+class ObservationEncoder(nn.Module):
+    """E(o_t) -> X_t (Eq. 1, Sec. 2.2): image tokens of the head and wrist views (a small
+    CNN shared by both views + 2-D position and learned view embeddings), one state token,
+    instruction word tokens, then enc_layers transformer layers.
+    Returns X_t (B, N, D) and its key mask (B, N); N = n_image_tokens + 1 + L."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        D, c, n = cfg.d_model, cfg.cnn_channels, cfg.cnn_downsample
+        chans = [3] + [c] * (n - 1) + [D]
+        layers = []
+        for i in range(n):
+            layers += [nn.Conv2d(chans[i], chans[i + 1], 3, stride=2, padding=1), nn.GELU()]
+        self.cnn = nn.Sequential(*layers[:-1])      # last conv is the linear token projection
+        self.n_image_tokens = n_image_tokens(cfg)
+        self.image_pos = nn.Parameter(0.02 * torch.randn(self.n_image_tokens // 2, D))
+        self.view_emb = nn.Parameter(0.02 * torch.randn(2, D))   # 0 = head, 1 = wrist
+        self.state_proj = nn.Linear(cfg.d_s, D)
+        self.word_emb = nn.Embedding(len(cfg.vocab), D)
+        self.word_pos = nn.Parameter(0.02 * torch.randn(cfg.max_tokens, D))
+        self.blocks = nn.ModuleList(EncoderBlock(cfg) for _ in range(cfg.enc_layers))
+        self.norm = nn.RMSNorm(D, eps=1e-6)
+
+    def image_tokens(self, image, view):
+        f = self.cnn(image)                                           # (B, D, S', S')
+        return f.flatten(2).transpose(1, 2) + self.image_pos + self.view_emb[view]  # (B, S'^2, D)
+
+    def forward(self, batch):
+        head = self.image_tokens(batch["head"], 0)                    # (B, N_v, D)
+        wrist = self.image_tokens(batch["wrist"], 1)                  # (B, N_v, D)
+        state = self.state_proj(batch["state"])[:, None]              # (B, 1, D)
+        tokens = batch["tokens"]
+        words = self.word_emb(tokens) + self.word_pos[:tokens.shape[1]]  # (B, L, D)
+        X_t = torch.cat([head, wrist, state, words], 1)               # (B, N, D)
+        always = torch.ones(X_t.shape[0], self.n_image_tokens + 1, dtype=torch.bool, device=X_t.device)
+        X_mask = torch.cat([always, batch["token_mask"].bool()], 1)   # (B, N)
+        for block in self.blocks:
+            X_t = block(X_t, X_mask)
+        return self.norm(X_t), X_mask
+
+
+# ----------------------------------------------------------------------------- planner, Eq. (3)-(4)
+
+class PlannerLayer(nn.Module):
+    """Queries read X_t by cross-attention, then a per-token MLP. Only in interactive mode is
+    there self-attention among the queries; without it Q_{t,h} depends on u_h and X_t only."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        D = cfg.d_model
+        interactive = cfg.planner_queries == "interactive"
+        self.norm_s = nn.RMSNorm(D, eps=1e-6) if interactive else None
+        self.self_attn = Attention(D, cfg.n_heads) if interactive else None
+        self.norm_q, self.norm_x = nn.RMSNorm(D, eps=1e-6), nn.RMSNorm(D, eps=1e-6)
+        self.cross_attn = Attention(D, cfg.n_heads)
+        self.norm_m, self.mlp = nn.RMSNorm(D, eps=1e-6), mlp(D, cfg.mlp_ratio * D, D)
+
+    def forward(self, q, X_t, X_mask):
+        if self.self_attn is not None:                                # interactive ablation only
+            h = self.norm_s(q)
+            q = q + self.self_attn(h, self.self_attn.kv(h))           # (B, H, D)
+        q = q + self.cross_attn(self.norm_q(q), self.cross_attn.kv(self.norm_x(X_t)), X_mask)
+        return q + self.mlp(self.norm_m(q))                           # (B, H, D)
+
+
+class OrderedPlanner(nn.Module):
+    """Eq. (3): Q_{t,h} = P_{θ_P}(u_h, X_t), p_{t,h} = softmax(W_z Q_{t,h} + b_z).
+    forward returns Q (B, n, D) and the logits W_z Q + b_z (B, n, K); n = H by default
+    (histogram_film uses one query to predict the window histogram)."""
+
+    def __init__(self, cfg, n_queries=None):
+        super().__init__()
+        n = cfg.H if n_queries is None else n_queries
+        self.u = nn.Parameter(0.02 * torch.randn(n, cfg.d_model))    # (n, D) learnable phase queries
+        self.layers = nn.ModuleList(PlannerLayer(cfg) for _ in range(cfg.planner_layers))
+        self.norm = nn.RMSNorm(cfg.d_model, eps=1e-6)
+        self.W_z = nn.Linear(cfg.d_model, cfg.n_phases)              # W_z, b_z
+        self.skip = n_image_tokens(cfg) if cfg.planner_inputs == "state_language" else 0
+
+    def forward(self, X_t, X_mask):
+        X_t, X_mask = X_t[:, self.skip:], X_mask[:, self.skip:]       # "state_language": no image tokens
+        q = self.u.expand(X_t.shape[0], -1, -1)                       # (B, H, D)
+        for layer in self.layers:
+            q = layer(q, X_t, X_mask)
+        Q = self.norm(q)                                              # (B, H, D) planning representations
+        return Q, self.W_z(Q)                                         # (B, H, K) logits; p = softmax
+
+
+def phase_loss(logits, z, valid):
+    """Eq. (4): L_phase = -(1 / Σ_t |V_t|) Σ_t Σ_{h ∈ V_t} log p_{t,h}[z_{t+h}].
+    logits (B, H, K), z (B, H) long, valid (B, H) bool; invalid positions are never read."""
+    z = torch.where(valid, z, torch.zeros_like(z))
+    nll = -logits.log_softmax(-1).gather(-1, z[..., None])[..., 0]   # (B, H)
+    return torch.where(valid, nll, torch.zeros_like(nll)).sum() / valid.sum().clamp_min(1)
+
+
+def phase_histogram(z, valid, n_phases):
+    """GuidedVLA window summary y_k = count_k / |V_t| over the valid positions.  (B, K)"""
+    onehot = F.one_hot(torch.where(valid, z, torch.zeros_like(z)), n_phases).float()  # (B, H, K)
+    return (onehot * valid[..., None]).sum(1) / valid.sum(1, keepdim=True).clamp_min(1)
+
+
+def kl_loss(y, log_p_hat):
+    """KL(y || p_hat) = Σ_k y_k (log y_k - log p_hat_k), batch mean (0 log 0 = 0)."""
+    return (torch.xlogy(y, y) - y * log_p_hat).sum(-1).mean()
+
+
+# ----------------------------------------------------------------------------- plan path, Eq. (5)-(6)
+
+class PlanConditioner(nn.Module):
+    """Eq. (5)-(6): plan features e and the per-position modulation (gamma, beta) = f_M(e).
+    gamma, beta: (B, n, expert_layers, D), one pair per action-expert block; n = H (per
+    position) or 1 (one global modulation, histogram_film)."""
+
+    def __init__(self, cfg, use_Q=True):
+        super().__init__()
+        D, self.n_layers = cfg.d_model, cfg.expert_layers
+        self.E_z = nn.Parameter(0.02 * torch.randn(cfg.n_phases, D))  # (K, D) phase embedding matrix
+        self.W_Q = nn.Linear(D, D) if use_Q else None                  # phase_id / histogram_film: no Q
+        self.W_P = nn.Linear(D, D)
+        self.f_M = mlp(D, D, 2 * self.n_layers * D)                    # f_{θ_M}, applied per position
+        nn.init.zeros_(self.f_M[-1].weight)                            # final projection zero-initialised:
+        nn.init.zeros_(self.f_M[-1].bias)                              # gamma = beta = 0 at the start
+
+    def plan_feature(self, Q, p):
+        e_bar = p @ self.E_z                                          # Eq. (5): e_bar = E_z^T p   (B, n, D)
+        if self.W_Q is None:
+            return self.W_P(e_bar)                                    # (B, n, D)
+        # Eq. (5): e_{t,h} = W_Q Q_{t,h} + W_P E_z^T p_{t,h}
+        return self.W_Q(Q) + self.W_P(e_bar)                          # (B, n, D)
+
+    def forward(self, Q, p):
+        e = self.plan_feature(Q, p)                                   # (B, n, D)
+        gamma, beta = self.f_M(e).unflatten(-1, (2, self.n_layers, -1)).unbind(2)  # Eq. (6)  (B, n, L, D)
+        return gamma, beta
+
+
+# ----------------------------------------------------------------------------- action expert, flow matching
+
+def sinusoidal_time_embedding(tau, dim, min_period=4e-3, max_period=4.0):
+    """pi0/pi0.5 sine-cosine embedding of the flow time tau: (B,) -> (B, dim)."""
+    fraction = torch.linspace(0.0, 1.0, dim // 2, device=tau.device, dtype=tau.dtype)
+    period = min_period * (max_period / min_period) ** fraction      # (dim / 2,)
+    angle = tau[:, None] * (2 * math.pi / period)[None]               # (B, dim / 2)
+    return torch.cat([angle.sin(), angle.cos()], -1)
+
+
+class AdaRMSNorm(nn.Module):
+    """pi0.5's adaRMSNorm: RMSNorm(x) * (1 + scale) + shift and a residual gate, with
+    (scale, shift, gate) = Linear(c) of the time condition c, zero-initialised. The plan's
+    per-position (gamma, beta) add to (scale, shift), which is Eq. (7) on top of the time
+    modulation; with gamma = beta = 0 the result is the base norm exactly."""
+
+    def __init__(self, D, gated=True):
+        super().__init__()
+        self.n = 3 if gated else 2
+        self.mod = nn.Linear(D, self.n * D)
+        nn.init.zeros_(self.mod.weight)
+        nn.init.zeros_(self.mod.bias)
+
+    def forward(self, x, c, gamma=None, beta=None):
+        scale, shift, *gate = self.mod(c)[:, None].chunk(self.n, -1)  # (B, 1, D) each
+        if gamma is not None:                                         # per position h (or global)
+            scale, shift = scale + gamma, shift + beta                # (B, H, D)
+        return modulate(x, scale, shift), (gate[0] if gate else None)  # Eq. (7)
+
+
+class ExpertBlock(nn.Module):
+    """[self-attention over the chunk, cross-attention to the prefix X_t, MLP], each behind
+    an adaRMSNorm (time + plan modulation) and a gated residual, as in pi0.5."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        D = cfg.d_model
+        self.norm1, self.self_attn = AdaRMSNorm(D), Attention(D, cfg.n_heads)
+        self.norm2, self.cross_attn = AdaRMSNorm(D), Attention(D, cfg.n_heads)
+        self.prefix_norm = nn.RMSNorm(D, eps=1e-6)
+        self.norm3, self.mlp = AdaRMSNorm(D), mlp(D, cfg.mlp_ratio * D, D)
+
+    def prefix_kv(self, X_t):
+        """Keys/values of the prefix: they depend on X_t only, so once per chunk."""
+        return self.cross_attn.kv(self.prefix_norm(X_t))              # 2 x (B, heads, N, d_h)
+
+    def forward(self, x, c, kv, X_mask, gamma=None, beta=None):
+        h, g = self.norm1(x, c, gamma, beta)
+        x = x + g * self.self_attn(h, self.self_attn.kv(h))           # (B, H, D)
+        h, g = self.norm2(x, c, gamma, beta)
+        x = x + g * self.cross_attn(h, kv, X_mask)                    # (B, H, D)
+        h, g = self.norm3(x, c, gamma, beta)
+        return x + g * self.mlp(h)                                    # (B, H, D)
+
+
+class ActionExpert(nn.Module):
+    """v_θ(x_tau, tau, X_t): H action tokens (linear embedding of the noisy chunk + position
+    embedding), expert_layers ExpertBlocks, adaRMSNorm time conditioning (pi0.5).
+    forward returns the velocity v_t (B, H, d_a) and the final token features x (B, H, D)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        D = cfg.d_model
+        self.periods = (cfg.time_min_period, cfg.time_max_period)
+        self.action_in = nn.Linear(cfg.d_a, D)
+        self.pos_emb = nn.Parameter(0.02 * torch.randn(cfg.H, D))
+        self.time_mlp_in, self.time_mlp_out = nn.Linear(D, D), nn.Linear(D, D)
+        self.blocks = nn.ModuleList(ExpertBlock(cfg) for _ in range(cfg.expert_layers))
+        self.final_norm = AdaRMSNorm(D, gated=False)
+        self.action_out = nn.Linear(D, cfg.d_a)
+
+    def prefix_kv(self, X_t):
+        return [block.prefix_kv(X_t) for block in self.blocks]
+
+    def time_condition(self, tau):
+        # pi0.5: sinusoidal embedding of tau -> Linear -> swish -> Linear -> swish
+        t = sinusoidal_time_embedding(tau, self.action_in.out_features, *self.periods)  # (B, D)
+        return F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(t))))  # (B, D)
+
+    def forward(self, x_tau, tau, kv, X_mask, gamma=None, beta=None):
+        x = self.action_in(x_tau) + self.pos_emb                      # (B, H, D) action tokens x_{t,h}
+        c = self.time_condition(tau)                                  # (B, D)
+        for l, block in enumerate(self.blocks):
+            g_l = None if gamma is None else gamma[:, :, l]           # (B, H or 1, D)
+            b_l = None if beta is None else beta[:, :, l]
+            x = block(x, c, kv[l], X_mask, g_l, b_l)
+        v_t = self.action_out(self.final_norm(x, c)[0])               # (B, H, d_a)
+        return v_t, x
+
+
+def sample_tau(n, generator=None, device=None):
+    """tau ~ Beta(1.5, 1) * 0.999 + 0.001 (pi0/pi0.5). Beta(a, 1) has CDF x^a, so U^(1/a)
+    with U ~ U[0, 1) samples it exactly (and honours a torch.Generator)."""
+    U = torch.rand(n, generator=generator, device=device)
+    return U.pow(1 / 1.5) * 0.999 + 0.001                            # (n,) in [0.001, 1]
+
+
+def flow_interpolate(A, eps, tau):
+    """Returns x_tau and the target velocity u_t for chunk A (B, H, d_a), noise eps, tau (B,)."""
+    tau = tau[:, None, None]                                          # (B, 1, 1)
+    # pi0/pi0.5 code convention, OPPOSITE of the pi0 paper's notation: tau = 1 is noise, tau = 0 data
+    x_tau = tau * eps + (1 - tau) * A                                 # (B, H, d_a)
+    u_t = eps - A                                                     # (B, H, d_a)
+    return x_tau, u_t
+
+
+def flow_loss(v_t, u_t, valid):
+    """L_flow = mean over valid positions (and action dims) of ||v_θ(x_tau, tau, o_t) - u_t||^2."""
+    err = (v_t - u_t).pow(2).mean(-1)                                 # (B, H)
+    return torch.where(valid, err, torch.zeros_like(err)).sum() / valid.sum().clamp_min(1)
+
+
+def euler_sample(velocity, eps, num_steps=10):
+    """Integrate dx/dtau = velocity(x, tau) from tau = 1 (x = eps ~ N(0, I)) to tau = 0 with
+    num_steps Euler steps, dt = -1 / num_steps (pi0: 10 steps, dt = -0.1): x <- x + dt * v."""
+    dt = -1.0 / num_steps
+    x = eps
+    for i in range(num_steps):
+        tau = torch.full((x.shape[0],), 1.0 + i * dt, device=x.device, dtype=x.dtype)  # (B,)
+        x = x + dt * velocity(x, tau)                                 # (B, H, d_a)
+    return x
+
+
+# ----------------------------------------------------------------------------- the policy and its methods
+
+class PhasePlanModel(nn.Module):
+    """The base policy (encoder E, action expert) plus the parts of cfg.method:
+      original        no plan
+      histogram       hist_aux: a head on mean-pooled final action-expert token features
+                      predicts the window histogram y (KL(y || p_hat), stage 2); never
+                      enters the action path
+      histogram_film  hist_planner (one query over X_t) predicts y (stage 1, then frozen);
+                      its histogram feeds one global (gamma, beta) for every action token
+      ours_p          planner trained in stage 1, not connected: actions equal `original`'s
+      phaseplan       frozen planner, per-position conditioning, Eq. (5)-(7)
+      phase_id        conditioning on one-hot(argmax p) through E_z only (no Q)
+      unfrozen        as phaseplan, planner keeps training in stage 2 (L_flow + L_phase)
+      oracle          one-hot ground-truth phases batch["phase"] replace p (Q still used);
+                      needs "phase" at inference too
+    E and the expert are built first, so their initialisation consumes the same random
+    numbers for every method, and their state-dict keys are the same (load_parts); the
+    method parts are initialised from a fork of the generator, leaving the global random
+    state as `original` leaves it."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg, m, D = cfg, cfg.method, cfg.d_model
+        self.encoder = ObservationEncoder(cfg)
+        self.expert = ActionExpert(cfg)
+        # Method parts draw their initialisation from a fork of the CPU generator, so the
+        # global random state after construction (hence later noise) is the same for all methods.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(torch.randint(0, 2 ** 62, ())) + 1)
+            self.planner = OrderedPlanner(cfg) if m in PLANNER_METHODS else None
+            self.hist_planner = OrderedPlanner(cfg, n_queries=1) if m == "histogram_film" else None
+            self.hist_aux = mlp(D, D, cfg.n_phases) if m == "histogram" else None
+            use_Q = m in ("phaseplan", "unfrozen", "oracle")
+            self.plan_cond = PlanConditioner(cfg, use_Q) if m in CONDITIONED_METHODS else None
+
+    # -- parameter groups and weights
+    def trainable_parts(self, stage):
+        """Top-level parts trained in a stage: 0 = base pretraining, 1 = planner, 2 = actions."""
+        m = self.cfg.method
+        if stage == 0:
+            return BASE_PARTS
+        if stage == 1:
+            return tuple(p for p in ("planner", "hist_planner") if getattr(self, p) is not None)
+        parts = ["expert"] + [p for p in ("plan_cond", "hist_aux") if getattr(self, p) is not None]
+        return tuple(parts + (["planner"] if m == "unfrozen" else []))
+
+    def set_stage(self, stage):
+        """Freeze everything but trainable_parts(stage); returns the trainable parameters."""
+        parts = self.trainable_parts(stage)
+        for name, p in self.named_parameters():
+            p.requires_grad_(name.split(".")[0] in parts)
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def part_state_dict(self, parts=BASE_PARTS):
+        return {k: v for k, v in self.state_dict().items() if k.split(".")[0] in parts}
+
+    def load_parts(self, state_dict, parts=BASE_PARTS):
+        """Load the named parts (default: E + action expert) from any method's state dict;
+        every key of those parts must be present. Other parts keep their values."""
+        own = self.part_state_dict(parts)
+        missing = sorted(set(own) - set(state_dict))
+        if missing:
+            raise KeyError(f"{len(missing)} keys missing, e.g. {missing[:3]}")
+        self.load_state_dict({k: state_dict[k] for k in own}, strict=False)
+
+    # -- plan and conditioning
+    @torch.no_grad()
+    def predict_phases(self, batch):
+        """Planner distributions p (B, H, K) (histogram_film: the predicted histogram (B, 1, K))."""
+        planner = self.planner if self.planner is not None else self.hist_planner
+        return planner(*self.encoder(batch))[1].softmax(-1)
+
+    def plan_modulation(self, batch, X_t, X_mask, plan=None):
+        """(gamma, beta) (B, H or 1, expert_layers, D) of the method, or (None, None).
+        plan: precomputed planner output (Q, logits), else computed here."""
+        m, K = self.cfg.method, self.cfg.n_phases
+        if self.plan_cond is None:
+            return None, None
+        if m == "histogram_film":
+            y_hat = self.hist_planner(X_t, X_mask)[1].softmax(-1)     # (B, 1, K) window histogram
+            return self.plan_cond(None, y_hat)                        # one global modulation
+        Q, logits = self.planner(X_t, X_mask) if plan is None else plan  # Eq. (3)  (B, H, D), (B, H, K)
+        if m == "phase_id":
+            p = F.one_hot(logits.argmax(-1), K).to(Q.dtype)           # (B, H, K) one-hot of argmax p
+        elif m == "oracle":
+            z = batch["phase"].clamp(0, K - 1)                        # padding labels (e.g. -1) -> 0
+            p = F.one_hot(z, K).to(Q.dtype)                           # (B, H, K) ground-truth phases
+        else:
+            p = logits.softmax(-1)                                    # (B, H, K) p_{t,h}
+        return self.plan_cond(Q, p)                                   # Eq. (5)-(6)
+
+    # -- training
+    def compute_loss(self, batch, stage, generator=None):
+        """Losses of a stage as a dict with "loss" (the total to minimise) and its terms.
+        Stage 0: L_flow, no plan. Stage 1: L_phase (planner) or KL(y || y_hat) (histogram_film).
+        Stage 2: L_flow (+ hist_weight * KL for histogram, + phase_weight * L_phase for unfrozen)."""
+        m, cfg = self.cfg.method, self.cfg
+        valid, z = batch["valid"].bool(), batch["phase"]
+        X_t, X_mask = self.encoder(batch)                             # (B, N, D), (B, N)
+        if stage == 1:
+            if self.planner is not None:
+                L_phase = phase_loss(self.planner(X_t, X_mask)[1], z, valid)  # Eq. (4)
+                return {"loss": L_phase, "phase": L_phase}
+            if self.hist_planner is not None:
+                y = phase_histogram(z, valid, cfg.n_phases)           # (B, K)
+                L_hist = kl_loss(y, self.hist_planner(X_t, X_mask)[1][:, 0].log_softmax(-1))
+                return {"loss": L_hist, "hist": L_hist}
+            raise ValueError(f"method {m!r} has no stage 1")
+        A = batch["actions"]                                          # (B, H, d_a)
+        tau = sample_tau(A.shape[0], generator, A.device)             # (B,)
+        eps = torch.randn(A.shape, generator=generator, device=A.device, dtype=A.dtype)
+        x_tau, u_t = flow_interpolate(A, eps, tau)
+        connected = stage == 2 and self.planner is not None and m != "ours_p"
+        plan = self.planner(X_t, X_mask) if connected else None      # Eq. (3); ours_p: not connected
+        gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan) if stage == 2 else (None, None)
+        v_t, x = self.expert(x_tau, tau, self.expert.prefix_kv(X_t), X_mask, gamma, beta)
+        L_flow = flow_loss(v_t, u_t, valid)
+        out = {"flow": L_flow}
+        loss = L_flow
+        if stage == 2 and m == "histogram":
+            w = valid[..., None].to(x.dtype)                          # (B, H, 1)
+            pooled = (x * w).sum(1) / w.sum(1).clamp_min(1)           # (B, D) mean over valid tokens
+            y = phase_histogram(z, valid, cfg.n_phases)               # (B, K)
+            out["hist"] = kl_loss(y, self.hist_aux(pooled).log_softmax(-1))
+            loss = loss + cfg.hist_weight * out["hist"]
+        if stage == 2 and m == "unfrozen":
+            out["phase"] = phase_loss(plan[1], z, valid)              # Eq. (4)
+            loss = loss + cfg.phase_weight * out["phase"]
+        out["loss"] = loss
+        return out
+
+    # -- inference, Eq. (8)
+    def velocity(self, batch, x_tau, tau):
+        """v_θ(x_tau, tau, o_t), recomputing X_t, the prefix keys/values and the plan."""
+        X_t, X_mask = self.encoder(batch)
+        gamma, beta = self.plan_modulation(batch, X_t, X_mask)
+        return self.expert(x_tau, tau, self.expert.prefix_kv(X_t), X_mask, gamma, beta)[0]
+
+    @torch.no_grad()
+    def sample_actions(self, batch, noise=None, cached=True, generator=None):
+        """Eq. (8): o_t -> (Q_{t,1:H}, p_{t,1:H}) -> A_t (B, H, d_a), by num_steps Euler steps
+        from eps ~ N(0, I) (or `noise`). cached: X_t, every cross-attention layer's prefix
+        keys/values and (gamma, beta) are computed once per chunk; else every step redoes all."""
+        s = batch["state"]
+        shape = (s.shape[0], self.cfg.H, self.cfg.d_a)
+        eps = noise if noise is not None else torch.randn(
+            shape, generator=generator, device=s.device, dtype=s.dtype)  # (B, H, d_a) eps ~ N(0, I)
+        if cached:
+            X_t, X_mask = self.encoder(batch)                         # once per chunk
+            kv = self.expert.prefix_kv(X_t)                           # once per chunk
+            gamma, beta = self.plan_modulation(batch, X_t, X_mask)    # once per chunk
+            velocity = lambda x, tau: self.expert(x, tau, kv, X_mask, gamma, beta)[0]  # noqa: E731
+        else:
+            velocity = lambda x, tau: self.velocity(batch, x, tau)    # noqa: E731
+        return euler_sample(velocity, eps, self.cfg.num_steps)
+
+
+def random_batch(cfg, batch_size=2, generator=None):
+    """A batch in the model's input layout filled with random values (tests, benchmarks).
+    Sample 0 ends mid-chunk (positions H/2.. invalid); sample 1 has a short instruction."""
+    g, B, S = generator, batch_size, cfg.image_size
+    texts = ["pick the red package from the conveyor and place it in the blue basket", "pick the red package"]
+    tokens, token_mask = tokenize([texts[b % 2] for b in range(B)], cfg.vocab, cfg.max_tokens)
+    valid = torch.ones(B, cfg.H, dtype=torch.bool)
+    valid[0, cfg.H // 2:] = False
+    return {
+        "head": torch.rand(B, 3, S, S, generator=g) * 2 - 1,
+        "wrist": torch.rand(B, 3, S, S, generator=g) * 2 - 1,
+        "state": torch.rand(B, cfg.d_s, generator=g) * 2 - 1,
+        "tokens": tokens, "token_mask": token_mask,
+        "actions": torch.rand(B, cfg.H, cfg.d_a, generator=g) * 2 - 1,
+        "phase": torch.randint(0, cfg.n_phases, (B, cfg.H), generator=g),
+        "valid": valid,
+    }

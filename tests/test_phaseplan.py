@@ -1,0 +1,323 @@
+"""Equation and property tests of phaseplan.py (tiny preset, fixed seeds, CPU, seconds)."""
+import copy
+import os
+import sys
+
+import pytest
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import phaseplan as pp  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def tiny(method="phaseplan", **kw):
+    return pp.make_config("tiny", method=method, **kw)
+
+
+def build(method="phaseplan", seed=0, **kw):
+    torch.manual_seed(seed)
+    return pp.PhasePlanModel(tiny(method, **kw))
+
+
+def batch_for(cfg, B=3, seed=0):
+    return pp.random_batch(cfg, B, torch.Generator().manual_seed(seed))
+
+
+def randomize_(module, seed=123, std=0.3):
+    """Give zero-initialised parameters (adaRMSNorm gates, f_M's last layer) random values,
+    standing in for trained weights."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            if torch.all(p == 0):
+                p.copy_(std * torch.randn(p.shape, generator=g))
+
+
+def noise_for(cfg, B=3, seed=7):
+    return torch.randn(B, cfg.H, cfg.d_a, generator=torch.Generator().manual_seed(seed))
+
+
+def snapshot(model):
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def changed(before, model, part):
+    now = model.state_dict()
+    keys = [k for k in before if k.split(".")[0] == part]
+    assert keys, part
+    return any(not torch.equal(before[k], now[k]) for k in keys)
+
+
+# 1 ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("method", ["phaseplan", "phase_id", "unfrozen", "oracle", "histogram_film"])
+def test_zero_init_modulation_equals_original(method):
+    base = build("original", seed=0)
+    randomize_(base.expert)                       # a "pretrained" base: gates are non-zero
+    model = build(method, seed=1)
+    model.load_parts(base.state_dict())
+    batch, eps = batch_for(model.cfg), noise_for(model.cfg)
+    assert torch.equal(base.sample_actions(batch, eps), model.sample_actions(batch, eps))
+    randomize_(model.plan_cond.f_M[-1])           # the path is connected once f_M's last layer is not 0
+    assert not torch.allclose(base.sample_actions(batch, eps), model.sample_actions(batch, eps))
+
+
+# 2 ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("mode", ["independent", "interactive"])
+def test_planner_query_independence(mode):
+    cfg = tiny(planner_queries=mode)
+    torch.manual_seed(0)
+    planner = pp.OrderedPlanner(cfg)
+    X_t = torch.randn(2, 20, cfg.d_model)
+    X_mask = torch.ones(2, 20, dtype=torch.bool)
+    X_mask[1, -5:] = False
+    Q0, logits0 = planner(X_t, X_mask)
+    j = 5
+    others = [h for h in range(cfg.H) if h != j]
+    with torch.no_grad():
+        planner.u[j] += 1.0
+    Q1, logits1 = planner(X_t, X_mask)
+    assert not torch.allclose(Q0[:, j], Q1[:, j])
+    if mode == "independent":
+        assert torch.equal(Q0[:, others], Q1[:, others])
+        assert torch.equal(logits0[:, others], logits1[:, others])
+    else:
+        assert not torch.allclose(Q0[:, others], Q1[:, others])
+
+
+def test_planner_state_language_ignores_images():
+    cfg = tiny(planner_inputs="state_language")
+    model = build("phaseplan", planner_inputs="state_language")
+    batch = batch_for(cfg)
+    other = dict(batch, head=-batch["head"], wrist=batch["wrist"].flip(0))
+    X_a, m_a = model.encoder(batch)
+    X_b, m_b = model.encoder(other)
+    n = pp.n_image_tokens(cfg)
+    X_b = torch.cat([X_b[:, :n], X_a[:, n:]], 1)  # different image tokens, same state/language tokens
+    assert torch.equal(model.planner(X_a, m_a)[0], model.planner(X_b, m_b)[0])
+
+
+# 3 ------------------------------------------------------------------------------------------
+def test_per_position_locality():
+    cfg = tiny()
+    torch.manual_seed(0)
+    cond = pp.PlanConditioner(cfg)
+    randomize_(cond.f_M[-1])
+    B, H, D, K, j = 2, cfg.H, cfg.d_model, cfg.n_phases, 3
+    others = [h for h in range(H) if h != j]
+    Q, p = torch.randn(B, H, D), torch.randn(B, H, K).softmax(-1)
+    Q2, p2 = Q.clone(), p.clone()
+    Q2[:, j] += 1.0
+    p2[:, j] = p[:, j].roll(1, -1)
+    # Eq. (5): e_{t,h} depends on (Q_{t,h}, p_{t,h}) only
+    e, e2 = cond.plan_feature(Q, p), cond.plan_feature(Q2, p2)
+    assert torch.equal(e[:, others], e2[:, others]) and not torch.allclose(e[:, j], e2[:, j])
+    # Eq. (6): gamma, beta of position h depend on e_{t,h} only
+    gamma, beta = cond(Q, p)
+    gamma2, beta2 = cond(Q2, p2)
+    assert gamma.shape == (B, H, cfg.expert_layers, D)
+    for a, b in ((gamma, gamma2), (beta, beta2)):
+        assert torch.equal(a[:, others], b[:, others]) and not torch.allclose(a[:, j], b[:, j])
+    # Eq. (7): perturbing e_j changes x~ only at j
+    x = torch.randn(B, H, D)
+    x_tilde = pp.modulate(x, gamma[:, :, 0], beta[:, :, 0])
+    x_tilde2 = pp.modulate(x, gamma2[:, :, 0], beta2[:, :, 0])
+    assert torch.equal(x_tilde[:, others], x_tilde2[:, others])
+    assert not torch.allclose(x_tilde[:, j], x_tilde2[:, j])
+    # the same inside the action expert's adaRMSNorm (time terms added)
+    norm = pp.AdaRMSNorm(D)
+    randomize_(norm)
+    c = torch.randn(B, D)
+    y, _ = norm(x, c, gamma[:, :, 0], beta[:, :, 0])
+    y2, _ = norm(x, c, gamma2[:, :, 0], beta2[:, :, 0])
+    assert torch.equal(y[:, others], y2[:, others]) and not torch.allclose(y[:, j], y2[:, j])
+    # Eq. (7) itself: (1 + gamma) * RMSNorm(x) + beta
+    rms = x / x.pow(2).mean(-1, keepdim=True).add(1e-6).sqrt()
+    assert torch.allclose(x_tilde, (1 + gamma[:, :, 0]) * rms + beta[:, :, 0], atol=1e-6)
+
+
+# 4 ------------------------------------------------------------------------------------------
+def test_phase_loss_masks_invalid_positions():
+    g = torch.Generator().manual_seed(0)
+    B, H, K = 3, 6, 4
+    logits = torch.randn(B, H, K, generator=g)
+    z = torch.randint(0, K, (B, H), generator=g)
+    valid = torch.ones(B, H, dtype=torch.bool)
+    valid[0, 4:] = False
+    valid[2, 1:] = False
+    loss = pp.phase_loss(logits, z, valid)
+    logits2, z2 = logits.clone(), z.clone()
+    logits2[~valid] = 1e3 * torch.randn(int((~valid).sum()), K, generator=g)
+    z2[~valid] = (z[~valid] + 1) % K
+    assert torch.equal(loss, pp.phase_loss(logits2, z2, valid))
+    z2[~valid] = -1                                                 # a padding label is never read
+    assert torch.equal(loss, pp.phase_loss(logits2, z2, valid))
+    terms = [-torch.log_softmax(logits[b, h], -1)[z[b, h]] for b in range(B) for h in range(H) if valid[b, h]]
+    assert torch.allclose(loss, torch.stack(terms).sum() / len(terms), atol=1e-6)
+
+
+# 5 ------------------------------------------------------------------------------------------
+def test_flow_matching_conventions():
+    g = torch.Generator().manual_seed(0)
+    A, eps = torch.randn(4, 16, 8, generator=g), torch.randn(4, 16, 8, generator=g)
+    tau = torch.tensor([1.0, 0.0, 0.25, 0.7])
+    x_tau, u_t = pp.flow_interpolate(A, eps, tau)
+    assert torch.equal(x_tau[0], eps[0]) and torch.equal(x_tau[1], A[1])  # tau = 1 noise, tau = 0 data
+    assert torch.allclose(x_tau[2], 0.25 * eps[2] + 0.75 * A[2])
+    assert torch.allclose(x_tau[3], 0.7 * eps[3] + 0.3 * A[3])
+    assert torch.equal(u_t, eps - A)
+    taus = pp.sample_tau(20000, torch.Generator().manual_seed(1))
+    assert taus.min() >= 0.001 and taus.max() <= 1.0
+    assert abs(taus.mean().item() - (0.6 * 0.999 + 0.001)) < 0.01   # E[Beta(1.5, 1)] = 0.6
+    valid = torch.ones(4, 16, dtype=torch.bool)
+    valid[0, 8:] = False
+    v = torch.randn(4, 16, 8, generator=g)
+    ref = ((v - u_t) ** 2).mean(-1)[valid].mean()
+    assert torch.allclose(pp.flow_loss(v, u_t, valid), ref)
+
+
+def test_euler_sampler_point_mass_and_gaussian():
+    c = torch.linspace(-1, 1, 8)
+    seen = []
+
+    def v_point(x, tau):                     # exact velocity of A ≡ c: E[eps - A | x_tau] = (x - c) / tau
+        seen.append(tau[0].item())
+        return (x - c) / tau[:, None, None]
+
+    eps = torch.randn(5, 16, 8, generator=torch.Generator().manual_seed(0))
+    x = pp.euler_sample(v_point, eps, 10)
+    assert torch.allclose(x, c.expand_as(x), atol=1e-5)
+    assert len(seen) == 10 and torch.allclose(torch.tensor(seen), torch.linspace(1.0, 0.1, 10))
+
+    m, s = 0.5, 0.3                          # A ~ N(m, s^2), independent of eps
+
+    def v_gauss(x, tau):                     # E[eps - A | x_tau] in closed form
+        t = tau[:, None, None]
+        r = (x - (1 - t) * m) / (t ** 2 + (1 - t) ** 2 * s ** 2)
+        return t * r - (m + (1 - t) * s ** 2 * r)
+
+    eps = torch.randn(64, 16, 8, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    # the probability-flow ODE maps eps to m + s * eps; Euler keeps the mean exactly
+    assert torch.allclose(pp.euler_sample(v_gauss, torch.zeros_like(eps), 10), torch.full_like(eps, m))
+    assert torch.allclose(pp.euler_sample(v_gauss, eps, 1000), m + s * eps, atol=5e-3)
+
+
+# 6 ------------------------------------------------------------------------------------------
+def test_ours_p_bit_identical_to_original():
+    batch = batch_for(tiny("original"))
+    models, actions = {}, {}
+    for method in ("original", "ours_p"):
+        torch.manual_seed(0)
+        models[method] = pp.PhasePlanModel(tiny(method))
+        actions[method] = models[method].sample_actions(batch)      # noise from the global generator
+    assert models["original"].part_state_dict().keys() == models["ours_p"].part_state_dict().keys()
+    for k, v in models["original"].part_state_dict().items():
+        assert torch.equal(v, models["ours_p"].part_state_dict()[k])
+    assert torch.equal(actions["original"], actions["ours_p"])
+    for method, model in models.items():                           # stage-2 training, same seed
+        torch.manual_seed(1)
+        opt = torch.optim.Adam(model.set_stage(2), lr=1e-2)
+        for step in range(3):
+            opt.zero_grad()
+            model.compute_loss(batch_for(model.cfg, seed=step), stage=2)["loss"].backward()
+            opt.step()
+        torch.manual_seed(2)
+        actions[method] = model.sample_actions(batch)
+    assert torch.equal(actions["original"], actions["ours_p"])
+
+
+# 7 ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("method", ["original", "phaseplan", "histogram_film", "oracle"])
+def test_cached_sampler_equals_naive(method):
+    model = build(method)
+    randomize_(model)
+    batch, eps = batch_for(model.cfg), noise_for(model.cfg)
+    cached = model.sample_actions(batch, eps, cached=True)
+    naive = model.sample_actions(batch, eps, cached=False)
+    assert torch.allclose(cached, naive, atol=1e-5)
+
+
+# 8 ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("method", ["phaseplan", "unfrozen", "histogram", "histogram_film"])
+def test_stage_parameter_selection(method):
+    model = build(method)
+    randomize_(model.expert)
+    for stage in (1, 2) if model.trainable_parts(1) else (2,):
+        params = model.set_stage(stage)
+        assert {id(p) for p in params} == {id(p) for p in model.parameters() if p.requires_grad}
+        before = snapshot(model)
+        opt = torch.optim.Adam(params, lr=1e-2)
+        for step in range(3):
+            opt.zero_grad()
+            model.compute_loss(batch_for(model.cfg, seed=step), stage)["loss"].backward()
+            opt.step()
+        trained = model.trainable_parts(stage)
+        assert not changed(before, model, "encoder")                # E is always frozen
+        for part in ("expert", "planner", "hist_planner", "plan_cond", "hist_aux"):
+            if getattr(model, part) is not None:
+                assert changed(before, model, part) == (part in trained), (stage, part)
+    if method == "unfrozen":                                        # L_flow itself reaches the planner
+        randomize_(model.plan_cond.f_M[-1])
+        model.zero_grad()
+        model.compute_loss(batch_for(model.cfg), 2)["flow"].backward()
+        assert model.planner.u.grad is not None and model.planner.u.grad.abs().sum() > 0
+    assert model.trainable_parts(2) == {
+        "phaseplan": ("expert", "plan_cond"), "unfrozen": ("expert", "plan_cond", "planner"),
+        "histogram": ("expert", "hist_aux"), "histogram_film": ("expert", "plan_cond")}[method]
+
+
+# 9 ------------------------------------------------------------------------------------------
+def test_shapes_of_every_method():
+    cfg0 = tiny("original")
+    B, base_keys = 3, None
+    batch = batch_for(cfg0, B)
+    for method in pp.METHODS:
+        model = build(method)
+        cfg = model.cfg
+        keys = set(model.part_state_dict())
+        assert base_keys is None or keys == base_keys               # E + expert names shared
+        base_keys = keys
+        X_t, X_mask = model.encoder(batch)
+        N = pp.n_image_tokens(cfg) + 1 + cfg.max_tokens
+        assert X_t.shape == (B, N, cfg.d_model) and X_mask.shape == (B, N)
+        for stage in (0, 1, 2):
+            if stage == 1 and not model.trainable_parts(1):
+                continue
+            losses = model.compute_loss(batch, stage)
+            assert all(v.dim() == 0 and torch.isfinite(v) for v in losses.values()), (method, stage)
+        assert set(model.compute_loss(batch, 2)) == {"loss", "flow"} | (
+            {"hist"} if method == "histogram" else {"phase"} if method == "unfrozen" else set())
+        assert model.sample_actions(batch).shape == (B, cfg.H, cfg.d_a)
+        gamma, beta = model.plan_modulation(batch, X_t, X_mask)
+        if method in pp.CONDITIONED_METHODS:
+            n = 1 if method == "histogram_film" else cfg.H          # one global modulation / per position
+            assert gamma.shape == beta.shape == (B, n, cfg.expert_layers, cfg.d_model)
+        else:
+            assert gamma is None and beta is None
+        if model.planner is not None or model.hist_planner is not None:
+            p = model.predict_phases(batch)
+            assert p.shape == (B, cfg.H if model.planner is not None else 1, cfg.n_phases)
+            assert torch.allclose(p.sum(-1), torch.ones(p.shape[:-1]))
+    y = pp.phase_histogram(batch["phase"], batch["valid"], cfg0.n_phases)
+    assert y.shape == (B, cfg0.n_phases) and torch.allclose(y.sum(-1), torch.ones(B))
+    z, valid = batch["phase"][0], batch["valid"][0]
+    assert torch.allclose(y[0], torch.bincount(z[valid], minlength=cfg0.n_phases) / valid.sum())
+
+
+def test_tokenize():
+    ids, mask = pp.tokenize(["Pick the RED package, quickly!", "basket"], max_len=6)
+    assert ids.shape == mask.shape == (2, 6) and ids.dtype == torch.long and mask.dtype == torch.bool
+    v = {w: i for i, w in enumerate(pp.VOCAB)}
+    assert ids[0].tolist() == [v["pick"], v["the"], v["red"], v["package"], v["<unk>"], v["<pad>"]]
+    assert mask.sum(1).tolist() == [5, 1]
+    one, _ = pp.tokenize("pick", max_len=4)
+    assert one.shape == (1, 4)
+
+
+def test_load_parts_requires_every_base_key():
+    model = build("phaseplan")
+    state = copy.deepcopy(build("original", seed=3).state_dict())
+    state.pop(next(k for k in state if k.startswith("expert.")))
+    with pytest.raises(KeyError):
+        model.load_parts(state)
