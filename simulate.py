@@ -598,6 +598,7 @@ class TeleopConfig:
     hover: float = 0.10           # approach height above the package (m)
     lift_z: float = 0.30          # carry height of the TCP (m)
     jitter: float = 0.012         # std of the operator's hand tremor while waiting (rad)
+    ramp_frames: int = 5          # the hand speeds up over this many frames when it starts moving
     release_frames: int = 8       # hold the open hand over the basket this long
     return_frames: int = 22       # joint-space return to home takes this many frames
     settle_frames: int = 3        # rest at home before the episode ends
@@ -620,12 +621,15 @@ class Teleoperator:
         self.phase, self.sub = "WAIT", "wait"
         self.p_cmd = HOME_TCP.copy()
         self.counter = 0
+        self.moving = 0               # frames since the hand started moving (for the speed ramp)
         self.done = False
 
     def _move_toward(self, goal, speed=None) -> np.ndarray:
         """One frame of smooth Cartesian motion: a fraction of the remaining distance, capped."""
         step = self.cfg.gain * (goal - self.p_cmd)
         cap = (speed or self.speed) / self.w.cfg.control_hz
+        cap *= min(1.0, (self.moving + 1) / self.cfg.ramp_frames)   # a human accelerates smoothly
+        self.moving += 1
         n = np.linalg.norm(step)
         if n > cap:
             step *= cap / n
@@ -687,6 +691,7 @@ class Teleoperator:
             self._ik(self._move_toward(goal))
             if np.linalg.norm(goal - w.tcp()[0]) < 0.02:
                 self.phase, self.sub, self.counter = "RELEASE", "release", 0
+                hand = 0.0      # the first RELEASE action opens the hand
         elif self.sub == "release":
             # 3. RELEASE: open over the basket and let the package drop.
             self.counter += 1
