@@ -1,0 +1,159 @@
+"""Synthetic demonstrations (data.py): generation, phase labels, preprocessing, windows."""
+
+import json
+
+import numpy as np
+import pytest
+
+import data
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny") / "dataset"
+    cfg = data.DataConfig(episodes=4, workers=2)
+    data.generate_dataset(root, cfg, progress=False)
+    return root
+
+
+def test_generated_dataset_layout_and_sidecars(tiny):
+    info = json.loads((tiny / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["total_episodes"] == 4 and info["fps"] == 10
+    for rel in ("meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet",
+                "data/chunk-000/file-000.parquet", data.BOXES_FILE, data.PHASE_LOG_FILE, data.EPISODES_FILE):
+        assert (tiny / rel).is_file(), rel
+    boxes = data.read_boxes(tiny)
+    assert len(boxes) == info["total_frames"]
+    objs = boxes[(0, 0)]
+    assert {"label", "id", "bbox", "visible"} <= set(objs[0])
+    # the teleoperator's log is not a dataset column: nothing that loads the data can train on it
+    assert not any("phase" in k for k in info["features"])
+
+
+def test_generation_is_deterministic_and_refuses_to_overwrite(tiny, tmp_path):
+    again = tmp_path / "again"
+    data.generate_dataset(again, data.DataConfig(episodes=4, workers=1), progress=False)
+    a, b = data.load_lerobot_dataset(tiny), data.load_lerobot_dataset(again)
+    for ea, eb in zip(a.episodes, b.episodes):
+        assert np.array_equal(ea.action, eb.action) and np.array_equal(ea.images["observation.images.head"],
+                                                                          eb.images["observation.images.head"])
+    with pytest.raises(data.DatasetError, match="refusing to overwrite"):
+        data.generate_dataset(again, data.DataConfig(episodes=1), progress=False)
+
+
+def test_constructed_labels_agree_with_the_teleoperator_log(tiny):
+    demos = data.load_demonstrations(tiny)
+    assert demos.label_status == ["ok"] * 4
+    log = data.read_phase_log(tiny)
+    agree = data.label_agreement({ep.episode_index: lab for ep, lab in zip(demos.episodes, demos.labels)}, log)
+    assert agree["frame_agreement"] >= 0.98 and agree["boundaries_within_tol"] >= 0.95
+
+
+def test_label_rules_on_a_hand_made_episode():
+    """A synthetic trace: still (tremor) -> moving -> grasp -> open over basket -> rest -> return."""
+    T = 60
+    rng = np.random.default_rng(0)
+    q = np.zeros((T, 7)) + rng.normal(0, 0.003, (T, 7))
+    q[20:40] += np.linspace(0.05, 1, 20)[:, None] * np.linspace(1, 2, 7)  # moved at frame 20
+    q[40:] = q[39]
+    q[48:] += np.linspace(-0.02, -1, 12)[:, None]                          # moved again at 48
+    c = np.zeros(T)
+    c[30:42] = 0.25                                                         # holding, opens at 42
+    state = np.concatenate([q, c[:, None]], 1)
+    box = lambda x: {"visible": True, "bbox": [x, 0, x + 5, 5]}
+    frames = []
+    for t in range(T):
+        g = box(10 if t < 35 else 40)
+        frames.append([dict(g, label="gripper"), dict(box(10), label="target_package"), dict(box(40), label="basket")])
+    lab, status = data.construct_phase_labels(state, frames)
+    assert status == "ok"
+    assert int(np.argmax(lab == data.ACT)) == 19          # the state moves at 20 -> the action at 19
+    assert int(np.argmax(lab == data.RELEASE)) == 41      # the closure drops at 42
+    assert int(np.argmax(lab == data.RETURN_HOME)) == 47  # the arm moves again at 48
+    # no opening over the basket: the rule says so and stops at ACT
+    far = [[f[0] | {"bbox": [100, 100, 105, 105]}, f[1], f[2]] for f in frames]
+    lab2, status2 = data.construct_phase_labels(state, far)
+    assert "R2" in status2 and lab2.max() == data.ACT
+
+
+def test_preprocessing_removes_wait_jitter_and_reanchors(tiny):
+    demos = data.load_demonstrations(tiny)
+    rep = data.preprocessing_report(demos)
+    assert rep["wait_spread_raw"] > 1e-3 and rep["wait_spread_processed"] < 1e-6
+    assert rep["boundary_step_processed_max"] <= rep["typical_act_step"]
+    for ep, proc, lab in zip(demos.episodes, demos.actions, demos.labels):
+        np.testing.assert_array_equal(proc[:, 7], ep.action[:, 7])     # hand command untouched
+        late = lab == data.RELEASE
+        np.testing.assert_array_equal(proc[late], ep.action[late])     # only WAIT and the blend change
+
+
+def test_windows_follow_the_index_convention(tiny):
+    demos = data.load_demonstrations(tiny)
+    split = data.split_episodes(len(demos.episodes), 0.25, seed=0)
+    assert sorted(split["train"] + split["val"]) == list(range(4)) and len(split["val"]) == 1
+    assert split == data.split_episodes(4, 0.25, seed=0)
+    norm = data.QuantileNormalizer.fit(demos, split["train"])
+    ds = data.WindowDataset(demos, split["train"], norm, H=16)
+    i = split["train"][0]
+    T = len(demos.episodes[i])
+    assert len(ds) == sum(len(demos.episodes[j]) for j in split["train"])
+    item = ds[5]                                    # episode i, frame 5
+    np.testing.assert_allclose(item["actions_raw"].numpy(), demos.actions[i][5:21])
+    np.testing.assert_array_equal(item["phase"].numpy(), demos.labels[i][5:21])
+    assert item["valid"].all() and bool(item["full"])
+    last = ds[T - 3]                                # 3 frames before the end: 3 valid positions
+    assert last["valid"].tolist() == [True] * 3 + [False] * 13 and not bool(last["full"])
+    assert item["head"].shape == (3, 64, 64) and -1.0 <= item["head"].min() and item["head"].max() <= 1.0
+    back = norm.unnormalize(item["actions"].numpy(), "action")
+    np.testing.assert_allclose(back, item["actions_raw"].numpy(), atol=1e-5)
+    # cross-phase comes from the ground-truth labels of the valid positions
+    for n in range(len(ds)):
+        e, t, full, cross = ds.index[n]
+        assert cross == (len(set(demos.labels[e][t:t + 16].tolist())) > 1)
+
+
+def test_short_episode_is_kept_and_masked(tiny):
+    demos = data.load_demonstrations(tiny)
+    ep = demos.episodes[0]
+    cut = 10                                         # shorter than H
+    demos.data.episodes[0] = data.LeRobotEpisode(ep.episode_index, ep.task, ep.state[:cut], ep.action[:cut],
+                                                 {k: v[:cut] for k, v in ep.images.items()})
+    demos.labels[0], demos.actions[0] = demos.labels[0][:cut], demos.actions[0][:cut]
+    norm = data.QuantileNormalizer.fit(demos, [1, 2, 3])
+    ds = data.WindowDataset(demos, [0], norm, H=16)
+    assert len(ds) == cut and not any(bool(ds[n]["full"]) for n in range(cut))
+    assert int(ds[0]["valid"].sum()) == cut
+
+
+def test_cli_summarizes(tiny, capsys):
+    s = data.main(["--data", str(tiny), "--check-labels"])
+    out = capsys.readouterr().out
+    assert s["episodes"] == 4 and "frame agreement" in out and "cross phases" in out
+
+
+def _small_dataset(root, skill=None, T=20):
+    ep = {"task": "sort", "observation.state": np.zeros((T, 8), np.float32), "action": np.zeros((T, 8), np.float32),
+          "observation.images.head": np.zeros((T, 8, 8, 3), np.uint8),
+          "observation.images.wrist": np.zeros((T, 8, 8, 3), np.uint8)}
+    if skill is not None:
+        ep["observation.skill_id"] = np.asarray(skill, np.int64)
+    return data.write_lerobot_dataset(root, [ep], fps=10)
+
+
+def test_phase_column_replaces_label_construction(tmp_path):
+    skill = np.r_[np.zeros(5), np.ones(10), 2 * np.ones(2), 3 * np.ones(3)].astype(np.int64)
+    root = _small_dataset(tmp_path / "d", skill)
+    demos = data.load_demonstrations(root, phase_key="observation.skill_id")
+    np.testing.assert_array_equal(demos.labels[0], skill)
+    assert demos.label_status == ["column observation.skill_id"]
+
+
+def test_missing_boxes_and_bad_phase_values_are_named(tmp_path):
+    root = _small_dataset(tmp_path / "a")
+    with pytest.raises(data.DatasetError, match="boxes.jsonl"):
+        data.load_demonstrations(root)
+    bad = np.zeros(20, np.int64)
+    bad[7] = 9
+    root = _small_dataset(tmp_path / "b", bad)
+    with pytest.raises(data.DatasetError, match="episode 0, frame 7"):
+        data.load_demonstrations(root, phase_key="observation.skill_id")
