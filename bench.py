@@ -3,9 +3,11 @@
     world   control frames per second of the conveyor world (physics + both cameras), on one
             core, replaying a recorded teleoperator episode; and the teleoperator's own rate
             (IK + world).
+    data    demonstration recording + LeRobot writing (data.generate_dataset), frames per
+            second with all the process's cores, and reading it back (load_demonstrations).
 
 Usage:
-    python bench.py [--only world] [--image-size 64] [--frames 600] [--out runs/bench.json]
+    python bench.py [--only world|data] [--image-size 64] [--frames 600] [--out runs/bench.json]
 """
 
 from __future__ import annotations
@@ -67,17 +69,45 @@ def bench_world(image_size: int, frames: int) -> dict:
             "target_world_fps": 200.0}
 
 
+def bench_data(episodes: int) -> dict:
+    """Recording + writing and loading rates of a small synthetic dataset."""
+    import tempfile
+
+    import data
+
+    workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "dataset"
+        t0 = time.perf_counter()
+        data.generate_dataset(root, data.DataConfig(episodes=episodes, workers=workers), progress=False)
+        t_write = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        demos = data.load_demonstrations(root)
+        t_read = time.perf_counter() - t0
+    frames = sum(len(ep) for ep in demos.episodes)
+    return {"episodes": episodes, "frames": frames, "workers": workers,
+            "generate_frames_per_s": frames / t_write, "load_frames_per_s": frames / t_read}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--only", choices=["world"], default=None)
+    p.add_argument("--only", choices=["world", "data"], default=None)
+    p.add_argument("--episodes", type=int, default=20, help="episodes for the data benchmark")
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--frames", type=int, default=600)
     p.add_argument("--cores", type=int, default=1, help="pin the process to this many cores")
     p.add_argument("--out", type=Path, default=Path("runs/bench.json"))
     args = p.parse_args(argv)
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, set(sorted(os.sched_getaffinity(0))[: args.cores]))
+    all_cores = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     results = {"machine": machine(), "cores": args.cores}
+    if args.only in (None, "data"):   # uses every core (recording runs one process per core)
+        d = bench_data(args.episodes)
+        results["data"] = d
+        print(f"data    {d['episodes']} episodes, {d['frames']} frames, {d['workers']} worker processes")
+        print(f"  record + write      : {d['generate_frames_per_s']:8.1f} frames/s")
+        print(f"  load + label        : {d['load_frames_per_s']:8.1f} frames/s")
+    if all_cores is not None:
+        os.sched_setaffinity(0, set(sorted(all_cores)[: args.cores]))
     if args.only in (None, "world"):
         w = bench_world(args.image_size, args.frames)
         results["world"] = w
