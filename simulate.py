@@ -739,6 +739,51 @@ def run_expert_episode(world: ConveyorWorld, seed: int, record: bool = False, fr
     return out
 
 
+class PolicyError(RuntimeError):
+    """A policy produced an action the world cannot execute (NaN, wrong shape)."""
+
+
+def run_policy_episode(world: ConveyorWorld, policy, seed: int, execute_steps: int | None = None,
+                       frames=None, home_tol: float = 0.06) -> dict:
+    """Closed loop (Sec. 4.2, beyond the paper's replay): the policy sees the rendered cameras
+    and the simulated state, predicts a chunk of H actions, and the world executes the first
+    `execute_steps` of them (all H by default, as in the paper), then the policy is asked again.
+
+    `policy.predict(obs) -> (chunk (H, 8) joint targets + hand, plan (H,) phase ids or None)`.
+    The episode ends when the red package lies in the basket and the hand is back home
+    (within `home_tol` m), when the red package is lost (off the belt's end or on the floor),
+    after `world.cfg.max_frames` frames, or when the policy outputs a non-finite action (a
+    failure with a message, not an exception)."""
+    obs = world.reset(seed)
+    if hasattr(policy, "reset"):
+        policy.reset()
+    error = None
+    while world.frame < world.cfg.max_frames:
+        chunk, plan = policy.predict(obs)
+        chunk = np.asarray(chunk, dtype=np.float64)
+        if chunk.ndim != 2 or chunk.shape[1] != 8 or not np.all(np.isfinite(chunk)):
+            error = (f"policy output at frame {world.frame} is not a finite (H, 8) chunk "
+                     f"(shape {chunk.shape}, {int(np.sum(~np.isfinite(chunk)))} non-finite values)")
+            break
+        k = len(chunk) if execute_steps is None else min(execute_steps, len(chunk))
+        for h in range(k):
+            if frames is not None:
+                frames.append((obs["head"], obs["wrist"], plan, h))
+            obs = world.step(chunk[h])
+            if world.frame >= world.cfg.max_frames:
+                break
+        red = world.package_pos(0)
+        if world.in_basket(0) and np.linalg.norm(world.tcp()[0] - HOME_TCP) < home_tol:
+            break
+        if world.held != 0 and (red[1] > 1.05 or red[2] < 0.0):
+            break
+    out = world.outcome()
+    out.update(seed=seed, belt_speed=world.episode.belt_speed, error=error)
+    if error:
+        out["success"] = False
+    return out
+
+
 def summarize(results: list[dict]) -> dict:
     ok = [r for r in results if r["success"]]
     grasp = [r["time_to_first_grasp_s"] for r in results if r["time_to_first_grasp_s"] is not None]

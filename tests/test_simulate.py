@@ -125,3 +125,30 @@ def test_cli_writes_summary_and_video(tmp_path):
     with av.open(str(video)) as c:
         n = sum(1 for _ in c.decode(video=0))
     assert n == frames
+
+
+class _ReplayPolicy:
+    """Plays back a recorded action sequence in chunks of H (the world is deterministic, so the
+    teleoperator's own actions must solve the episode again)."""
+
+    def __init__(self, actions, H=16, nan_at=None):
+        self.actions, self.H, self.nan_at, self.t = actions, H, nan_at, 0
+
+    def reset(self):
+        self.t = 0
+
+    def predict(self, obs):
+        rows = np.minimum(np.arange(self.t, self.t + self.H), len(self.actions) - 1)
+        chunk = self.actions[rows].copy()
+        if self.nan_at is not None and self.t >= self.nan_at:
+            chunk[0, 0] = np.nan
+        self.t += self.H
+        return chunk, np.zeros(self.H, int)
+
+
+def test_closed_loop_executes_chunks_and_nan_is_a_failure_not_a_crash(world):
+    rec = sim.run_expert_episode(world, 6, record=True)["record"]["action"]
+    r = sim.run_policy_episode(world, _ReplayPolicy(rec), 6)
+    assert r["success"] and r["error"] is None and r["frames"] % 16 == 0
+    bad = sim.run_policy_episode(world, _ReplayPolicy(rec, nan_at=32), 6)
+    assert not bad["success"] and "frame 32" in bad["error"] and bad["frames"] == 32
