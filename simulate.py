@@ -797,22 +797,37 @@ def summarize(results: list[dict]) -> dict:
     }
 
 
+PHASE_COLORS = ((150, 150, 150), (240, 150, 40), (60, 190, 80), (70, 130, 230))  # per phase id
+
+
 def write_video(path: Path, frames: list, fps: float, scale: int = 4):
-    """MP4 of head | wrist side by side, upscaled, with the phase written on each frame."""
+    """MP4 of head | wrist side by side (upscaled), a text line on top, and, where a frame
+    carries a phase plan, the predicted plan as a strip of H coloured cells below (the cell of
+    the action being executed outlined). `frames`: dicts with head, wrist, text and optionally
+    plan (H phase ids) and h (position being executed)."""
     import av
     from PIL import Image, ImageDraw
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    S = frames[0][0].shape[0] * scale
+    S = frames[0]["head"].shape[0] * scale
+    top, strip = 24, 22
     with av.open(str(path), "w") as container:
         stream = container.add_stream("libx264", rate=int(fps))
-        stream.width, stream.height, stream.pix_fmt = 2 * S, S + 24, "yuv420p"
-        for head, wrist, text in frames:
-            canvas = np.zeros((S + 24, 2 * S, 3), np.uint8)
-            canvas[24:, :S] = head.repeat(scale, 0).repeat(scale, 1)
-            canvas[24:, S:] = wrist.repeat(scale, 0).repeat(scale, 1)
+        stream.width, stream.height, stream.pix_fmt = 2 * S, top + S + strip, "yuv420p"
+        for f in frames:
+            canvas = np.zeros((top + S + strip, 2 * S, 3), np.uint8)
+            canvas[top:top + S, :S] = f["head"].repeat(scale, 0).repeat(scale, 1)
+            canvas[top:top + S, S:] = f["wrist"].repeat(scale, 0).repeat(scale, 1)
             img = Image.fromarray(canvas)
-            ImageDraw.Draw(img).text((6, 5), text, fill=(255, 255, 255))
+            draw = ImageDraw.Draw(img)
+            draw.text((6, 5), f["text"], fill=(255, 255, 255))
+            plan = f.get("plan")
+            if plan is not None:
+                w = 2 * S / len(plan)
+                for j, z in enumerate(plan):
+                    box = (j * w + 1, top + S + 3, (j + 1) * w - 1, top + S + strip - 3)
+                    outline = (255, 255, 255) if j == f.get("h") else None
+                    draw.rectangle(box, fill=PHASE_COLORS[int(z) % len(PHASE_COLORS)], outline=outline, width=2)
             for packet in stream.encode(av.VideoFrame.from_ndarray(np.asarray(img), format="rgb24")):
                 container.mux(packet)
         for packet in stream.encode():
@@ -857,7 +872,8 @@ def main(argv=None):
         r = run_expert_episode(world, seed, frames=frames)
         if frames is not None:  # stamp the outcome on this episode's frames
             tag = "success" if r["success"] else "failure"
-            frames[start:] = [(h, w, f"ep {i} seed {seed}  {ph}  [{tag}]") for h, w, ph in frames[start:]]
+            frames[start:] = [{"head": h, "wrist": w, "text": f"ep {i} seed {seed}  {ph}  [{tag}]"}
+                              for h, w, ph in frames[start:]]
         results.append(r)
         print(f"episode {i:3d}  seed {seed:5d}  success={int(r['success'])}  wrong_picks={r['wrong_picks']}  "
               f"drops={r['drops']}  frames={r['frames']:3d}  cycle={r['cycle_time_s']:.1f}s  "
