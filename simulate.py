@@ -784,6 +784,43 @@ def run_policy_episode(world: ConveyorWorld, policy, seed: int, execute_steps: i
     return out
 
 
+def run_replay_episode(world: ConveyorWorld, policy, seed: int, head: np.ndarray, wrist: np.ndarray,
+                       demo_state: np.ndarray, execute_steps: int | None = None) -> dict:
+    """The paper's MuJoCo check (Sec. 4.2): the policy sees the *recorded* head and wrist images
+    of a demonstration (head, wrist: (T, S, S, 3)) with the *simulated* robot's joint and hand
+    state, predicts a chunk, the simulated robot executes it, and so on to the recording's end.
+    Returns the joint tracking error against the demonstration's state (rad) and the phase
+    plan over time (the plan's entry for each executed frame)."""
+    obs = world.reset(seed)
+    if hasattr(policy, "reset"):
+        policy.reset()
+    T = len(demo_state)
+    q_sim = np.zeros((T, 8), np.float32)
+    plan_at = np.full(T, -1, np.int64)
+    t, error = 0, None
+    while t < T:
+        chunk, plan = policy.predict({"head": head[t], "wrist": wrist[t], "state": obs["state"],
+                                      "instruction": obs["instruction"]})
+        chunk = np.asarray(chunk, dtype=np.float64)
+        if chunk.ndim != 2 or chunk.shape[1] != 8 or not np.all(np.isfinite(chunk)):
+            error = f"policy output at frame {t} is not a finite (H, 8) chunk"
+            break
+        k = len(chunk) if execute_steps is None else min(execute_steps, len(chunk))
+        for h in range(min(k, T - t)):
+            q_sim[t] = obs["state"]
+            if plan is not None:
+                plan_at[t] = int(plan[h])
+            obs = world.step(chunk[h])
+            t += 1
+    done = t
+    err = np.abs(q_sim[:done, :7] - demo_state[:done, :7])               # (T, 7) radians
+    return {"seed": seed, "frames": int(done), "error": error,
+            "tracking_mae_rad": float(err.mean()) if done else float("nan"),
+            "tracking_max_rad": float(err.max()) if done else float("nan"),
+            "hand_state_mae": float(np.abs(q_sim[:done, 7] - demo_state[:done, 7]).mean()) if done else float("nan"),
+            "plan": plan_at.tolist(), "sim_state": q_sim[:done].tolist()}
+
+
 def summarize(results: list[dict]) -> dict:
     ok = [r for r in results if r["success"]]
     grasp = [r["time_to_first_grasp_s"] for r in results if r["time_to_first_grasp_s"] is not None]

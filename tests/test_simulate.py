@@ -152,3 +152,15 @@ def test_closed_loop_executes_chunks_and_nan_is_a_failure_not_a_crash(world):
     assert r["success"] and r["error"] is None and r["frames"] % 16 == 0
     bad = sim.run_policy_episode(world, _ReplayPolicy(rec, nan_at=32), 6)
     assert not bad["success"] and "frame 32" in bad["error"] and bad["frames"] == 32
+
+
+def test_replay_mode_tracks_a_demonstration(world):
+    r = sim.run_expert_episode(world, 7, record=True)
+    rec = r["record"]
+    out = sim.run_replay_episode(world, _ReplayPolicy(rec["action"]), 7, rec["head"], rec["wrist"], rec["state"])
+    # the recorded actions, executed on the simulated robot, reproduce the recorded states
+    assert out["error"] is None and out["frames"] == len(rec["state"])
+    assert out["tracking_mae_rad"] < 1e-6 and out["plan"][:3] == [0, 0, 0]
+    late = sim.run_replay_episode(world, _ReplayPolicy(np.roll(rec["action"], 8, axis=0)), 7,
+                                  rec["head"], rec["wrist"], rec["state"])
+    assert late["tracking_mae_rad"] > 1e-3                  # a different action sequence is measured as such
