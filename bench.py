@@ -5,9 +5,11 @@
             (IK + world).
     data    demonstration recording + LeRobot writing (data.generate_dataset), frames per
             second with all the process's cores, and reading it back (load_demonstrations).
+    infer   chunk inference latency at batch 1 (10 Euler steps) for `original` and
+            `phaseplan`, cached prefix vs naive path, on --cores cores.
 
 Usage:
-    python bench.py [--only world|data] [--image-size 64] [--frames 600] [--out runs/bench.json]
+    python bench.py [--only world|data|infer] [--model-preset default] [--cores 1] [--out runs/bench.json]
 """
 
 from __future__ import annotations
@@ -89,9 +91,41 @@ def bench_data(episodes: int) -> dict:
             "generate_frames_per_s": frames / t_write, "load_frames_per_s": frames / t_read}
 
 
+def bench_inference(preset: str, repeats: int) -> dict:
+    """Median wall time of one chunk (10 Euler steps) at batch 1."""
+    import statistics
+
+    import torch
+
+    import phaseplan
+
+    torch.set_num_threads(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    out = {"preset": preset, "threads": torch.get_num_threads()}
+    for method in ("original", "phaseplan"):
+        torch.manual_seed(0)
+        model = phaseplan.PhasePlanModel(phaseplan.make_config(preset, method=method)).eval()
+        batch = phaseplan.random_batch(model.cfg, 1, torch.Generator().manual_seed(0))
+        noise = torch.randn(1, model.cfg.H, model.cfg.d_a)
+        for cached in (True, False):
+            with torch.inference_mode():
+                for _ in range(3):   # warm-up
+                    model.sample_actions(batch, noise=noise, cached=cached)
+                times = []
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    model.sample_actions(batch, noise=noise, cached=cached)
+                    times.append(time.perf_counter() - t0)
+            out[f"{method}_{'cached' if cached else 'naive'}_ms"] = 1000 * statistics.median(times)
+    out["planner_overhead_ratio"] = out["phaseplan_cached_ms"] / out["original_cached_ms"]
+    out["naive_over_cached_ratio"] = out["phaseplan_naive_ms"] / out["phaseplan_cached_ms"]
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--only", choices=["world", "data"], default=None)
+    p.add_argument("--only", choices=["world", "data", "infer"], default=None)
+    p.add_argument("--model-preset", default="default", help="phaseplan.py preset for the inference benchmark")
+    p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--episodes", type=int, default=20, help="episodes for the data benchmark")
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--frames", type=int, default=600)
@@ -116,6 +150,14 @@ def main(argv=None):
               f"{w['real_time_factor']:.0f}x real time at 10 Hz)")
         print(f"  physics only        : {w['physics_only_fps']:8.1f} frames/s")
         print(f"  teleoperator + world: {w['expert_fps']:8.1f} frames/s")
+    if args.only in (None, "infer"):
+        r = bench_inference(args.model_preset, args.repeats)
+        results["infer"] = r
+        print(f"infer   {r['preset']} model, batch 1, 10 Euler steps, {r['threads']} thread(s)")
+        for method in ("original", "phaseplan"):
+            print(f"  {method:<10} cached {r[method + '_cached_ms']:7.2f} ms   naive {r[method + '_naive_ms']:7.2f} ms")
+        print(f"  planner overhead (phaseplan / original, cached): {r['planner_overhead_ratio']:.3f}x (target <= 1.15x)")
+        print(f"  naive / cached (phaseplan): {r['naive_over_cached_ratio']:.2f}x")
     print(f"machine: {results['machine']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
