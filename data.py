@@ -790,7 +790,8 @@ def generate_dataset(root: str | Path, cfg: DataConfig, overwrite: bool = False,
     boxes, phases, meta = [], [], []
 
     def episodes():
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+        # "spawn": a forked child would inherit the parent's OpenGL context and threads, and can hang.
+        ctx = mp.get_context("spawn")
         bar = tqdm(total=cfg.episodes, desc="recording episodes", unit="ep", disable=not progress)
         seeds = ((cfg.seed + i, cfg.image_size) for i in range(10 * cfg.episodes + 10))
         with ctx.Pool(max(1, cfg.workers)) as pool:
