@@ -871,61 +871,191 @@ def write_video(path: Path, frames: list, fps: float, scale: int = 4):
             container.mux(packet)
 
 
-def _print_table(summary: dict, name: str):
-    rows = [("policy", name), ("episodes", summary["episodes"]),
-            ("success rate", f"{100 * summary['success_rate']:.1f}%"),
-            ("wrong picks", summary["wrong_picks"]), ("drops", summary["drops"]),
-            ("mean cycle time (s)", _fmt(summary["mean_cycle_time_s"])),
-            ("mean time to first grasp (s)", _fmt(summary["mean_time_to_first_grasp_s"]))]
+class TrainedPolicy:
+    """A stage-2 run folder (<runs>/<preset>/actions/<method>/seed<k>, from train_actions.py) as
+    a policy for this world: images and state in, an unnormalized (H, 8) chunk and the planner's
+    phase plan out (10 Euler steps, prefix and plan computed once per chunk)."""
+
+    def __init__(self, folder: Path, world_cfg: WorldConfig, seed: int = 0, device: str = "cpu"):
+        import torch
+
+        import data
+        import phaseplan as pp
+
+        folder = Path(folder)
+        if not ((folder / "summary.json").is_file() and (folder / "weights.pt").is_file()):
+            raise SimulationError(f"no trained policy in {folder}: train one with "
+                                  f"`python train_planner.py` then `python train_actions.py` "
+                                  f"(add --preset P --method M --seed K to match the folder)")
+        record = json.loads((folder / "config.json").read_text())
+        self.cfg = pp.ModelConfig(**record["model"])
+        if self.cfg.method == "oracle":
+            raise SimulationError(f"{folder}: the oracle reads ground-truth future phases and cannot drive the robot")
+        for name, ours, theirs in (("camera size", world_cfg.image_size, self.cfg.image_size),
+                                   ("action width", 8, self.cfg.d_a), ("state width", 8, self.cfg.d_s)):
+            if ours != theirs:
+                raise SimulationError(f"{folder} was trained for {name} {theirs}, this world has {name} {ours} "
+                                      f"(set --image-size {theirs} or use a run of this world)")
+        self.torch, self.device = torch, device
+        self.model = pp.PhasePlanModel(self.cfg)
+        self.model.load_state_dict(torch.load(folder / "weights.pt", map_location=device, weights_only=True))
+        self.model.to(device).eval()
+        self.norm = data.QuantileNormalizer.from_json(json.loads((folder.parents[2] / "normalizer.json").read_text()))
+        self.tokens, self.token_mask = pp.tokenize(INSTRUCTION, self.cfg.vocab, self.cfg.max_tokens)
+        self.seed, self.name = seed, f"{self.cfg.method}/{folder.name}"
+        self.reset()
+
+    def reset(self):
+        self.generator = self.torch.Generator().manual_seed(self.seed)   # the same noise every episode
+
+    def predict(self, obs):
+        torch = self.torch
+        image = lambda x: torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None].float() / 127.5 - 1
+        state = self.norm.normalize(obs["state"], "state").astype(np.float32)
+        batch = {"head": image(obs["head"]), "wrist": image(obs["wrist"]),
+                 "state": torch.from_numpy(state)[None], "tokens": self.tokens, "token_mask": self.token_mask}
+        batch = {k: v.to(self.device) for k, v in batch.items()}
+        with torch.inference_mode():
+            A = self.model.sample_actions(batch, generator=self.generator)[0].cpu().numpy()   # (H, d_a)
+            plan = None
+            if self.model.planner is not None:
+                plan = self.model.predict_phases(batch)[0].argmax(-1).cpu().numpy()       # (H,)
+        return self.norm.unnormalize(A, "action"), plan
+
+
+def _policy_folder(name: str, runs: Path, preset: str, seed: int) -> Path:
+    """A method name (-> <runs>/<preset>/actions/<name>/seed<seed>) or a run folder path."""
+    path = Path(name)
+    return path if path.exists() or "/" in name else runs / preset / "actions" / name / f"seed{seed}"
+
+
+def _print_table(summaries: dict):
+    """One column per policy."""
+    rows = [("episodes", lambda s: str(s["episodes"])),
+            ("success rate", lambda s: f"{100 * s['success_rate']:.1f}%"),
+            ("wrong picks", lambda s: str(s["wrong_picks"])), ("drops", lambda s: str(s["drops"])),
+            ("mean cycle time (s)", lambda s: _fmt(s["mean_cycle_time_s"])),
+            ("mean time to first grasp (s)", lambda s: _fmt(s["mean_time_to_first_grasp_s"]))]
+    if any("policy_errors" in s for s in summaries.values()):
+        rows.append(("episodes ended by a policy error", lambda s: str(s.get("policy_errors", "-"))))
     width = max(len(r[0]) for r in rows)
-    print("-" * (width + 14))
-    for k, v in rows:
-        print(f"{k:<{width}}  {v}")
-    print("-" * (width + 14))
+    cols = [max(len(n), 8) for n in summaries]
+    print("-" * (width + 2 + sum(c + 2 for c in cols)))
+    print(f"{'policy':<{width}}  " + "  ".join(f"{n:>{c}}" for n, c in zip(summaries, cols)))
+    for label, fn in rows:
+        print(f"{label:<{width}}  " + "  ".join(f"{fn(s):>{c}}" for s, c in zip(summaries.values(), cols)))
+    print("-" * (width + 2 + sum(c + 2 for c in cols)))
 
 
 def _fmt(x):
     return "-" if x is None else f"{x:.2f}"
 
 
+def _closed_loop(args, cfg: WorldConfig) -> dict:
+    """Every policy of --policy on the same seeds; one table; one video of the first policy."""
+    world = ConveyorWorld(cfg)
+    names = [n for n in args.policy.split(",") if n]
+    policies = {n: None if n == "expert" else TrainedPolicy(_policy_folder(n, args.runs, args.preset, args.policy_seed),
+                                                              cfg, seed=args.policy_seed, device=args.device)
+                for n in names}
+    video = args.video if args.video is not None else args.out / f"rollout_{Path(names[0]).name}.mp4"
+    frames, results = [], {}
+    for n, policy in policies.items():
+        results[n] = []
+        for i in range(args.episodes):
+            seed = args.seed + i
+            grab = [] if n == names[0] and args.video != Path("none") else None
+            if policy is None:
+                r = run_expert_episode(world, seed, frames=grab)
+                grab = [{"head": h, "wrist": w, "text": ph} for h, w, ph in (grab or [])]
+            else:
+                r = run_policy_episode(world, policy, seed, args.execute_steps, frames=grab)
+                grab = [{"head": h, "wrist": w, "plan": plan, "h": k,
+                         "text": "" if plan is None else PHASES[int(plan[k])]} for h, w, plan, k in (grab or [])]
+            tag = "success" if r["success"] else "failure"
+            frames += [dict(f, text=f"{n} seed {seed}  {f['text']}  [{tag}]") for f in grab]
+            results[n].append(r)
+            note = f"  error: {r['error']}" if r.get("error") else ""
+            print(f"{n:<12} episode {i:3d}  seed {seed:6d}  success={int(r['success'])}  wrong_picks={r['wrong_picks']}  "
+                  f"drops={r['drops']}  frames={r['frames']:3d}  grasp={_fmt(r['time_to_first_grasp_s'])}s{note}", flush=True)
+    summaries = {}
+    for n, rs in results.items():
+        summaries[n] = summarize(rs)
+        if policies[n] is not None:
+            summaries[n]["policy_errors"] = sum(1 for r in rs if r.get("error"))
+    _print_table(summaries)
+    if frames:
+        write_video(video, frames, cfg.control_hz)
+        print(f"wrote {video}")
+    return {"mode": "closed_loop", "policies": names, "execute_steps": args.execute_steps,
+            "summary": summaries, "episodes": results}
+
+
+def _replay(args, cfg: WorldConfig) -> dict:
+    """Validation episodes of the run's dataset: recorded images, simulated state (Sec. 4.2)."""
+    import data
+
+    folder = _policy_folder(args.run, args.runs, args.preset, args.policy_seed)
+    policy = TrainedPolicy(folder, cfg, seed=args.policy_seed, device=args.device)
+    record = json.loads((folder / "config.json").read_text())
+    root = Path(record["dataset"]["root"])
+    split = json.loads((folder.parents[2] / "split.json").read_text())
+    demos = data.load_demonstrations(root)
+    seeds = {m["episode_index"]: m["seed"] for m in map(json.loads, (root / data.EPISODES_FILE).read_text().splitlines())}
+    world, results = ConveyorWorld(cfg), []
+    for i in split["val"][: args.episodes]:
+        ep = demos.episodes[i]
+        r = run_replay_episode(world, policy, seeds[ep.episode_index], ep.images[data.IMAGE_KEYS[0]],
+                               ep.images[data.IMAGE_KEYS[1]], ep.state, args.execute_steps)
+        plan, lab = np.asarray(r["plan"][: r["frames"]]), demos.labels[i][: r["frames"]]
+        r["plan_accuracy"] = float((plan == lab).mean()) if plan.min() >= 0 else None
+        r["episode_index"] = ep.episode_index
+        results.append(r)
+        acc = "-" if r["plan_accuracy"] is None else f"{100 * r['plan_accuracy']:.1f}%"
+        print(f"episode {ep.episode_index:4d}  frames {r['frames']:3d}  joint tracking MAE {r['tracking_mae_rad']:.4f} rad  "
+              f"(max {r['tracking_max_rad']:.3f})  executed-plan phase accuracy {acc}", flush=True)
+    summary = {"episodes": len(results),
+               "tracking_mae_rad": float(np.mean([r["tracking_mae_rad"] for r in results])) if results else None,
+               "plan_accuracy": (float(np.mean([r["plan_accuracy"] for r in results]))
+                                 if results and all(r["plan_accuracy"] is not None for r in results) else None)}
+    print(f"replay {policy.name}: {summary['episodes']} validation episodes, mean joint tracking MAE "
+          f"{_fmt(summary['tracking_mae_rad'])} rad, executed-plan accuracy {_fmt(summary['plan_accuracy'])}")
+    return {"mode": "replay", "run": str(folder), "summary": summary,
+            "episodes": [{k: v for k, v in r.items() if k != "sim_state"} for r in results]}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", default="expert", choices=["expert"], help="who drives the robot")
+    p.add_argument("--mode", choices=["closed_loop", "replay"], default="closed_loop",
+                   help="closed_loop: the policy sees the rendered cameras; replay: recorded validation images")
+    p.add_argument("--policy", default="phaseplan",
+                   help="comma-separated: expert (the teleoperator), a method name (<runs>/<preset>/actions/<name>/"
+                        "seed<policy-seed>) or a run folder")
+    p.add_argument("--run", default="phaseplan", help="replay mode: the policy to replay (method name or folder)")
+    p.add_argument("--preset", default="default")
+    p.add_argument("--runs", type=Path, default=Path("runs"))
+    p.add_argument("--policy-seed", type=int, default=0, help="training seed of the run to load; also its noise seed")
     p.add_argument("--episodes", type=int, default=5)
-    p.add_argument("--seed", type=int, default=0, help="episode i uses seed + i")
-    p.add_argument("--video", type=Path, default=None, help="write an MP4 of the episodes here")
-    p.add_argument("--out", type=Path, default=Path("runs/simulate"), help="folder for summary.json")
+    p.add_argument("--seed", type=int, default=100_000,
+                   help="episode i uses world seed seed + i (the datasets use seeds from 0: these are disjoint)")
+    p.add_argument("--execute-steps", type=int, default=None,
+                   help="actions executed per predicted chunk (default: all H, as in the paper)")
+    p.add_argument("--video", type=Path, default=None, help="MP4 of the first policy's episodes ('none': no video)")
+    p.add_argument("--out", type=Path, default=None, help="folder for summary.json (default <runs>/<preset>/simulate)")
     p.add_argument("--image-size", type=int, default=WorldConfig.image_size)
+    p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
+    args.out = args.out or args.runs / args.preset / "simulate"
 
     cfg = WorldConfig(image_size=args.image_size)
-    world = ConveyorWorld(cfg)
-    frames = [] if args.video else None
-    results = []
     t0 = time.time()
-    for i in range(args.episodes):
-        seed = args.seed + i
-        start = len(frames) if frames is not None else 0
-        r = run_expert_episode(world, seed, frames=frames)
-        if frames is not None:  # stamp the outcome on this episode's frames
-            tag = "success" if r["success"] else "failure"
-            frames[start:] = [{"head": h, "wrist": w, "text": f"ep {i} seed {seed}  {ph}  [{tag}]"}
-                              for h, w, ph in frames[start:]]
-        results.append(r)
-        print(f"episode {i:3d}  seed {seed:5d}  success={int(r['success'])}  wrong_picks={r['wrong_picks']}  "
-              f"drops={r['drops']}  frames={r['frames']:3d}  cycle={r['cycle_time_s']:.1f}s  "
-              f"grasp={_fmt(r['time_to_first_grasp_s'])}s  belt={r['belt_speed']:.3f}m/s", flush=True)
-    summary = summarize(results)
-    _print_table(summary, args.policy)
+    payload = _replay(args, cfg) if args.mode == "replay" else _closed_loop(args, cfg)
+    payload.update(world=dataclasses.asdict(cfg), seed=args.seed, wall_time_s=time.time() - t0)
     args.out.mkdir(parents=True, exist_ok=True)
-    payload = {"policy": args.policy, "seed": args.seed, "world": dataclasses.asdict(cfg),
-               "summary": summary, "episodes": results, "wall_time_s": time.time() - t0}
-    (args.out / "summary.json").write_text(json.dumps(payload, indent=2))
-    print(f"wrote {args.out / 'summary.json'}")
-    if args.video:
-        write_video(args.video, frames, cfg.control_hz)
-        print(f"wrote {args.video}")
-    return summary
+    out = args.out / ("replay.json" if args.mode == "replay" else "summary.json")
+    out.write_text(json.dumps(payload, indent=2, default=float))
+    print(f"wrote {out}")
+    return payload
 
 
 if __name__ == "__main__":

@@ -118,13 +118,19 @@ def test_cli_writes_summary_and_video(tmp_path):
     import av
 
     video = tmp_path / "demo.mp4"
-    summary = sim.main(["--episodes", "1", "--seed", "3", "--out", str(tmp_path), "--video", str(video)])
+    out = sim.main(["--policy", "expert", "--episodes", "1", "--seed", "3", "--out", str(tmp_path),
+                    "--video", str(video)])
     data = json.loads((tmp_path / "summary.json").read_text())
-    assert data["summary"] == summary and summary["episodes"] == 1
-    frames = data["episodes"][0]["frames"]
+    assert data["summary"]["expert"] == out["summary"]["expert"] and data["summary"]["expert"]["episodes"] == 1
+    frames = data["episodes"]["expert"][0]["frames"]
     with av.open(str(video)) as c:
         n = sum(1 for _ in c.decode(video=0))
     assert n == frames
+
+
+def test_cli_without_a_trained_policy_says_what_to_run(tmp_path):
+    with pytest.raises(sim.SimulationError, match="train_planner.py"):
+        sim.main(["--runs", str(tmp_path), "--episodes", "1"])
 
 
 class _ReplayPolicy:
