@@ -1,8 +1,26 @@
-"""Offline evaluation: future-phase metrics, joint-action metrics, Table 1 (paper Sec. 3.2
-metrics, Sec. 4 results).
+"""Offline evaluation: future-phase metrics, joint-action metrics, Table 1, the planner and
+action ablations, plots and a report (paper Sec. 3.2 baselines and metrics, Sec. 4.1 results,
+Table 1, Sec. 4.3 ablations).
 
 Usage:
-    python evaluate.py
+    python evaluate.py [--preset tiny|default|paper] [--runs runs] [--device auto|cpu|cuda]
+    python evaluate.py --reproduce [--preset tiny|default|paper] [--seeds 3]
+        [--methods original,histogram,...] [--no-planner-ablations]
+
+The first evaluates whatever finished runs <runs>/<preset> holds, on the full windows of the
+validation split of <runs>/<preset>/split.json (metrics in radians, normalizer.json's
+unnormalize; one fixed flow-noise tensor shared by every method and seed). The second first
+trains what the tables need and is missing, by calling pretrain.py, train_planner.py and
+train_actions.py with --resume (finished runs are reused): the dataset, the base policy, the
+planner and its ablations (planner_interactive, planner_state_language, planner_histogram),
+then every method x seeds 0..seeds-1; each stage's wall time goes to timings.json.
+
+Prints Table 1 (with the paper's numbers beside ours), the planner table (full inputs,
+state + language, shuffled RGB, interactive queries; accuracy per horizon h), the action
+ablations and the validation window counts; a missing run shows "—" and the command that
+makes it. Writes into <runs>/<preset>/: report.md (the tables and plots), metrics.json
+(everything, machine-readable; undefined values are null), accuracy_vs_horizon.png,
+confusion_planner.png, examples.png (ground-truth vs predicted phase plans and joint chunks).
 
 Inputs are arrays over N evaluation windows and H positions (H = 16 in the paper), in the index
 convention of data.py (position h = 1..H of the window at frame t holds frame t+h-1):
@@ -49,7 +67,22 @@ z_hat[n, h] = argmax_k p[n, h, k]; ties go to the lowest phase index (numpy argm
 
 from __future__ import annotations
 
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
 import numpy as np
+import torch
+
+import data
+import phaseplan as pp
+import pretrain
+import train_actions
+import train_planner
+from pretrain import StageError, command, is_finished, opt, run_root
 
 K = 4            # phases: WAIT, ACT, RELEASE, RETURN_HOME (data.PHASES)
 JOINTS = 7       # action dims 0..6: joint targets in radians
@@ -174,3 +207,542 @@ def action_metrics(a_pred, a_gt, z, valid, full=None) -> dict:
             "cross_phase_joint_mae": joint_mae(a_pred[cross], a_gt[cross], valid[cross]),
             "hand_accuracy": hand_accuracy(a_pred, a_gt, valid),
             "windows": len(z), "cross_phase_windows": int(cross.sum())}
+
+
+# ---- Configuration ----------------------------------------------------------------------------
+
+@dataclass
+class EvalConfig:
+    """Offline evaluation of <runs>/<preset>; with --reproduce, first the runs it needs."""
+    preset: str = opt("default", "model, dataset and run-folder preset", tuple(pp.PRESETS))
+    runs: str = opt("runs", "root of the run folders: <runs>/<preset>/...")
+    data: str = opt("", "the LeRobot dataset ('' = <runs>/<preset>/dataset, else the one split.json names)")
+    device: str = opt("auto", "auto = CUDA when present", ("auto", "cpu", "cuda"))
+    reproduce: bool = opt(False, "first train every missing run the tables need (resumable), then evaluate")
+    seeds: int = opt(3, "stage-2 seeds 0..seeds-1 that --reproduce trains and the report expects")
+    methods: str = opt(",".join(pp.METHODS), "comma-separated stage-2 methods --reproduce trains")
+    planner_ablations: bool = opt(True, "--reproduce trains planner_interactive and planner_state_language "
+                                  "(--no-planner-ablations skips them)")
+    batch_size: int = opt(256, "windows per inference batch")
+    noise_seed: int = opt(0, "seed of the one flow-noise tensor (N, H, d_a) that every method and seed samples from")
+    shuffle_seed: int = opt(0, "seed of the fixed permutation giving each window another window's images")
+    examples: int = opt(4, "validation windows drawn in examples.png (all but one cross phases)")
+
+    @property
+    def method_list(self):
+        return [m for m in self.methods.split(",") if m]
+
+
+PRESETS = {"tiny": dict(batch_size=128), "default": dict(), "paper": dict(batch_size=64)}  # 224 px images
+
+PAPER_TABLE1 = {  # Table 1: overall joint MAE (rad), cross-phase joint MAE (rad), hand accuracy
+    "original": (0.044653, 0.051292, 0.90394), "histogram": (0.039619, 0.046721, 0.91864),
+    "ours_p": (0.044653, 0.051292, 0.90394), "phaseplan": (0.034605, 0.041318, 0.93162)}
+ACTION_COLUMNS = ("joint_mae", "cross_phase_joint_mae", "hand_accuracy")
+NAMES = {"original": "Original", "histogram": "Future-skill histogram", "ours_p": "Ours-P", "phaseplan": "PhasePlan",
+         "phase_id": "Phase ID only", "unfrozen": "Unfrozen planner", "oracle": "Oracle phases",
+         "histogram_film": "Histogram FiLM (control)"}
+ABLATIONS = {  # method -> what Sec. 4.3 reports about it, relative to PhasePlan
+    "phase_id": "higher joint error (Q adds information beyond p)",
+    "unfrozen": "slightly higher joint error",
+    "oracle": "lower error (upper bound); largest gap on RELEASE hand",
+    "histogram_film": "not in the paper (the histogram as one global modulation)"}
+PLANNERS = {  # variant -> (run folder, images of another window, the paper's numbers, train_planner flags)
+    "full": ("planner", False, "acc ≈92.5%, transition type ≈89%, macro-F1 >91%", ()),
+    "state_language": ("planner_state_language", False, "macro-F1 ≈43%", ("--inputs", "state_language")),
+    "shuffled_rgb": ("planner", True, "macro-F1 ≈36%", ()),
+    "interactive": ("planner_interactive", False, "close to full, slightly lower", ("--queries", "interactive"))}
+WITH_PLANNER = ("phaseplan", "unfrozen")  # stage-2 runs whose planner is also evaluated after stage 2
+
+
+def parse_config(argv=None) -> EvalConfig:
+    """--preset picks the preset; every field has a flag (as in pretrain.parse_config)."""
+    first = argparse.ArgumentParser(add_help=False)
+    first.add_argument("--preset", default="default", choices=tuple(PRESETS))
+    base = EvalConfig(preset=first.parse_known_args(argv)[0].preset)
+    base = replace(base, **PRESETS[base.preset])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    for f in fields(EvalConfig):
+        default, flag = getattr(base, f.name), "--" + f.name.replace("_", "-")
+        kw = dict(default=default, help=f"{f.metadata['help']} (default: {default})")
+        if isinstance(default, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
+        else:
+            p.add_argument(flag, type=type(default), choices=f.metadata["choices"], **kw)
+    cfg = EvalConfig(**vars(p.parse_args(argv)))
+    if unknown := set(cfg.method_list) - set(pp.METHODS):
+        raise StageError(f"--methods: unknown {', '.join(sorted(unknown))}; choose from {', '.join(pp.METHODS)}")
+    if cfg.seeds < 1 or cfg.batch_size < 1:
+        raise StageError("--seeds and --batch-size must be >= 1")
+    return cfg
+
+
+# ---- Reproduction: every missing run, resumable -------------------------------------------------
+
+def reproduce(cfg: EvalConfig):
+    """Train what the tables need and is missing (finished runs are reused), timing each stage."""
+    root, flags = run_root(cfg), ["--preset", cfg.preset, "--runs", cfg.runs, "--device", cfg.device, "--resume"]
+    flags += ["--data", cfg.data] if cfg.data else []
+    jobs = [("base", pretrain.main, []), ("planner", train_planner.main, [])]
+    if cfg.planner_ablations:
+        jobs += [(PLANNERS[v][0], train_planner.main, list(PLANNERS[v][3])) for v in ("interactive", "state_language")]
+    if "histogram_film" in cfg.method_list:
+        jobs += [("planner_histogram", train_planner.main, ["--method", "histogram_film"])]
+    jobs += [(f"actions/{m}/seed{s}", train_actions.main, ["--method", m, "--seed", str(s)])
+             for m in cfg.method_list for s in range(cfg.seeds)]
+    timings_file = root / "timings.json"
+    timings = json.loads(timings_file.read_text()) if timings_file.is_file() else {}
+    device = str(pretrain.setup_device(cfg.device).device)
+
+    def timed(name, fn, reused):
+        t0 = time.perf_counter()
+        fn()
+        if not reused or name not in timings:                        # a reused run keeps its first timing
+            timings[name] = {"seconds": round(time.perf_counter() - t0, 2), "reused": reused, "device": device}
+            pretrain.atomic_write(timings, timings_file)
+
+    # 1. the dataset (generated when missing), split.json, normalizer.json
+    dataset = Path(cfg.data) if cfg.data else root / "dataset"
+    timed("dataset", lambda: pretrain.prepare_data(cfg, pretrain.setup_device(cfg.device)),
+          (dataset / "meta" / "info.json").is_file())
+    # 2. base, planners, methods x seeds, in dependency order
+    for i, (name, main, extra) in enumerate(jobs, 1):
+        reused = is_finished(root / name)
+        print(f"[{i}/{len(jobs)}] {root / name}: {'finished, reused' if reused else 'training'}", flush=True)
+        timed(name, lambda: main(flags + extra), reused)
+
+
+# ---- Inputs: the validation split's full windows, run folders, models ---------------------------
+
+def run_folders(root):
+    return [root / "base", *sorted(root.glob("planner*")), *sorted(root.glob("actions/*/seed*"))]
+
+
+def load_data(cfg, d) -> pretrain.Data:
+    """The dataset, split and normalizer the runs were made with; nothing is generated here."""
+    root = run_root(cfg)
+    if not (root / "split.json").is_file() or not any(is_finished(f) for f in run_folders(root)[1:]):
+        raise StageError(f"nothing to evaluate in {root}: run {command('evaluate.py', cfg, '--reproduce')}  "
+                         f"(or {command('train_planner.py', cfg)}, then {command('train_actions.py', cfg)})")
+    split = json.loads((root / "split.json").read_text())
+    own = root / "dataset"
+    folder = cfg.data or (str(own) if (own / "meta" / "info.json").is_file() else split["dataset"])
+    if not (Path(folder) / "meta" / "info.json").is_file():
+        raise StageError(f"{root / 'split.json'} names the dataset {folder}, which is missing: pass --data")
+    return pretrain.prepare_data(replace(cfg, data=folder), d)
+
+
+def check_runs(cfg, D, mcfg):
+    """Refuse run folders made for another preset, dataset or model shape than this folder's."""
+    split_file = run_root(cfg) / "split.json"
+    model = json.loads(json.dumps(asdict(mcfg)))
+    want = {"script.preset": cfg.preset, "dataset.fingerprint": D.fingerprint,
+            **{f"model.{k}": model[k] for k in pretrain.BASE_MODEL_FIELDS}}
+    for folder in run_folders(run_root(cfg)):
+        if not (folder / "config.json").is_file():
+            continue
+        r = json.loads((folder / "config.json").read_text())
+        have = {"script.preset": r["script"].get("preset"), "dataset.fingerprint": r["dataset"]["fingerprint"],
+                **{f"model.{k}": r["model"].get(k) for k in pretrain.BASE_MODEL_FIELDS}}
+        for key, value in want.items():
+            if have[key] != value:
+                raise StageError(f"{folder} was made with {key} = {have[key]!r}, but {split_file} and the "
+                                 f"{cfg.preset} preset have {key} = {value!r}: one configuration per --runs "
+                                 f"folder (move that run away, or retrain it with --overwrite)")
+
+
+def load_model(folder, device, parts=None):
+    """The model of a finished run: its config.json's ModelConfig, weights.pt (all, or `parts`)."""
+    record = json.loads((folder / "config.json").read_text())["model"]
+    model = pp.PhasePlanModel(pp.ModelConfig(**{**record, "vocab": tuple(record["vocab"])}))
+    state = torch.load(folder / "weights.pt", map_location="cpu", weights_only=True)
+    model.load_parts(state, parts) if parts else model.load_state_dict(state)
+    return model.to(device).eval()
+
+
+def batches(ds, size, perm=None):
+    """(first window, batch) over the windows in order; with perm (N,), window n gets the head
+    and wrist images of window perm[n] (shuffled RGB)."""
+    keys = pretrain.MODEL_KEYS + ("actions_raw",)
+    for n0 in range(0, len(ds), size):
+        idx = range(n0, min(n0 + size, len(ds)))
+        items = [ds[n] for n in idx]
+        batch = {k: torch.stack([it[k] for it in items]) for k in keys}
+        if perm is not None:
+            other = [ds[int(perm[n])] for n in idx]
+            batch["head"], batch["wrist"] = (torch.stack([it[v] for it in other]) for v in ("head", "wrist"))
+        yield n0, batch
+
+
+def derangement(n, seed):
+    """A fixed permutation without fixed points: one cycle through a random order."""
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    perm = torch.empty_like(order)
+    perm[order] = order.roll(1)                                      # order[i] -> order[i - 1]
+    return perm
+
+
+@torch.no_grad()
+def infer(model, ds, cfg, device, noise=None, phases=False, perm=None):
+    """One pass: chunks (N, H, d_a) normalized, sampled from `noise`, and/or the planner's p (N, H, K)."""
+    out = {"actions": [], "p": []}
+    for n0, batch in batches(ds, cfg.batch_size, perm):
+        batch = pretrain.to_device(batch, device)
+        if noise is not None:
+            eps = noise[n0:n0 + len(batch["state"])].to(device)       # (B, H, d_a), fixed per window
+            out["actions"].append(model.sample_actions(batch, noise=eps).cpu())
+        if phases:
+            out["p"].append(model.predict_phases(batch).cpu())
+    return {k: torch.cat(v).double().numpy() for k, v in out.items() if v}
+
+
+# ---- Evaluation -------------------------------------------------------------------------------
+
+def evaluate_planners(root, cfg, ds, t, device):
+    """Phase metrics of every planner variant present, and the full planner's p (N, H, K)."""
+    perm, results, p_full = derangement(len(ds), cfg.shuffle_seed), {}, None
+    for name, (folder, shuffled, _, _) in PLANNERS.items():
+        if is_finished(root / folder):
+            model = load_model(root / folder, device, ("encoder", "planner"))
+            p = infer(model, ds, cfg, device, phases=True, perm=perm if shuffled else None)["p"]
+            results[name] = {"run": folder, "shuffled_rgb": shuffled, **phase_metrics(t["phase"], p, t["valid"])}
+            p_full = p if name == "full" else p_full
+            print(f"planner {name}: accuracy {100 * results[name]['accuracy']:.1f}%, macro-F1 "
+                  f"{100 * results[name]['macro_f1']:.1f}%", flush=True)
+    return results, p_full
+
+
+def evaluate_actions(root, cfg, ds, t, noise, D, device):
+    """Action metrics (radians) of every finished method x seed, and their chunks (N, H, d_a)."""
+    results, chunks = {}, {}
+    release = t["valid"] & (t["phase"] == pp.PHASES.index("RELEASE"))  # (N, H)
+    for m in pp.METHODS:
+        for folder in sorted((root / "actions" / m).glob("seed*"), key=lambda f: int(f.name[4:])):
+            if not is_finished(folder):
+                continue
+            out = infer(load_model(folder, device), ds, cfg, device, noise, phases=m in WITH_PLANNER)
+            a = D.normalizer.unnormalize(out["actions"], "action")     # (N, H, d_a) radians, hand 0/1
+            r = {**action_metrics(a, t["actions"], t["phase"], t["valid"]),
+                 "release_hand_accuracy": hand_accuracy(a, t["actions"], release)}
+            if "p" in out:
+                ph = phase_metrics(t["phase"], out["p"], t["valid"])
+                r.update({f"planner_{k}": ph[k] for k in ("accuracy", "transition_type_accuracy",
+                                                           "transition_timing_error", "macro_f1")})
+            results.setdefault(m, {})[int(folder.name[4:])] = r
+            chunks[m, int(folder.name[4:])] = a
+            print(f"{m} {folder.name}: joint MAE {r['joint_mae']:.6f} rad, hand {100 * r['hand_accuracy']:.2f}%",
+                  flush=True)
+    return results, chunks
+
+
+def over_seeds(per_seed):
+    """{metric: [mean, spread]} over the seeds of every scalar metric."""
+    keys = [k for k, v in next(iter(per_seed.values())).items() if np.isscalar(v)]
+    return {k: list(mean_and_spread([r[k] for r in per_seed.values()])) for k in keys}
+
+
+def missing_runs(root, cfg, planners, actions):
+    """{row: command} of every run the tables expect and do not find finished."""
+    missing = {}
+    for name, (folder, _, _, extra) in PLANNERS.items():
+        if name not in planners:
+            resume = ["--resume"] if (root / folder / "config.json").is_file() else []
+            missing[f"planner {name}"] = command("train_planner.py", cfg, *extra, *resume)
+    for m in pp.METHODS:
+        for s in range(cfg.seeds):
+            if s not in actions.get(m, {}):
+                resume = ["--resume"] if (root / "actions" / m / f"seed{s}" / "config.json").is_file() else []
+                missing[f"{m} seed{s}"] = command("train_actions.py", cfg, "--method", m, "--seed", str(s), *resume)
+    return missing
+
+
+def evaluate_folder(cfg: EvalConfig) -> dict:
+    """Evaluate <runs>/<preset>: print the tables, write report.md, metrics.json and the plots."""
+    root = run_root(cfg)
+    # 1. data, split and normalizer of the runs; every run folder checked against them
+    d = pretrain.setup_device(cfg.device)
+    D = load_data(cfg, d)
+    mcfg = pretrain.model_config(cfg, D)
+    check_runs(cfg, D, mcfg)
+    # 2. the full validation windows: targets in radians, one flow noise per window
+    ds = D.windows("val", mcfg, full_only=True)
+    cat = {k: [] for k in ("actions_raw", "phase", "valid")}
+    for _, batch in batches(ds, cfg.batch_size):
+        for k in cat:
+            cat[k].append(batch[k])
+    t = {"actions": torch.cat(cat["actions_raw"]).double().numpy(),   # (N, H, d_a) radians
+         "phase": torch.cat(cat["phase"]).numpy(), "valid": torch.cat(cat["valid"]).numpy()}  # (N, H)
+    noise = torch.randn((len(ds), mcfg.H, mcfg.d_a), generator=torch.Generator().manual_seed(cfg.noise_seed))
+    idx = data.window_index(D.demos, D.split["val"], mcfg.H)          # (N_all, 4): episode, t, full, cross
+    paper = {"full": data.PAPER_COUNTS["val_windows"], "full_cross_phase": data.PAPER_COUNTS["val_cross_windows"]}
+    windows = {"episodes": len(D.split["val"]), "all": len(idx), "full": int(idx[:, 2].sum()),
+               "full_cross_phase": int((idx[:, 2] & idx[:, 3]).sum()), "paper": paper}
+    print(f"evaluating {root}: {len(ds)} full validation windows, device {d.device}", flush=True)
+    # 3. planner variants, then every method x seed on the same noise
+    planners, p_full = evaluate_planners(root, cfg, ds, t, d.device)
+    actions, chunks = evaluate_actions(root, cfg, ds, t, noise, D, d.device)
+    shared = sorted(set(actions.get("original", {})) & set(actions.get("ours_p", {})))
+    same = [float(np.abs(chunks["ours_p", s] - chunks["original", s]).max()) for s in shared]
+    timings_file = root / "timings.json"
+    results = {
+        "preset": cfg.preset, "root": str(root), "dataset": {"root": str(D.root), "fingerprint": D.fingerprint},
+        "eval_config": asdict(cfg), "windows": windows, "planner": planners,
+        "actions": {m: {"seeds": sorted(r), "per_seed": r, "mean_spread": over_seeds(r)} for m, r in actions.items()},
+        "ours_p_equals_original": {"seeds": shared, "max_abs_difference": same,
+                                   "equal": all(x == 0 for x in same) if same else None},
+        "missing": missing_runs(root, cfg, planners, actions), "paper_table1": PAPER_TABLE1,
+        "timings": json.loads(timings_file.read_text()) if timings_file.is_file() else {}}
+    # 4. tables (stdout, report.md), metrics.json, plots
+    sections = report_sections(results, cfg)
+    plots = make_plots(root, results, t, chunks, p_full, ds, cfg)
+    for title, body in sections:
+        print(f"\n## {title}\n\n{body}")
+    md = [f"# PhasePlan offline evaluation: `{root}`\n", f"Dataset `{D.root}` (fingerprint {D.fingerprint}); "
+          f"{len(ds)} full validation windows; flow noise seed {cfg.noise_seed}, the same for every method and seed.\n"]
+    md += [f"## {title}\n\n{body}\n" for title, body in sections]
+    md += [f"![{name}]({name})\n" for name in plots]
+    (root / "report.md").write_text("\n".join(md))
+    (root / "metrics.json").write_text(json.dumps(jsonable(results), indent=1) + "\n")
+    print(f"\nwrote {root / 'report.md'}, {root / 'metrics.json'}, " + ", ".join(str(root / p) for p in plots))
+    return results
+
+
+def jsonable(x):
+    """numpy -> Python; NaN and inf -> None (strict JSON)."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return [jsonable(v) for v in x]
+    x = x.item() if isinstance(x, np.generic) else x
+    return None if isinstance(x, float) and not math.isfinite(x) else x
+
+
+# ---- Tables (stdout and report.md) -------------------------------------------------------------
+
+def md_table(header, rows):
+    """A Markdown table, padded so that it also reads as plain text."""
+    rows = [[str(c) for c in r] for r in [header, *rows]]
+    w = [max(len(r[i]) for r in rows) for i in range(len(header))]
+    line = lambda r: "| " + " | ".join(c.ljust(n) for c, n in zip(r, w)) + " |"  # noqa: E731
+    return "\n".join([line(rows[0]), "|" + "|".join("-" * (n + 2) for n in w) + "|", *map(line, rows[1:])])
+
+
+def finite(x):
+    return x is not None and math.isfinite(x)
+
+
+def cell(ms, key, pct=False, digits=6):
+    """'mean ± spread' of a metric over seeds; '—' when missing or undefined."""
+    if not ms or key not in ms or not finite(ms[key][0]):
+        return "—"
+    m, s = ms[key]
+    return f"{100 * m:.2f} ± {100 * s:.2f}%" if pct else f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+def pct(x):
+    return f"{100 * x:.1f}%" if finite(x) else "—"
+
+
+def seeds_cell(res, m):
+    """How many seeds (which), or the command that makes the missing run."""
+    if m in res["actions"]:
+        seeds = res["actions"][m]["seeds"]
+        return f"{len(seeds)} ({', '.join(map(str, seeds))})"
+    return f"— run: {res['missing'][f'{m} seed0']}"
+
+
+def table1(res):
+    A = res["actions"]
+    ms = {m: A[m]["mean_spread"] for m in A}
+    rows = [[NAMES[m], cell(ms.get(m), "joint_mae"), f"{P[0]:.6f}", cell(ms.get(m), "cross_phase_joint_mae"),
+             f"{P[1]:.6f}", cell(ms.get(m), "hand_accuracy", pct=True), f"{100 * P[2]:.3f}%", seeds_cell(res, m)]
+            for m, P in PAPER_TABLE1.items()]
+    notes = [f"mean ± spread (sample std) over the seeds present; joint MAE in radians over the 7 joints; "
+             f"{res['windows']['full']} full validation windows, {res['windows']['full_cross_phase']} cross-phase"]
+    for ref in ("original", "histogram"):
+        if "phaseplan" in ms and ref in ms:
+            ours = [100 * (ms["phaseplan"][k][0] - ms[ref][k][0]) / ms[ref][k][0] for k in ACTION_COLUMNS[:2]]
+            paper = [100 * (PAPER_TABLE1["phaseplan"][i] - PAPER_TABLE1[ref][i]) / PAPER_TABLE1[ref][i] for i in (0, 1)]
+            notes.append(f"PhasePlan vs {NAMES[ref]}: overall joint MAE {ours[0]:+.1f}% (paper {paper[0]:+.1f}%), "
+                         f"cross-phase {ours[1]:+.1f}% (paper {paper[1]:+.1f}%)")
+    eq = res["ours_p_equals_original"]
+    notes.append("Ours-P equals Original exactly: " + (
+        "not checked (needs both with a common seed)" if eq["equal"] is None else
+        f"yes, bit-identical chunks (seeds {', '.join(map(str, eq['seeds']))})" if eq["equal"] else
+        f"NO, max |difference| {max(eq['max_abs_difference']):.3g} rad"))
+    header = ["Method", "overall joint MAE", "paper", "cross-phase joint MAE", "paper", "hand accuracy", "paper",
+              "seeds"]
+    return md_table(header, rows) + "\n\n" + "\n".join(f"- {n}" for n in notes)
+
+
+PLANNER_LABELS = {"full": "full inputs (independent queries)", "state_language": "state + language only",
+                  "shuffled_rgb": "shuffled RGB (full planner)", "interactive": "interactive queries"}
+
+
+def planner_tables(res):
+    P, rows, per_h = res["planner"], [], []
+    for name, (folder, _, paper, _) in PLANNERS.items():
+        r = P.get(name)
+        if r is None:
+            rows.append([PLANNER_LABELS[name], *"————", paper, f"— run: {res['missing']['planner ' + name]}"])
+            continue
+        timing = f"{r['transition_timing_error']:.2f}" if finite(r["transition_timing_error"]) else "—"
+        rows.append([PLANNER_LABELS[name], pct(r["accuracy"]), pct(r["transition_type_accuracy"]), timing,
+                     pct(r["macro_f1"]), paper, folder])
+        per_h.append([PLANNER_LABELS[name]] + [f"{100 * a:.1f}" for a in r["accuracy_per_h"]])
+    main = md_table(["Planner", "per-position acc", "transition-type acc", "timing error (steps)", "macro-F1",
+                     "paper", "run"], rows)
+    if r := P.get("full"):
+        main += (f"\n\n- transition metrics over the {r['transition_windows']} windows whose ground truth crosses a "
+                 f"boundary; timing over the {r['timing_windows']} whose predicted transition types match; shuffled "
+                 f"RGB: every window gets the head and wrist images of another validation window (a fixed permutation)")
+    H = len(next(iter(P.values()))["accuracy_per_h"]) if P else 0
+    horizon = md_table(["Planner (accuracy %)"] + [f"h={h}" for h in range(1, H + 1)], per_h) if per_h else "—"
+    return main, horizon
+
+
+def ablation_tables(res):
+    A = res["actions"]
+    ms = {m: A[m]["mean_spread"] for m in A}
+    rows = [[NAMES[m], cell(ms.get(m), "joint_mae"), cell(ms.get(m), "cross_phase_joint_mae"),
+             cell(ms.get(m), "hand_accuracy", pct=True), cell(ms.get(m), "release_hand_accuracy", pct=True),
+             ABLATIONS.get(m, "(reference)"), seeds_cell(res, m)] for m in ("phaseplan", *ABLATIONS)]
+    actions = md_table(["Method", "overall joint MAE", "cross-phase joint MAE", "hand accuracy",
+                        "hand accuracy at RELEASE", "paper, vs PhasePlan", "seeds"], rows)
+    rows = [[NAMES[m], how, cell(ms.get(m), "planner_accuracy", pct=True),
+             cell(ms.get(m), "planner_transition_type_accuracy", pct=True),
+             cell(ms.get(m), "planner_transition_timing_error", digits=2), cell(ms.get(m), "joint_mae"), paper]
+            for m, how, paper in (("phaseplan", "frozen after stage 1", "better transition type and timing, "
+                                   "slightly lower joint error"),
+                                  ("unfrozen", "trained on in stage 2", "slightly higher per-position accuracy"))]
+    planner = md_table(["Method", "planner", "per-position acc", "transition-type acc", "timing error (steps)",
+                        "overall joint MAE", "paper"], rows)
+    return actions, planner
+
+
+def report_sections(res, cfg):
+    """(title, Markdown body) of every table, in the order printed and written."""
+    w = res["windows"]
+    counts = md_table(["", "validation episodes", "all windows", "full windows (evaluated)", "full cross-phase"],
+                      [["ours", w["episodes"], f"{w['all']:,}", f"{w['full']:,}", f"{w['full_cross_phase']:,}"],
+                       ["paper", "—", "—", f"{w['paper']['full']:,}", f"{w['paper']['full_cross_phase']:,}"]])
+    planner, horizon = planner_tables(res)
+    actions, frozen = ablation_tables(res)
+    sections = [("Table 1: offline action prediction (validation split)", table1(res)),
+                ("Planner: future-phase prediction", planner), ("Planner accuracy per horizon h", horizon),
+                ("Action ablations", actions), ("Frozen vs unfrozen planner, after stage 2", frozen),
+                ("Validation windows", counts)]
+    if res["timings"]:
+        rows = [[k, f"{v['seconds']:.1f}", v.get("device", ""), "reused" if v["reused"] else ""]
+                for k, v in res["timings"].items()]
+        total = sum(v["seconds"] for v in res["timings"].values())
+        sections.append(("Reproduction wall time", md_table(["stage", "seconds", "device", ""], rows)
+                         + f"\n\n- total {total:.0f} s ({total / 60:.1f} min)"))
+    if res["missing"]:
+        lines = [f"- {k}: `{v}`" for k, v in res["missing"].items()]
+        lines.append(f"- all at once: `{command('evaluate.py', cfg, '--reproduce')}`")
+        sections.append(("Missing runs", "\n".join(lines)))
+    return sections
+
+
+# ---- Plots --------------------------------------------------------------------------------------
+
+def example_windows(t, n):
+    """Up to n windows: n - 1 cross-phase ones spread over the split, and one single-phase one."""
+    cross = cross_phase(t["phase"], t["valid"])                       # (N,)
+    c, s = np.flatnonzero(cross), np.flatnonzero(~cross)
+    picks = list(c[np.linspace(0, len(c) - 1, n + 1)[1:-1].round().astype(int)]) if len(c) else []
+    picks += [s[len(s) // 2]] if len(s) else []
+    picks += [k for k in range(len(cross)) if k not in picks][:max(0, n - len(picks))]
+    return sorted({int(k) for k in picks})[:n]
+
+
+def make_plots(root, res, t, chunks, p_full, ds, cfg):
+    """PNGs into root (names returned): accuracy vs horizon, the full planner's confusion, examples."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+    files, P = [], res["planner"]
+
+    def save(fig, name, rect=(0, 0, 1, 1)):
+        fig.tight_layout(rect=rect)
+        fig.savefig(root / name, dpi=110)
+        plt.close(fig)
+        files.append(name)
+    if P:
+        fig, ax = plt.subplots(figsize=(6.5, 3.8))
+        for name, r in P.items():
+            acc = 100 * np.asarray(r["accuracy_per_h"])               # (H,)
+            ax.plot(np.arange(1, len(acc) + 1), acc, marker="o", ms=3, label=PLANNER_LABELS[name])
+        ax.set(xlabel="future position h", ylabel="phase accuracy (%)", ylim=(0, 100),
+               title="planner accuracy per horizon (full validation windows)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        save(fig, "accuracy_vs_horizon.png")
+    if "full" in P:
+        cm = np.asarray(P["full"]["confusion"])                      # (K, K) row = truth
+        rate = cm / np.maximum(cm.sum(1, keepdims=True), 1)
+        fig, ax = plt.subplots(figsize=(5, 4.4))
+        ax.imshow(rate, cmap="Blues", vmin=0, vmax=1)
+        for i, j in np.ndindex(cm.shape):
+            ax.text(j, i, f"{100 * rate[i, j]:.0f}%\n{cm[i, j]}", ha="center", va="center", fontsize=8,
+                    color="white" if rate[i, j] > 0.5 else "black")
+        ax.set_xticks(range(K), pp.PHASES, rotation=20)
+        ax.set_yticks(range(K), pp.PHASES)
+        ax.set(xlabel="predicted", ylabel="ground truth", title="full planner: phase confusion (rows = 100%)")
+        save(fig, "confusion_planner.png")
+    if not chunks and p_full is None:
+        return files
+    # examples: ground-truth vs predicted plan strip, and the chunks of the 3 most moving joints
+    picks, H = example_windows(t, cfg.examples), t["phase"].shape[1]
+    joints = np.argsort(-t["actions"][..., :JOINTS].reshape(-1, JOINTS).std(0))[:3]
+    first = {m: chunks[m, s] for m, s in sorted(chunks, key=lambda ms: -ms[1])}  # method -> its lowest seed's
+    colors = ListedColormap(["#9e9e9e", "#d62728", "#1f77b4", "#2ca02c"])  # WAIT, ACT, RELEASE, RETURN_HOME
+    fig, axes = plt.subplots(1 + len(joints), len(picks), figsize=(3.4 * len(picks), 1.6 + 2.1 * len(joints)),
+                             squeeze=False, sharex=True)
+    h = np.arange(1, H + 1)
+    for c, n in enumerate(picks):
+        strips = np.stack([t["phase"][n]] + ([p_full[n].argmax(-1)] if p_full is not None else []))  # (1|2, H)
+        ax = axes[0, c]
+        ax.imshow(strips, cmap=colors, vmin=0, vmax=K - 1, aspect="auto", interpolation="nearest",
+                  extent=(0.5, H + 0.5, len(strips) - 0.5, -0.5))
+        ax.set_yticks(range(len(strips)), ["truth", "planner"][:len(strips)])
+        ep, t0 = (int(v) for v in ds.index[n][:2])
+        kind = "cross-phase" if len(transitions(t["phase"][n], t["valid"][n])) else "one phase"
+        ax.set_title(f"episode #{ep}, t = {t0} ({kind})", fontsize=9)
+        for r, j in enumerate(joints, 1):
+            ax = axes[r, c]
+            ax.plot(h, t["actions"][n, :, j], color="black", lw=2.5, label="ground truth")
+            for i, (m, a) in enumerate(first.items()):
+                ax.plot(h, a[n, :, j], lw=1.2, ls=("-", "--", ":", "-.")[i % 4], label=NAMES[m])
+            ax.set_ylabel(f"joint {j} (rad)" if c == 0 else "")
+            ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("position h")
+    handles, labels = axes[-1, 0].get_legend_handles_labels()
+    handles += [Patch(color=colors(k), label=name) for k, name in enumerate(pp.PHASES)]
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 7), fontsize=8)
+    save(fig, "examples.png", rect=(0, 0.1, 1, 1))
+    return files
+
+
+# ---- Command line -------------------------------------------------------------------------------
+
+def main(argv=None):
+    """Bad input (no runs, mixed configurations, a failing stage) ends as one line, not a traceback."""
+    try:
+        cfg = parse_config(argv)
+        # 1. --reproduce: train what is missing, resumable; 2. evaluate what exists
+        if cfg.reproduce:
+            reproduce(cfg)
+        return evaluate_folder(cfg)
+    except StageError as err:
+        raise SystemExit(f"error: {err}")
+    except KeyboardInterrupt:
+        raise SystemExit("interrupted: run the same command again to continue (finished runs are reused)")
+
+
+if __name__ == "__main__":
+    main()

@@ -49,6 +49,7 @@ METHODS = ("original", "histogram", "histogram_film", "ours_p", "phaseplan", "ph
            "unfrozen", "oracle")
 PLANNER_METHODS = ("ours_p", "phaseplan", "phase_id", "unfrozen", "oracle")  # own an OrderedPlanner
 CONDITIONED_METHODS = ("histogram_film", "phaseplan", "phase_id", "unfrozen", "oracle")
+FROZEN_PLAN_METHODS = ("histogram_film", "phaseplan", "phase_id", "oracle")  # stage 2 reads a frozen plan
 BASE_PARTS = ("encoder", "expert")  # E + action expert: same key names in every method
 PAD, UNK = "<pad>", "<unk>"
 VOCAB = (PAD, UNK, "pick", "up", "grasp", "the", "a", "red", "white", "blue", "package",
@@ -105,8 +106,8 @@ class ModelConfig:
 
 
 PRESETS = {
-    # tests: a few seconds on a CPU
-    "tiny": dict(image_size=16, cnn_channels=8, cnn_downsample=2, max_tokens=8, d_model=32,
+    # tests: a few seconds on a CPU (the datasets' 64x64 images, 16 tokens per view)
+    "tiny": dict(image_size=64, cnn_channels=8, cnn_downsample=4, max_tokens=8, d_model=32,
                  n_heads=2, mlp_ratio=2, enc_layers=1, planner_layers=1, expert_layers=2),
     # the main job: trains in minutes on a 2-core CPU (64x64 images, 16 tokens per view)
     "default": dict(),
@@ -206,6 +207,9 @@ class ObservationEncoder(nn.Module):
         self.word_pos = nn.Parameter(0.02 * torch.randn(cfg.max_tokens, D))
         self.blocks = nn.ModuleList(EncoderBlock(cfg) for _ in range(cfg.enc_layers))
         self.norm = nn.RMSNorm(D, eps=1e-6)
+        # The "state_language" ablation: no token may read the images, so they are masked out
+        # of every attention (masking them only in the planner would let E leak them in).
+        self.images_visible = cfg.planner_inputs != "state_language"
 
     def image_tokens(self, image, view):
         f = self.cnn(image)                                           # (B, D, S', S')
@@ -219,6 +223,7 @@ class ObservationEncoder(nn.Module):
         words = self.word_emb(tokens) + self.word_pos[:tokens.shape[1]]  # (B, L, D)
         X_t = torch.cat([head, wrist, state, words], 1)               # (B, N, D)
         always = torch.ones(X_t.shape[0], self.n_image_tokens + 1, dtype=torch.bool, device=X_t.device)
+        always[:, :self.n_image_tokens] = self.images_visible
         X_mask = torch.cat([always, batch["token_mask"].bool()], 1)   # (B, N)
         for block in self.blocks:
             X_t = block(X_t, X_mask)
@@ -524,7 +529,8 @@ class PhasePlanModel(nn.Module):
         if self.plan_cond is None:
             return None, None
         if m == "histogram_film":
-            y_hat = self.hist_planner(X_t, X_mask)[1].softmax(-1)     # (B, 1, K) window histogram
+            logits = (self.hist_planner(X_t, X_mask) if plan is None else plan)[1]
+            y_hat = logits.softmax(-1)                                # (B, 1, K) window histogram
             return self.plan_cond(None, y_hat)                        # one global modulation
         Q, logits = self.planner(X_t, X_mask) if plan is None else plan  # Eq. (3)  (B, H, D), (B, H, K)
         if m == "phase_id":
@@ -537,13 +543,32 @@ class PhasePlanModel(nn.Module):
         return self.plan_cond(Q, p)                                   # Eq. (5)-(6)
 
     # -- training
+    @torch.no_grad()
+    def frozen_features(self, batch, stage):
+        """What stays fixed while `stage` trains, for a feature cache: X_t and its mask (E is
+        frozen in stages 1 and 2) and, in stage 2 for FROZEN_PLAN_METHODS, the frozen planner's
+        Q and logits (histogram_film: its one-query head). compute_loss reads these keys from
+        a batch instead of recomputing them."""
+        assert stage in (1, 2), "E trains in stage 0: nothing to cache"
+        X_t, X_mask = self.encoder(batch)                             # (B, N, D), (B, N)
+        out = {"X_t": X_t, "X_mask": X_mask}
+        if stage == 2 and self.cfg.method in FROZEN_PLAN_METHODS:
+            planner = self.planner if self.planner is not None else self.hist_planner
+            out["Q"], out["logits"] = planner(X_t, X_mask)            # (B, n, D), (B, n, K)
+        return out
+
     def compute_loss(self, batch, stage, generator=None):
         """Losses of a stage as a dict with "loss" (the total to minimise) and its terms.
         Stage 0: L_flow, no plan. Stage 1: L_phase (planner) or KL(y || y_hat) (histogram_film).
-        Stage 2: L_flow (+ hist_weight * KL for histogram, + phase_weight * L_phase for unfrozen)."""
+        Stage 2: L_flow (+ hist_weight * KL for histogram, + phase_weight * L_phase for unfrozen).
+        A batch may carry frozen_features' outputs ("X_t", "X_mask"; "Q", "logits"): they are
+        then used instead of running E (stages 1-2) and the frozen planner (stage 2)."""
         m, cfg = self.cfg.method, self.cfg
         valid, z = batch["valid"].bool(), batch["phase"]
-        X_t, X_mask = self.encoder(batch)                             # (B, N, D), (B, N)
+        if "X_t" in batch and stage > 0:                              # precomputed: E is frozen
+            X_t, X_mask = batch["X_t"], batch["X_mask"].bool()
+        else:
+            X_t, X_mask = self.encoder(batch)                         # (B, N, D), (B, N)
         if stage == 1:
             if self.planner is not None:
                 L_phase = phase_loss(self.planner(X_t, X_mask)[1], z, valid)  # Eq. (4)
@@ -558,7 +583,10 @@ class PhasePlanModel(nn.Module):
         eps = torch.randn(A.shape, generator=generator, device=A.device, dtype=A.dtype)
         x_tau, u_t = flow_interpolate(A, eps, tau)
         connected = stage == 2 and self.planner is not None and m != "ours_p"
-        plan = self.planner(X_t, X_mask) if connected else None      # Eq. (3); ours_p: not connected
+        if stage == 2 and "Q" in batch and m in FROZEN_PLAN_METHODS:   # precomputed frozen plan
+            plan = (batch["Q"], batch["logits"])
+        else:
+            plan = self.planner(X_t, X_mask) if connected else None  # Eq. (3); ours_p: not connected
         gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan) if stage == 2 else (None, None)
         v_t, x = self.expert(x_tau, tau, self.expert.prefix_kv(X_t), X_mask, gamma, beta)
         L_flow = flow_loss(v_t, u_t, valid)

@@ -91,11 +91,13 @@ def test_planner_state_language_ignores_images():
     model = build("phaseplan", planner_inputs="state_language")
     batch = batch_for(cfg)
     other = dict(batch, head=-batch["head"], wrist=batch["wrist"].flip(0))
-    X_a, m_a = model.encoder(batch)
-    X_b, m_b = model.encoder(other)
-    n = pp.n_image_tokens(cfg)
-    X_b = torch.cat([X_b[:, :n], X_a[:, n:]], 1)  # different image tokens, same state/language tokens
-    assert torch.equal(model.planner(X_a, m_a)[0], model.planner(X_b, m_b)[0])
+    # other images through the whole encoder: E itself must not leak them into the state and
+    # language tokens the planner reads
+    Q_a = model.planner(*model.encoder(batch))[0]
+    Q_b = model.planner(*model.encoder(other))[0]
+    torch.testing.assert_close(Q_a, Q_b, rtol=0, atol=1e-6)
+    full = build("phaseplan")
+    assert not torch.allclose(full.planner(*full.encoder(batch))[0], full.planner(*full.encoder(other))[0])
 
 
 # 3 ------------------------------------------------------------------------------------------

@@ -1,0 +1,241 @@
+"""Training stages (pretrain.py, train_planner.py, train_actions.py) on the tiny preset, CPU:
+smoke runs, frozen parts, Ours-P = Original, resume, bad input, two-process torchrun."""
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import phaseplan as pp
+import pretrain
+import train_actions
+import train_planner
+from pretrain import StageError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def dataset(tmp_path_factory):
+    """The tiny dataset, recorded once per session in a fresh process (its worker pool then
+    forks a process without torch threads or renderers from earlier tests)."""
+    root = tmp_path_factory.mktemp("tiny") / "dataset"
+    code = f"import data; data.generate_dataset({str(root)!r}, data.PRESETS['tiny'], progress=False)"
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=300)
+    return root
+
+
+def run_with_timeout(cmd, timeout):
+    """Run a command in its own process group; on timeout the whole group is killed."""
+    proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"}, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+    return proc.returncode, out, err
+
+
+def flags(runs, dataset, *extra):
+    return ["--preset", "tiny", "--runs", str(runs), "--data", str(dataset), "--device", "cpu", *extra]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, dataset):
+    """Base policy and planner, made once by train_planner (which pretrains the base first)."""
+    runs = tmp_path_factory.mktemp("runs")
+    train_planner.main(flags(runs, dataset))
+    return runs
+
+
+def weights(folder):
+    return torch.load(Path(folder) / "weights.pt", weights_only=True)
+
+
+def part(state, name):
+    return {k: v for k, v in state.items() if k.split(".")[0] == name}
+
+
+def identical(a, b):
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_pipeline_writes_its_run_folders(runs, dataset, capsys):
+    root = runs / "tiny"
+    for name in ("split.json", "normalizer.json"):
+        assert (root / name).is_file()
+    for stage, steps in (("base", 8), ("planner", 8)):
+        folder = root / stage
+        config = json.loads((folder / "config.json").read_text())
+        assert {"stage", "script", "model", "dataset"} <= set(config) and config["model"]["H"] == 16
+        assert config["model"]["image_size"] == 64 and config["dataset"]["config"]["episodes"] == 6
+        lines = [json.loads(ln) for ln in (folder / "metrics.jsonl").read_text().splitlines()]
+        assert [ln["step"] for ln in lines] == list(range(2, steps + 1, 2))
+        assert not (folder / "checkpoint.pt").exists()
+    summary = json.loads((root / "planner" / "summary.json").read_text())
+    assert len(summary["val"]["val_acc_h"]) == 16 and 0 <= summary["val"]["val_acc"] <= 1
+    assert set(part(weights(root / "planner"), "planner")) and not part(weights(root / "base"), "planner")
+    train_planner.main(flags(runs, dataset))                         # finished: reused, not retrained
+    assert "reusing" in capsys.readouterr().out
+
+
+def test_stage2_keeps_frozen_parts_bit_identical(runs, dataset):
+    base, planner = weights(runs / "tiny" / "base"), weights(runs / "tiny" / "planner")
+    for method in ("phaseplan", "unfrozen"):
+        summary = train_actions.main(flags(runs, dataset, "--method", method))
+        assert summary["method"] == method and summary["val"]["val_flow"] > 0
+        state = weights(runs / "tiny" / "actions" / method / "seed0")
+        assert identical(part(state, "encoder"), part(base, "encoder"))     # E never trains
+        assert not identical(part(state, "expert"), part(base, "expert"))
+        assert identical(part(state, "planner"), part(planner, "planner")) == (method == "phaseplan")
+
+
+def test_ours_p_is_bit_identical_to_original(runs, dataset):
+    states, actions = {}, {}
+    for method in ("original", "ours_p"):
+        train_actions.main(flags(runs, dataset, "--method", method, "--seed", "3"))
+        states[method] = weights(runs / "tiny" / "actions" / method / "seed3")
+        model = pp.PhasePlanModel(pp.make_config("tiny", method=method))
+        model.load_state_dict(states[method])
+        batch = pp.random_batch(model.cfg, 4, torch.Generator().manual_seed(0))
+        actions[method] = model.sample_actions(batch, generator=torch.Generator().manual_seed(1))
+    for name in pp.BASE_PARTS:
+        assert identical(part(states["original"], name), part(states["ours_p"], name))
+    assert torch.equal(actions["original"], actions["ours_p"])
+
+
+def test_cached_features_give_the_naive_loss(dataset, tmp_path):
+    cfg = pretrain.make_config(train_actions.ActionsConfig, train_actions.PRESETS, "tiny", runs=str(tmp_path),
+                               data=str(dataset))
+    d = pretrain.setup_device("cpu")
+    D = pretrain.prepare_data(cfg, d)
+    for method in ("phaseplan", "histogram_film", "oracle"):
+        torch.manual_seed(0)
+        model = pp.PhasePlanModel(pretrain.model_config(cfg, D, method=method))
+        for p in model.parameters():                                   # no zero-initialised path
+            p.data.add_(0.05 * torch.randn(p.shape))
+        batch = pretrain.Windows(D.windows("train", model.cfg)).batch(range(0, 40, 5))
+        cached = {**batch, **model.frozen_features(batch, 2)}
+        naive_loss = model.compute_loss(batch, 2, torch.Generator().manual_seed(0))["loss"]
+        cached_loss = model.compute_loss(cached, 2, torch.Generator().manual_seed(0))["loss"]
+        assert torch.allclose(naive_loss, cached_loss, rtol=1e-5), method
+
+
+@pytest.mark.parametrize("script", ["pretrain", "train_actions"])
+def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, tmp_path, monkeypatch):
+    module = {"pretrain": pretrain, "train_actions": train_actions}[script]
+    extra = ("--method", "original", "--base", str(runs / "tiny" / "base")) if script == "train_actions" else ()
+    argv = lambda r: flags(r, dataset, "--steps", "8", "--ckpt-every", "4", *extra)  # noqa: E731
+    folder = lambda r: r / "tiny" / ("base" if script == "pretrain" else "actions/original/seed0")  # noqa: E731
+    module.main(argv(tmp_path / "a"))
+    real_lr = pretrain.lr_at
+
+    def interrupt_at_step_7(step, cfg):                               # after step 6 was logged
+        if step == 6:
+            raise KeyboardInterrupt
+        return real_lr(step, cfg)
+    monkeypatch.setattr(pretrain, "lr_at", interrupt_at_step_7)
+    with pytest.raises(KeyboardInterrupt):
+        module.main(argv(tmp_path / "b"))
+    monkeypatch.setattr(pretrain, "lr_at", real_lr)
+    b = folder(tmp_path / "b")
+    assert torch.load(b / "checkpoint.pt", weights_only=True)["step"] == 4 and not (b / "summary.json").exists()
+    with pytest.raises(StageError, match="unfinished run: pass --resume"):
+        module.main(argv(tmp_path / "b"))
+    module.main(argv(tmp_path / "b") + ["--resume"])
+    assert identical(weights(folder(tmp_path / "a")), weights(b))
+    steps = [json.loads(ln)["step"] for ln in (b / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [2, 4, 6, 8]                                         # step 6 redone, logged once
+
+
+@pytest.mark.parametrize("field,value", [("H", 8), ("n_phases", 5), ("d_a", 7)])
+def test_base_from_another_configuration_is_refused(field, value, runs, dataset, tmp_path):
+    other = tmp_path / "other_base"
+    shutil.copytree(runs / "tiny" / "base", other)
+    config = json.loads((other / "config.json").read_text())
+    config["model"][field] = value
+    (other / "config.json").write_text(json.dumps(config))
+    with pytest.raises(StageError, match=rf"{field} = {value}, this run has {field} = \d+"):
+        train_planner.main(flags(tmp_path / "r", dataset, "--base", str(other)))
+
+
+def test_run_folder_from_another_configuration_is_refused(runs, dataset):
+    with pytest.raises(StageError, match=r"script.steps = 8, this run has script.steps = 9: pass --overwrite"):
+        train_planner.main(flags(runs, dataset, "--steps", "9"))
+    with pytest.raises(StageError, match=r"method = 'phaseplan', --method histogram_film needs method = "
+                                         r"'histogram_film'"):
+        train_actions.main(flags(runs, dataset, "--method", "histogram_film",
+                                 "--planner", str(runs / "tiny" / "planner")))
+
+
+def test_split_from_another_dataset_is_refused(runs, dataset):
+    split_file = runs / "tiny" / "split.json"
+    saved = split_file.read_text()
+    split_file.write_text(json.dumps({**json.loads(saved), "fingerprint": "0123456789abcdef"}))
+    try:
+        with pytest.raises(StageError, match="split.json was made from dataset"):
+            train_actions.main(flags(runs, dataset, "--method", "original"))
+    finally:
+        split_file.write_text(saved)
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(dataset, tmp_path, monkeypatch):
+    real_forward, calls = pretrain.StageLoss.forward, []
+
+    def nan_at_step_6(self, batch, generator=None):
+        out = real_forward(self, batch, generator)
+        calls.append(1)
+        return {**out, "loss": out["loss"] * float("nan")} if len(calls) == 6 else out
+    monkeypatch.setattr(pretrain.StageLoss, "forward", nan_at_step_6)
+    with pytest.raises(StageError, match="loss is nan at step 6"):
+        pretrain.main(flags(tmp_path, dataset, "--ckpt-every", "2"))
+    folder = tmp_path / "tiny" / "base"
+    ckpt = torch.load(folder / "checkpoint.pt", weights_only=True)
+    assert ckpt["step"] == 4 and all(torch.isfinite(v).all() for v in ckpt["model"].values())
+    assert not (folder / "weights.pt").exists() and not (folder / "summary.json").exists()
+
+
+def test_missing_base_or_planner_names_the_command(dataset, tmp_path):
+    with pytest.raises(StageError, match=r"no finished planner in .*planner \(--method phaseplan needs one\): "
+                                         r"run: python train_planner.py --preset tiny"):
+        train_actions.main(flags(tmp_path, dataset))
+    with pytest.raises(StageError, match=r"no finished planner .* run: python train_planner.py --preset tiny "
+                                         r"--method histogram_film"):
+        train_actions.main(flags(tmp_path, dataset, "--method", "histogram_film"))
+    with pytest.raises(StageError, match=r"no finished base policy in .*base: run: python train_planner.py"):
+        train_actions.main(flags(tmp_path, dataset, "--method", "original"))
+
+
+def test_torchrun_two_processes(dataset, tmp_path):
+    for script in ("train_planner.py", "train_actions.py"):               # stages 0 + 1, then stage 2
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+               str(REPO / script), *flags(tmp_path, dataset)]
+        rc, out, err = run_with_timeout(cmd, timeout=240)
+        assert rc == 0, err[-3000:]
+        if script == "train_planner.py":
+            assert out.count("pretraining it first") == 1                  # rank 0 speaks, once
+    for stage in ("base", "planner", "actions/phaseplan/seed0"):
+        folder = tmp_path / "tiny" / stage
+        steps = [json.loads(ln)["step"] for ln in (folder / "metrics.jsonl").read_text().splitlines()]
+        assert steps == [2, 4, 6, 8]                                       # written once, not per process
+        assert json.loads((folder / "summary.json").read_text())["steps"] == 8
+        assert sorted(p.name for p in folder.iterdir()) == ["config.json", "metrics.jsonl", "summary.json",
+                                                            "weights.pt"]
+    state = weights(tmp_path / "tiny" / "actions" / "phaseplan" / "seed0")
+    assert identical(part(state, "planner"), part(weights(tmp_path / "tiny" / "planner"), "planner"))
+
+
+def test_seeds_give_different_data_order_and_noise():
+    import pretrain
+
+    seeds = {pretrain.mix_seed(s, 0) for s in range(4)} | {pretrain.mix_seed(0, step) for step in range(1, 4)}
+    assert len(seeds) == 7 and all(0 <= s < 2**32 for s in seeds)
+    a = torch.randn(4, generator=torch.Generator().manual_seed(pretrain.mix_seed(0, 5)))
+    b = torch.randn(4, generator=torch.Generator().manual_seed(pretrain.mix_seed(1, 5)))
+    assert not torch.equal(a, b)

@@ -1,0 +1,149 @@
+"""Stage 1: the ordered future-phase planner on the frozen base policy (paper Sec. 2.2, 2.4).
+
+H learnable phase queries u_1..u_H read the observation tokens X_t = E(o_t) of the frozen
+base policy and predict the phase of each future action position (Eq. 3); the planner is
+trained with the per-position phase loss L_phase (Eq. 4) while E and the action expert stay
+fixed. Since E does not change, X_t is computed once for every window and the planner trains
+from that cache (--no-cache runs E every step).
+
+Usage:
+    python train_planner.py [--preset tiny|default|paper] [--queries independent|interactive]
+        [--inputs full|state_language] [--method phaseplan|histogram_film] [--base PATH]
+        [--steps N] [--no-cache] [--device auto|cpu|cuda] [--resume] [--overwrite]
+
+Pretrains <runs>/<preset>/base first (pretrain.py) when it has no finished weights, unless
+--base names one. Writes <runs>/<preset>/planner, or, for the ablations and histogram_film's
+stage-1 head, planner_interactive, planner_state_language, planner_histogram.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+import phaseplan as pp
+import pretrain
+from pretrain import (PretrainConfig, StageConfig, config_record, command, is_finished, load_base,
+                      make_config, make_windows, model_config, opt, parse_config, prepare_data, run_root,
+                      setup_device, train, Run)
+
+
+@dataclass
+class PlannerConfig(StageConfig):
+    """Stage 1: the planner (or histogram_film's window-histogram head) on the frozen base."""
+    method: str = opt("phaseplan", "phaseplan: the ordered planner, Eq. (3); histogram_film: that "
+                      "method's one-query window-histogram head", ("phaseplan", "histogram_film"))
+    queries: str = opt("independent", "ablation: independent queries (the paper's) or interactive "
+                       "(self-attention among them)", ("independent", "interactive"))
+    inputs: str = opt("full", "ablation: all of X_t, or its state and language tokens only",
+                      ("full", "state_language"))
+    base: str = opt("", "base policy run folder ('' = <runs>/<preset>/base, pretrained when unfinished)")
+    cache: bool = opt(True, "train from X_t = E(o_t) computed once (E is frozen); --no-cache runs E every step")
+
+
+PRESETS = {
+    "tiny": dict(steps=8, batch_size=8, warmup=2, log_every=2, eval_every=4, ckpt_every=4),
+    "default": dict(steps=1500, batch_size=64, lr=1e-3, warmup=100, eval_every=250, ckpt_every=500),
+    "paper": dict(steps=10000, batch_size=64, lr=3e-4, warmup=500, log_every=100, eval_every=1000,
+                  ckpt_every=2000),
+}
+
+
+def planner_folder(cfg) -> Path:
+    """planner, planner_histogram, planner_interactive, planner_state_language, ..."""
+    name = "planner" + ("_histogram" if cfg.method == "histogram_film" else "")
+    name += "_interactive" if cfg.queries == "interactive" else ""
+    name += "_state_language" if cfg.inputs == "state_language" else ""
+    return run_root(cfg) / name
+
+
+def prefix(model, batch):
+    """X_t, X_mask: from the cache, or from the frozen E."""
+    return (batch["X_t"], batch["X_mask"]) if "X_t" in batch else model.encoder(batch)
+
+
+@torch.no_grad()
+def phase_accuracy(model, windows, device):
+    """Per-position accuracy on full validation windows: argmax_k p_{t,h} = z_{t+h}.
+    val_acc_h has one entry per h = 1..H; val_acc is their mean."""
+    correct, n = torch.zeros(model.cfg.H, device=device), 0
+    for batch in windows.chunks(device):
+        logits = model.planner(*prefix(model, batch))[1]              # Eq. (3)  (B, H, K)
+        correct += (logits.argmax(-1) == batch["phase"]).sum(0)       # (H,)
+        n += len(logits)
+    acc = correct / max(n, 1)                                         # (H,)
+    return {"val_acc": acc.mean().item(), "val_acc_h": acc.tolist()}
+
+
+@torch.no_grad()
+def histogram_error(model, windows, device):
+    """histogram_film's head on validation windows: KL(y || y_hat) and the mean L1 distance."""
+    kl, l1, n = 0.0, 0.0, 0
+    for batch in windows.chunks(device):
+        log_y_hat = model.hist_planner(*prefix(model, batch))[1][:, 0].log_softmax(-1)  # (B, K)
+        y = pp.phase_histogram(batch["phase"], batch["valid"].bool(), model.cfg.n_phases)  # (B, K)
+        kl += pp.kl_loss(y, log_y_hat).item() * len(y)
+        l1 += (y - log_y_hat.exp()).abs().sum(-1).sum().item()
+        n += len(y)
+    return {"val_hist_kl": kl / max(n, 1), "val_hist_l1": l1 / max(n, 1)}
+
+
+def accuracy_table(summary):
+    """The final per-position accuracy: a heading and two lines, positions h and percentages."""
+    acc_h = summary["val"]["val_acc_h"]
+    return (f"validation per-position phase accuracy ({summary['val_full_windows']} full windows), mean "
+            f"{100 * summary['val']['val_acc']:.1f}%:\n"
+            + "h     " + " ".join(f"{h:>4d}" for h in range(1, len(acc_h) + 1)) + "\n"
+            + "acc % " + " ".join(f"{100 * a:4.1f}" for a in acc_h))
+
+
+def main(argv=None):
+    cfg = parse_config(PlannerConfig, PRESETS, argv, __doc__.split("\n\n")[0])
+    # 1. device, dataset, split, normalizer
+    d = setup_device(cfg.device)
+    D = prepare_data(cfg, d)
+    # 2. the shared base policy (pretrained first when there is none)
+    base = Path(cfg.base) if cfg.base else run_root(cfg) / "base"
+    if not cfg.base and not is_finished(base):
+        d.say(f"no finished base policy in {base}: pretraining it first ({command('pretrain.py', cfg)})")
+        pretrain.run_pretraining(make_config(PretrainConfig, pretrain.PRESETS, cfg.preset, runs=cfg.runs,
+                                             data=cfg.data, device=cfg.device, workers=cfg.workers, resume=True))
+    mcfg = model_config(cfg, D, method=cfg.method, planner_queries=cfg.queries, planner_inputs=cfg.inputs)
+    base_weights = load_base(base, mcfg, D, command("pretrain.py", cfg))
+    record = {**config_record("planner", cfg, mcfg, D), "base": str(base)}
+    run = Run(planner_folder(cfg), record, d, cfg.resume, cfg.overwrite)
+    if run.finished:
+        d.say(f"{run.folder} holds a finished planner: reusing it (--overwrite retrains)")
+        summary = run.summary()
+        if cfg.method == "phaseplan":
+            d.say(accuracy_table(summary))
+        return summary
+    # 3. the planner model: E and the expert from the base (frozen), fresh queries u_h and layers
+    torch.manual_seed(cfg.seed)
+    model = pp.PhasePlanModel(mcfg)
+    model.load_parts(base_weights)
+    model.to(d.device)
+    # 4. X_t = E(o_t) of every window, once: E is frozen in stage 1
+    train_w = make_windows(model, D, mcfg, 1, d, cfg.cache)
+    val_w = make_windows(model, D, mcfg, 1, d, cfg.cache, full_only=True, part="val")
+    hist = cfg.method == "histogram_film"
+    metric = histogram_error if hist else phase_accuracy
+    evaluate = lambda m: metric(m, val_w, d.device)  # noqa: E731
+    d.say(f"stage 1 ({run.folder.name}): {len(train_w)} training windows, {len(val_w)} full validation "
+          f"windows, {cfg.steps} steps, cache {'on' if cfg.cache else 'off'}, {d.device} x {d.world}")
+    # 5. Eq. (3) Q_{t,h} = P(u_h, X_t), p_{t,h} = softmax(W_z Q_{t,h} + b_z); Eq. (4) L_phase
+    #    (histogram_film: KL(y || y_hat) of the window histogram)
+    result = train(run, model, 1, train_w, cfg, d, evaluate, desc=run.folder.name)
+    # 6. weights: E + expert (unchanged) + the trained planner
+    summary = {"stage": "planner", "method": cfg.method, "queries": cfg.queries, "inputs": cfg.inputs,
+               "steps": cfg.steps, **result, "train_windows": len(train_w), "val_full_windows": len(val_w)}
+    run.finish(model.part_state_dict(pp.BASE_PARTS + model.trainable_parts(1)), summary)
+    if d.main and not hist:                                           # rank 0 evaluated
+        d.say(accuracy_table(summary))
+    d.say(f"wrote {run.folder}")
+    return summary
+
+
+if __name__ == "__main__":
+    pretrain.cli(main)
