@@ -48,7 +48,7 @@ class ActionsConfig(StageConfig):
 
 PRESETS = {
     "tiny": dict(steps=8, batch_size=8, warmup=2, log_every=2, eval_every=4, ckpt_every=4),
-    "default": dict(steps=3000, batch_size=32, lr=3e-4, warmup=100, eval_every=500, ckpt_every=500),
+    "default": dict(steps=2000, batch_size=32, lr=3e-4, warmup=100, eval_every=500, ckpt_every=500),
     "paper": dict(steps=30000, batch_size=64, lr=1e-4, warmup=1000, log_every=100, eval_every=2000,
                   ckpt_every=2000),
 }
