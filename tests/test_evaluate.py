@@ -2,31 +2,11 @@
 report and its files, Table 1's Ours-P = Original, missing runs, bad input."""
 import json
 import math
-import os
 import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
 import evaluate
-
-REPO = Path(__file__).resolve().parents[1]
-METHODS = "original,ours_p,phaseplan"
-
-
-@pytest.fixture(scope="module")
-def reproduced(tmp_path_factory):
-    """One minimal reproduction (dataset, base, planner, three methods x one seed), in a fresh
-    process (its dataset workers start clean), shared by the tests below."""
-    runs = tmp_path_factory.mktemp("eval_runs")
-    cmd = [sys.executable, "evaluate.py", "--reproduce", "--preset", "tiny", "--runs", str(runs), "--device", "cpu",
-           "--seeds", "1", "--methods", METHODS, "--no-planner-ablations"]
-    out = subprocess.run(cmd, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True,
-                         timeout=600)
-    assert out.returncode == 0, out.stderr[-3000:]
-    return runs / "tiny", out.stdout
 
 
 def metrics(root):
@@ -64,7 +44,7 @@ def test_metrics_are_finite(reproduced):
             return [v for y in x for v in numbers(y)]
         return [x] if isinstance(x, (int, float)) and not isinstance(x, bool) else []
     assert all(math.isfinite(v) for v in numbers(m))
-    for method in METHODS.split(","):
+    for method in ("original", "ours_p", "phaseplan"):
         for key in evaluate.ACTION_COLUMNS:
             mean, spread = m["actions"][method]["mean_spread"][key]
             assert 0 <= mean < 10 and spread == 0.0                    # radians / fraction; one seed
