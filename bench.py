@@ -7,9 +7,14 @@
             second with all the process's cores, and reading it back (load_demonstrations).
     infer   chunk inference latency at batch 1 (10 Euler steps) for `original` and
             `phaseplan`, cached prefix vs naive path, on --cores cores.
+    train   stage-2 optimizer steps per second of the real training loop (default preset,
+            phaseplan) with the feature cache (E and the frozen planner run once) and without.
+    control policy + physics + rendering: closed-loop control steps per second of a trained
+            policy (--policy-run), against the world's own 10 Hz.
 
 Usage:
-    python bench.py [--only world|data|infer] [--model-preset default] [--cores 1] [--out runs/bench.json]
+    python bench.py [--only world|data|infer|train|control] [--model-preset default] [--cores 1]
+                    [--policy-run runs/default/actions/phaseplan/seed0] [--out runs/bench.json]
 """
 
 from __future__ import annotations
@@ -121,9 +126,42 @@ def bench_inference(preset: str, repeats: int) -> dict:
     return out
 
 
+def bench_train(steps: int) -> dict:
+    """Stage-2 steps/s with and without the feature cache (train_actions.measure_steps_per_second)."""
+    import torch
+
+    import train_actions
+
+    torch.set_num_threads(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    cached = train_actions.measure_steps_per_second("default", cached=True, steps=steps)
+    naive = train_actions.measure_steps_per_second("default", cached=False, steps=steps)
+    return {"steps": steps, "threads": torch.get_num_threads(), "cached_steps_per_s": cached,
+            "no_cache_steps_per_s": naive, "speedup": cached / naive}
+
+
+def bench_control(run: str, episodes: int) -> dict:
+    """Closed-loop control steps per second: policy inference (once per chunk) + physics + both
+    renders, over whole episodes."""
+    import torch
+
+    import simulate as sim
+
+    torch.set_num_threads(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    world = sim.ConveyorWorld()
+    policy = sim.TrainedPolicy(Path(run), world.cfg)
+    n, t0 = 0, time.perf_counter()
+    for seed in range(episodes):
+        n += sim.run_policy_episode(world, policy, 200_000 + seed)["frames"]
+    fps = n / (time.perf_counter() - t0)
+    return {"run": run, "frames": n, "control_steps_per_s": fps, "real_time_factor": fps / world.cfg.control_hz}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--only", choices=["world", "data", "infer"], default=None)
+    p.add_argument("--only", choices=["world", "data", "infer", "train", "control"], default=None)
+    p.add_argument("--train-steps", type=int, default=60, help="steps timed per variant in the train benchmark")
+    p.add_argument("--policy-run", default="runs/default/actions/phaseplan/seed0",
+                   help="trained stage-2 run for the control benchmark")
     p.add_argument("--model-preset", default="default", help="phaseplan.py preset for the inference benchmark")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--episodes", type=int, default=20, help="episodes for the data benchmark")
@@ -158,6 +196,20 @@ def main(argv=None):
             print(f"  {method:<10} cached {r[method + '_cached_ms']:7.2f} ms   naive {r[method + '_naive_ms']:7.2f} ms")
         print(f"  planner overhead (phaseplan / original, cached): {r['planner_overhead_ratio']:.3f}x (target <= 1.15x)")
         print(f"  naive / cached (phaseplan): {r['naive_over_cached_ratio']:.2f}x")
+    if args.only in (None, "train"):
+        r = bench_train(args.train_steps)
+        results["train"] = r
+        print(f"train   stage 2 (phaseplan, default preset), {r['steps']} steps, {r['threads']} thread(s)")
+        print(f"  with the feature cache   : {r['cached_steps_per_s']:6.1f} steps/s")
+        print(f"  E + planner every step   : {r['no_cache_steps_per_s']:6.1f} steps/s   ({r['speedup']:.2f}x)")
+    if args.only in (None, "control"):
+        if (Path(args.policy_run) / "weights.pt").is_file():
+            r = bench_control(args.policy_run, 3)
+            results["control"] = r
+            print(f"control {r['run']}: {r['control_steps_per_s']:.1f} control steps/s "
+                  f"({r['real_time_factor']:.1f}x the world's 10 Hz)")
+        else:
+            print(f"control skipped: no trained policy in {args.policy_run} (python train_planner.py && python train_actions.py)")
     print(f"machine: {results['machine']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
