@@ -39,31 +39,28 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} logical cores, Python {platform.python_version()}"
 
 
+def _replay_fps(world, actions, frames: int) -> float:
+    """Control frames per second of world.step over `actions`, episode after episode."""
+    n, t0 = 0, time.perf_counter()
+    while n < frames:
+        world.reset(0)
+        for a in actions:
+            world.step(a)
+            n += 1
+    return n / (time.perf_counter() - t0)
+
+
 def bench_world(image_size: int, frames: int) -> dict:
     """Frames/s of ConveyorWorld.step (20 physics substeps + head and wrist renders)."""
-    import numpy as np
-
     import simulate as sim
 
     world = sim.ConveyorWorld(sim.WorldConfig(image_size=image_size))
     rec = sim.run_expert_episode(world, 0, record=True)["record"]["action"]   # (T, 8)
     # 1. The world alone: replay the recorded actions, rendering both cameras every frame.
-    n, t0 = 0, time.perf_counter()
-    while n < frames:
-        world.reset(0)
-        for a in rec:
-            world.step(a)
-            n += 1
-    world_fps = n / (time.perf_counter() - t0)
+    world_fps = _replay_fps(world, rec, frames)
     # 2. Physics only (no rendering), to show where the time goes.
     blind = sim.ConveyorWorld(sim.WorldConfig(image_size=image_size), render=False)
-    n, t0 = 0, time.perf_counter()
-    while n < frames:
-        blind.reset(0)
-        for a in rec:
-            blind.step(a)
-            n += 1
-    physics_fps = n / (time.perf_counter() - t0)
+    physics_fps = _replay_fps(blind, rec, frames)
     # 3. The scripted teleoperator driving the rendered world (IK every frame).
     n, t0 = 0, time.perf_counter()
     seed = 0

@@ -67,11 +67,10 @@ z_hat[n, h] = argmax_k p[n, h, k]; ties go to the lowest phase index (numpy argm
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -256,20 +255,8 @@ WITH_PLANNER = ("phaseplan", "unfrozen")  # stage-2 runs whose planner is also e
 
 
 def parse_config(argv=None) -> EvalConfig:
-    """--preset picks the preset; every field has a flag (as in pretrain.parse_config)."""
-    first = argparse.ArgumentParser(add_help=False)
-    first.add_argument("--preset", default="default", choices=tuple(PRESETS))
-    base = EvalConfig(preset=first.parse_known_args(argv)[0].preset)
-    base = replace(base, **PRESETS[base.preset])
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    for f in fields(EvalConfig):
-        default, flag = getattr(base, f.name), "--" + f.name.replace("_", "-")
-        kw = dict(default=default, help=f"{f.metadata['help']} (default: {default})")
-        if isinstance(default, bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
-        else:
-            p.add_argument(flag, type=type(default), choices=f.metadata["choices"], **kw)
-    cfg = EvalConfig(**vars(p.parse_args(argv)))
+    """--preset picks the preset; every field has a flag (pretrain.parse_config)."""
+    cfg = pretrain.parse_config(EvalConfig, PRESETS, argv, __doc__.split("\n\n")[0])
     if unknown := set(cfg.method_list) - set(pp.METHODS):
         raise StageError(f"--methods: unknown {', '.join(sorted(unknown))}; choose from {', '.join(pp.METHODS)}")
     if cfg.seeds < 1 or cfg.batch_size < 1:

@@ -101,7 +101,7 @@ def parse_config(cls, presets, argv, description):
             p.add_argument(flag, type=type(default), choices=f.metadata["choices"], **kw)
     cfg = cls(**vars(p.parse_args(argv)))
     for name in ("steps", "batch_size", "log_every", "eval_every", "ckpt_every"):
-        if getattr(cfg, name) < 1:
+        if hasattr(cfg, name) and getattr(cfg, name) < 1:
             raise StageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
     return cfg
 
