@@ -11,9 +11,11 @@
             phaseplan) with the feature cache (E and the frozen planner run once) and without.
     control policy + physics + rendering: closed-loop control steps per second of a trained
             policy (--policy-run), against the world's own 10 Hz.
+    paper   seconds per base-pretraining step of the paper-preset model (batch 64, 64x64
+            images), to size a paper-scale run on this machine (not part of the default run).
 
 Usage:
-    python bench.py [--only world|data|infer|train|control] [--model-preset default] [--cores 1]
+    python bench.py [--only world|data|infer|train|control|paper] [--model-preset default] [--cores 1]
                     [--policy-run runs/default/actions/phaseplan/seed0] [--out runs/bench.json]
 """
 
@@ -153,9 +155,31 @@ def bench_control(run: str, episodes: int) -> dict:
     return {"run": run, "frames": n, "control_steps_per_s": fps, "real_time_factor": fps / world.cfg.control_hz}
 
 
+def bench_paper_step(steps: int = 3) -> dict:
+    """Wall time of one stage-0 optimizer step (forward + backward + AdamW) of the paper preset."""
+    import torch
+
+    import phaseplan as pp
+
+    torch.set_num_threads(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    cfg = pp.make_config("paper", image_size=64)
+    model = pp.PhasePlanModel(cfg)
+    opt = torch.optim.AdamW(model.set_stage(0), lr=1e-4)
+    batch = pp.random_batch(cfg, 64, torch.Generator().manual_seed(0))
+    for i in range(steps + 1):          # the first step is a warm-up
+        if i == 1:
+            t0 = time.perf_counter()
+        loss = model.compute_loss(batch, 0)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return {"seconds_per_step": (time.perf_counter() - t0) / steps, "threads": torch.get_num_threads(),
+            "parameters": sum(p.numel() for p in model.parameters())}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--only", choices=["world", "data", "infer", "train", "control"], default=None)
+    p.add_argument("--only", choices=["world", "data", "infer", "train", "control", "paper"], default=None)
     p.add_argument("--train-steps", type=int, default=60, help="steps timed per variant in the train benchmark")
     p.add_argument("--policy-run", default="runs/default/actions/phaseplan/seed0",
                    help="trained stage-2 run for the control benchmark")
@@ -207,6 +231,11 @@ def main(argv=None):
                   f"({r['real_time_factor']:.1f}x the world's 10 Hz)")
         else:
             print(f"control skipped: no trained policy in {args.policy_run} (python train_planner.py && python train_actions.py)")
+    if args.only == "paper":
+        r = bench_paper_step()
+        results["paper"] = r
+        print(f"paper   preset model ({r['parameters']:,} parameters), stage 0, batch 64, {r['threads']} thread(s): "
+              f"{r['seconds_per_step']:.2f} s/step")
     print(f"machine: {results['machine']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
