@@ -31,7 +31,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering without a display
@@ -249,7 +249,6 @@ class ConveyorWorld:
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.arm_qpos = np.array([m.jnt_qposadr[m.joint(f"joint{i + 1}").id] for i in range(7)])
-        self.arm_dof = np.array([m.jnt_dofadr[m.joint(f"joint{i + 1}").id] for i in range(7)])
         self.finger_qpos = m.jnt_qposadr[m.joint("finger_left").id]
         self.pkg_qpos = np.array([m.jnt_qposadr[m.joint(f"package{k}").id] for k in range(self.MAX_PACKAGES)])
         self.pkg_dof = np.array([m.jnt_dofadr[m.joint(f"package{k}").id] for k in range(self.MAX_PACKAGES)])
@@ -378,7 +377,7 @@ class ConveyorWorld:
     def _update_grasp(self):
         """Hand command -> finger target and weld. Closing with a package between the fingers
         welds it to the hand (fingers stop at its faces); opening releases it."""
-        m, d = self.model, self.data
+        d = self.data
         half_width = self.cfg.package_half[0]   # the fingers close along world x
         finger = d.qpos[self.finger_qpos]
         if self.hand_command > 0.5:
@@ -409,8 +408,7 @@ class ConveyorWorld:
         m.eq_data[eq, 10] = 1.0
         d.eq_active[eq] = 1
         self.held = k
-        if k not in self._ever_held:
-            self._ever_held.add(k)
+        self._ever_held.add(k)
         self.events["grasps"].append((self.frame, k))
         if k != 0:
             self.events["wrong_picks"] += 1
