@@ -54,20 +54,20 @@ def _replay_fps(world, actions, frames: int) -> float:
 
 def bench_world(image_size: int, frames: int) -> dict:
     """Frames/s of ConveyorWorld.step (20 physics substeps + head and wrist renders)."""
-    import simulate as sim
+    import conveyor
 
-    world = sim.ConveyorWorld(sim.WorldConfig(image_size=image_size))
-    rec = sim.run_expert_episode(world, 0, record=True)["record"]["action"]   # (T, 8)
+    world = conveyor.ConveyorWorld(conveyor.WorldConfig(image_size=image_size))
+    rec = conveyor.run_expert_episode(world, 0, record=True)["record"]["action"]   # (T, 8)
     # 1. The world alone: replay the recorded actions, rendering both cameras every frame.
     world_fps = _replay_fps(world, rec, frames)
     # 2. Physics only (no rendering), to show where the time goes.
-    blind = sim.ConveyorWorld(sim.WorldConfig(image_size=image_size), render=False)
+    blind = conveyor.ConveyorWorld(conveyor.WorldConfig(image_size=image_size), render=False)
     physics_fps = _replay_fps(blind, rec, frames)
     # 3. The scripted teleoperator driving the rendered world (IK every frame).
     n, t0 = 0, time.perf_counter()
     seed = 0
     while n < frames:
-        n += sim.run_expert_episode(world, seed)["frames"]
+        n += conveyor.run_expert_episode(world, seed)["frames"]
         seed += 1
     expert_fps = n / (time.perf_counter() - t0)
     return {"image_size": image_size, "world_fps": world_fps, "physics_only_fps": physics_fps,
@@ -143,10 +143,11 @@ def bench_control(run: str, episodes: int) -> dict:
     renders, over whole episodes."""
     import torch
 
+    import conveyor
     import simulate as sim
 
     torch.set_num_threads(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
-    world = sim.ConveyorWorld()
+    world = conveyor.ConveyorWorld()
     policy = sim.TrainedPolicy(Path(run), world.cfg)
     n, t0 = 0, time.perf_counter()
     for seed in range(episodes):

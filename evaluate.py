@@ -81,7 +81,8 @@ import phaseplan as pp
 import pretrain
 import train_actions
 import train_planner
-from pretrain import StageError, command, is_finished, opt, run_root
+import trainer
+from trainer import StageError, command, is_finished, opt, run_root
 
 K = 4            # phases: WAIT, ACT, RELEASE, RETURN_HOME (data.PHASES)
 JOINTS = 7       # action dims 0..6: joint targets in radians
@@ -255,8 +256,8 @@ WITH_PLANNER = ("phaseplan", "unfrozen")  # stage-2 runs whose planner is also e
 
 
 def parse_config(argv=None) -> EvalConfig:
-    """--preset picks the preset; every field has a flag (pretrain.parse_config)."""
-    cfg = pretrain.parse_config(EvalConfig, PRESETS, argv, __doc__.split("\n\n")[0])
+    """--preset picks the preset; every field has a flag (trainer.parse_config)."""
+    cfg = trainer.parse_config(EvalConfig, PRESETS, argv, __doc__.split("\n\n")[0])
     if unknown := set(cfg.method_list) - set(pp.METHODS):
         raise StageError(f"--methods: unknown {', '.join(sorted(unknown))}; choose from {', '.join(pp.METHODS)}")
     if cfg.seeds < 1 or cfg.batch_size < 1:
@@ -279,18 +280,18 @@ def reproduce(cfg: EvalConfig):
              for m in cfg.method_list for s in range(cfg.seeds)]
     timings_file = root / "timings.json"
     timings = json.loads(timings_file.read_text()) if timings_file.is_file() else {}
-    device = str(pretrain.setup_device(cfg.device).device)
+    device = str(trainer.setup_device(cfg.device).device)
 
     def timed(name, fn, reused):
         t0 = time.perf_counter()
         fn()
         if not reused or name not in timings:                        # a reused run keeps its first timing
             timings[name] = {"seconds": round(time.perf_counter() - t0, 2), "reused": reused, "device": device}
-            pretrain.atomic_write(timings, timings_file)
+            trainer.atomic_write(timings, timings_file)
 
     # 1. the dataset (generated when missing), split.json, normalizer.json
     dataset = Path(cfg.data) if cfg.data else root / "dataset"
-    timed("dataset", lambda: pretrain.prepare_data(cfg, pretrain.setup_device(cfg.device)),
+    timed("dataset", lambda: trainer.prepare_data(cfg, trainer.setup_device(cfg.device)),
           (dataset / "meta" / "info.json").is_file())
     # 2. base, planners, methods x seeds, in dependency order
     for i, (name, main, extra) in enumerate(jobs, 1):
@@ -305,7 +306,7 @@ def run_folders(root):
     return [root / "base", *sorted(root.glob("planner*")), *sorted(root.glob("actions/*/seed*"))]
 
 
-def load_data(cfg, d) -> pretrain.Data:
+def load_data(cfg, d) -> trainer.Data:
     """The dataset, split and normalizer the runs were made with; nothing is generated here."""
     root = run_root(cfg)
     if not (root / "split.json").is_file() or not any(is_finished(f) for f in run_folders(root)[1:]):
@@ -316,7 +317,7 @@ def load_data(cfg, d) -> pretrain.Data:
     folder = cfg.data or (str(own) if (own / "meta" / "info.json").is_file() else split["dataset"])
     if not (Path(folder) / "meta" / "info.json").is_file():
         raise StageError(f"{root / 'split.json'} names the dataset {folder}, which is missing: pass --data")
-    return pretrain.prepare_data(replace(cfg, data=folder), d)
+    return trainer.prepare_data(replace(cfg, data=folder), d)
 
 
 def check_runs(cfg, D, mcfg):
@@ -324,13 +325,13 @@ def check_runs(cfg, D, mcfg):
     split_file = run_root(cfg) / "split.json"
     model = json.loads(json.dumps(asdict(mcfg)))
     want = {"script.preset": cfg.preset, "dataset.fingerprint": D.fingerprint,
-            **{f"model.{k}": model[k] for k in pretrain.BASE_MODEL_FIELDS}}
+            **{f"model.{k}": model[k] for k in trainer.BASE_MODEL_FIELDS}}
     for folder in run_folders(run_root(cfg)):
         if not (folder / "config.json").is_file():
             continue
         r = json.loads((folder / "config.json").read_text())
         have = {"script.preset": r["script"].get("preset"), "dataset.fingerprint": r["dataset"]["fingerprint"],
-                **{f"model.{k}": r["model"].get(k) for k in pretrain.BASE_MODEL_FIELDS}}
+                **{f"model.{k}": r["model"].get(k) for k in trainer.BASE_MODEL_FIELDS}}
         for key, value in want.items():
             if have[key] != value:
                 raise StageError(f"{folder} was made with {key} = {have[key]!r}, but {split_file} and the "
@@ -350,7 +351,7 @@ def load_model(folder, device, parts=None):
 def batches(ds, size, perm=None):
     """(first window, batch) over the windows in order; with perm (N,), window n gets the head
     and wrist images of window perm[n] (shuffled RGB)."""
-    keys = pretrain.MODEL_KEYS + ("actions_raw",)
+    keys = trainer.MODEL_KEYS + ("actions_raw",)
     for n0 in range(0, len(ds), size):
         idx = range(n0, min(n0 + size, len(ds)))
         items = [ds[n] for n in idx]
@@ -374,7 +375,7 @@ def infer(model, ds, cfg, device, noise=None, phases=False, perm=None):
     """One pass: chunks (N, H, d_a) normalized, sampled from `noise`, and/or the planner's p (N, H, K)."""
     out = {"actions": [], "p": []}
     for n0, batch in batches(ds, cfg.batch_size, perm):
-        batch = pretrain.to_device(batch, device)
+        batch = trainer.to_device(batch, device)
         if noise is not None:
             eps = noise[n0:n0 + len(batch["state"])].to(device)       # (B, H, d_a), fixed per window
             out["actions"].append(model.sample_actions(batch, noise=eps).cpu())
@@ -447,9 +448,9 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
     """Evaluate <runs>/<preset>: print the tables, write report.md, metrics.json and the plots."""
     root = run_root(cfg)
     # 1. data, split and normalizer of the runs; every run folder checked against them
-    d = pretrain.setup_device(cfg.device)
+    d = trainer.setup_device(cfg.device)
     D = load_data(cfg, d)
-    mcfg = pretrain.model_config(cfg, D)
+    mcfg = trainer.model_config(cfg, D)
     check_runs(cfg, D, mcfg)
     # 2. the full validation windows: targets in radians, one flow noise per window
     ds = D.windows("val", mcfg, full_only=True)

@@ -31,10 +31,9 @@ import torch
 
 import data
 import phaseplan as pp
-import pretrain
-from pretrain import (StageConfig, StageError, config_record, command, flow_loss_on, is_finished, load_base,
-                      load_parent, make_config, make_windows, model_config, opt, parse_config,
-                      prepare_data, run_root, setup_device, train, Run)
+from trainer import (Run, StageConfig, StageError, cli, command, config_record, flow_loss_on, is_finished, load_base,
+                     load_parent, make_config, make_windows, model_config, opt, parse_config, prepare_data, run_root,
+                     setup_device, train)
 
 
 @dataclass
@@ -152,4 +151,4 @@ def measure_steps_per_second(preset="default", cached=True, steps=30, method="ph
 
 
 if __name__ == "__main__":
-    pretrain.cli(main)
+    cli(main)

@@ -24,9 +24,8 @@ import torch
 
 import phaseplan as pp
 import pretrain
-from pretrain import (PretrainConfig, StageConfig, config_record, command, is_finished, load_base,
-                      make_config, make_windows, model_config, opt, parse_config, prepare_data, run_root,
-                      setup_device, train, Run)
+from trainer import (Run, StageConfig, cli, command, config_record, is_finished, load_base, make_config, make_windows,
+                     model_config, opt, parse_config, prepare_data, run_root, setup_device, train)
 
 
 @dataclass
@@ -107,7 +106,7 @@ def main(argv=None):
     base = Path(cfg.base) if cfg.base else run_root(cfg) / "base"
     if not cfg.base and not is_finished(base):
         d.say(f"no finished base policy in {base}: pretraining it first ({command('pretrain.py', cfg)})")
-        pretrain.run_pretraining(make_config(PretrainConfig, pretrain.PRESETS, cfg.preset, runs=cfg.runs,
+        pretrain.run_pretraining(make_config(pretrain.PretrainConfig, pretrain.PRESETS, cfg.preset, runs=cfg.runs,
                                              data=cfg.data, device=cfg.device, workers=cfg.workers, resume=True))
     mcfg = model_config(cfg, D, method=cfg.method, planner_queries=cfg.queries, planner_inputs=cfg.inputs)
     base_weights = load_base(base, mcfg, D, command("pretrain.py", cfg))
@@ -146,4 +145,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    pretrain.cli(main)
+    cli(main)

@@ -14,8 +14,8 @@ import pytest
 from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import data  # noqa: E402
-from data import DatasetError, load_lerobot_dataset, write_lerobot_dataset  # noqa: E402
+import lerobot_io  # noqa: E402
+from lerobot_io import DatasetError, load_lerobot_dataset, write_lerobot_dataset  # noqa: E402
 
 FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures"
 HEAD, WRIST = "observation.images.head", "observation.images.wrist"
@@ -87,7 +87,7 @@ def test_written_metadata_follows_lerobot_v30(image_dataset):
     assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (3, 21, 2)
     assert info["splits"] == {"train": "0:3"}
     assert info["features"][HEAD] == {"dtype": "image", "shape": [16, 16, 3], "names": ["height", "width", "channels"]}
-    assert info["features"]["observation.state"]["names"] == data.JOINT_NAMES
+    assert info["features"]["observation.state"]["names"] == lerobot_io.JOINT_NAMES
     stats = json.loads((root / "meta/stats.json").read_text())
     assert list(stats[HEAD]) == ["min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"]
     assert np.shape(stats[HEAD]["mean"]) == (3, 1, 1) and stats[HEAD]["count"] == [21]
@@ -103,7 +103,7 @@ def test_written_metadata_follows_lerobot_v30(image_dataset):
         (0, 8, [TASK]), (8, 14, [TASK]), (14, 21, ["another task"])]
     assert np.shape(eps[0][f"stats/{HEAD}/mean"]) == (3, 1, 1)
     frames = pq.read_table(root / "data/chunk-000/file-000.parquet")
-    assert frames.schema.field(HEAD).type == data.IMAGE_ARROW_TYPE
+    assert frames.schema.field(HEAD).type == lerobot_io.IMAGE_ARROW_TYPE
     assert frames.column("index").to_pylist() == list(range(21))
     assert np.allclose(frames.column("timestamp").to_numpy()[8:14], np.arange(6) / 10)
 
@@ -113,7 +113,7 @@ def test_video_round_trip_within_codec_tolerance(tmp_path, codec):
     episodes = [make_episode(12, 32, seed) for seed in range(2)]
     root = write_lerobot_dataset(tmp_path / "ds", episodes, fps=10, image_storage="video", video_codec=codec)
     info = json.loads((root / "meta/info.json").read_text())
-    assert info["video_path"] == data.VIDEO_PATH and info["features"][HEAD]["dtype"] == "video"
+    assert info["video_path"] == lerobot_io.VIDEO_PATH and info["features"][HEAD]["dtype"] == "video"
     assert info["features"][HEAD]["info"]["video.codec"] == ("av1" if codec == "libsvtav1" else "h264")
     loaded = load_lerobot_dataset(root)
     for ep, ref in zip(loaded.episodes, episodes):
@@ -153,7 +153,7 @@ def write_v21(root: Path, episodes: list[dict], fps: int = 10) -> None:
             buf = io.BytesIO()
             Image.fromarray(frame).save(buf, format="PNG")
             pngs.append({"bytes": buf.getvalue(), "path": None})
-        table = pa.table({HEAD: pa.array(pngs, data.IMAGE_ARROW_TYPE),
+        table = pa.table({HEAD: pa.array(pngs, lerobot_io.IMAGE_ARROW_TYPE),
                           "observation.state": pa.array(ep["observation.state"].tolist(), state_type),
                           "action": pa.array(ep["action"].tolist(), state_type),
                           "timestamp": pa.array(np.arange(T, dtype=np.float32) / fps),

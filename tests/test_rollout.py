@@ -7,6 +7,7 @@ import av
 import numpy as np
 import pytest
 
+import conveyor
 import simulate as sim
 
 
@@ -41,13 +42,13 @@ def test_replay_mode_on_the_tiny_dataset(reproduced, tmp_path):
 
 
 def test_run_of_another_world_configuration_is_refused(reproduced, tmp_path):
-    with pytest.raises(sim.SimulationError, match="camera size 64"):
+    with pytest.raises(conveyor.SimulationError, match="camera size 64"):
         sim.main(_args(reproduced[0], "--image-size", "32", "--episodes", "1", "--out", str(tmp_path)))
 
 
 def test_policy_returning_nan_ends_the_episode_not_the_evaluation(reproduced):
     folder = reproduced[0] / "actions" / "phaseplan" / "seed0"
-    world = sim.ConveyorWorld()
+    world = conveyor.ConveyorWorld()
     policy = sim.TrainedPolicy(folder, world.cfg)
     real = policy.predict
     policy.predict = lambda obs: (real(obs)[0] * np.nan, None)

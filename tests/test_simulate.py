@@ -6,12 +6,13 @@ import mujoco
 import numpy as np
 import pytest
 
+import conveyor
 import simulate as sim
 
 
 @pytest.fixture(scope="module")
 def world():
-    return sim.ConveyorWorld(sim.WorldConfig())
+    return conveyor.ConveyorWorld(conveyor.WorldConfig())
 
 
 def test_world_renders_two_different_non_blank_views(world):
@@ -21,11 +22,11 @@ def test_world_renders_two_different_non_blank_views(world):
         assert img.shape == (64, 64, 3) and img.dtype == np.uint8
         assert img.std() > 10, f"{key} view looks blank"
     assert np.abs(obs["head"].astype(int) - obs["wrist"].astype(int)).mean() > 10
-    assert obs["state"].shape == (8,) and obs["instruction"] == sim.INSTRUCTION
+    assert obs["state"].shape == (8,) and obs["instruction"] == conveyor.INSTRUCTION
 
 
 def test_image_size_is_configurable():
-    w = sim.ConveyorWorld(sim.WorldConfig(image_size=32))
+    w = conveyor.ConveyorWorld(conveyor.WorldConfig(image_size=32))
     assert w.reset(0)["head"].shape == (32, 32, 3)
 
 
@@ -50,7 +51,7 @@ def test_boxes_of_visible_packages_lie_on_their_pixels(world):
     for seed in range(3):
         world.reset(seed)
         for _ in range(15):     # let the packages travel into different parts of the image
-            world.step(np.append(sim.HOME_Q, 0.0))
+            world.step(np.append(conveyor.HOME_Q, 0.0))
         boxes = {b["id"]: b for b in world.boxes()}
         for oid, (x1, y1, x2, y2) in _segmentation_boxes(world).items():
             box = boxes[oid]
@@ -77,14 +78,14 @@ def test_package_off_screen_is_invisible(world):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_teleoperator_completes_the_cycle(seed):
-    w = sim.ConveyorWorld(render=False)
-    r = sim.run_expert_episode(w, seed, record=False)
+    w = conveyor.ConveyorWorld(render=False)
+    r = conveyor.run_expert_episode(w, seed, record=False)
     assert r["success"] and r["wrong_picks"] == 0 and r["drops"] == 0
     assert 80 <= r["frames"] <= 200
 
 
 def test_teleoperator_phases_follow_the_cycle(world):
-    r = sim.run_expert_episode(world, 4, record=True)
+    r = conveyor.run_expert_episode(world, 4, record=True)
     phases = r["record"]["phase"]
     runs = [int(p) for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
     assert runs == [0, 1, 2, 3], runs          # WAIT -> ACT -> RELEASE -> RETURN_HOME, once
@@ -96,9 +97,9 @@ def test_teleoperator_phases_follow_the_cycle(world):
 
 
 def test_same_seed_is_bit_identical_and_seeds_differ(world):
-    a = sim.run_expert_episode(world, 11, record=True)["record"]
-    b = sim.run_expert_episode(world, 11, record=True)["record"]
-    c = sim.run_expert_episode(world, 12, record=True)["record"]
+    a = conveyor.run_expert_episode(world, 11, record=True)["record"]
+    b = conveyor.run_expert_episode(world, 11, record=True)["record"]
+    c = conveyor.run_expert_episode(world, 12, record=True)["record"]
     for key in ("state", "action", "head", "wrist", "phase"):
         assert np.array_equal(a[key], b[key]), key
     assert a["boxes"] == b["boxes"]
@@ -109,7 +110,7 @@ def test_same_seed_is_bit_identical_and_seeds_differ(world):
 def test_bad_action_raises_without_touching_the_simulation(world, bad):
     world.reset(0)
     before = (world.data.qpos.copy(), world.data.time, world.frame)
-    with pytest.raises(sim.SimulationError, match="action"):
+    with pytest.raises(conveyor.SimulationError, match="action"):
         world.step(bad)
     assert np.array_equal(world.data.qpos, before[0]) and world.data.time == before[1] and world.frame == before[2]
 
@@ -129,7 +130,7 @@ def test_cli_writes_summary_and_video(tmp_path):
 
 
 def test_cli_without_a_trained_policy_says_what_to_run(tmp_path):
-    with pytest.raises(sim.SimulationError, match="train_planner.py"):
+    with pytest.raises(conveyor.SimulationError, match="train_planner.py"):
         sim.main(["--runs", str(tmp_path), "--episodes", "1"])
 
 
@@ -153,7 +154,7 @@ class _ReplayPolicy:
 
 
 def test_closed_loop_executes_chunks_and_nan_is_a_failure_not_a_crash(world):
-    rec = sim.run_expert_episode(world, 6, record=True)["record"]["action"]
+    rec = conveyor.run_expert_episode(world, 6, record=True)["record"]["action"]
     r = sim.run_policy_episode(world, _ReplayPolicy(rec), 6)
     assert r["success"] and r["error"] is None and r["frames"] % 16 == 0
     bad = sim.run_policy_episode(world, _ReplayPolicy(rec, nan_at=32), 6)
@@ -161,7 +162,7 @@ def test_closed_loop_executes_chunks_and_nan_is_a_failure_not_a_crash(world):
 
 
 def test_replay_mode_tracks_a_demonstration(world):
-    r = sim.run_expert_episode(world, 7, record=True)
+    r = conveyor.run_expert_episode(world, 7, record=True)
     rec = r["record"]
     out = sim.run_replay_episode(world, _ReplayPolicy(rec["action"]), 7, rec["head"], rec["wrist"], rec["state"])
     # the recorded actions, executed on the simulated robot, reproduce the recorded states

@@ -13,9 +13,10 @@ import torch
 
 import phaseplan as pp
 import pretrain
+import trainer
 import train_actions
 import train_planner
-from pretrain import StageError
+from trainer import StageError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -111,16 +112,16 @@ def test_ours_p_is_bit_identical_to_original(runs, dataset):
 
 
 def test_cached_features_give_the_naive_loss(dataset, tmp_path):
-    cfg = pretrain.make_config(train_actions.ActionsConfig, train_actions.PRESETS, "tiny", runs=str(tmp_path),
+    cfg = trainer.make_config(train_actions.ActionsConfig, train_actions.PRESETS, "tiny", runs=str(tmp_path),
                                data=str(dataset))
-    d = pretrain.setup_device("cpu")
-    D = pretrain.prepare_data(cfg, d)
+    d = trainer.setup_device("cpu")
+    D = trainer.prepare_data(cfg, d)
     for method in ("phaseplan", "histogram_film", "oracle"):
         torch.manual_seed(0)
-        model = pp.PhasePlanModel(pretrain.model_config(cfg, D, method=method))
+        model = pp.PhasePlanModel(trainer.model_config(cfg, D, method=method))
         for p in model.parameters():                                   # no zero-initialised path
             p.data.add_(0.05 * torch.randn(p.shape))
-        batch = pretrain.Windows(D.windows("train", model.cfg)).batch(range(0, 40, 5))
+        batch = trainer.Windows(D.windows("train", model.cfg)).batch(range(0, 40, 5))
         cached = {**batch, **model.frozen_features(batch, 2)}
         naive_loss = model.compute_loss(batch, 2, torch.Generator().manual_seed(0))["loss"]
         cached_loss = model.compute_loss(cached, 2, torch.Generator().manual_seed(0))["loss"]
@@ -134,16 +135,16 @@ def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, tmp_path
     argv = lambda r: flags(r, dataset, "--steps", "8", "--ckpt-every", "4", *extra)  # noqa: E731
     folder = lambda r: r / "tiny" / ("base" if script == "pretrain" else "actions/original/seed0")  # noqa: E731
     module.main(argv(tmp_path / "a"))
-    real_lr = pretrain.lr_at
+    real_lr = trainer.lr_at
 
     def interrupt_at_step_7(step, cfg):                               # after step 6 was logged
         if step == 6:
             raise KeyboardInterrupt
         return real_lr(step, cfg)
-    monkeypatch.setattr(pretrain, "lr_at", interrupt_at_step_7)
+    monkeypatch.setattr(trainer, "lr_at", interrupt_at_step_7)
     with pytest.raises(KeyboardInterrupt):
         module.main(argv(tmp_path / "b"))
-    monkeypatch.setattr(pretrain, "lr_at", real_lr)
+    monkeypatch.setattr(trainer, "lr_at", real_lr)
     b = folder(tmp_path / "b")
     assert torch.load(b / "checkpoint.pt", weights_only=True)["step"] == 4 and not (b / "summary.json").exists()
     with pytest.raises(StageError, match="unfinished run: pass --resume"):
@@ -186,13 +187,13 @@ def test_split_from_another_dataset_is_refused(runs, dataset):
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(dataset, tmp_path, monkeypatch):
-    real_forward, calls = pretrain.StageLoss.forward, []
+    real_forward, calls = trainer.StageLoss.forward, []
 
     def nan_at_step_6(self, batch, generator=None):
         out = real_forward(self, batch, generator)
         calls.append(1)
         return {**out, "loss": out["loss"] * float("nan")} if len(calls) == 6 else out
-    monkeypatch.setattr(pretrain.StageLoss, "forward", nan_at_step_6)
+    monkeypatch.setattr(trainer.StageLoss, "forward", nan_at_step_6)
     with pytest.raises(StageError, match="loss is nan at step 6"):
         pretrain.main(flags(tmp_path, dataset, "--ckpt-every", "2"))
     folder = tmp_path / "tiny" / "base"
@@ -232,10 +233,8 @@ def test_torchrun_two_processes(dataset, tmp_path):
 
 
 def test_seeds_give_different_data_order_and_noise():
-    import pretrain
-
-    seeds = {pretrain.mix_seed(s, 0) for s in range(4)} | {pretrain.mix_seed(0, step) for step in range(1, 4)}
+    seeds = {trainer.mix_seed(s, 0) for s in range(4)} | {trainer.mix_seed(0, step) for step in range(1, 4)}
     assert len(seeds) == 7 and all(0 <= s < 2**32 for s in seeds)
-    a = torch.randn(4, generator=torch.Generator().manual_seed(pretrain.mix_seed(0, 5)))
-    b = torch.randn(4, generator=torch.Generator().manual_seed(pretrain.mix_seed(1, 5)))
+    a = torch.randn(4, generator=torch.Generator().manual_seed(trainer.mix_seed(0, 5)))
+    b = torch.randn(4, generator=torch.Generator().manual_seed(trainer.mix_seed(1, 5)))
     assert not torch.equal(a, b)

@@ -1,0 +1,735 @@
+"""The MuJoCo conveyor world and the scripted teleoperator (paper Sec. 3.1).
+
+The paper's demonstrations come from a teleoperated real robot: red packages (targets) and
+white packages (distractors) ride a conveyor past a 7-DoF arm, which waits, grasps a red
+package, puts it into a blue basket and returns home (WAIT -> ACT -> RELEASE -> RETURN_HOME).
+This file builds that world in code and a scripted teleoperator that solves it:
+
+  * ``WorldConfig`` / ``build_mjcf``  the scene as an MJCF string (primitive geoms only)
+  * ``ConveyorWorld``                 reset(seed) / step(action) at 10 Hz, two cameras,
+                                      per-frame 2D object boxes, task events
+  * ``Teleoperator``                  inverse kinematics (damped least squares on MuJoCo's
+                                      Jacobians), one WAIT -> ACT -> RELEASE -> RETURN_HOME
+                                      cycle per episode; logs its own phase (for validating
+                                      the label construction in data.py only)
+  * ``run_expert_episode``            one teleoperated episode, optionally recorded
+
+The first file of the pipeline: data.py records its episodes, simulate.py runs trained
+policies in it. It imports nothing of the project.
+
+Usage:
+    world = ConveyorWorld(WorldConfig(image_size=64))
+    result = run_expert_episode(world, seed=0, record=True)   # python simulate.py --policy expert
+
+Conventions: action = 7 joint targets (rad) + hand command (0 open, 1 close);
+state = 7 joint positions (rad) + hand closure (0 open .. 1 fully closed).
+The package is carried by an explicit weld that the hand command toggles when the package is
+between the fingers (never teleported); the belt carries unheld packages at its speed.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering without a display
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+PHASES = ("WAIT", "ACT", "RELEASE", "RETURN_HOME")
+INSTRUCTION = "pick up the red package from the conveyor and put it in the blue basket"
+
+# Franka-Panda-like kinematics: modified DH parameters (a_{i-1}, d_i, alpha_{i-1}) and joint
+# limits from the public Panda specification. The flange sits d = 0.107 past joint 7.
+PANDA_DH = (
+    (0.0, 0.333, 0.0),
+    (0.0, 0.0, -np.pi / 2),
+    (0.0, 0.316, np.pi / 2),
+    (0.0825, 0.0, np.pi / 2),
+    (-0.0825, 0.384, -np.pi / 2),
+    (0.0, 0.0, np.pi / 2),
+    (0.088, 0.0, np.pi / 2),
+)
+PANDA_FLANGE = 0.107
+JOINT_LIMITS = np.array([
+    (-2.8973, 2.8973), (-1.7628, 1.7628), (-2.8973, 2.8973), (-3.0718, -0.0698),
+    (-2.8973, 2.8973), (-0.0175, 3.7525), (-2.8973, 2.8973),
+])
+FINGER_OPEN = 0.04   # finger travel per side (m) when open
+
+
+class SimulationError(RuntimeError):
+    """A world that cannot be built or rendered, or an action that cannot be applied."""
+
+
+@dataclass
+class WorldConfig:
+    """Everything that defines the conveyor world. Two runs with equal configs and seeds are
+    bit-identical."""
+
+    image_size: int = 64                 # head and wrist images are image_size x image_size RGB
+    control_hz: float = 10.0             # policy / teleoperator rate (the paper's data: 10 Hz)
+    physics_dt: float = 0.005            # MuJoCo timestep; control_hz * physics_dt * substeps = 1
+    belt_speed: tuple = (0.05, 0.09)     # per-episode belt speed range (m/s)
+    belt_x: float = 0.55                 # belt centre line, distance in front of the robot (m)
+    belt_half_width: float = 0.10
+    belt_top: float = 0.06               # belt surface height above the table (m)
+    package_half: tuple = (0.03, 0.03, 0.025)  # package half extents (m)
+    lateral_jitter: float = 0.04         # packages ride at belt_x +- this (m)
+    n_distractors: tuple = (1, 4)        # white packages per episode, inclusive range
+    red_wait: tuple = (2.5, 5.5)         # seconds until the red package becomes actionable
+    actionable_y: float = -0.30          # the red package is actionable past this belt position
+    basket_pos: tuple = (0.15, 0.50)     # basket centre on the table (m)
+    basket_half: float = 0.10            # inner half width of the basket (m)
+    max_frames: int = 250                # an episode is cut after this many control frames
+
+    @property
+    def substeps(self) -> int:
+        return int(round(1.0 / (self.control_hz * self.physics_dt)))
+
+
+# ----------------------------------------------------------------------------------------------
+# The scene, written as MJCF
+# ----------------------------------------------------------------------------------------------
+
+def _xyaxes(forward, up) -> str:
+    """MJCF camera orientation looking along `forward` (cameras look down their -z axis)."""
+    f = np.asarray(forward, float) / np.linalg.norm(forward)
+    x = np.cross(f, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(x, f)
+    return " ".join(f"{v:.5f}" for v in (*x, *y))
+
+
+def _vec(v) -> str:
+    return " ".join(f"{float(x):.6g}" for x in v)
+
+
+def _arm_mjcf() -> str:
+    """The 7-DoF arm: one body per DH frame, capsule links between joint origins, joint
+    housings as cylinders, and a two-finger hand at the flange."""
+    bodies, closing = [], []
+    for i, (a, d, alpha) in enumerate(PANDA_DH):
+        # Modified DH: T_i = RotX(alpha_{i-1}) TransX(a_{i-1}) RotZ(theta_i) TransZ(d_i).
+        pos = (a, -np.sin(alpha) * d, np.cos(alpha) * d)
+        quat = (np.cos(alpha / 2), np.sin(alpha / 2), 0.0, 0.0)
+        if i + 1 < len(PANDA_DH):
+            a2, d2, al2 = PANDA_DH[i + 1]
+            nxt = (a2, -np.sin(al2) * d2, np.cos(al2) * d2)
+        else:
+            nxt = (0.0, 0.0, PANDA_FLANGE)
+        lo, hi = JOINT_LIMITS[i]
+        color = "0.92 0.92 0.92 1" if i % 2 == 0 else "0.8 0.8 0.82 1"
+        link = ""
+        if np.linalg.norm(nxt) > 1e-6:
+            link = f'<geom class="link" type="capsule" size="0.045" fromto="0 0 0 {_vec(nxt)}" rgba="{color}"/>'
+        if i == 0:  # the column from the base up to joint 2
+            link += '<geom class="link" type="capsule" size="0.05" fromto="0 0 -0.2 0 0 0" rgba="0.92 0.92 0.92 1"/>'
+        bodies.append(
+            f'<body name="link{i + 1}" pos="{_vec(pos)}" quat="{_vec(quat)}" gravcomp="1">'
+            f'<joint name="joint{i + 1}" axis="0 0 1" range="{lo} {hi}" armature="0.1" damping="1"/>'
+            f'<geom class="link" type="cylinder" size="0.05 0.055" rgba="0.25 0.25 0.28 1"/>{link}'
+        )
+        closing.append("</body>")
+    hand = f"""
+      <body name="hand" pos="0 0 {PANDA_FLANGE}" quat="{_vec((np.cos(-np.pi / 8), 0, 0, np.sin(-np.pi / 8)))}" gravcomp="1">
+        <geom class="link" type="cylinder" size="0.04 0.01" pos="0 0 0.01" rgba="0.25 0.25 0.28 1"/>
+        <geom class="link" type="box" size="0.022 0.095 0.022" pos="0 0 0.037" rgba="0.95 0.95 0.95 1"/>
+        <site name="tcp" pos="0 0 0.1034" size="0.005" rgba="1 0 0 0"/>
+        <camera name="wrist" pos="0.075 0 0.04" xyaxes="{_xyaxes((-0.06, 0, 0.15), (1, 0, 0))}" fovy="80"/>
+        <body name="finger_left" pos="0 0 0.0584" gravcomp="1">
+          <joint name="finger_left" type="slide" axis="0 1 0" range="0 {FINGER_OPEN}" armature="0.01" damping="2"/>
+          <geom class="link" type="box" size="0.009 0.008 0.027" pos="0 0.008 0.028" rgba="0.2 0.2 0.22 1"/>
+        </body>
+        <body name="finger_right" pos="0 0 0.0584" gravcomp="1">
+          <joint name="finger_right" type="slide" axis="0 -1 0" range="0 {FINGER_OPEN}" armature="0.01" damping="2"/>
+          <geom class="link" type="box" size="0.009 0.008 0.027" pos="0 -0.008 0.028" rgba="0.2 0.2 0.22 1"/>
+        </body>
+      </body>"""
+    return "".join(bodies) + hand + "".join(closing)
+
+
+def build_mjcf(cfg: WorldConfig, n_packages: int) -> str:
+    """The whole scene. Packages are free bodies; package 0 is red, the rest white. Each package
+    has an (inactive) weld to the hand that the world switches on when it is grasped."""
+    hx, hy, hz = cfg.package_half
+    bx, by = cfg.basket_pos
+    b = cfg.basket_half
+    wall = 0.008
+    packages, welds = [], []
+    for k in range(n_packages):
+        rgba = "0.85 0.08 0.08 1" if k == 0 else "0.93 0.93 0.93 1"
+        # Parked below the table until reset() places them on the belt.
+        packages.append(
+            f'<body name="package{k}" pos="{-2.0 - 0.2 * k} 0 -0.5"><freejoint name="package{k}"/>'
+            f'<geom name="package{k}" type="box" size="{hx} {hy} {hz}" rgba="{rgba}" mass="0.08" '
+            f'friction="1.0 0.01 0.001"/></body>'
+        )
+        welds.append(f'<weld name="grasp{k}" body1="hand" body2="package{k}" active="false"/>')
+    belt_len = 1.8
+    belt_cy = -0.5
+    walls = "".join(
+        f'<geom class="basket" type="box" size="{sx} {sy} 0.05" pos="{px} {py} 0.05"/>'
+        for sx, sy, px, py in (
+            (wall, b + wall, bx - b - wall, by), (wall, b + wall, bx + b + wall, by),
+            (b, wall, bx, by - b - wall), (b, wall, bx, by + b + wall))
+    )
+    size = max(cfg.image_size, 64)
+    return f"""
+<mujoco model="conveyor">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{cfg.physics_dt}" integrator="implicitfast" gravity="0 0 -9.81"/>
+  <visual>
+    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="4" numquads="1"/>
+    <global offwidth="{max(size, 640)}" offheight="{max(size, 480)}"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0.1 0.1 0.1"/>
+  </visual>
+  <default>
+    <default class="link"><geom contype="0" conaffinity="0" density="600"/></default>
+    <default class="basket"><geom rgba="0.12 0.3 0.85 1" friction="1 0.01 0.001"/></default>
+    <position kp="2500" kv="120"/>
+  </default>
+  <worldbody>
+    <light pos="0.3 0 2.0" dir="0 0 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
+    <geom name="floor" type="plane" pos="0 0 -0.75" size="4 4 0.1" rgba="0.35 0.36 0.38 1"/>
+    <geom name="table" type="box" pos="0.3 0.05 -0.02" size="0.75 1.1 0.02" rgba="0.62 0.5 0.38 1"/>
+    <geom name="belt" type="box" pos="{cfg.belt_x} {belt_cy} {cfg.belt_top / 2}"
+          size="{cfg.belt_half_width} {belt_len} {cfg.belt_top / 2}" rgba="0.15 0.15 0.16 1" condim="1" priority="1"/>
+    <geom name="rail_a" type="box" pos="{cfg.belt_x - cfg.belt_half_width - 0.01} {belt_cy} {cfg.belt_top / 2 + 0.01}"
+          size="0.01 {belt_len} {cfg.belt_top / 2 + 0.01}" rgba="0.55 0.56 0.6 1"/>
+    <geom name="rail_b" type="box" pos="{cfg.belt_x + cfg.belt_half_width + 0.01} {belt_cy} {cfg.belt_top / 2 + 0.01}"
+          size="0.01 {belt_len} {cfg.belt_top / 2 + 0.01}" rgba="0.55 0.56 0.6 1"/>
+    <body name="basket">
+      <geom class="basket" type="box" size="{b + 2 * wall} {b + 2 * wall} 0.004" pos="{bx} {by} 0.004"/>
+      {walls}
+    </body>
+    <camera name="head" pos="-0.05 0.0 1.35" xyaxes="{_xyaxes((0.62, 0.08, -1.35), (0, 0, 1))}" fovy="58"/>
+    <body name="base" pos="0 0 0">
+      <geom class="link" type="cylinder" size="0.07 0.03" pos="0 0 0.03" rgba="0.25 0.25 0.28 1"/>
+      {_arm_mjcf()}
+    </body>
+    {''.join(packages)}
+  </worldbody>
+  <equality>
+    <joint joint1="finger_left" joint2="finger_right" polycoef="0 1 0 0 0"/>
+    {''.join(welds)}
+  </equality>
+  <actuator>
+    {''.join(f'<position name="act{i + 1}" joint="joint{i + 1}" ctrlrange="{lo} {hi}"/>' for i, (lo, hi) in enumerate(JOINT_LIMITS))}
+    <position name="hand" joint="finger_left" ctrlrange="0 {FINGER_OPEN}" kp="300" kv="20"/>
+  </actuator>
+</mujoco>"""
+
+
+# ----------------------------------------------------------------------------------------------
+# The world
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class Episode:
+    """The random draw that makes one episode (all from `seed`)."""
+
+    seed: int
+    belt_speed: float
+    package_start: np.ndarray   # (K, 2) x, y of each package at t = 0; row 0 is the red one
+
+
+class ConveyorWorld:
+    """The conveyor task at `control_hz`. Observations are dicts with ``head`` and ``wrist``
+    (S, S, 3) uint8 images, ``state`` (8,) float32 and ``instruction``."""
+
+    MAX_PACKAGES = 5
+
+    def __init__(self, cfg: WorldConfig | None = None, render: bool = True):
+        self.cfg = cfg or WorldConfig()
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.cfg, self.MAX_PACKAGES))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.arm_qpos = np.array([m.jnt_qposadr[m.joint(f"joint{i + 1}").id] for i in range(7)])
+        self.finger_qpos = m.jnt_qposadr[m.joint("finger_left").id]
+        self.pkg_qpos = np.array([m.jnt_qposadr[m.joint(f"package{k}").id] for k in range(self.MAX_PACKAGES)])
+        self.pkg_dof = np.array([m.jnt_dofadr[m.joint(f"package{k}").id] for k in range(self.MAX_PACKAGES)])
+        self.pkg_body = np.array([m.body(f"package{k}").id for k in range(self.MAX_PACKAGES)])
+        self.weld_ids = np.array([m.equality(f"grasp{k}").id for k in range(self.MAX_PACKAGES)])
+        self.hand_body = m.body("hand").id
+        self.tcp_site = m.site("tcp").id
+        self.hand_actuator = m.actuator("hand").id
+        self._annotation_geoms = self._group_geoms()
+        self.renderer = None
+        if render:
+            self.renderer = _make_renderer(m, self.cfg.image_size)
+        self.episode: Episode | None = None
+
+    # -- geometry groups for the box annotations -------------------------------------------
+    def _group_geoms(self) -> dict:
+        m = self.model
+        arm_bodies = {m.body(n).id for n in ["hand", "finger_left", "finger_right"] + [f"link{i + 1}" for i in range(7)]}
+        hand_bodies = {m.body(n).id for n in ("hand", "finger_left", "finger_right")}
+        groups = {"basket": [], "arm": [], "gripper": []}
+        for g in range(m.ngeom):
+            body = m.geom_bodyid[g]
+            if body == m.body("basket").id:
+                groups["basket"].append(g)
+            if body in arm_bodies:
+                groups["arm"].append(g)
+            if body in hand_bodies:
+                groups["gripper"].append(g)
+        for k in range(self.MAX_PACKAGES):
+            groups[f"package{k}"] = [m.geom(f"package{k}").id]
+        return groups
+
+    # -- episode sampling ----------------------------------------------------------------
+    def sample_episode(self, seed: int) -> Episode:
+        """Belt speed, red package timing and distractors, drawn from `seed` alone."""
+        cfg, rng = self.cfg, np.random.default_rng(seed)
+        v = rng.uniform(*cfg.belt_speed)
+        # The red package reaches the actionable line after `red_wait` seconds.
+        y_red = cfg.actionable_y - v * rng.uniform(*cfg.red_wait)
+        ys = [y_red]
+        n_white = rng.integers(cfg.n_distractors[0], cfg.n_distractors[1] + 1)
+        tries = 0
+        while len(ys) < 1 + n_white and tries < 200:  # white packages, spaced from all others
+            tries += 1
+            y = rng.uniform(-1.9, 0.5)
+            if all(abs(y - other) > 0.16 for other in ys):
+                ys.append(y)
+        xs = cfg.belt_x + rng.uniform(-cfg.lateral_jitter, cfg.lateral_jitter, size=len(ys))
+        return Episode(seed=seed, belt_speed=float(v), package_start=np.stack([xs, ys], 1))
+
+    def reset(self, seed: int) -> dict:
+        """Start episode `seed`: arm at home, hand open, packages on the belt."""
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        self.episode = ep = self.sample_episode(seed)
+        d.qpos[self.arm_qpos] = HOME_Q
+        d.ctrl[:7] = HOME_Q
+        d.qpos[self.finger_qpos: self.finger_qpos + 2] = FINGER_OPEN
+        d.ctrl[self.hand_actuator] = FINGER_OPEN
+        d.eq_active[self.weld_ids] = 0
+        z = self.cfg.belt_top + self.cfg.package_half[2] + 1e-4
+        for k in range(self.MAX_PACKAGES):
+            a = self.pkg_qpos[k]
+            if k < len(ep.package_start):
+                d.qpos[a: a + 3] = (*ep.package_start[k], z)
+            else:  # unused packages rest under the table
+                d.qpos[a: a + 3] = (-2.0 - 0.2 * k, 0.0, -0.72)
+            d.qpos[a + 3: a + 7] = (1, 0, 0, 0)
+        self.n_packages = len(ep.package_start)
+        self.frame = 0
+        self.hand_command = 0.0
+        self.held = -1                       # index of the welded package, -1 for none
+        self.events = {"grasps": [], "wrong_picks": 0, "drops": 0, "first_grasp_frame": None}
+        self._ever_held: set = set()
+        mujoco.mj_forward(m, d)
+        return self.observe()
+
+    # -- stepping ------------------------------------------------------------------------
+    def step(self, action) -> dict:
+        """Apply one 10 Hz action: 7 joint targets (rad, clipped to the joint limits) and a hand
+        command (> 0.5 closes). Returns the next observation."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (8,):
+            raise SimulationError(f"action must have shape (8,) = 7 joint targets + hand command, got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise SimulationError(f"action has non-finite values at frame {self.frame}: {action.tolist()}")
+        if self.episode is None:
+            raise SimulationError("call reset(seed) before step()")
+        m, d = self.model, self.data
+        d.ctrl[:7] = np.clip(action[:7], JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+        self.hand_command = float(action[7] > 0.5)
+        for _ in range(self.cfg.substeps):
+            self._update_grasp()
+            self._drive_belt()
+            mujoco.mj_step(m, d)
+        self.frame += 1
+        return self.observe()
+
+    def _drive_belt(self):
+        """The belt: every unheld package resting on it moves with the belt speed."""
+        cfg, d = self.cfg, self.data
+        top = cfg.belt_top + cfg.package_half[2]
+        for k in range(self.n_packages):
+            if k == self.held:
+                continue
+            x, y, z = d.qpos[self.pkg_qpos[k]: self.pkg_qpos[k] + 3]
+            on_belt = abs(x - cfg.belt_x) < cfg.belt_half_width and -2.3 < y < 1.3 and z < top + 0.01
+            if on_belt:
+                v = self.pkg_dof[k]
+                d.qvel[v: v + 2] = (0.0, self.episode.belt_speed)
+                d.qvel[v + 3: v + 6] = 0.0
+
+    def _package_in_hand(self) -> int:
+        """Index of the package whose centre lies between the fingers, or -1."""
+        d = self.data
+        p_tcp = d.site_xpos[self.tcp_site]
+        R = d.site_xmat[self.tcp_site].reshape(3, 3)
+        best, best_dist = -1, np.inf
+        for k in range(self.n_packages):
+            rel = R.T @ (d.xpos[self.pkg_body[k]] - p_tcp)   # package centre in the hand frame
+            if abs(rel[0]) < 0.025 and abs(rel[1]) < 0.03 and abs(rel[2]) < 0.03:
+                if np.linalg.norm(rel) < best_dist:
+                    best, best_dist = k, np.linalg.norm(rel)
+        return best
+
+    def _update_grasp(self):
+        """Hand command -> finger target and weld. Closing with a package between the fingers
+        welds it to the hand (fingers stop at its faces); opening releases it."""
+        d = self.data
+        half_width = self.cfg.package_half[0]   # the fingers close along world x
+        finger = d.qpos[self.finger_qpos]
+        if self.hand_command > 0.5:
+            if self.held < 0 and finger < half_width + 0.004:
+                k = self._package_in_hand()
+                if k >= 0:
+                    self._weld(k)
+            d.ctrl[self.hand_actuator] = half_width if self.held >= 0 else 0.0
+        else:
+            if self.held >= 0:
+                d.eq_active[self.weld_ids[self.held]] = 0
+                self.held = -1
+            d.ctrl[self.hand_actuator] = FINGER_OPEN
+
+    def _weld(self, k: int):
+        """Switch on the hand-package weld at the current relative pose."""
+        m, d = self.model, self.data
+        R1 = d.xmat[self.hand_body].reshape(3, 3)
+        rel_pos = R1.T @ (d.xpos[self.pkg_body[k]] - d.xpos[self.hand_body])
+        q1_inv = np.zeros(4)
+        mujoco.mju_negQuat(q1_inv, d.xquat[self.hand_body])
+        rel_quat = np.zeros(4)
+        mujoco.mju_mulQuat(rel_quat, q1_inv, d.xquat[self.pkg_body[k]])
+        eq = self.weld_ids[k]
+        m.eq_data[eq, 0:3] = 0.0
+        m.eq_data[eq, 3:6] = rel_pos
+        m.eq_data[eq, 6:10] = rel_quat
+        m.eq_data[eq, 10] = 1.0
+        d.eq_active[eq] = 1
+        self.held = k
+        self._ever_held.add(k)
+        self.events["grasps"].append((self.frame, k))
+        if k != 0:
+            self.events["wrong_picks"] += 1
+        if self.events["first_grasp_frame"] is None and k == 0:
+            self.events["first_grasp_frame"] = self.frame
+
+    # -- observations --------------------------------------------------------------------
+    def state(self) -> np.ndarray:
+        """(8,) float32: 7 joint positions and the hand closure in [0, 1]."""
+        d = self.data
+        closure = 1.0 - d.qpos[self.finger_qpos] / FINGER_OPEN
+        return np.concatenate([d.qpos[self.arm_qpos], [closure]]).astype(np.float32)
+
+    def render(self, camera: str) -> np.ndarray:
+        if self.renderer is None:
+            raise SimulationError("this world was built with render=False")
+        self.renderer.update_scene(self.data, camera=camera)
+        return self.renderer.render().copy()
+
+    def observe(self) -> dict:
+        obs = {"state": self.state(), "instruction": INSTRUCTION}
+        if self.renderer is not None:
+            obs["head"] = self.render("head")
+            obs["wrist"] = self.render("wrist")
+        return obs
+
+    def tcp(self) -> tuple[np.ndarray, np.ndarray]:
+        """World position (3,) and rotation (3, 3) of the point between the fingertips."""
+        return self.data.site_xpos[self.tcp_site].copy(), self.data.site_xmat[self.tcp_site].reshape(3, 3).copy()
+
+    def package_pos(self, k: int) -> np.ndarray:
+        return self.data.xpos[self.pkg_body[k]].copy()
+
+    def in_basket(self, k: int) -> bool:
+        """Package k rests inside the basket walls and is not held."""
+        x, y, z = self.package_pos(k)
+        bx, by = self.cfg.basket_pos
+        b = self.cfg.basket_half
+        return k != self.held and abs(x - bx) < b and abs(y - by) < b and z < 0.1
+
+    def outcome(self) -> dict:
+        """Task metrics of the episode so far."""
+        drops = sum(1 for k in self._ever_held if k != self.held and not self.in_basket(k))
+        fps = self.cfg.control_hz
+        g = self.events["first_grasp_frame"]
+        return {
+            "success": bool(self.in_basket(0)),
+            "wrong_picks": int(self.events["wrong_picks"]),
+            "drops": int(drops),
+            "frames": int(self.frame),
+            "cycle_time_s": self.frame / fps,
+            "time_to_first_grasp_s": None if g is None else g / fps,
+        }
+
+    # -- 2D boxes in the head image ------------------------------------------------------
+    def boxes(self, camera: str = "head") -> list[dict]:
+        """Per-object 2D boxes in `camera`'s image, as an annotation export lists them:
+        ``{"label", "id", "bbox": [x1, y1, x2, y2] (pixels, clipped), "visible"}``. Boxes are the
+        projection of each object's geometry; `visible` is False when nothing of it falls in
+        the image (its bbox is then null)."""
+        objects = [("basket", "basket", self._annotation_geoms["basket"]),
+                   ("arm", "arm", self._annotation_geoms["arm"]),
+                   ("gripper", "gripper", self._annotation_geoms["gripper"])]
+        for k in range(self.n_packages):
+            label = "target_package" if k == 0 else "package"
+            objects.append((label, f"package{k}", self._annotation_geoms[f"package{k}"]))
+        return [self._project_box(label, oid, geoms, camera) for label, oid, geoms in objects]
+
+    def _project_box(self, label, oid, geoms, camera) -> dict:
+        m, d, S = self.model, self.data, self.cfg.image_size
+        cam = m.camera(camera).id
+        c = d.cam_xpos[cam]
+        R = d.cam_xmat[cam].reshape(3, 3)                  # columns: camera x, y, z in world
+        f = 0.5 * S / np.tan(0.5 * np.deg2rad(m.cam_fovy[cam]))
+        corners = np.concatenate([_geom_corners(m, d, g) for g in geoms])   # (8G, 3)
+        pc = (corners - c) @ R                             # (8G, 3) in the camera frame
+        depth = -pc[:, 2]
+        front = depth > 1e-3
+        result = {"label": label, "id": oid, "bbox": None, "visible": False}
+        if not front.any():
+            return result
+        u = 0.5 * S + f * pc[front, 0] / depth[front]
+        v = 0.5 * S - f * pc[front, 1] / depth[front]
+        x1, x2 = np.clip([u.min(), u.max()], 0, S)
+        y1, y2 = np.clip([v.min(), v.max()], 0, S)
+        if x2 - x1 > 0 and y2 - y1 > 0:
+            result.update(bbox=[round(float(x), 2) for x in (x1, y1, x2, y2)], visible=True)
+        return result
+
+
+def _geom_corners(m, d, g) -> np.ndarray:
+    """(8, 3) world corners of the local bounding box of geom g."""
+    size = m.geom_size[g]
+    t = m.geom_type[g]
+    if t == mujoco.mjtGeom.mjGEOM_BOX:
+        ext = size
+    elif t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        ext = np.array([size[0], size[0], size[1] + size[0]])
+    elif t == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        ext = np.array([size[0], size[0], size[1]])
+    else:
+        ext = np.full(3, size[0])
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    return d.geom_xpos[g] + (signs * ext) @ d.geom_xmat[g].reshape(3, 3).T
+
+
+def _make_renderer(model, size: int):
+    try:
+        return mujoco.Renderer(model, height=size, width=size)
+    except Exception as err:  # no usable OpenGL context
+        raise SimulationError(
+            f"MuJoCo cannot render offscreen (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {err}\n"
+            "Install an OpenGL stack: on Debian/Ubuntu `apt-get install libegl1 libgl1-mesa-dri` "
+            "(EGL, the default here) or `apt-get install libosmesa6` and set MUJOCO_GL=osmesa. "
+            "MUJOCO_GL is read when mujoco is first imported: set it in the environment if your "
+            "program imports mujoco before simulate.py."
+        ) from err
+
+
+# ----------------------------------------------------------------------------------------------
+# Inverse kinematics and the scripted teleoperator
+# ----------------------------------------------------------------------------------------------
+
+# The hand points down with the fingers closing across the belt (world x).
+GRASP_ROT = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+HOME_TCP = np.array([0.32, 0.0, 0.42])
+READY_Q = np.array([0.0, -0.6, 0.0, -2.3, 0.0, 1.7, 0.785 - np.pi / 2])
+
+
+class IK:
+    """Damped least squares on MuJoCo's site Jacobian, with a null-space pull toward a rest
+    posture. Runs on its own MjData so it never touches the simulation."""
+
+    def __init__(self, model, damping: float = 0.05):
+        self.m, self.d = model, mujoco.MjData(model)
+        self.site = model.site("tcp").id
+        self.qadr = np.array([model.jnt_qposadr[model.joint(f"joint{i + 1}").id] for i in range(7)])
+        self.dadr = np.array([model.jnt_dofadr[model.joint(f"joint{i + 1}").id] for i in range(7)])
+        self.damping = damping
+
+    def solve(self, q0, p_des, R_des, rest=None, iters: int = 12) -> np.ndarray:
+        m, d, q = self.m, self.d, np.array(q0, float)
+        jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        for _ in range(iters):
+            d.qpos[self.qadr] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            p = d.site_xpos[self.site]
+            R = d.site_xmat[self.site].reshape(3, 3)
+            e_pos = p_des - p
+            e_rot = 0.5 * (np.cross(R[:, 0], R_des[:, 0]) + np.cross(R[:, 1], R_des[:, 1]) + np.cross(R[:, 2], R_des[:, 2]))
+            err = np.concatenate([e_pos, e_rot])            # (6,)
+            if np.linalg.norm(e_pos) < 1e-4 and np.linalg.norm(e_rot) < 1e-3:
+                break
+            mujoco.mj_jacSite(m, d, jacp, jacr, self.site)
+            J = np.vstack([jacp[:, self.dadr], jacr[:, self.dadr]])       # (6, 7)
+            JJt = J @ J.T + self.damping ** 2 * np.eye(6)
+            dq = J.T @ np.linalg.solve(JJt, err)            # (7,) damped least squares
+            if rest is not None:                            # null-space pull toward `rest`
+                N = np.eye(7) - J.T @ np.linalg.solve(JJt, J)
+                dq += N @ (0.1 * (rest - q))
+            q = np.clip(q + dq, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+        return q
+
+    def fk(self, q) -> tuple[np.ndarray, np.ndarray]:
+        self.d.qpos[self.qadr] = q
+        mujoco.mj_kinematics(self.m, self.d)
+        return self.d.site_xpos[self.site].copy(), self.d.site_xmat[self.site].reshape(3, 3).copy()
+
+
+def _home_q() -> np.ndarray:
+    model = mujoco.MjModel.from_xml_string(build_mjcf(WorldConfig(), 1))
+    return IK(model).solve(READY_Q, HOME_TCP, GRASP_ROT, rest=READY_Q, iters=200)
+
+
+HOME_Q = _home_q()   # joint configuration of the home pose (TCP at HOME_TCP, pointing down)
+
+
+@dataclass
+class TeleopConfig:
+    """How the scripted operator moves."""
+
+    speed: float = 0.45           # max Cartesian TCP speed (m/s)
+    gain: float = 0.35            # fraction of the remaining distance covered per frame
+    hover: float = 0.10           # approach height above the package (m)
+    lift_z: float = 0.30          # carry height of the TCP (m)
+    jitter: float = 0.012         # std of the operator's hand tremor while waiting (rad)
+    ramp_frames: int = 5          # the hand speeds up over this many frames when it starts moving
+    release_frames: int = 8       # hold the open hand over the basket this long
+    return_frames: int = 22       # joint-space return to home takes this many frames
+    settle_frames: int = 3        # rest at home before the episode ends
+
+
+class Teleoperator:
+    """The scripted operator. It reads the simulator's true state (as a human sees the scene),
+    commands joint targets through IK and logs its own phase per frame."""
+
+    def __init__(self, world: ConveyorWorld, seed: int, cfg: TeleopConfig | None = None):
+        self.w, self.cfg = world, cfg or TeleopConfig()
+        self.rng = np.random.default_rng([seed, 7])
+        self.ik = IK(world.model)
+        # A human is not a metronome: per-episode pace and pause lengths.
+        self.speed = self.cfg.speed * self.rng.uniform(0.85, 1.15)
+        self.release_frames = self.cfg.release_frames + int(self.rng.integers(-1, 3))
+        self.return_frames = self.cfg.return_frames + int(self.rng.integers(-3, 4))
+        self.q_cmd = HOME_Q.copy()
+        self.jitter = np.zeros(7)
+        self.phase, self.sub = "WAIT", "wait"
+        self.p_cmd = HOME_TCP.copy()
+        self.counter = 0
+        self.moving = 0               # frames since the hand started moving (for the speed ramp)
+        self.done = False
+
+    def _move_toward(self, goal, speed=None) -> np.ndarray:
+        """One frame of smooth Cartesian motion: a fraction of the remaining distance, capped."""
+        step = self.cfg.gain * (goal - self.p_cmd)
+        cap = (speed or self.speed) / self.w.cfg.control_hz
+        cap *= min(1.0, (self.moving + 1) / self.cfg.ramp_frames)   # a human accelerates smoothly
+        self.moving += 1
+        n = np.linalg.norm(step)
+        if n > cap:
+            step *= cap / n
+        self.p_cmd = self.p_cmd + step
+        return self.p_cmd
+
+    def _ik(self, p):
+        self.q_cmd = self.ik.solve(self.q_cmd, p, GRASP_ROT, rest=HOME_Q)
+
+    def act(self) -> tuple[np.ndarray, str]:
+        """The next action (8,) and the phase the operator is in while sending it."""
+        w, cfg = self.w, self.cfg
+        v = w.episode.belt_speed
+        red = w.package_pos(0)
+        hand = 0.0
+        dt = 1.0 / w.cfg.control_hz
+        if self.sub == "wait":
+            # 1. WAIT: hold home with tremor until the red package is actionable.
+            self.jitter = 0.85 * self.jitter + self.rng.normal(0, cfg.jitter * np.sqrt(1 - 0.85 ** 2), 7)
+            q = HOME_Q + self.jitter
+            if red[1] >= w.cfg.actionable_y:
+                self.phase, self.sub = "ACT", "approach"
+                self.q_cmd = q.copy()
+                self.p_cmd = self.ik.fk(q)[0]
+            else:
+                return np.append(q, 0.0).astype(np.float32), "WAIT"
+        if self.sub == "approach":
+            # 2. ACT: intercept above the moving package, leading it by the remaining travel time.
+            dist = np.linalg.norm(red[:2] - self.p_cmd[:2])
+            lead = np.array([0.0, v * (0.3 + dist / self.speed), 0.0])
+            goal = red + lead + [0, 0, cfg.hover]
+            self._ik(self._move_toward(goal))
+            if np.linalg.norm(red + [0, v * 0.3, cfg.hover] - self.p_cmd) < 0.02:
+                self.sub = "descend"
+        elif self.sub == "descend":
+            goal = red + [0, v * 2 * dt, 0]
+            self._ik(self._move_toward(goal, speed=0.3))
+            tcp = w.tcp()[0]
+            if abs(tcp[2] - red[2]) < 0.012 and np.linalg.norm(tcp[:2] - red[:2]) < 0.015:
+                self.sub, self.counter = "grasp", 0
+        elif self.sub == "grasp":
+            hand = 1.0
+            self._ik(self._move_toward(red + [0, v * 2 * dt, 0], speed=0.3))
+            self.counter += 1
+            if w.held == 0 and self.counter >= 2:
+                self.sub = "lift"
+            elif self.counter > 12:     # missed: open and approach again
+                self.sub = "approach"
+                hand = 0.0
+        elif self.sub == "lift":
+            hand = 1.0
+            self._ik(self._move_toward(np.array([self.p_cmd[0], self.p_cmd[1], cfg.lift_z])))
+            if self.p_cmd[2] > cfg.lift_z - 0.05:
+                self.sub = "transport"
+        elif self.sub == "transport":
+            hand = 1.0
+            bx, by = w.cfg.basket_pos
+            goal = np.array([bx, by, cfg.lift_z - 0.05])
+            self._ik(self._move_toward(goal))
+            if np.linalg.norm(goal - w.tcp()[0]) < 0.02:
+                self.phase, self.sub, self.counter = "RELEASE", "release", 0
+                hand = 0.0      # the first RELEASE action opens the hand
+        elif self.sub == "release":
+            # 3. RELEASE: open over the basket and let the package drop.
+            self.counter += 1
+            if self.counter > self.release_frames:
+                self.phase, self.sub, self.counter = "RETURN_HOME", "return", 0
+                self.q_start = self.q_cmd.copy()
+        if self.sub == "return":
+            # 4. RETURN_HOME: minimum-jerk joint interpolation back to the home pose.
+            self.counter += 1
+            s = min(self.counter / self.return_frames, 1.0)
+            s = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+            self.q_cmd = self.q_start + s * (HOME_Q - self.q_start)
+            if self.counter >= self.return_frames + cfg.settle_frames:
+                self.done = True
+        return np.append(self.q_cmd, hand).astype(np.float32), self.phase
+
+
+# ----------------------------------------------------------------------------------------------
+# A teleoperated episode
+# ----------------------------------------------------------------------------------------------
+
+def run_expert_episode(world: ConveyorWorld, seed: int, record: bool = False, frames=None) -> dict:
+    """One teleoperated episode. With `record`, returns the per-frame observations, actions,
+    teleoperator phases and head-camera boxes as well."""
+    obs = world.reset(seed)
+    op = Teleoperator(world, seed)
+    rec = {"state": [], "action": [], "head": [], "wrist": [], "phase": [], "boxes": []}
+    while not op.done and world.frame < world.cfg.max_frames:
+        action, phase = op.act()
+        if record:
+            rec["state"].append(obs["state"])
+            rec["action"].append(action)
+            rec["head"].append(obs["head"])
+            rec["wrist"].append(obs["wrist"])
+            rec["phase"].append(PHASES.index(phase))
+            rec["boxes"].append(world.boxes())
+        if frames is not None:
+            frames.append((obs["head"], obs["wrist"], phase))
+        obs = world.step(action)
+    out = world.outcome()
+    out["seed"] = seed
+    out["belt_speed"] = world.episode.belt_speed
+    if record:
+        out["record"] = {k: (np.stack(v) if k != "boxes" else v) for k, v in rec.items()}
+    return out

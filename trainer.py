@@ -1,0 +1,561 @@
+"""What the training stages share: configuration and flags, devices and torchrun, run folders,
+checkpoints and resume, the dataset and its normalizer, feature caches, the step loop, and
+loading a finished run.
+
+pretrain.py (the base policy), train_planner.py (stage 1) and train_actions.py (stage 2) each
+read as their stage on top of this file; evaluate.py, simulate.py and serve.py load finished
+runs with load_run.
+
+    StageConfig, parse_config, make_config   fields every stage has, presets, command-line flags
+    setup_device                             --device auto|cpu|cuda; torchrun -> DDP (gloo / NCCL)
+    prepare_data, model_config               dataset (generated when missing), split, normalizer
+    Run, load_parent, load_base              run folders, checkpoints, configuration checks
+    Windows, make_windows                    batches of windows; E's outputs precomputed once
+    train, flow_loss_on                      the step loop; validation flow loss
+    load_run                                 a finished run: config, model, normalizer
+    cli                                      a stage's main with one-line errors
+
+Usage:
+    cfg = parse_config(MyConfig, PRESETS, argv, "description")
+    d = setup_device(cfg.device); D = prepare_data(cfg, d)
+    result = train(Run(folder, record, d), model, stage, make_windows(model, D, mcfg, stage, d, True), cfg, d)
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+import data
+import phaseplan as pp
+
+
+class StageError(RuntimeError):
+    """A run cannot start or go on (bad input, a missing or mismatching run, a non-finite loss)."""
+
+
+def opt(default, help, choices=None):
+    """A documented config field: its help text and choices also make its command-line flag."""
+    return field(default=default, metadata={"help": help, "choices": choices})
+
+
+# ----------------------------------------------------------------------------- configuration
+
+@dataclass
+class StageConfig:
+    """Fields every stage has; each script's config adds its own."""
+    preset: str = opt("default", "model, dataset and run-folder preset", tuple(pp.PRESETS))
+    runs: str = opt("runs", "root of the run folders: <runs>/<preset>/...")
+    data: str = opt("", "a LeRobot dataset folder ('' = <runs>/<preset>/dataset, generated when missing)")
+    steps: int = opt(2000, "optimizer steps")
+    batch_size: int = opt(32, "windows per step, summed over all processes")
+    lr: float = opt(1e-3, "peak learning rate (AdamW)")
+    warmup: int = opt(100, "linear warm-up steps, then cosine decay to lr / 10")
+    weight_decay: float = opt(1e-4, "AdamW weight decay")
+    grad_clip: float = opt(1.0, "gradient-norm clipping")
+    seed: int = opt(0, "seed of the initialisation, the data order and the flow noise")
+    log_every: int = opt(50, "steps between metrics.jsonl lines")
+    eval_every: int = opt(500, "steps between validation passes")
+    ckpt_every: int = opt(500, "steps between checkpoints (for --resume)")
+    device: str = opt("auto", "auto = CUDA when present", ("auto", "cpu", "cuda"))
+    workers: int = opt(0, "DataLoader processes preparing image batches (0 = in the training loop)")
+    resume: bool = opt(False, "continue an interrupted run from its last checkpoint")
+    overwrite: bool = opt(False, "retrain even if the run folder holds a finished run")
+
+
+# How a run executes, not what it computes: not compared when a run folder is reused or resumed.
+RUNTIME_FIELDS = ("runs", "data", "device", "workers", "resume", "overwrite", "log_every", "eval_every",
+                  "ckpt_every", "cache")
+
+
+def make_config(cls, presets, preset="default", **overrides):
+    """A stage config from a named preset with fields overridden."""
+    return cls(preset=preset, **{**presets[preset], **overrides})
+
+
+def parse_config(cls, presets, argv, description):
+    """--preset picks the preset; every other field has a flag (--batch-size, --no-cache, ...)."""
+    first = argparse.ArgumentParser(add_help=False)
+    first.add_argument("--preset", default="default", choices=tuple(presets))
+    base = make_config(cls, presets, first.parse_known_args(argv)[0].preset)
+    p = argparse.ArgumentParser(description=description)
+    for f in fields(cls):
+        default, flag = getattr(base, f.name), "--" + f.name.replace("_", "-")
+        kw = dict(default=default, help=f"{f.metadata['help']} (default: {default})")
+        if isinstance(default, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
+        else:
+            p.add_argument(flag, type=type(default), choices=f.metadata["choices"], **kw)
+    cfg = cls(**vars(p.parse_args(argv)))
+    for name in ("steps", "batch_size", "log_every", "eval_every", "ckpt_every"):
+        if hasattr(cfg, name) and getattr(cfg, name) < 1:
+            raise StageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+    return cfg
+
+
+# ----------------------------------------------------------------------------- devices, processes
+
+@dataclass
+class Dist:
+    """This process's rank among `world` processes (torchrun) and its device."""
+    rank: int
+    world: int
+    device: torch.device
+
+    @property
+    def main(self):
+        return self.rank == 0
+
+    def barrier(self):
+        if self.world > 1:
+            dist.barrier()
+
+    def say(self, msg):
+        if self.main:
+            tqdm.write(msg)
+
+
+def setup_device(name="auto") -> Dist:
+    """--device auto|cpu|cuda. Under torchrun (WORLD_SIZE > 1) joins the process group:
+    gloo on CPU, NCCL on GPU, one GPU per process (LOCAL_RANK)."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise StageError("--device cuda, but torch sees no CUDA device (use --device cpu or auto)")
+    rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if name == "cuda" else torch.device("cpu")
+    if name == "cuda":
+        torch.cuda.set_device(device)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if name == "cuda" else "gloo")
+    return Dist(rank, world, device)
+
+
+# ----------------------------------------------------------------------------- run folders
+
+def atomic_write(obj, path):
+    """JSON (.json) or torch.save (anything else) into a temporary file, then a rename: a
+    reader never sees half a file, and an interrupted write leaves the old one."""
+    tmp = Path(f"{path}.tmp")
+    if str(path).endswith(".json"):
+        tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    else:
+        torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def run_root(cfg) -> Path:
+    return Path(cfg.runs) / cfg.preset
+
+
+def command(script, cfg, *extra):
+    """The command line that makes a missing run, for error messages."""
+    words = ["python", script, "--preset", cfg.preset, *extra]
+    words += ["--runs", cfg.runs] if cfg.runs != "runs" else []
+    return " ".join(words + (["--data", cfg.data] if cfg.data else []))
+
+
+def first_difference(saved, current, prefix=""):
+    """(field, saved value, current value) of the first mismatch between two config dicts."""
+    for key in sorted(set(saved) | set(current)):
+        a, b, name = saved.get(key), current.get(key), prefix + key
+        if isinstance(a, dict) and isinstance(b, dict):
+            if found := first_difference(a, b, name + "."):
+                return found
+        elif a != b:
+            return name, a, b
+    return None
+
+
+def comparable(record):
+    """What two runs must share to be the same run: stage, script config, model, data."""
+    script = {k: v for k, v in record["script"].items() if k not in RUNTIME_FIELDS}
+    return {"stage": record["stage"], "script": script, "model": record["model"],
+            "dataset": {"fingerprint": record["dataset"]["fingerprint"]}}
+
+
+def is_finished(folder):
+    return (Path(folder) / "summary.json").is_file() and (Path(folder) / "weights.pt").is_file()
+
+
+class Run:
+    """A run folder: config.json, checkpoint.pt (while unfinished), weights.pt, metrics.jsonl,
+    summary.json (written last: a run is finished when it exists). Only rank 0 writes."""
+
+    def __init__(self, folder, record, d: Dist, resume=False, overwrite=False):
+        self.folder, self.d, self.record = Path(folder), d, json.loads(json.dumps(record))
+        self.ckpt, self.metrics = self.folder / "checkpoint.pt", self.folder / "metrics.jsonl"
+        if overwrite and d.main and self.folder.exists():
+            shutil.rmtree(self.folder)
+        d.barrier()
+        config = self.folder / "config.json"
+        saved = json.loads(config.read_text()) if config.is_file() else None
+        d.barrier()                                                   # every rank looks before rank 0 writes
+        if saved is not None:
+            if diff := first_difference(comparable(saved), comparable(self.record)):
+                raise StageError(f"{self.folder} holds a run with {diff[0]} = {diff[1]!r}, this run has "
+                                 f"{diff[0]} = {diff[2]!r}: pass --overwrite to replace it")
+            if not self.finished and not resume:
+                raise StageError(f"{self.folder} holds an unfinished run: pass --resume to continue it "
+                                 f"or --overwrite to start over")
+        elif d.main:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            atomic_write(self.record, config)
+        d.barrier()
+
+    @property
+    def finished(self):
+        return is_finished(self.folder)
+
+    def summary(self):
+        return json.loads((self.folder / "summary.json").read_text())
+
+    def log(self, line):
+        if self.d.main:
+            with open(self.metrics, "a") as f:
+                f.write(json.dumps(line) + "\n")
+
+    def save_checkpoint(self, step, model, optimizer):
+        if self.d.main:
+            atomic_write({"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict()}, self.ckpt)
+
+    def restore(self, model, optimizer):
+        """Load the last checkpoint, if any; drop metrics logged after it. Returns its step."""
+        step = 0
+        if self.ckpt.is_file():
+            ckpt = torch.load(self.ckpt, map_location=self.d.device, weights_only=True)
+            model.load_state_dict(ckpt["model"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+            step = ckpt["step"]
+            self.d.say(f"resuming {self.folder} from step {step}")
+        self.d.barrier()                                              # all have read it
+        if self.d.main and self.metrics.is_file():
+            kept = [ln for ln in self.metrics.read_text().splitlines() if json.loads(ln)["step"] <= step]
+            self.metrics.write_text("".join(ln + "\n" for ln in kept))
+        return step
+
+    def finish(self, weights, summary):
+        """weights.pt (a plain state dict), then summary.json; the checkpoint is no longer needed."""
+        if self.d.main:
+            atomic_write(weights, self.folder / "weights.pt")
+            atomic_write(summary, self.folder / "summary.json")
+            self.ckpt.unlink(missing_ok=True)
+        self.d.barrier()
+
+
+def check_fields(saved, current, names, source):
+    """Refuse a run made with other values of the fields `names`, naming the first."""
+    if diff := first_difference({k: saved.get(k) for k in names}, {k: current.get(k) for k in names}):
+        raise StageError(f"{source} was made with {diff[0]} = {diff[1]!r}, this run has {diff[0]} = {diff[2]!r}")
+
+
+def load_parent(folder, what, make_it, mcfg, model_fields, D):
+    """(config record, state dict) of the finished run a stage starts from; refused when it
+    was made with other values of `model_fields` or from another dataset."""
+    folder = Path(folder)
+    if not is_finished(folder):
+        raise StageError(f"no finished {what} in {folder}: run: {make_it}")
+    record = json.loads((folder / "config.json").read_text())
+    check_fields(record["model"], json.loads(json.dumps(asdict(mcfg))), model_fields, f"{what} {folder}")
+    check_fields({"dataset.fingerprint": record["dataset"]["fingerprint"]}, {"dataset.fingerprint": D.fingerprint},
+                 ("dataset.fingerprint",), f"{what} {folder}")
+    return record, torch.load(folder / "weights.pt", map_location="cpu", weights_only=True)
+
+
+# ModelConfig fields that shape E and the action expert (the others belong to the plan path)
+BASE_MODEL_FIELDS = tuple(f.name for f in fields(pp.ModelConfig) if f.name not in (
+    "method", "planner_queries", "planner_inputs", "planner_layers", "hist_weight", "phase_weight", "num_steps"))
+
+
+def load_base(folder, mcfg, D, make_it):
+    """E + action-expert weights of a finished base policy that fits mcfg and the dataset."""
+    return load_parent(folder, "base policy", make_it, mcfg, BASE_MODEL_FIELDS, D)[1]
+
+
+# ----------------------------------------------------------------------------- data
+
+@dataclass
+class Data:
+    """The demonstrations, their episode split and the normalizer, shared by every stage."""
+    root: Path
+    demos: data.Demonstrations
+    split: dict                      # {"train": [...], "val": [...]}: positions into demos.episodes
+    normalizer: data.QuantileNormalizer
+    config: data.DataConfig
+    fingerprint: str                 # identifies the dataset's content
+
+    def windows(self, part, mcfg, full_only=False):
+        words = {}                                                    # instruction -> token ids, once
+
+        def tokenize(text):
+            if text not in words:
+                words[text] = tuple(x[0] for x in pp.tokenize(text, mcfg.vocab, mcfg.max_tokens))
+            return words[text]
+        return data.WindowDataset(self.demos, self.split[part], self.normalizer, mcfg.H, tokenize, full_only)
+
+
+_DEMOS = {}   # dataset folder -> loaded demonstrations: stages run in one process load once
+
+
+def shared_json(path, make, d: Dist):
+    """A file all stages share (split, normalizer): rank 0 writes it the first time."""
+    if not path.is_file() and d.main:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(make(), path)
+    d.barrier()
+    return json.loads(path.read_text())
+
+
+def prepare_data(cfg, d: Dist) -> Data:
+    """The dataset (the preset's one generated when missing), split.json, normalizer.json."""
+    dcfg = data.PRESETS[cfg.preset]
+    root = Path(cfg.data) if cfg.data else run_root(cfg) / "dataset"
+    if d.main and not cfg.data and not (root / "meta" / "info.json").is_file():
+        print(f"no dataset in {root}: generating the {cfg.preset} dataset ({dcfg.episodes} episodes)")
+        data.generate_dataset(root, dcfg, overwrite=True)
+    d.barrier()                                                       # rank 0 decided, the others wait
+    if not (root / "meta" / "info.json").is_file():
+        raise StageError(f"--data {root}: no LeRobot dataset there (meta/info.json is missing)")
+    key = str(root.resolve())
+    if key not in _DEMOS:
+        _DEMOS[key] = data.load_demonstrations(root)
+    demos, n = _DEMOS[key], len(_DEMOS[key].episodes)
+    meta = b"".join((root / "meta" / f).read_bytes() for f in ("info.json", "stats.json"))
+    fingerprint = hashlib.sha256(meta).hexdigest()[:16]               # the dataset's content
+    split_file = run_root(cfg) / "split.json"
+    split = shared_json(split_file, lambda: {
+        "dataset": str(root), "fingerprint": fingerprint, "episodes": n, "val_fraction": dcfg.val_fraction,
+        "split_seed": dcfg.split_seed, **data.split_episodes(n, dcfg.val_fraction, dcfg.split_seed)}, d)
+    if split["fingerprint"] != fingerprint or split["episodes"] != n:
+        raise StageError(f"{split_file} was made from dataset {split['dataset']} ({split['episodes']} episodes, "
+                         f"fingerprint {split['fingerprint']}), not from {root} ({n} episodes, fingerprint "
+                         f"{fingerprint}): use another --runs folder")
+    norm = shared_json(run_root(cfg) / "normalizer.json",
+                       lambda: data.QuantileNormalizer.fit(demos, split["train"]).to_json(), d)
+    return Data(root, demos, {k: split[k] for k in ("train", "val")},
+                data.QuantileNormalizer.from_json(norm), dcfg, fingerprint)
+
+
+def model_config(cfg, D: Data, **overrides) -> pp.ModelConfig:
+    """The preset's ModelConfig with image size, state and action widths taken from the data."""
+    ep = D.demos.episodes[0]
+    image = ep.images[D.demos.image_keys[0]]                          # (T, S, S, 3)
+    return pp.make_config(cfg.preset, image_size=image.shape[1], d_s=ep.state.shape[1],
+                          d_a=D.demos.actions[0].shape[1], n_phases=len(data.PHASES), **overrides)
+
+
+def config_record(stage, cfg, mcfg, D: Data):
+    """config.json: the script config, the ModelConfig, the dataset and how it was generated."""
+    return {"stage": stage, "script": asdict(cfg), "model": asdict(mcfg),
+            "dataset": {"root": str(D.root), "fingerprint": D.fingerprint, "config": asdict(D.config)}}
+
+
+# ----------------------------------------------------------------------------- batches, feature cache
+
+MODEL_KEYS = ("head", "wrist", "state", "tokens", "token_mask", "actions", "phase", "valid")
+
+
+class Windows:
+    """Windows as batches: collated WindowDataset items (images; E runs every step), or rows
+    of a feature cache when E is frozen (make_windows)."""
+
+    def __init__(self, dataset, cache=None):
+        self.dataset, self.cache = dataset, cache
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def batch(self, idx):
+        if self.cache is not None:
+            return {k: v[torch.as_tensor(idx, device=v.device)] for k, v in self.cache.items()}
+        items = [self.dataset[int(i)] for i in idx]
+        return {k: torch.stack([it[k] for it in items]) for k in MODEL_KEYS}
+
+    def chunks(self, device, size=256):
+        """Every window once, in order, as batches on `device` (caches, validation)."""
+        for start in range(0, len(self), size):
+            yield to_device(self.batch(list(range(start, min(start + size, len(self))))), device)
+
+
+def to_device(batch, device):
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+@torch.no_grad()
+def make_windows(model, D, mcfg, stage, d, cache, full_only=False, part="train"):
+    """Windows of a split (one per frame t). With `cache`, what stays frozen in `stage` is
+    computed once (PhasePlanModel.frozen_features): X_t (N, N_x, D), X_mask (N, N_x) and, for
+    stage-2 methods with a frozen plan, Q (N, n, D) and logits (N, n, K); kept with the
+    targets actions (N, H, d_a), phase (N, H), valid (N, H)."""
+    windows = Windows(D.windows(part, mcfg, full_only))
+    if not cache:
+        return windows
+    parts = {}
+    for batch in windows.chunks(d.device):
+        out = {**model.frozen_features(batch, stage), **{k: batch[k] for k in ("actions", "phase", "valid")}}
+        for k, v in out.items():
+            parts.setdefault(k, []).append(v)
+    return Windows(windows.dataset, {k: torch.cat(v) for k, v in parts.items()})
+
+
+# ----------------------------------------------------------------------------- the step loop
+
+class StageLoss(torch.nn.Module):
+    """compute_loss as a forward pass, so DistributedDataParallel can wrap it."""
+
+    def __init__(self, model, stage):
+        super().__init__()
+        self.model, self.stage = model, stage
+
+    def forward(self, batch, generator=None):
+        # stage 0: L_flow; stage 1: L_phase, Eq. (4); stage 2: L_flow (+ the method's auxiliary loss)
+        return self.model.compute_loss(batch, self.stage, generator)
+
+
+def mix_seed(*keys) -> int:
+    """One 32-bit generator seed from several integers (torch's CPU generator keeps 32 bits of
+    a seed, so arithmetic like seed * 2**40 + step would lose the seed)."""
+    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0])
+
+
+def lr_at(step, cfg):
+    """Linear warm-up to cfg.lr, then cosine decay to cfg.lr / 10 at the last step."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * (0.1 + 0.45 * (1 + math.cos(math.pi * progress)))
+
+
+class StepBatches(torch.utils.data.Dataset):
+    """Item s = this process's share of step s's batch. The data order is one permutation per
+    epoch from a generator seeded by (seed, epoch): it depends on the seed alone, so every
+    method sees the same windows at the same step, and --resume needs no saved state."""
+
+    def __init__(self, windows, batch_size, seed, d: Dist):
+        self.windows, self.B, self.seed, self.d, self.epoch = windows, batch_size, seed, d, None
+
+    def __getitem__(self, step):
+        epoch, k = divmod(step, len(self.windows) // self.B)
+        if epoch != self.epoch:
+            g = torch.Generator().manual_seed(mix_seed(self.seed, epoch))
+            self.epoch, self.order = epoch, torch.randperm(len(self.windows), generator=g)
+        return self.windows.batch(self.order[k * self.B:(k + 1) * self.B][self.d.rank::self.d.world])
+
+
+def mean_over_ranks(losses, d: Dist):
+    """The loss terms averaged over the processes: every rank logs and decides alike."""
+    values = torch.stack([v.detach() for v in losses.values()]).float()
+    if d.world > 1:
+        dist.all_reduce(values)
+        values /= d.world
+    return dict(zip(losses, values.tolist()))
+
+
+def show(metrics):
+    """A compact line: per-position lists as percentages, the rest with 4 digits."""
+    return " | ".join(f"{k}[h=1..{len(v)}] " + " ".join(f"{100 * x:.0f}" for x in v) if isinstance(v, list)
+                      else f"{k} {v:.4g}" for k, v in metrics.items())
+
+
+def train(run, model, stage, windows, cfg, d: Dist, evaluate=None, desc=""):
+    """The optimisation loop of every stage, over model.set_stage(stage)'s parameters.
+    evaluate(model) -> dict runs on rank 0 every eval_every steps and at the end.
+    Returns {"train": last logged losses, "val": last evaluation, "steps_per_s", "train_s"}."""
+    params = model.set_stage(stage)
+    if cfg.batch_size > len(windows) or cfg.batch_size % d.world:
+        raise StageError(f"--batch-size {cfg.batch_size} must be at most the {len(windows)} training windows "
+                         f"and a multiple of the {d.world} processes")
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay, fused=True)
+    start = run.restore(model, optimizer)
+    net = StageLoss(model, stage)
+    if d.world > 1:
+        net = DistributedDataParallel(net, device_ids=[d.device.index] if d.device.type == "cuda" else None)
+    batches = StepBatches(windows, cfg.batch_size, cfg.seed, d)
+    stream = (iter(torch.utils.data.DataLoader(batches, batch_size=None, sampler=range(start, cfg.steps),
+                                               num_workers=cfg.workers, pin_memory=d.device.type == "cuda"))
+              if windows.cache is None and cfg.workers > 0 else (batches[s] for s in range(start, cfg.steps)))
+    noise = torch.Generator(d.device)
+    sums, n_sum, logged, val, eval_s = {}, 0, {}, {}, 0.0
+    bar = tqdm(total=cfg.steps, initial=start, desc=desc, unit="step", disable=not d.main, dynamic_ncols=True)
+    t0 = time.perf_counter()
+    for step in range(start, cfg.steps):
+        # 1. the step's windows (the same for every method) and learning rate
+        batch = to_device(next(stream), d.device)
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(step, cfg)
+        # 2. the stage's loss; tau and eps drawn from a generator seeded by (seed, step, rank)
+        noise.manual_seed(mix_seed(cfg.seed, step, d.rank))
+        losses = net(batch, noise)
+        # 3. stop on a non-finite loss before it reaches the weights; the last checkpoint stays
+        values = mean_over_ranks(losses, d)
+        if not math.isfinite(values["loss"]):
+            raise StageError(f"loss is {values['loss']} at step {step + 1}: stopped; the last good checkpoint "
+                             f"{run.ckpt} is kept (lower --lr, then --resume)")
+        # 4. backward (DDP averages the gradients over the processes), clip, update
+        optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        if not torch.isfinite(grad_norm):
+            raise StageError(f"gradient norm is {grad_norm.item()} at step {step + 1}: stopped; the last good "
+                             f"checkpoint {run.ckpt} is kept")
+        optimizer.step()
+        bar.update()
+        # 5. log the interval's mean losses; evaluate
+        sums, n_sum, done, line = {k: sums.get(k, 0.0) + v for k, v in values.items()}, n_sum + 1, step + 1, {}
+        if done % cfg.log_every == 0 or done == cfg.steps:
+            logged, sums, n_sum = {k: v / n_sum for k, v in sums.items()}, {}, 0
+            line = {"step": done, "lr": lr_at(step, cfg), **logged,
+                    "steps_per_s": (done - start) / (time.perf_counter() - t0 - eval_s)}
+            bar.set_postfix(loss=f"{logged['loss']:.4f}")
+        if evaluate is not None and d.main and (done % cfg.eval_every == 0 or done == cfg.steps):
+            t_eval = time.perf_counter()
+            val = evaluate(model)
+            eval_s += time.perf_counter() - t_eval
+            line = {"step": done, **line, **val}
+            d.say(f"step {done}: {show(val)}")
+        if line:
+            run.log(line)
+        # 6. checkpoint (model, optimizer, step: the data order and noise follow from the step)
+        if done % cfg.ckpt_every == 0 and done < cfg.steps:
+            run.save_checkpoint(done, model, optimizer)
+    bar.close()
+    train_s = time.perf_counter() - t0 - eval_s
+    if evaluate is not None and d.main and not val:                  # resumed with no step left
+        val = evaluate(model)
+    return {"train": logged, "val": val, "steps_per_s": (cfg.steps - start) / max(train_s, 1e-9), "train_s": train_s}
+
+
+@torch.no_grad()
+def flow_loss_on(model, windows, stage, device, seed=12345):
+    """Validation L_flow, noise and tau from a fixed seed (comparable across methods and
+    steps): the mean over all valid positions."""
+    g, total, count = torch.Generator(device).manual_seed(seed), 0.0, 0
+    for batch in windows.chunks(device):
+        n = int(batch["valid"].sum())
+        total, count = total + model.compute_loss(batch, stage, g)["flow"].item() * n, count + n
+    return total / max(count, 1)
+
+
+def cli(main):
+    """Run a stage's main: errors as one line, Ctrl-C with the way to continue."""
+    try:
+        main()
+    except StageError as err:
+        raise SystemExit(f"error: {err}")
+    except KeyboardInterrupt:
+        raise SystemExit("interrupted: run the same command with --resume to continue from the last checkpoint")
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
