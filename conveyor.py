@@ -37,7 +37,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering without a displ
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-PHASES = ("WAIT", "ACT", "RELEASE", "RETURN_HOME")
+PHASES = ("WAIT", "ACT", "RELEASE", "RETURN_HOME")  # the task's phase vocabulary Z, index = label z (Eq. 9)
+N_JOINTS = 7                    # arm joints: action = 7 joint targets + hand command, state = 7 joints + hand
+ACTION_WIDTH = N_JOINTS + 1     # width of an action and of a state; the hand is the last dimension
 INSTRUCTION = "pick up the red package from the conveyor and put it in the blue basket"
 
 # Franka-Panda-like kinematics: modified DH parameters (a_{i-1}, d_i, alpha_{i-1}) and joint
@@ -329,8 +331,9 @@ class ConveyorWorld:
         """Apply one 10 Hz action: 7 joint targets (rad, clipped to the joint limits) and a hand
         command (> 0.5 closes). Returns the next observation."""
         action = np.asarray(action, dtype=np.float64)
-        if action.shape != (8,):
-            raise SimulationError(f"action must have shape (8,) = 7 joint targets + hand command, got {action.shape}")
+        if action.shape != (ACTION_WIDTH,):
+            raise SimulationError(f"action must have shape ({ACTION_WIDTH},) = {N_JOINTS} joint targets + hand "
+                                  f"command, got {action.shape}")
         if not np.all(np.isfinite(action)):
             raise SimulationError(f"action has non-finite values at frame {self.frame}: {action.tolist()}")
         if self.episode is None:

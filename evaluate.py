@@ -22,47 +22,7 @@ makes it. Writes into <runs>/<preset>/: report.md (the tables and plots), metric
 (everything, machine-readable; undefined values are null), accuracy_vs_horizon.png,
 confusion_planner.png, examples.png (ground-truth vs predicted phase plans and joint chunks).
 
-Inputs are arrays over N evaluation windows and H positions (H = 16 in the paper), in the index
-convention of data.py (position h = 1..H of the window at frame t holds frame t+h-1):
-
-    z      (N, H)      int    ground-truth phase labels, K = 4 phases WAIT, ACT, RELEASE, RETURN_HOME
-    p      (N, H, K)   float  predicted phase probabilities, or predicted labels z_hat (N, H) int
-    valid  (N, H)      bool   positions past the episode end are invalid and are NEVER counted
-    full   (N,)        bool   all H positions inside the episode; metrics use full windows only
-    a_pred, a_gt (N, H, d_a)  actions in UNNORMALIZED units: joints 0..6 in radians,
-                              dimension 7 = hand command in {0, 1}
-
-Notation: V = {(n, h) : valid[n, h]}, [.] = 1 if true else 0, |S| = size of S.
-When `full` is given, only the windows with full[n] enter any metric (n runs over full windows).
-z_hat[n, h] = argmax_k p[n, h, k]; ties go to the lowest phase index (numpy argmax).
-
-  accuracy          = (1/|V|) sum_{(n,h) in V} [z_hat[n,h] = z[n,h]]
-  accuracy_per_h[h] = sum_n valid[n,h] [z_hat[n,h] = z[n,h]] / sum_n valid[n,h]
-                      (NaN at a position h that no window holds validly)
-  F1_k              = 2 TP_k / (2 TP_k + FP_k + FN_k), counted over V
-  macro_f1          = mean of F1_k over the classes k present in z or z_hat on V
-                      (a class only predicted scores F1 = 0 and so penalizes false alarms;
-                      a class absent from both is 0/0 and is skipped; sklearn's default)
-  confusion[i, j]   = |{(n,h) in V : z[n,h] = i, z_hat[n,h] = j}|
-
-  Transitions of a sequence s over the valid positions of one window: collapse runs of equal
-  labels; each change s_{h-1} != s_h gives a transition (s_{h-1} -> s_h) at boundary position h
-  (the first position of the new phase).
-  W_cross             = windows whose ground-truth transition list is not empty
-  transition_type_acc = (1/|W_cross|) sum_{n in W_cross} [types(z_hat_n) = types(z_n)]
-                        (the whole ordered list of (from -> to) pairs must match exactly)
-  timing_error        = mean over windows n of W_cross with matching types of
-                        (1/m_n) sum_{i=1..m_n} |b_i(z_hat_n) - b_i(z_n)|   (in steps)
-                        with m_n transitions and b_i the i-th boundary position;
-                        timing_windows = the number of windows used
-
-  joint_mae        = (1/(7|V|)) sum_{(n,h) in V} sum_{j=0..6} |a_pred[n,h,j] - a_gt[n,h,j]|   (rad)
-  cross_phase_mae  = the same over the windows whose GROUND-TRUTH labels on V hold > 1 phase
-                     (never decided from predictions)
-  hand_accuracy    = (1/|V|) sum_{(n,h) in V} [(a_pred[n,h,7] > 0.5) = (a_gt[n,h,7] > 0.5)]
-
-  Over seeds s = 1..S: mean = (1/S) sum_s x_s, spread = sqrt(sum_s (x_s - mean)^2 / (S - 1))
-  (sample std, ddof = 1; 0 for a single seed).
+The metric formulas are in metrics.py.
 """
 
 from __future__ import annotations
@@ -77,137 +37,13 @@ import numpy as np
 import torch
 
 import data
+import metrics
 import phaseplan as pp
 import pretrain
 import train_actions
 import train_planner
 import trainer
 from trainer import StageError, command, is_finished, opt, run_root
-
-K = 4            # phases: WAIT, ACT, RELEASE, RETURN_HOME (data.PHASES)
-JOINTS = 7       # action dims 0..6: joint targets in radians
-HAND = 7         # action dim 7: hand command, 0 open / 1 close
-
-
-# ---- Metrics ----------------------------------------------------------------------------------
-
-def to_labels(p_or_labels) -> np.ndarray:
-    """(N, H, K) probabilities -> (N, H) labels by argmax (ties: lowest index); labels pass through."""
-    x = np.asarray(p_or_labels)
-    return x.argmax(-1) if x.ndim == 3 else x.astype(np.int64)
-
-
-def phase_accuracy(z, z_hat, valid) -> tuple[float, np.ndarray]:
-    """Mean of [z_hat = z] over valid positions, and the same per horizon h = 1..H ((H,), NaN if empty)."""
-    z, z_hat, valid = np.asarray(z), np.asarray(z_hat), np.asarray(valid, bool)
-    hit = (z == z_hat) & valid                                     # (N, H)
-    n_valid = valid.sum(0)                                         # (H,)
-    overall = hit.sum() / valid.sum() if valid.any() else np.nan
-    per_h = np.where(n_valid > 0, hit.sum(0) / np.maximum(n_valid, 1), np.nan)  # (H,)
-    return float(overall), per_h
-
-
-def confusion_matrix(z, z_hat, valid, K: int = K) -> np.ndarray:
-    """(K, K) counts over valid positions: row = ground truth, column = prediction."""
-    valid = np.asarray(valid, bool)
-    cm = np.zeros((K, K), np.int64)
-    np.add.at(cm, (np.asarray(z)[valid], np.asarray(z_hat)[valid]), 1)
-    return cm
-
-
-def macro_f1(z, z_hat, valid, K: int = K) -> tuple[float, np.ndarray]:
-    """Macro-F1 over the classes present in z or z_hat (valid positions), and F1 per class ((K,), NaN if absent)."""
-    cm = confusion_matrix(z, z_hat, valid, K)
-    tp = np.diag(cm).astype(float)                                 # (K,)
-    fp, fn = cm.sum(0) - tp, cm.sum(1) - tp                        # predicted-but-wrong, missed
-    denom = 2 * tp + fp + fn                                       # 0 only when k is absent from both
-    f1 = np.full(K, np.nan)
-    f1[denom > 0] = 2 * tp[denom > 0] / denom[denom > 0]
-    return (float(np.nanmean(f1)) if (denom > 0).any() else np.nan), f1
-
-
-def transitions(labels, valid) -> list[tuple[int, int, int]]:
-    """(from, to, boundary position h) for each change of label over one window's valid positions."""
-    h = np.flatnonzero(np.asarray(valid, bool))                     # valid positions, 0-based
-    s = np.asarray(labels)[h]
-    change = np.flatnonzero(s[1:] != s[:-1]) + 1                   # index of the new run's start
-    return [(int(s[i - 1]), int(s[i]), int(h[i]) + 1) for i in change]  # 1-based position h
-
-
-def transition_metrics(z, z_hat, valid) -> dict:
-    """Transition-type accuracy over ground-truth-crossing windows, and timing error where types match."""
-    type_hits, errors = [], []
-    for zn, pn, vn in zip(np.asarray(z), np.asarray(z_hat), np.asarray(valid, bool)):
-        true, pred = transitions(zn, vn), transitions(pn, vn)
-        if not true:                                               # no boundary: not counted
-            continue
-        match = [(a, b) for a, b, _ in true] == [(a, b) for a, b, _ in pred]
-        type_hits.append(match)
-        if match:
-            errors.append(np.mean([abs(bp - bt) for (_, _, bt), (_, _, bp) in zip(true, pred)]))
-    return {"transition_type_accuracy": float(np.mean(type_hits)) if type_hits else np.nan,
-            "transition_windows": len(type_hits),
-            "transition_timing_error": float(np.mean(errors)) if errors else np.nan,
-            "timing_windows": len(errors)}
-
-
-def cross_phase(z, valid) -> np.ndarray:
-    """(N,) bool: the window's ground-truth labels on its valid positions hold more than one phase."""
-    z, valid = np.asarray(z), np.asarray(valid, bool)
-    first = z[np.arange(len(z)), valid.argmax(1)]                  # (N,) label at the first valid position
-    return ((z != first[:, None]) & valid).any(1)
-
-
-def joint_mae(a_pred, a_gt, valid) -> float:
-    """Mean |a_pred - a_gt| over joints 0..6 and valid positions, in the inputs' units (radians).
-
-    The inputs must already be unnormalized; nothing here rescales them."""
-    valid = np.asarray(valid, bool)
-    err = np.abs(np.asarray(a_pred, float)[..., :JOINTS] - np.asarray(a_gt, float)[..., :JOINTS])  # (N, H, 7)
-    return float(err[valid].mean()) if valid.any() else np.nan
-
-
-def hand_accuracy(a_pred, a_gt, valid) -> float:
-    """Mean of [(pred_hand > 0.5) = (gt_hand > 0.5)] over valid positions."""
-    valid = np.asarray(valid, bool)
-    same = (np.asarray(a_pred)[..., HAND] > 0.5) == (np.asarray(a_gt)[..., HAND] > 0.5)  # (N, H)
-    return float(same[valid].mean()) if valid.any() else np.nan
-
-
-def mean_and_spread(values) -> tuple[float, float]:
-    """Mean and sample standard deviation (ddof = 1; 0 for one value) of a metric over seeds."""
-    v = np.asarray(values, float)
-    spread = float(v.std(ddof=1)) if len(v) > 1 else 0.0
-    return float(v.mean()), spread
-
-
-def _select(full, *arrays):
-    """Keep only the full windows when a `full` (N,) flag is given."""
-    if full is None:
-        return arrays
-    keep = np.asarray(full, bool)
-    return tuple(np.asarray(a)[keep] for a in arrays)
-
-
-def phase_metrics(z, p_or_labels, valid, full=None) -> dict:
-    """All future-phase metrics of one model; only full windows when `full` is given."""
-    z, z_hat, valid = _select(full, np.asarray(z), to_labels(p_or_labels), np.asarray(valid, bool))
-    acc, acc_h = phase_accuracy(z, z_hat, valid)
-    f1, f1_k = macro_f1(z, z_hat, valid)
-    return {"accuracy": acc, "accuracy_per_h": acc_h, "macro_f1": f1, "f1_per_class": f1_k,
-            **transition_metrics(z, z_hat, valid),
-            "confusion": confusion_matrix(z, z_hat, valid), "windows": len(z)}
-
-
-def action_metrics(a_pred, a_gt, z, valid, full=None) -> dict:
-    """Joint MAE (overall, cross-phase) and hand accuracy; only full windows when `full` is given."""
-    a_pred, a_gt, z, valid = _select(full, a_pred, a_gt, z, np.asarray(valid, bool))
-    cross = cross_phase(z, valid)                                  # (N,) from ground truth only
-    return {"joint_mae": joint_mae(a_pred, a_gt, valid),
-            "cross_phase_joint_mae": joint_mae(a_pred[cross], a_gt[cross], valid[cross]),
-            "hand_accuracy": hand_accuracy(a_pred, a_gt, valid),
-            "windows": len(z), "cross_phase_windows": int(cross.sum())}
-
 
 # ---- Configuration ----------------------------------------------------------------------------
 
@@ -235,24 +71,22 @@ class EvalConfig:
 
 PRESETS = {"tiny": dict(batch_size=128), "default": dict(), "paper": dict(batch_size=64)}  # 224 px images
 
-PAPER_TABLE1 = {  # Table 1: overall joint MAE (rad), cross-phase joint MAE (rad), hand accuracy
-    "original": (0.044653, 0.051292, 0.90394), "histogram": (0.039619, 0.046721, 0.91864),
-    "ours_p": (0.044653, 0.051292, 0.90394), "phaseplan": (0.034605, 0.041318, 0.93162)}
+# Table 1: overall joint MAE (rad), cross-phase joint MAE (rad), hand accuracy (phaseplan.METHOD_TABLE)
+PAPER_TABLE1 = {m.name: m.paper for m in pp.METHOD_TABLE if m.group == "table1"}
+TABLE1_REFERENCES = [m.name for m in pp.METHOD_TABLE if m.group == "table1" and not m.proposed and not m.identical_to]
+ABLATIONS = [m.name for m in pp.METHOD_TABLE if m.group in ("ablation", "control")]
 ACTION_COLUMNS = ("joint_mae", "cross_phase_joint_mae", "hand_accuracy")
-NAMES = {"original": "Original", "histogram": "Future-skill histogram", "ours_p": "Ours-P", "phaseplan": "PhasePlan",
-         "phase_id": "Phase ID only", "unfrozen": "Unfrozen planner", "oracle": "Oracle phases",
-         "histogram_film": "Histogram FiLM (control)"}
-ABLATIONS = {  # method -> what Sec. 4.3 reports about it, relative to PhasePlan
-    "phase_id": "higher joint error (Q adds information beyond p)",
-    "unfrozen": "slightly higher joint error",
-    "oracle": "lower error (upper bound); largest gap on RELEASE hand",
-    "histogram_film": "not in the paper (the histogram as one global modulation)"}
+TITLE = {m.name: m.title for m in pp.METHOD_TABLE}
 PLANNERS = {  # variant -> (run folder, images of another window, the paper's numbers, train_planner flags)
     "full": ("planner", False, "acc ≈92.5%, transition type ≈89%, macro-F1 >91%", ()),
     "state_language": ("planner_state_language", False, "macro-F1 ≈43%", ("--inputs", "state_language")),
     "shuffled_rgb": ("planner", True, "macro-F1 ≈36%", ()),
     "interactive": ("planner_interactive", False, "close to full, slightly lower", ("--queries", "interactive"))}
-WITH_PLANNER = ("phaseplan", "unfrozen")  # stage-2 runs whose planner is also evaluated after stage 2
+# stage-2 runs whose planner is also evaluated after stage 2: the ordered plan conditions the actions through p
+WITH_PLANNER = [m.name for m in pp.METHOD_TABLE if m.planner == "ordered" and m.plan_input == "p"]
+FROZEN_VS_UNFROZEN = {  # planner_frozen -> (how the planner is treated in stage 2, what the paper reports)
+    True: ("frozen after stage 1", "better transition type and timing, slightly lower joint error"),
+    False: ("trained on in stage 2", "slightly higher per-position accuracy")}
 
 
 def parse_config(argv=None) -> EvalConfig:
@@ -274,8 +108,10 @@ def reproduce(cfg: EvalConfig):
     jobs = [("base", pretrain.main, []), ("planner", train_planner.main, [])]
     if cfg.planner_ablations:
         jobs += [(PLANNERS[v][0], train_planner.main, list(PLANNERS[v][3])) for v in ("interactive", "state_language")]
-    if "histogram_film" in cfg.method_list:
-        jobs += [("planner_histogram", train_planner.main, ["--method", "histogram_film"])]
+    default_stage1 = pp.METHODS[pp.PROPOSED].planner_run
+    runs = dict.fromkeys(pp.METHODS[m].planner_run for m in cfg.method_list if pp.METHODS[m].planner_run)
+    jobs += [(folder, train_planner.main, ["--method", stage1]) for folder, stage1 in runs
+             if (folder, stage1) != default_stage1]                  # e.g. planner_histogram (histogram_film)
     jobs += [(f"actions/{m}/seed{s}", train_actions.main, ["--method", m, "--seed", str(s)])
              for m in cfg.method_list for s in range(cfg.seeds)]
     timings_file = root / "timings.json"
@@ -339,15 +175,6 @@ def check_runs(cfg, D, mcfg):
                                  f"folder (move that run away, or retrain it with --overwrite)")
 
 
-def load_model(folder, device, parts=None):
-    """The model of a finished run: its config.json's ModelConfig, weights.pt (all, or `parts`)."""
-    record = json.loads((folder / "config.json").read_text())["model"]
-    model = pp.PhasePlanModel(pp.ModelConfig(**{**record, "vocab": tuple(record["vocab"])}))
-    state = torch.load(folder / "weights.pt", map_location="cpu", weights_only=True)
-    model.load_parts(state, parts) if parts else model.load_state_dict(state)
-    return model.to(device).eval()
-
-
 def batches(ds, size, perm=None):
     """(first window, batch) over the windows in order; with perm (N,), window n gets the head
     and wrist images of window perm[n] (shuffled RGB)."""
@@ -391,9 +218,10 @@ def evaluate_planners(root, cfg, ds, t, device):
     perm, results, p_full = derangement(len(ds), cfg.shuffle_seed), {}, None
     for name, (folder, shuffled, _, _) in PLANNERS.items():
         if is_finished(root / folder):
-            model = load_model(root / folder, device, ("encoder", "planner"))
+            model = trainer.load_run(root / folder, device, ("encoder", "planner")).model
             p = infer(model, ds, cfg, device, phases=True, perm=perm if shuffled else None)["p"]
-            results[name] = {"run": folder, "shuffled_rgb": shuffled, **phase_metrics(t["phase"], p, t["valid"])}
+            results[name] = {"run": folder, "shuffled_rgb": shuffled,
+                             **metrics.phase_metrics(t["phase"], p, t["valid"], model.cfg.n_phases)}
             p_full = p if name == "full" else p_full
             print(f"planner {name}: accuracy {100 * results[name]['accuracy']:.1f}%, macro-F1 "
                   f"{100 * results[name]['macro_f1']:.1f}%", flush=True)
@@ -403,17 +231,18 @@ def evaluate_planners(root, cfg, ds, t, device):
 def evaluate_actions(root, cfg, ds, t, noise, D, device):
     """Action metrics (radians) of every finished method x seed, and their chunks (N, H, d_a)."""
     results, chunks = {}, {}
-    release = t["valid"] & (t["phase"] == pp.PHASES.index("RELEASE"))  # (N, H)
+    release = t["valid"] & (t["phase"] == data.RELEASE)                # (N, H)
     for m in pp.METHODS:
         for folder in sorted((root / "actions" / m).glob("seed*"), key=lambda f: int(f.name[4:])):
             if not is_finished(folder):
                 continue
-            out = infer(load_model(folder, device), ds, cfg, device, noise, phases=m in WITH_PLANNER)
+            model = trainer.load_run(folder, device).model
+            out = infer(model, ds, cfg, device, noise, phases=m in WITH_PLANNER)
             a = D.normalizer.unnormalize(out["actions"], "action")     # (N, H, d_a) radians, hand 0/1
-            r = {**action_metrics(a, t["actions"], t["phase"], t["valid"]),
-                 "release_hand_accuracy": hand_accuracy(a, t["actions"], release)}
+            r = {**metrics.action_metrics(a, t["actions"], t["phase"], t["valid"]),
+                 "release_hand_accuracy": metrics.hand_accuracy(a, t["actions"], release)}
             if "p" in out:
-                ph = phase_metrics(t["phase"], out["p"], t["valid"])
+                ph = metrics.phase_metrics(t["phase"], out["p"], t["valid"], model.cfg.n_phases)
                 r.update({f"planner_{k}": ph[k] for k in ("accuracy", "transition_type_accuracy",
                                                            "transition_timing_error", "macro_f1")})
             results.setdefault(m, {})[int(folder.name[4:])] = r
@@ -426,7 +255,7 @@ def evaluate_actions(root, cfg, ds, t, noise, D, device):
 def over_seeds(per_seed):
     """{metric: [mean, spread]} over the seeds of every scalar metric."""
     keys = [k for k, v in next(iter(per_seed.values())).items() if np.isscalar(v)]
-    return {k: list(mean_and_spread([r[k] for r in per_seed.values()])) for k in keys}
+    return {k: list(metrics.mean_and_spread([r[k] for r in per_seed.values()])) for k in keys}
 
 
 def missing_runs(root, cfg, planners, actions):
@@ -469,15 +298,18 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
     # 3. planner variants, then every method x seed on the same noise
     planners, p_full = evaluate_planners(root, cfg, ds, t, d.device)
     actions, chunks = evaluate_actions(root, cfg, ds, t, noise, D, d.device)
-    shared = sorted(set(actions.get("original", {})) & set(actions.get("ours_p", {})))
-    same = [float(np.abs(chunks["ours_p", s] - chunks["original", s]).max()) for s in shared]
+    identical = {}                                                    # e.g. Ours-P must reproduce Original
+    for m in (m for m in pp.METHOD_TABLE if m.identical_to):
+        shared = sorted(set(actions.get(m.identical_to, {})) & set(actions.get(m.name, {})))
+        same = [float(np.abs(chunks[m.name, s] - chunks[m.identical_to, s]).max()) for s in shared]
+        identical[f"{m.name}_equals_{m.identical_to}"] = {"seeds": shared, "max_abs_difference": same,
+                                                          "equal": all(x == 0 for x in same) if same else None}
     timings_file = root / "timings.json"
     results = {
         "preset": cfg.preset, "root": str(root), "dataset": {"root": str(D.root), "fingerprint": D.fingerprint},
         "eval_config": asdict(cfg), "windows": windows, "planner": planners,
         "actions": {m: {"seeds": sorted(r), "per_seed": r, "mean_spread": over_seeds(r)} for m, r in actions.items()},
-        "ours_p_equals_original": {"seeds": shared, "max_abs_difference": same,
-                                   "equal": all(x == 0 for x in same) if same else None},
+        **identical,
         "missing": missing_runs(root, cfg, planners, actions), "paper_table1": PAPER_TABLE1,
         "timings": json.loads(timings_file.read_text()) if timings_file.is_file() else {}}
     # 4. tables (stdout, report.md), metrics.json, plots
@@ -542,22 +374,24 @@ def seeds_cell(res, m):
 def table1(res):
     A = res["actions"]
     ms = {m: A[m]["mean_spread"] for m in A}
-    rows = [[NAMES[m], cell(ms.get(m), "joint_mae"), f"{P[0]:.6f}", cell(ms.get(m), "cross_phase_joint_mae"),
+    rows = [[TITLE[m], cell(ms.get(m), "joint_mae"), f"{P[0]:.6f}", cell(ms.get(m), "cross_phase_joint_mae"),
              f"{P[1]:.6f}", cell(ms.get(m), "hand_accuracy", pct=True), f"{100 * P[2]:.3f}%", seeds_cell(res, m)]
             for m, P in PAPER_TABLE1.items()]
     notes = [f"mean ± spread (sample std) over the seeds present; joint MAE in radians over the 7 joints; "
              f"{res['windows']['full']} full validation windows, {res['windows']['full_cross_phase']} cross-phase"]
-    for ref in ("original", "histogram"):
-        if "phaseplan" in ms and ref in ms:
-            ours = [100 * (ms["phaseplan"][k][0] - ms[ref][k][0]) / ms[ref][k][0] for k in ACTION_COLUMNS[:2]]
-            paper = [100 * (PAPER_TABLE1["phaseplan"][i] - PAPER_TABLE1[ref][i]) / PAPER_TABLE1[ref][i] for i in (0, 1)]
-            notes.append(f"PhasePlan vs {NAMES[ref]}: overall joint MAE {ours[0]:+.1f}% (paper {paper[0]:+.1f}%), "
+    us = pp.PROPOSED
+    for ref in TABLE1_REFERENCES:
+        if us in ms and ref in ms:
+            ours = [100 * (ms[us][k][0] - ms[ref][k][0]) / ms[ref][k][0] for k in ACTION_COLUMNS[:2]]
+            paper = [100 * (PAPER_TABLE1[us][i] - PAPER_TABLE1[ref][i]) / PAPER_TABLE1[ref][i] for i in (0, 1)]
+            notes.append(f"{TITLE[us]} vs {TITLE[ref]}: overall joint MAE {ours[0]:+.1f}% (paper {paper[0]:+.1f}%), "
                          f"cross-phase {ours[1]:+.1f}% (paper {paper[1]:+.1f}%)")
-    eq = res["ours_p_equals_original"]
-    notes.append("Ours-P equals Original exactly: " + (
-        "not checked (needs both with a common seed)" if eq["equal"] is None else
-        f"yes, bit-identical chunks (seeds {', '.join(map(str, eq['seeds']))})" if eq["equal"] else
-        f"NO, max |difference| {max(eq['max_abs_difference']):.3g} rad"))
+    for m in (m for m in pp.METHOD_TABLE if m.identical_to):
+        eq = res[f"{m.name}_equals_{m.identical_to}"]
+        notes.append(f"{m.title} equals {TITLE[m.identical_to]} exactly: " + (
+            "not checked (needs both with a common seed)" if eq["equal"] is None else
+            f"yes, bit-identical chunks (seeds {', '.join(map(str, eq['seeds']))})" if eq["equal"] else
+            f"NO, max |difference| {max(eq['max_abs_difference']):.3g} rad"))
     header = ["Method", "overall joint MAE", "paper", "cross-phase joint MAE", "paper", "hand accuracy", "paper",
               "seeds"]
     return md_table(header, rows) + "\n\n" + "\n".join(f"- {n}" for n in notes)
@@ -592,17 +426,16 @@ def planner_tables(res):
 def ablation_tables(res):
     A = res["actions"]
     ms = {m: A[m]["mean_spread"] for m in A}
-    rows = [[NAMES[m], cell(ms.get(m), "joint_mae"), cell(ms.get(m), "cross_phase_joint_mae"),
+    rows = [[TITLE[m], cell(ms.get(m), "joint_mae"), cell(ms.get(m), "cross_phase_joint_mae"),
              cell(ms.get(m), "hand_accuracy", pct=True), cell(ms.get(m), "release_hand_accuracy", pct=True),
-             ABLATIONS.get(m, "(reference)"), seeds_cell(res, m)] for m in ("phaseplan", *ABLATIONS)]
+             "(reference)" if m == pp.PROPOSED else pp.METHODS[m].paper, seeds_cell(res, m)]
+            for m in (pp.PROPOSED, *ABLATIONS)]
     actions = md_table(["Method", "overall joint MAE", "cross-phase joint MAE", "hand accuracy",
-                        "hand accuracy at RELEASE", "paper, vs PhasePlan", "seeds"], rows)
-    rows = [[NAMES[m], how, cell(ms.get(m), "planner_accuracy", pct=True),
+                        "hand accuracy at RELEASE", f"paper, vs {TITLE[pp.PROPOSED]}", "seeds"], rows)
+    rows = [[TITLE[m], *FROZEN_VS_UNFROZEN[pp.METHODS[m].planner_frozen][:1], cell(ms.get(m), "planner_accuracy", pct=True),
              cell(ms.get(m), "planner_transition_type_accuracy", pct=True),
-             cell(ms.get(m), "planner_transition_timing_error", digits=2), cell(ms.get(m), "joint_mae"), paper]
-            for m, how, paper in (("phaseplan", "frozen after stage 1", "better transition type and timing, "
-                                   "slightly lower joint error"),
-                                  ("unfrozen", "trained on in stage 2", "slightly higher per-position accuracy"))]
+             cell(ms.get(m), "planner_transition_timing_error", digits=2), cell(ms.get(m), "joint_mae"),
+             FROZEN_VS_UNFROZEN[pp.METHODS[m].planner_frozen][1]] for m in WITH_PLANNER]
     planner = md_table(["Method", "planner", "per-position acc", "transition-type acc", "timing error (steps)",
                         "overall joint MAE", "paper"], rows)
     return actions, planner
@@ -637,7 +470,7 @@ def report_sections(res, cfg):
 
 def example_windows(t, n):
     """Up to n windows: n - 1 cross-phase ones spread over the split, and one single-phase one."""
-    cross = cross_phase(t["phase"], t["valid"])                       # (N,)
+    cross = metrics.cross_phase(t["phase"], t["valid"])               # (N,)
     c, s = np.flatnonzero(cross), np.flatnonzero(~cross)
     picks = list(c[np.linspace(0, len(c) - 1, n + 1)[1:-1].round().astype(int)]) if len(c) else []
     picks += [s[len(s) // 2]] if len(s) else []
@@ -677,15 +510,16 @@ def make_plots(root, res, t, chunks, p_full, ds, cfg):
         for i, j in np.ndindex(cm.shape):
             ax.text(j, i, f"{100 * rate[i, j]:.0f}%\n{cm[i, j]}", ha="center", va="center", fontsize=8,
                     color="white" if rate[i, j] > 0.5 else "black")
-        ax.set_xticks(range(K), pp.PHASES, rotation=20)
-        ax.set_yticks(range(K), pp.PHASES)
+        ax.set_xticks(range(len(data.PHASES)), data.PHASES, rotation=20)
+        ax.set_yticks(range(len(data.PHASES)), data.PHASES)
         ax.set(xlabel="predicted", ylabel="ground truth", title="full planner: phase confusion (rows = 100%)")
         save(fig, "confusion_planner.png")
     if not chunks and p_full is None:
         return files
     # examples: ground-truth vs predicted plan strip, and the chunks of the 3 most moving joints
     picks, H = example_windows(t, cfg.examples), t["phase"].shape[1]
-    joints = np.argsort(-t["actions"][..., :JOINTS].reshape(-1, JOINTS).std(0))[:3]
+    J = np.arange(t["actions"].shape[-1])[metrics.joint_dims(t["actions"].shape[-1])]  # joint dimensions
+    joints = J[np.argsort(-t["actions"][..., J].reshape(-1, len(J)).std(0))[:3]]
     first = {m: chunks[m, s] for m, s in sorted(chunks, key=lambda ms: -ms[1])}  # method -> its lowest seed's
     colors = ListedColormap(["#9e9e9e", "#d62728", "#1f77b4", "#2ca02c"])  # WAIT, ACT, RELEASE, RETURN_HOME
     fig, axes = plt.subplots(1 + len(joints), len(picks), figsize=(3.4 * len(picks), 1.6 + 2.1 * len(joints)),
@@ -694,23 +528,23 @@ def make_plots(root, res, t, chunks, p_full, ds, cfg):
     for c, n in enumerate(picks):
         strips = np.stack([t["phase"][n]] + ([p_full[n].argmax(-1)] if p_full is not None else []))  # (1|2, H)
         ax = axes[0, c]
-        ax.imshow(strips, cmap=colors, vmin=0, vmax=K - 1, aspect="auto", interpolation="nearest",
+        ax.imshow(strips, cmap=colors, vmin=0, vmax=len(data.PHASES) - 1, aspect="auto", interpolation="nearest",
                   extent=(0.5, H + 0.5, len(strips) - 0.5, -0.5))
         ax.set_yticks(range(len(strips)), ["truth", "planner"][:len(strips)])
         ep, t0 = (int(v) for v in ds.index[n][:2])
-        kind = "cross-phase" if len(transitions(t["phase"][n], t["valid"][n])) else "one phase"
+        kind = "cross-phase" if len(metrics.transitions(t["phase"][n], t["valid"][n])) else "one phase"
         ax.set_title(f"episode #{ep}, t = {t0} ({kind})", fontsize=9)
         for r, j in enumerate(joints, 1):
             ax = axes[r, c]
             ax.plot(h, t["actions"][n, :, j], color="black", lw=2.5, label="ground truth")
             for i, (m, a) in enumerate(first.items()):
-                ax.plot(h, a[n, :, j], lw=1.2, ls=("-", "--", ":", "-.")[i % 4], label=NAMES[m])
+                ax.plot(h, a[n, :, j], lw=1.2, ls=("-", "--", ":", "-.")[i % 4], label=TITLE[m])
             ax.set_ylabel(f"joint {j} (rad)" if c == 0 else "")
             ax.grid(alpha=0.3)
     for ax in axes[-1]:
         ax.set_xlabel("position h")
     handles, labels = axes[-1, 0].get_legend_handles_labels()
-    handles += [Patch(color=colors(k), label=name) for k, name in enumerate(pp.PHASES)]
+    handles += [Patch(color=colors(k), label=name) for k, name in enumerate(data.PHASES)]
     fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 7), fontsize=8)
     save(fig, "examples.png", rect=(0, 0.1, 1, 1))
     return files

@@ -44,13 +44,99 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-PHASES = ("WAIT", "ACT", "RELEASE", "RETURN_HOME")  # phase vocabulary Z, index = label z
-METHODS = ("original", "histogram", "histogram_film", "ours_p", "phaseplan", "phase_id",
-           "unfrozen", "oracle")
-PLANNER_METHODS = ("ours_p", "phaseplan", "phase_id", "unfrozen", "oracle")  # own an OrderedPlanner
-CONDITIONED_METHODS = ("histogram_film", "phaseplan", "phase_id", "unfrozen", "oracle")
-FROZEN_PLAN_METHODS = ("histogram_film", "phaseplan", "phase_id", "oracle")  # stage 2 reads a frozen plan
 BASE_PARTS = ("encoder", "expert")  # E + action expert: same key names in every method
+
+
+# ----------------------------------------------------------------------------- the method table
+
+@dataclass(frozen=True)
+class Method:
+    """What a compared method has and does. The one place that knows methods by name: the
+    model, the stages, evaluation and execution read these fields, never a method's name.
+
+    planner         the stage-1 part it owns: "ordered" (H queries, Eq. 3), "window_histogram" (one
+                    query predicting the window's phase histogram) or None
+    conditions      how stage 2 feeds the plan to the action expert: "per_position" (token h
+                    gets its own (gamma, beta), Eq. 5-7), "global" (one (gamma, beta) for every
+                    token) or None (the plan never reaches the actions)
+    plan_input      what stands for p in Eq. (5): "p" (the planner's softmax), "argmax_p"
+                    (its one-hot argmax), "ground_truth" (one-hot z_{t+h}: needs labels at
+                    inference) or "window_histogram" (the predicted window histogram)
+    uses_Q          W_Q Q_{t,h} enters e_{t,h} (Eq. 5); else e = W_P E_z^T p only
+    planner_frozen  the planner stays fixed in stage 2 (False: L_flow + L_phase train it)
+    aux_loss        stage-2 loss added to L_flow: "histogram_kl" (hist_weight * KL(y || p_hat)
+                    from pooled action tokens), "phase" (phase_weight * L_phase) or None
+    planner_run     (stage-1 run folder, train_planner.py --method) of the planner it reads
+    group           where the report lists it: "table1", "ablation" or "control"
+    title           its row name
+    paper           the paper's Table 1 numbers (joint MAE, cross-phase MAE, hand accuracy),
+                    or what Sec. 4.3 says about the ablation relative to the proposed method
+    identical_to    a method whose actions it must reproduce bit for bit (Ours-P: Original)
+    proposed        the paper's method: the reference of every comparison"""
+    name: str
+    title: str
+    group: str
+    planner: str | None = None
+    conditions: str | None = None
+    plan_input: str | None = None
+    uses_Q: bool = False
+    planner_frozen: bool = True
+    aux_loss: str | None = None
+    planner_run: tuple | None = None
+    paper: tuple | str = ()
+    identical_to: str | None = None
+    proposed: bool = False
+
+    @property
+    def trains_planner_in_stage2(self):
+        return self.planner is not None and not self.planner_frozen
+
+    @property
+    def reads_frozen_plan(self):
+        """Stage 2 conditions on a planner that does not change: its output can be cached."""
+        return self.conditions is not None and self.planner_frozen
+
+    @property
+    def needs_ground_truth(self):
+        return self.plan_input == "ground_truth"
+
+
+ORDERED, HISTOGRAM = ("planner", "phaseplan"), ("planner_histogram", "histogram_film")
+METHOD_TABLE = (
+    Method("original", "Original", "table1", paper=(0.044653, 0.051292, 0.90394)),
+    Method("histogram", "Future-skill histogram", "table1", aux_loss="histogram_kl",
+           paper=(0.039619, 0.046721, 0.91864)),
+    Method("ours_p", "Ours-P", "table1", planner="ordered", planner_run=ORDERED, identical_to="original",
+           paper=(0.044653, 0.051292, 0.90394)),
+    Method("phaseplan", "PhasePlan", "table1", planner="ordered", conditions="per_position", plan_input="p",
+           uses_Q=True, planner_run=ORDERED, paper=(0.034605, 0.041318, 0.93162), proposed=True),
+    Method("phase_id", "Phase ID only", "ablation", planner="ordered", conditions="per_position",
+           plan_input="argmax_p", planner_run=ORDERED, paper="higher joint error (Q adds information beyond p)"),
+    Method("unfrozen", "Unfrozen planner", "ablation", planner="ordered", conditions="per_position", plan_input="p",
+           uses_Q=True, planner_frozen=False, aux_loss="phase", planner_run=ORDERED,
+           paper="slightly higher joint error"),
+    Method("oracle", "Oracle phases", "ablation", planner="ordered", conditions="per_position",
+           plan_input="ground_truth", uses_Q=True, planner_run=ORDERED,
+           paper="lower error (upper bound); largest gap on RELEASE hand"),
+    Method("histogram_film", "Histogram FiLM (control)", "control", planner="window_histogram", conditions="global",
+           plan_input="window_histogram", planner_run=HISTOGRAM,
+           paper="not in the paper (the histogram as one global modulation)"),
+)
+METHODS = {m.name: m for m in METHOD_TABLE}                          # name -> Method, table order
+PROPOSED = next(m.name for m in METHOD_TABLE if m.proposed)
+
+
+def method_table_markdown() -> str:
+    """The README's method list, generated from METHOD_TABLE (a test keeps the README in step)."""
+    yes = lambda b: "yes" if b else "no"  # noqa: E731
+    rows = ["| `--method` | row | planner (stage 1) | conditions the actions | with Q | planner in stage 2 "
+            "| auxiliary loss |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for m in METHOD_TABLE:
+        cond = "no" if m.conditions is None else f"{m.conditions.replace('_', ' ')}, from {m.plan_input.replace('_', ' ')}"
+        frozen = "—" if m.planner is None else ("frozen" if m.planner_frozen else "trained")
+        rows.append(f"| `{m.name}` | {m.title} | {m.planner or '—'} | {cond} | {yes(m.uses_Q)} | {frozen} "
+                    f"| {m.aux_loss or '—'} |")
+    return "\n".join(rows)
 PAD, UNK = "<pad>", "<unk>"
 VOCAB = (PAD, UNK, "pick", "up", "grasp", "the", "a", "red", "white", "blue", "package",
          "packages", "box", "from", "off", "conveyor", "belt", "and", "then", "place", "put",
@@ -78,7 +164,7 @@ class ModelConfig:
     d_s: int = 8                  # robot-state dimension (7 joints + hand)
     d_a: int = 8                  # action dimension (7 joint targets + hand command)
     H: int = 16                   # action-chunk length = number of phase queries u_1..u_H
-    n_phases: int = 4             # |Z|: WAIT, ACT, RELEASE, RETURN_HOME (see PHASES)
+    n_phases: int = 4             # |Z|: WAIT, ACT, RELEASE, RETURN_HOME (data.PHASES)
     vocab: tuple = VOCAB          # instruction word vocabulary (index 0 <pad>, 1 <unk>)
     max_tokens: int = 16          # instruction length L (tokenize's max_len)
     d_model: int = 96             # width of the encoder, planner, plan path and action expert
@@ -91,7 +177,7 @@ class ModelConfig:
     expert_layers: int = 3        # action-expert blocks (self-attn, cross-attn to X_t, MLP)
     planner_queries: str = "independent"  # "independent" (no query-query attention) | "interactive"
     planner_inputs: str = "full"  # "full" X_t | "state_language" (image tokens dropped)
-    method: str = "phaseplan"     # one of METHODS (see PhasePlanModel)
+    method: str = "phaseplan"     # a name of METHOD_TABLE
     num_steps: int = 10           # Euler steps of the sampler (dt = -1 / num_steps)
     time_min_period: float = 4e-3  # sinusoidal time embedding, smallest period (pi0.5)
     time_max_period: float = 4.0   # sinusoidal time embedding, largest period (pi0.5)
@@ -99,7 +185,7 @@ class ModelConfig:
     phase_weight: float = 1.0     # weight of L_phase added to L_flow (`unfrozen`, stage 2)
 
     def __post_init__(self):
-        assert self.method in METHODS, self.method
+        assert self.method in METHODS, f"unknown method {self.method!r}"
         assert self.planner_queries in ("independent", "interactive"), self.planner_queries
         assert self.planner_inputs in ("full", "state_language"), self.planner_inputs
         assert self.image_size % 2 ** self.cnn_downsample == 0 and self.d_model % (2 * self.n_heads) == 0
@@ -472,29 +558,28 @@ class PhasePlanModel(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.cfg, m, D = cfg, cfg.method, cfg.d_model
+        self.cfg, D = cfg, cfg.d_model
+        self.method = m = METHODS[cfg.method]
         self.encoder = ObservationEncoder(cfg)
         self.expert = ActionExpert(cfg)
         # Method parts draw their initialisation from a fork of the CPU generator, so the
         # global random state after construction (hence later noise) is the same for all methods.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(torch.randint(0, 2 ** 62, ())) + 1)
-            self.planner = OrderedPlanner(cfg) if m in PLANNER_METHODS else None
-            self.hist_planner = OrderedPlanner(cfg, n_queries=1) if m == "histogram_film" else None
-            self.hist_aux = mlp(D, D, cfg.n_phases) if m == "histogram" else None
-            use_Q = m in ("phaseplan", "unfrozen", "oracle")
-            self.plan_cond = PlanConditioner(cfg, use_Q) if m in CONDITIONED_METHODS else None
+            self.planner = OrderedPlanner(cfg) if m.planner == "ordered" else None
+            self.hist_planner = OrderedPlanner(cfg, n_queries=1) if m.planner == "window_histogram" else None
+            self.hist_aux = mlp(D, D, cfg.n_phases) if m.aux_loss == "histogram_kl" else None
+            self.plan_cond = PlanConditioner(cfg, m.uses_Q) if m.conditions is not None else None
 
     # -- parameter groups and weights
     def trainable_parts(self, stage):
         """Top-level parts trained in a stage: 0 = base pretraining, 1 = planner, 2 = actions."""
-        m = self.cfg.method
         if stage == 0:
             return BASE_PARTS
         if stage == 1:
             return tuple(p for p in ("planner", "hist_planner") if getattr(self, p) is not None)
         parts = ["expert"] + [p for p in ("plan_cond", "hist_aux") if getattr(self, p) is not None]
-        return tuple(parts + (["planner"] if m == "unfrozen" else []))
+        return tuple(parts + (["planner"] if self.method.trains_planner_in_stage2 else []))
 
     def set_stage(self, stage):
         """Freeze everything but trainable_parts(stage); returns the trainable parameters."""
@@ -525,17 +610,17 @@ class PhasePlanModel(nn.Module):
     def plan_modulation(self, batch, X_t, X_mask, plan=None):
         """(gamma, beta) (B, H or 1, expert_layers, D) of the method, or (None, None).
         plan: precomputed planner output (Q, logits), else computed here."""
-        m, K = self.cfg.method, self.cfg.n_phases
-        if self.plan_cond is None:
+        m, K = self.method, self.cfg.n_phases
+        if m.conditions is None:
             return None, None
-        if m == "histogram_film":
+        if m.conditions == "global":
             logits = (self.hist_planner(X_t, X_mask) if plan is None else plan)[1]
             y_hat = logits.softmax(-1)                                # (B, 1, K) window histogram
             return self.plan_cond(None, y_hat)                        # one global modulation
         Q, logits = self.planner(X_t, X_mask) if plan is None else plan  # Eq. (3)  (B, H, D), (B, H, K)
-        if m == "phase_id":
+        if m.plan_input == "argmax_p":
             p = F.one_hot(logits.argmax(-1), K).to(Q.dtype)           # (B, H, K) one-hot of argmax p
-        elif m == "oracle":
+        elif m.plan_input == "ground_truth":
             z = batch["phase"].clamp(0, K - 1)                        # padding labels (e.g. -1) -> 0
             p = F.one_hot(z, K).to(Q.dtype)                           # (B, H, K) ground-truth phases
         else:
@@ -546,13 +631,13 @@ class PhasePlanModel(nn.Module):
     @torch.no_grad()
     def frozen_features(self, batch, stage):
         """What stays fixed while `stage` trains, for a feature cache: X_t and its mask (E is
-        frozen in stages 1 and 2) and, in stage 2 for FROZEN_PLAN_METHODS, the frozen planner's
+        frozen in stages 1 and 2) and, in stage 2 for methods that read a frozen plan, the planner's
         Q and logits (histogram_film: its one-query head). compute_loss reads these keys from
         a batch instead of recomputing them."""
         assert stage in (1, 2), "E trains in stage 0: nothing to cache"
         X_t, X_mask = self.encoder(batch)                             # (B, N, D), (B, N)
         out = {"X_t": X_t, "X_mask": X_mask}
-        if stage == 2 and self.cfg.method in FROZEN_PLAN_METHODS:
+        if stage == 2 and self.method.reads_frozen_plan:
             planner = self.planner if self.planner is not None else self.hist_planner
             out["Q"], out["logits"] = planner(X_t, X_mask)            # (B, n, D), (B, n, K)
         return out
@@ -563,7 +648,7 @@ class PhasePlanModel(nn.Module):
         Stage 2: L_flow (+ hist_weight * KL for histogram, + phase_weight * L_phase for unfrozen).
         A batch may carry frozen_features' outputs ("X_t", "X_mask"; "Q", "logits"): they are
         then used instead of running E (stages 1-2) and the frozen planner (stage 2)."""
-        m, cfg = self.cfg.method, self.cfg
+        m, cfg = self.method, self.cfg
         valid, z = batch["valid"].bool(), batch["phase"]
         if "X_t" in batch and stage > 0:                              # precomputed: E is frozen
             X_t, X_mask = batch["X_t"], batch["X_mask"].bool()
@@ -577,13 +662,13 @@ class PhasePlanModel(nn.Module):
                 y = phase_histogram(z, valid, cfg.n_phases)           # (B, K)
                 L_hist = kl_loss(y, self.hist_planner(X_t, X_mask)[1][:, 0].log_softmax(-1))
                 return {"loss": L_hist, "hist": L_hist}
-            raise ValueError(f"method {m!r} has no stage 1")
+            raise ValueError(f"method {m.name!r} has no stage 1")
         A = batch["actions"]                                          # (B, H, d_a)
         tau = sample_tau(A.shape[0], generator, A.device)             # (B,)
         eps = torch.randn(A.shape, generator=generator, device=A.device, dtype=A.dtype)
         x_tau, u_t = flow_interpolate(A, eps, tau)
-        connected = stage == 2 and self.planner is not None and m != "ours_p"
-        if stage == 2 and "Q" in batch and m in FROZEN_PLAN_METHODS:   # precomputed frozen plan
+        connected = stage == 2 and m.conditions == "per_position"     # the ordered plan reaches the actions
+        if stage == 2 and "Q" in batch and m.reads_frozen_plan:        # precomputed frozen plan
             plan = (batch["Q"], batch["logits"])
         else:
             plan = self.planner(X_t, X_mask) if connected else None  # Eq. (3); ours_p: not connected
@@ -592,13 +677,13 @@ class PhasePlanModel(nn.Module):
         L_flow = flow_loss(v_t, u_t, valid)
         out = {"flow": L_flow}
         loss = L_flow
-        if stage == 2 and m == "histogram":
+        if stage == 2 and m.aux_loss == "histogram_kl":
             w = valid[..., None].to(x.dtype)                          # (B, H, 1)
             pooled = (x * w).sum(1) / w.sum(1).clamp_min(1)           # (B, D) mean over valid tokens
             y = phase_histogram(z, valid, cfg.n_phases)               # (B, K)
             out["hist"] = kl_loss(y, self.hist_aux(pooled).log_softmax(-1))
             loss = loss + cfg.hist_weight * out["hist"]
-        if stage == 2 and m == "unfrozen":
+        if stage == 2 and m.aux_loss == "phase":
             out["phase"] = phase_loss(plan[1], z, valid)              # Eq. (4)
             loss = loss + cfg.phase_weight * out["phase"]
         out["loss"] = loss
@@ -612,22 +697,30 @@ class PhasePlanModel(nn.Module):
         return self.expert(x_tau, tau, self.expert.prefix_kv(X_t), X_mask, gamma, beta)[0]
 
     @torch.no_grad()
-    def sample_actions(self, batch, noise=None, cached=True, generator=None):
+    def sample_actions(self, batch, noise=None, cached=True, generator=None, with_plan=False):
         """Eq. (8): o_t -> (Q_{t,1:H}, p_{t,1:H}) -> A_t (B, H, d_a), by num_steps Euler steps
         from eps ~ N(0, I) (or `noise`). cached: X_t, every cross-attention layer's prefix
-        keys/values and (gamma, beta) are computed once per chunk; else every step redoes all."""
+        keys/values and (gamma, beta) are computed once per chunk; else every step redoes all.
+        with_plan: also return the planner's p (B, H, K) from the same pass of E and the
+        planner (histogram_film: its histogram (B, 1, K); None without a planner)."""
         s = batch["state"]
         shape = (s.shape[0], self.cfg.H, self.cfg.d_a)
         eps = noise if noise is not None else torch.randn(
             shape, generator=generator, device=s.device, dtype=s.dtype)  # (B, H, d_a) eps ~ N(0, I)
-        if cached:
+        p = None
+        if cached or with_plan:
             X_t, X_mask = self.encoder(batch)                         # once per chunk
+            planner = self.planner if self.planner is not None else self.hist_planner
+            plan = planner(X_t, X_mask) if planner is not None else None  # Eq. (3), once per chunk
+            p = plan[1].softmax(-1) if plan is not None else None
+        if cached:
             kv = self.expert.prefix_kv(X_t)                           # once per chunk
-            gamma, beta = self.plan_modulation(batch, X_t, X_mask)    # once per chunk
+            gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan)  # once per chunk
             velocity = lambda x, tau: self.expert(x, tau, kv, X_mask, gamma, beta)[0]  # noqa: E731
         else:
             velocity = lambda x, tau: self.velocity(batch, x, tau)    # noqa: E731
-        return euler_sample(velocity, eps, self.cfg.num_steps)
+        A = euler_sample(velocity, eps, self.cfg.num_steps)
+        return (A, p) if with_plan else A
 
 
 def random_batch(cfg, batch_size=2, generator=None):

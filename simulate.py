@@ -27,10 +27,25 @@ from pathlib import Path
 
 import numpy as np
 
-from conveyor import HOME_TCP, INSTRUCTION, PHASES, ConveyorWorld, SimulationError, WorldConfig, run_expert_episode
+import torch
+
+import data
+import phaseplan as pp
+import trainer
+from conveyor import (ACTION_WIDTH, HOME_TCP, INSTRUCTION, PHASES, ConveyorWorld, SimulationError, WorldConfig,
+                      run_expert_episode)
 
 class PolicyError(RuntimeError):
     """A policy produced an action the world cannot execute (NaN, wrong shape)."""
+
+
+def check_chunk(chunk, frame: int):
+    """(chunk as float64 (H, ACTION_WIDTH), None) or (None, the error) for a policy's output."""
+    chunk = np.asarray(chunk, dtype=np.float64)
+    if chunk.ndim != 2 or chunk.shape[1] != ACTION_WIDTH or not np.all(np.isfinite(chunk)):
+        return None, (f"policy output at frame {frame} is not a finite (H, {ACTION_WIDTH}) chunk "
+                      f"(shape {chunk.shape}, {int(np.sum(~np.isfinite(chunk)))} non-finite values)")
+    return chunk, None
 
 
 def run_policy_episode(world: ConveyorWorld, policy, seed: int, execute_steps: int | None = None,
@@ -50,10 +65,8 @@ def run_policy_episode(world: ConveyorWorld, policy, seed: int, execute_steps: i
     error = None
     while world.frame < world.cfg.max_frames:
         chunk, plan = policy.predict(obs)
-        chunk = np.asarray(chunk, dtype=np.float64)
-        if chunk.ndim != 2 or chunk.shape[1] != 8 or not np.all(np.isfinite(chunk)):
-            error = (f"policy output at frame {world.frame} is not a finite (H, 8) chunk "
-                     f"(shape {chunk.shape}, {int(np.sum(~np.isfinite(chunk)))} non-finite values)")
+        chunk, error = check_chunk(chunk, world.frame)
+        if error:
             break
         k = len(chunk) if execute_steps is None else min(execute_steps, len(chunk))
         for h in range(k):
@@ -85,15 +98,14 @@ def run_replay_episode(world: ConveyorWorld, policy, seed: int, head: np.ndarray
     if hasattr(policy, "reset"):
         policy.reset()
     T = len(demo_state)
-    q_sim = np.zeros((T, 8), np.float32)
+    q_sim = np.zeros((T, ACTION_WIDTH), np.float32)
     plan_at = np.full(T, -1, np.int64)
     t, error = 0, None
     while t < T:
         chunk, plan = policy.predict({"head": head[t], "wrist": wrist[t], "state": obs["state"],
                                       "instruction": obs["instruction"]})
-        chunk = np.asarray(chunk, dtype=np.float64)
-        if chunk.ndim != 2 or chunk.shape[1] != 8 or not np.all(np.isfinite(chunk)):
-            error = f"policy output at frame {t} is not a finite (H, 8) chunk"
+        chunk, error = check_chunk(chunk, t)
+        if error:
             break
         k = len(chunk) if execute_steps is None else min(execute_steps, len(chunk))
         for h in range(min(k, T - t)):
@@ -163,54 +175,42 @@ def write_video(path: Path, frames: list, fps: float, scale: int = 4):
 
 class TrainedPolicy:
     """A stage-2 run folder (<runs>/<preset>/actions/<method>/seed<k>, from train_actions.py) as
-    a policy for this world: images and state in, an unnormalized (H, 8) chunk and the planner's
-    phase plan out (10 Euler steps, prefix and plan computed once per chunk)."""
+    a policy for this world: images and state in, an unnormalized (H, d_a) chunk and the
+    planner's phase plan out, from one pass of E and the planner per chunk (10 Euler steps)."""
 
     def __init__(self, folder: Path, world_cfg: WorldConfig, seed: int = 0, device: str = "cpu"):
-        import torch
-
-        import data
-        import phaseplan as pp
-
-        folder = Path(folder)
-        if not ((folder / "summary.json").is_file() and (folder / "weights.pt").is_file()):
-            raise SimulationError(f"no trained policy in {folder}: train one with "
-                                  f"`python train_planner.py` then `python train_actions.py` "
-                                  f"(add --preset P --method M --seed K to match the folder)")
-        record = json.loads((folder / "config.json").read_text())
-        self.cfg = pp.ModelConfig(**record["model"])
-        if self.cfg.method == "oracle":
-            raise SimulationError(f"{folder}: the oracle reads ground-truth future phases and cannot drive the robot")
+        try:
+            run = trainer.load_run(folder, device)
+        except trainer.StageError as err:
+            raise SimulationError(str(err)) from None
+        self.cfg, self.method = run.model.cfg, run.method
+        if self.method.needs_ground_truth:
+            raise SimulationError(f"{folder}: {self.method.title} reads ground-truth future phases and cannot "
+                                  f"drive the robot")
         for name, ours, theirs in (("camera size", world_cfg.image_size, self.cfg.image_size),
-                                   ("action width", 8, self.cfg.d_a), ("state width", 8, self.cfg.d_s)):
+                                   ("action width", ACTION_WIDTH, self.cfg.d_a), ("state width", ACTION_WIDTH, self.cfg.d_s)):
             if ours != theirs:
                 raise SimulationError(f"{folder} was trained for {name} {theirs}, this world has {name} {ours} "
                                       f"(set --image-size {theirs} or use a run of this world)")
-        self.torch, self.device = torch, device
-        self.model = pp.PhasePlanModel(self.cfg)
-        self.model.load_state_dict(torch.load(folder / "weights.pt", map_location=device, weights_only=True))
-        self.model.to(device).eval()
-        self.norm = data.QuantileNormalizer.from_json(json.loads((folder.parents[2] / "normalizer.json").read_text()))
+        self.model, self.norm, self.device, self.folder, self.record = run.model, run.normalizer, device, run.folder, run.record
         self.tokens, self.token_mask = pp.tokenize(INSTRUCTION, self.cfg.vocab, self.cfg.max_tokens)
-        self.seed, self.name = seed, f"{self.cfg.method}/{folder.name}"
+        self.seed, self.name = seed, f"{self.cfg.method}/{Path(folder).name}"
+        self.has_plan = self.model.planner is not None
         self.reset()
 
     def reset(self):
-        self.generator = self.torch.Generator().manual_seed(self.seed)   # the same noise every episode
+        self.generator = torch.Generator().manual_seed(self.seed)     # the same noise every episode
 
     def predict(self, obs):
-        torch = self.torch
-        image = lambda x: torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None].float() / 127.5 - 1
+        image = lambda x: torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None].float() / 127.5 - 1  # noqa: E731
         state = self.norm.normalize(obs["state"], "state").astype(np.float32)
         batch = {"head": image(obs["head"]), "wrist": image(obs["wrist"]),
                  "state": torch.from_numpy(state)[None], "tokens": self.tokens, "token_mask": self.token_mask}
         batch = {k: v.to(self.device) for k, v in batch.items()}
         with torch.inference_mode():
-            A = self.model.sample_actions(batch, generator=self.generator)[0].cpu().numpy()   # (H, d_a)
-            plan = None
-            if self.model.planner is not None:
-                plan = self.model.predict_phases(batch)[0].argmax(-1).cpu().numpy()       # (H,)
-        return self.norm.unnormalize(A, "action"), plan
+            A, p = self.model.sample_actions(batch, generator=self.generator, with_plan=True)  # (1, H, d_a), (1, H, K)
+        plan = p[0].argmax(-1).cpu().numpy() if self.has_plan else None                      # (H,)
+        return self.norm.unnormalize(A[0].cpu().numpy(), "action"), plan
 
 
 def _policy_folder(name: str, runs: Path, preset: str, seed: int) -> Path:
@@ -283,13 +283,10 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
 
 def _replay(args, cfg: WorldConfig) -> dict:
     """Validation episodes of the run's dataset: recorded images, simulated state (Sec. 4.2)."""
-    import data
-
     folder = _policy_folder(args.run, args.runs, args.preset, args.policy_seed)
     policy = TrainedPolicy(folder, cfg, seed=args.policy_seed, device=args.device)
-    record = json.loads((folder / "config.json").read_text())
-    root = Path(record["dataset"]["root"])
-    split = json.loads((folder.parents[2] / "split.json").read_text())
+    root = Path(policy.record["dataset"]["root"])
+    split = json.loads((trainer.run_root_of(folder) / "split.json").read_text())
     demos = data.load_demonstrations(root)
     seeds = {m["episode_index"]: m["seed"] for m in map(json.loads, (root / data.EPISODES_FILE).read_text().splitlines())}
     world, results = ConveyorWorld(cfg), []

@@ -39,7 +39,7 @@ from trainer import (Run, StageConfig, StageError, cli, command, config_record, 
 @dataclass
 class ActionsConfig(StageConfig):
     """Stage 2: L_flow on the expert and the plan path, E and the planner frozen."""
-    method: str = opt("phaseplan", "the method or ablation (phaseplan.METHODS)", pp.METHODS)
+    method: str = opt(pp.PROPOSED, "the method or ablation (phaseplan.METHOD_TABLE)", tuple(pp.METHODS))
     base: str = opt("", "base policy run folder ('' = <runs>/<preset>/base)")
     planner: str = opt("", "stage-1 run folder ('' = <runs>/<preset>/planner; histogram_film: planner_histogram)")
     cache: bool = opt(True, "train from X_t (and the frozen Q, p) computed once; --no-cache runs E every step")
@@ -52,22 +52,25 @@ PRESETS = {
                   ckpt_every=2000),
 }
 
-# the stage-1 variant each method's planner comes from (original and histogram have none)
-PLANNER_SOURCE = {**{m: ("planner", "phaseplan") for m in pp.PLANNER_METHODS},
-                  "histogram_film": ("planner_histogram", "histogram_film")}
 # ModelConfig fields a stage-1 planner must share with this run
 PLANNER_MODEL_FIELDS = tuple(f.name for f in fields(pp.ModelConfig)
                              if f.name not in ("method", "hist_weight", "phase_weight", "num_steps"))
 
 
+def train_planner_default_method():
+    """train_planner.py's --method default: the proposed method's stage-1 run."""
+    return pp.METHODS[pp.PROPOSED].planner_run[1]
+
+
 def find_planner(cfg):
     """(folder, the command that makes it, its ablation settings) of the finished stage-1 run
     the method reads; (None, None, {}) for original and histogram."""
-    if cfg.method not in PLANNER_SOURCE:
+    if pp.METHODS[cfg.method].planner_run is None:
         return None, None, {}
-    name, stage1_method = PLANNER_SOURCE[cfg.method]
+    name, stage1_method = pp.METHODS[cfg.method].planner_run
     folder = Path(cfg.planner) if cfg.planner else run_root(cfg) / name
-    make_it = command("train_planner.py", cfg, *([] if stage1_method == "phaseplan" else ["--method", stage1_method]))
+    default = train_planner_default_method()
+    make_it = command("train_planner.py", cfg, *([] if stage1_method == default else ["--method", stage1_method]))
     if not is_finished(folder):
         raise StageError(f"no finished planner in {folder} (--method {cfg.method} needs one): run: {make_it}")
     record = json.loads((folder / "config.json").read_text())

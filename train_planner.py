@@ -22,17 +22,23 @@ from pathlib import Path
 
 import torch
 
+import metrics
 import phaseplan as pp
 import pretrain
 from trainer import (Run, StageConfig, cli, command, config_record, is_finished, load_base, make_config, make_windows,
                      model_config, opt, parse_config, prepare_data, run_root, setup_device, train)
 
 
+# the train_planner.py --method of every stage-1 run some method reads (phaseplan.METHOD_TABLE)
+STAGE1_METHODS = tuple(dict.fromkeys(m.planner_run[1] for m in pp.METHOD_TABLE if m.planner_run))
+
+
 @dataclass
 class PlannerConfig(StageConfig):
     """Stage 1: the planner (or histogram_film's window-histogram head) on the frozen base."""
-    method: str = opt("phaseplan", "phaseplan: the ordered planner, Eq. (3); histogram_film: that "
-                      "method's one-query window-histogram head", ("phaseplan", "histogram_film"))
+    method: str = opt(pp.METHODS[pp.PROPOSED].planner_run[1], "the method whose stage-1 part is trained: "
+                      "phaseplan: the ordered planner, Eq. (3); histogram_film: that method's one-query "
+                      "window-histogram head", STAGE1_METHODS)
     queries: str = opt("independent", "ablation: independent queries (the paper's) or interactive "
                        "(self-attention among them)", ("independent", "interactive"))
     inputs: str = opt("full", "ablation: all of X_t, or its state and language tokens only",
@@ -51,7 +57,7 @@ PRESETS = {
 
 def planner_folder(cfg) -> Path:
     """planner, planner_histogram, planner_interactive, planner_state_language, ..."""
-    name = "planner" + ("_histogram" if cfg.method == "histogram_film" else "")
+    name = pp.METHODS[cfg.method].planner_run[0]
     name += "_interactive" if cfg.queries == "interactive" else ""
     name += "_state_language" if cfg.inputs == "state_language" else ""
     return run_root(cfg) / name
@@ -64,15 +70,16 @@ def prefix(model, batch):
 
 @torch.no_grad()
 def phase_accuracy(model, windows, device):
-    """Per-position accuracy on full validation windows: argmax_k p_{t,h} = z_{t+h}.
-    val_acc_h has one entry per h = 1..H; val_acc is their mean."""
-    correct, n = torch.zeros(model.cfg.H, device=device), 0
+    """Per-position accuracy on full validation windows: argmax_k p_{t,h} = z_{t+h}
+    (metrics.phase_accuracy). val_acc_h has one entry per h = 1..H; val_acc is the mean."""
+    z, z_hat, valid = [], [], []
     for batch in windows.chunks(device):
         logits = model.planner(*prefix(model, batch))[1]              # Eq. (3)  (B, H, K)
-        correct += (logits.argmax(-1) == batch["phase"]).sum(0)       # (H,)
-        n += len(logits)
-    acc = correct / max(n, 1)                                         # (H,)
-    return {"val_acc": acc.mean().item(), "val_acc_h": acc.tolist()}
+        z_hat.append(logits.argmax(-1).cpu())
+        z.append(batch["phase"].cpu())
+        valid.append(batch["valid"].bool().cpu())
+    acc, acc_h = metrics.phase_accuracy(torch.cat(z).numpy(), torch.cat(z_hat).numpy(), torch.cat(valid).numpy())
+    return {"val_acc": acc, "val_acc_h": acc_h.tolist()}
 
 
 @torch.no_grad()
@@ -115,7 +122,7 @@ def main(argv=None):
     if run.finished:
         d.say(f"{run.folder} holds a finished planner: reusing it (--overwrite retrains)")
         summary = run.summary()
-        if cfg.method == "phaseplan":
+        if pp.METHODS[cfg.method].planner == "ordered":
             d.say(accuracy_table(summary))
         return summary
     # 3. the planner model: E and the expert from the base (frozen), fresh queries u_h and layers
@@ -126,7 +133,7 @@ def main(argv=None):
     # 4. X_t = E(o_t) of every window, once: E is frozen in stage 1
     train_w = make_windows(model, D, mcfg, 1, d, cfg.cache)
     val_w = make_windows(model, D, mcfg, 1, d, cfg.cache, full_only=True, part="val")
-    hist = cfg.method == "histogram_film"
+    hist = pp.METHODS[cfg.method].planner == "window_histogram"
     metric = histogram_error if hist else phase_accuracy
     evaluate = lambda m: metric(m, val_w, d.device)  # noqa: E731
     d.say(f"stage 1 ({run.folder.name}): {len(train_w)} training windows, {len(val_w)} full validation "

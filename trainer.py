@@ -548,6 +548,42 @@ def flow_loss_on(model, windows, stage, device, seed=12345):
     return total / max(count, 1)
 
 
+# ----------------------------------------------------------------------------- a finished run
+
+@dataclass
+class LoadedRun:
+    """A finished run folder, ready to predict: what evaluation, execution and serving load."""
+    folder: Path
+    record: dict                     # its config.json
+    method: pp.Method                # its entry of phaseplan.METHOD_TABLE
+    model: pp.PhasePlanModel         # config.json's ModelConfig, weights.pt, eval mode, on the device
+    normalizer: data.QuantileNormalizer   # normalizer.json of the run root it belongs to
+
+
+def run_root_of(folder) -> Path:
+    """The <runs>/<preset> folder a run folder belongs to: the nearest one up holding normalizer.json."""
+    for parent in [Path(folder), *Path(folder).resolve().parents]:
+        if (parent / "normalizer.json").is_file():
+            return parent
+    raise StageError(f"{folder}: no normalizer.json in it or any folder above it (is it a run folder?)")
+
+
+def load_run(folder, device="cpu", parts=None) -> LoadedRun:
+    """The one way to load a trained run: its config.json's ModelConfig, weights.pt (all of
+    them, or only `parts`, e.g. ("encoder", "planner")) and the normalizer of its run root."""
+    folder = Path(folder)
+    if not is_finished(folder):
+        raise StageError(f"no finished run in {folder} (config.json, weights.pt and summary.json): train it with "
+                         f"train_planner.py / train_actions.py (--preset, --method, --seed to match the folder)")
+    record = json.loads((folder / "config.json").read_text())
+    mcfg = pp.ModelConfig(**{**record["model"], "vocab": tuple(record["model"]["vocab"])})
+    model = pp.PhasePlanModel(mcfg)
+    state = torch.load(folder / "weights.pt", map_location="cpu", weights_only=True)
+    model.load_parts(state, parts) if parts else model.load_state_dict(state)
+    normalizer = data.QuantileNormalizer.from_json(json.loads((run_root_of(folder) / "normalizer.json").read_text()))
+    return LoadedRun(folder, record, model.method, model.to(device).eval(), normalizer)
+
+
 def cli(main):
     """Run a stage's main: errors as one line, Ctrl-C with the way to continue."""
     try:

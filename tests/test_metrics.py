@@ -1,9 +1,9 @@
-"""Offline metrics (evaluate.py, paper Sec. 3.2): hand-made windows with hand-worked answers."""
+"""Offline metrics (metrics.py, paper Sec. 3.2): hand-made windows with hand-worked answers."""
 
 import numpy as np
 import pytest
 
-import evaluate as ev
+import metrics as ev
 
 W, A, R, H_ = 0, 1, 2, 3          # WAIT, ACT, RELEASE, RETURN_HOME
 T, F = True, False
@@ -20,8 +20,8 @@ def test_argmax_ties_go_to_the_lowest_phase_index():
                    [0.25, 0.25, 0.25, 0.25]]])  # four-way tie     -> WAIT (0)
     assert ev.to_labels(p).tolist() == [[W, A, W]]
     z, valid = np.array([[W, A, W]]), np.ones((1, 3), bool)
-    assert ev.phase_metrics(z, p, valid)["accuracy"] == 1.0      # probabilities == labels path
-    assert same(ev.phase_metrics(z, p, valid)["f1_per_class"], ev.phase_metrics(z, ev.to_labels(p), valid)["f1_per_class"])
+    assert ev.phase_metrics(z, p, valid, K=4)["accuracy"] == 1.0      # probabilities == labels path
+    assert same(ev.phase_metrics(z, p, valid, K=4)["f1_per_class"], ev.phase_metrics(z, ev.to_labels(p), valid, K=4)["f1_per_class"])
 
 
 def test_accuracy_overall_and_per_horizon():
@@ -45,12 +45,12 @@ def test_macro_f1_on_a_small_confusion():
     valid = np.ones((1, 6), bool)
     cm = ev.confusion_matrix(z, z_hat, valid, 4)
     assert cm.tolist() == [[2, 1, 0, 0], [0, 1, 0, 1], [0, 0, 1, 0], [0, 0, 0, 0]]
-    f1, f1_k = ev.macro_f1(z, z_hat, valid)
+    f1, f1_k = ev.macro_f1(z, z_hat, valid, 4)
     # F1_W = 2*2/(4+0+1) = 0.8; F1_A = 2/(2+1+1) = 0.5; F1_R = 1; F1_H = 0/(0+1+0) = 0 (only predicted)
     np.testing.assert_allclose(f1_k, [0.8, 0.5, 1.0, 0.0])
     assert f1 == pytest.approx(0.575)                             # (0.8+0.5+1+0)/4, not 2.3/3 (GT-only)
     # classes absent from both are skipped: F1_W = F1_A = 2/3 -> 2/3 (counting R, H as 0 gives 1/3)
-    f1, f1_k = ev.macro_f1(np.array([[W, W, A]]), np.array([[W, A, A]]), np.ones((1, 3), bool))
+    f1, f1_k = ev.macro_f1(np.array([[W, W, A]]), np.array([[W, A, A]]), np.ones((1, 3), bool), 4)
     assert f1 == pytest.approx(2 / 3) and np.isnan(f1_k[2:]).all()
 
 
@@ -82,7 +82,7 @@ def test_invalid_positions_never_count():
     z = np.array([[W, W, A, A], [A, R, R, R]])
     valid = np.array([[T, T, T, T], [T, T, F, F]])
     z_hat = np.array([[W, W, A, A], [A, R, H_, H_]])
-    m = ev.phase_metrics(z, z_hat, valid)
+    m = ev.phase_metrics(z, z_hat, valid, K=4)
     assert m["accuracy"] == 1.0                                    # counting invalid: 6/8
     np.testing.assert_allclose(m["accuracy_per_h"], [1, 1, 1, 1])  # counting invalid: h=3 -> 1/2
     assert m["macro_f1"] == 1.0                                    # counting invalid: F1_H = 0 enters
@@ -92,7 +92,7 @@ def test_invalid_positions_never_count():
     rng = np.random.default_rng(0)
     z2, zh2 = z.copy(), z_hat.copy()
     z2[~valid], zh2[~valid] = rng.integers(0, 4, (~valid).sum()), rng.integers(0, 4, (~valid).sum())
-    m2 = ev.phase_metrics(z2, zh2, valid)
+    m2 = ev.phase_metrics(z2, zh2, valid, K=4)
     assert all(same(m[k], m2[k]) for k in m)
 
 
@@ -117,16 +117,23 @@ def _actions():
 def test_joint_mae_in_radians_over_valid_positions():
     a_pred, a_gt, z, valid = _actions()
     m = ev.action_metrics(a_pred, a_gt, z, valid)
-    # valid positions: 3 x 0.1 + 2 x 0.3 + 2 x 0.2 = 1.3 over 7 positions (each joint alike)
+    # valid positions: 3 x 0.1 + 2 x 0.3 + 2 x 0.2 = 1.3 over 7 positions (each joint alike);
+    # counting the invalid positions would give (1.3 + 5.0 + 0.2) / 9, the hand 0.2 more
     assert m["joint_mae"] == pytest.approx(1.3 / 7)
-    # the normalized computation (q01 = -2, q99 = 2 rad -> scale 2/4) would give half of it
-    q01, q99 = -2.0, 2.0
-    norm = lambda a: (a - q01) / (q99 - q01 + 1e-6) * 2 - 1
-    normalized = np.abs(norm(a_pred) - norm(a_gt))[..., :7][valid].mean()
-    assert normalized == pytest.approx(1.3 / 7 / 2, rel=1e-5)
-    assert abs(m["joint_mae"] - normalized) > 0.05
-    # counting the invalid positions would give (1.3 + 5.0 + 0.2) / 9
-    assert m["joint_mae"] != pytest.approx(6.5 / 9)
+    # radians in, radians out: no rescaling (a 2x larger error gives a 2x larger MAE)
+    assert ev.joint_mae(2 * a_pred, a_gt, valid) == pytest.approx(2 * 1.3 / 7)
+
+
+def test_the_hand_dimension_is_a_parameter():
+    a_pred, a_gt, z, valid = _actions()
+    # the hand first: joints are dims 1..7 (dim 7 then holds the hand values, which differ)
+    moved_pred, moved_gt = np.roll(a_pred, 1, -1), np.roll(a_gt, 1, -1)
+    assert ev.joint_mae(moved_pred, moved_gt, valid, hand=0) == pytest.approx(1.3 / 7)
+    assert ev.hand_accuracy(moved_pred, moved_gt, valid, hand=0) == pytest.approx(4 / 7)
+    # no hand: all 8 dimensions are joints; hand accuracy is undefined
+    hand_err = np.abs(a_pred[..., 7] - a_gt[..., 7])[valid].sum()
+    assert ev.joint_mae(a_pred, a_gt, valid, hand=None) == pytest.approx((7 * 1.3 + hand_err) / (8 * 7))
+    assert np.isnan(ev.action_metrics(a_pred, a_gt, z, valid, hand=None)["hand_accuracy"])
 
 
 def test_cross_phase_is_decided_from_ground_truth():
@@ -135,11 +142,7 @@ def test_cross_phase_is_decided_from_ground_truth():
     m = ev.action_metrics(a_pred, a_gt, z, valid)
     assert m["cross_phase_windows"] == 1
     assert m["cross_phase_joint_mae"] == pytest.approx(0.3)        # window 2 only
-    # predicted phases that cross in window 1 and not in window 2 would select 0.1 rad instead
-    z_hat = np.array([[W, A, A], [A, A, A], [R, R, R]])
-    assert ev.cross_phase(z_hat, valid).tolist() == [T, F, F]
-    wrong = ev.joint_mae(a_pred[:1], a_gt[:1], valid[:1])
-    assert wrong == pytest.approx(0.1) and wrong != pytest.approx(m["cross_phase_joint_mae"])
+    # window 3 changes phase only at an invalid position: counting it would give (0.3 * 2 + 0.2 * 2) / 4
 
 
 def test_hand_accuracy_threshold_at_half():
@@ -154,7 +157,7 @@ def test_full_flag_keeps_only_full_windows():
     m = ev.action_metrics(a_pred, a_gt, z, valid, full=full)
     assert m["windows"] == 1 and m["joint_mae"] == pytest.approx(0.1)
     assert m["cross_phase_windows"] == 0 and np.isnan(m["cross_phase_joint_mae"])
-    p = ev.phase_metrics(z, z, valid, full=full)
+    p = ev.phase_metrics(z, z, valid, K=4, full=full)
     assert p["windows"] == 1 and p["transition_windows"] == 0 and p["accuracy"] == 1.0
 
 

@@ -259,7 +259,7 @@ def test_stage_parameter_selection(method):
         for part in ("expert", "planner", "hist_planner", "plan_cond", "hist_aux"):
             if getattr(model, part) is not None:
                 assert changed(before, model, part) == (part in trained), (stage, part)
-    if method == "unfrozen":                                        # L_flow itself reaches the planner
+    if pp.METHODS[method].trains_planner_in_stage2:                 # L_flow itself reaches the planner
         randomize_(model.plan_cond.f_M[-1])
         model.zero_grad()
         model.compute_loss(batch_for(model.cfg), 2)["flow"].backward()
@@ -288,19 +288,27 @@ def test_shapes_of_every_method():
                 continue
             losses = model.compute_loss(batch, stage)
             assert all(v.dim() == 0 and torch.isfinite(v) for v in losses.values()), (method, stage)
+        m = pp.METHODS[method]
         assert set(model.compute_loss(batch, 2)) == {"loss", "flow"} | (
-            {"hist"} if method == "histogram" else {"phase"} if method == "unfrozen" else set())
-        assert model.sample_actions(batch).shape == (B, cfg.H, cfg.d_a)
+            {"hist"} if m.aux_loss == "histogram_kl" else {"phase"} if m.aux_loss == "phase" else set())
+        noise = torch.randn(B, cfg.H, cfg.d_a, generator=torch.Generator().manual_seed(1))
+        A = model.sample_actions(batch, noise=noise)
+        assert A.shape == (B, cfg.H, cfg.d_a)
         gamma, beta = model.plan_modulation(batch, X_t, X_mask)
-        if method in pp.CONDITIONED_METHODS:
-            n = 1 if method == "histogram_film" else cfg.H          # one global modulation / per position
+        if m.conditions is not None:
+            n = 1 if m.conditions == "global" else cfg.H              # one global modulation / per position
             assert gamma.shape == beta.shape == (B, n, cfg.expert_layers, cfg.d_model)
         else:
             assert gamma is None and beta is None
+        # the actions and the plan from one pass of E: the same as sampling and predicting apart
+        A_1, p_1 = model.sample_actions(batch, noise=noise, with_plan=True)
+        assert torch.equal(A_1, A)
         if model.planner is not None or model.hist_planner is not None:
             p = model.predict_phases(batch)
             assert p.shape == (B, cfg.H if model.planner is not None else 1, cfg.n_phases)
-            assert torch.allclose(p.sum(-1), torch.ones(p.shape[:-1]))
+            assert torch.equal(p_1, p)
+        else:
+            assert p_1 is None
     y = pp.phase_histogram(batch["phase"], batch["valid"], cfg0.n_phases)
     assert y.shape == (B, cfg0.n_phases) and torch.allclose(y.sum(-1), torch.ones(B))
     z, valid = batch["phase"][0], batch["valid"][0]

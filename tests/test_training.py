@@ -94,7 +94,7 @@ def test_stage2_keeps_frozen_parts_bit_identical(runs, dataset):
         state = weights(runs / "tiny" / "actions" / method / "seed0")
         assert identical(part(state, "encoder"), part(base, "encoder"))     # E never trains
         assert not identical(part(state, "expert"), part(base, "expert"))
-        assert identical(part(state, "planner"), part(planner, "planner")) == (method == "phaseplan")
+        assert identical(part(state, "planner"), part(planner, "planner")) == pp.METHODS[method].planner_frozen
 
 
 def test_ours_p_is_bit_identical_to_original(runs, dataset):
