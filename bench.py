@@ -57,7 +57,7 @@ def bench_world(image_size: int, frames: int) -> dict:
     import conveyor
 
     world = conveyor.ConveyorWorld(conveyor.WorldConfig(image_size=image_size))
-    rec = conveyor.run_expert_episode(world, 0, record=True)["record"]["action"]   # (T, 8)
+    rec = conveyor.run_expert_episode(world, 0, record=True)["record"]["action"]  # (T, 8)
     # 1. The world alone: replay the recorded actions, rendering both cameras every frame.
     world_fps = _replay_fps(world, rec, frames)
     # 2. Physics only (no rendering), to show where the time goes.
@@ -70,9 +70,14 @@ def bench_world(image_size: int, frames: int) -> dict:
         n += conveyor.run_expert_episode(world, seed)["frames"]
         seed += 1
     expert_fps = n / (time.perf_counter() - t0)
-    return {"image_size": image_size, "world_fps": world_fps, "physics_only_fps": physics_fps,
-            "expert_fps": expert_fps, "real_time_factor": world_fps / world.cfg.control_hz,
-            "target_world_fps": 200.0}
+    return {
+        "image_size": image_size,
+        "world_fps": world_fps,
+        "physics_only_fps": physics_fps,
+        "expert_fps": expert_fps,
+        "real_time_factor": world_fps / world.cfg.control_hz,
+        "target_world_fps": 200.0,
+    }
 
 
 def bench_data(episodes: int) -> dict:
@@ -91,8 +96,13 @@ def bench_data(episodes: int) -> dict:
         demos = data.load_demonstrations(root)
         t_read = time.perf_counter() - t0
     frames = sum(len(ep) for ep in demos.episodes)
-    return {"episodes": episodes, "frames": frames, "workers": workers,
-            "generate_frames_per_s": frames / t_write, "load_frames_per_s": frames / t_read}
+    return {
+        "episodes": episodes,
+        "frames": frames,
+        "workers": workers,
+        "generate_frames_per_s": frames / t_write,
+        "load_frames_per_s": frames / t_read,
+    }
 
 
 def bench_inference(preset: str, repeats: int) -> dict:
@@ -112,7 +122,7 @@ def bench_inference(preset: str, repeats: int) -> dict:
         noise = torch.randn(1, model.cfg.H, model.cfg.d_a)
         for cached in (True, False):
             with torch.inference_mode():
-                for _ in range(3):   # warm-up
+                for _ in range(3):  # warm-up
                     model.sample_actions(batch, noise=noise, cached=cached)
                 times = []
                 for _ in range(repeats):
@@ -134,8 +144,13 @@ def bench_train(steps: int) -> dict:
     torch.set_num_threads(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
     cached = train_actions.measure_steps_per_second("default", cached=True, steps=steps)
     naive = train_actions.measure_steps_per_second("default", cached=False, steps=steps)
-    return {"steps": steps, "threads": torch.get_num_threads(), "cached_steps_per_s": cached,
-            "no_cache_steps_per_s": naive, "speedup": cached / naive}
+    return {
+        "steps": steps,
+        "threads": torch.get_num_threads(),
+        "cached_steps_per_s": cached,
+        "no_cache_steps_per_s": naive,
+        "speedup": cached / naive,
+    }
 
 
 def bench_control(run: str, episodes: int) -> dict:
@@ -167,23 +182,29 @@ def bench_paper_step(steps: int = 3) -> dict:
     model = pp.PhasePlanModel(cfg)
     opt = torch.optim.AdamW(model.set_stage(0), lr=1e-4)
     batch = pp.random_batch(cfg, 64, torch.Generator().manual_seed(0))
-    for i in range(steps + 1):          # the first step is a warm-up
+    for i in range(steps + 1):  # the first step is a warm-up
         if i == 1:
             t0 = time.perf_counter()
         loss = model.compute_loss(batch, 0)["loss"]
         opt.zero_grad()
         loss.backward()
         opt.step()
-    return {"seconds_per_step": (time.perf_counter() - t0) / steps, "threads": torch.get_num_threads(),
-            "parameters": sum(p.numel() for p in model.parameters())}
+    return {
+        "seconds_per_step": (time.perf_counter() - t0) / steps,
+        "threads": torch.get_num_threads(),
+        "parameters": sum(p.numel() for p in model.parameters()),
+    }
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--only", choices=["world", "data", "infer", "train", "control", "paper"], default=None)
     p.add_argument("--train-steps", type=int, default=60, help="steps timed per variant in the train benchmark")
-    p.add_argument("--policy-run", default="runs/default/actions/phaseplan/seed0",
-                   help="trained stage-2 run for the control benchmark")
+    p.add_argument(
+        "--policy-run",
+        default="runs/default/actions/phaseplan/seed0",
+        help="trained stage-2 run for the control benchmark",
+    )
     p.add_argument("--model-preset", default="default", help="phaseplan.py preset for the inference benchmark")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--episodes", type=int, default=20, help="episodes for the data benchmark")
@@ -194,7 +215,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     all_cores = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     results = {"machine": machine(), "cores": args.cores}
-    if args.only in (None, "data"):   # uses every core (recording runs one process per core)
+    if args.only in (None, "data"):  # uses every core (recording runs one process per core)
         d = bench_data(args.episodes)
         results["data"] = d
         print(f"data    {d['episodes']} episodes, {d['frames']} frames, {d['workers']} worker processes")
@@ -206,8 +227,10 @@ def main(argv=None):
         w = bench_world(args.image_size, args.frames)
         results["world"] = w
         print(f"world   {w['image_size']}x{w['image_size']}, both cameras, {args.cores} core(s)")
-        print(f"  world step + render : {w['world_fps']:8.1f} frames/s  (target >= 200; "
-              f"{w['real_time_factor']:.0f}x real time at 10 Hz)")
+        print(
+            f"  world step + render : {w['world_fps']:8.1f} frames/s  (target >= 200; "
+            f"{w['real_time_factor']:.0f}x real time at 10 Hz)"
+        )
         print(f"  physics only        : {w['physics_only_fps']:8.1f} frames/s")
         print(f"  teleoperator + world: {w['expert_fps']:8.1f} frames/s")
     if args.only in (None, "infer"):
@@ -216,7 +239,9 @@ def main(argv=None):
         print(f"infer   {r['preset']} model, batch 1, 10 Euler steps, {r['threads']} thread(s)")
         for method in ("original", "phaseplan"):
             print(f"  {method:<10} cached {r[method + '_cached_ms']:7.2f} ms   naive {r[method + '_naive_ms']:7.2f} ms")
-        print(f"  planner overhead (phaseplan / original, cached): {r['planner_overhead_ratio']:.3f}x (target <= 1.15x)")
+        print(
+            f"  planner overhead (phaseplan / original, cached): {r['planner_overhead_ratio']:.3f}x (target <= 1.15x)"
+        )
         print(f"  naive / cached (phaseplan): {r['naive_over_cached_ratio']:.2f}x")
     if args.only in (None, "train"):
         r = bench_train(args.train_steps)
@@ -228,15 +253,22 @@ def main(argv=None):
         if (Path(args.policy_run) / "weights.pt").is_file():
             r = bench_control(args.policy_run, 3)
             results["control"] = r
-            print(f"control {r['run']}: {r['control_steps_per_s']:.1f} control steps/s "
-                  f"({r['real_time_factor']:.1f}x the world's 10 Hz)")
+            print(
+                f"control {r['run']}: {r['control_steps_per_s']:.1f} control steps/s "
+                f"({r['real_time_factor']:.1f}x the world's 10 Hz)"
+            )
         else:
-            print(f"control skipped: no trained policy in {args.policy_run} (python train_planner.py && python train_actions.py)")
+            print(
+                f"control skipped: no trained policy in {args.policy_run} "
+                "(python train_planner.py && python train_actions.py)"
+            )
     if args.only == "paper":
         r = bench_paper_step()
         results["paper"] = r
-        print(f"paper   preset model ({r['parameters']:,} parameters), stage 0, batch 64, {r['threads']} thread(s): "
-              f"{r['seconds_per_step']:.2f} s/step")
+        print(
+            f"paper   preset model ({r['parameters']:,} parameters), stage 0, batch 64, {r['threads']} thread(s): "
+            f"{r['seconds_per_step']:.2f} s/step"
+        )
     print(f"machine: {results['machine']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))

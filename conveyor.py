@@ -38,8 +38,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 PHASES = ("WAIT", "ACT", "RELEASE", "RETURN_HOME")  # the task's phase vocabulary Z, index = label z (Eq. 9)
-N_JOINTS = 7                    # arm joints: action = 7 joint targets + hand command, state = 7 joints + hand
-ACTION_WIDTH = N_JOINTS + 1     # width of an action and of a state; the hand is the last dimension
+N_JOINTS = 7  # arm joints: action = 7 joint targets + hand command, state = 7 joints + hand
+ACTION_WIDTH = N_JOINTS + 1  # width of an action and of a state; the hand is the last dimension
 INSTRUCTION = "pick up the red package from the conveyor and put it in the blue basket"
 
 # Franka-Panda-like kinematics: modified DH parameters (a_{i-1}, d_i, alpha_{i-1}) and joint
@@ -54,11 +54,18 @@ PANDA_DH = (
     (0.088, 0.0, np.pi / 2),
 )
 PANDA_FLANGE = 0.107
-JOINT_LIMITS = np.array([
-    (-2.8973, 2.8973), (-1.7628, 1.7628), (-2.8973, 2.8973), (-3.0718, -0.0698),
-    (-2.8973, 2.8973), (-0.0175, 3.7525), (-2.8973, 2.8973),
-])
-FINGER_OPEN = 0.04   # finger travel per side (m) when open
+JOINT_LIMITS = np.array(
+    [
+        (-2.8973, 2.8973),
+        (-1.7628, 1.7628),
+        (-2.8973, 2.8973),
+        (-3.0718, -0.0698),
+        (-2.8973, 2.8973),
+        (-0.0175, 3.7525),
+        (-2.8973, 2.8973),
+    ]
+)
+FINGER_OPEN = 0.04  # finger travel per side (m) when open
 
 
 class SimulationError(RuntimeError):
@@ -70,21 +77,21 @@ class WorldConfig:
     """Everything that defines the conveyor world. Two runs with equal configs and seeds are
     bit-identical."""
 
-    image_size: int = 64                 # head and wrist images are image_size x image_size RGB
-    control_hz: float = 10.0             # policy / teleoperator rate (the paper's data: 10 Hz)
-    physics_dt: float = 0.005            # MuJoCo timestep; control_hz * physics_dt * substeps = 1
-    belt_speed: tuple = (0.05, 0.09)     # per-episode belt speed range (m/s)
-    belt_x: float = 0.55                 # belt centre line, distance in front of the robot (m)
+    image_size: int = 64  # head and wrist images are image_size x image_size RGB
+    control_hz: float = 10.0  # policy / teleoperator rate (the paper's data: 10 Hz)
+    physics_dt: float = 0.005  # MuJoCo timestep; control_hz * physics_dt * substeps = 1
+    belt_speed: tuple = (0.05, 0.09)  # per-episode belt speed range (m/s)
+    belt_x: float = 0.55  # belt centre line, distance in front of the robot (m)
     belt_half_width: float = 0.10
-    belt_top: float = 0.06               # belt surface height above the table (m)
+    belt_top: float = 0.06  # belt surface height above the table (m)
     package_half: tuple = (0.03, 0.03, 0.025)  # package half extents (m)
-    lateral_jitter: float = 0.04         # packages ride at belt_x +- this (m)
-    n_distractors: tuple = (1, 4)        # white packages per episode, inclusive range
-    red_wait: tuple = (2.5, 5.5)         # seconds until the red package becomes actionable
-    actionable_y: float = -0.30          # the red package is actionable past this belt position
-    basket_pos: tuple = (0.15, 0.50)     # basket centre on the table (m)
-    basket_half: float = 0.10            # inner half width of the basket (m)
-    max_frames: int = 250                # an episode is cut after this many control frames
+    lateral_jitter: float = 0.04  # packages ride at belt_x +- this (m)
+    n_distractors: tuple = (1, 4)  # white packages per episode, inclusive range
+    red_wait: tuple = (2.5, 5.5)  # seconds until the red package becomes actionable
+    actionable_y: float = -0.30  # the red package is actionable past this belt position
+    basket_pos: tuple = (0.15, 0.50)  # basket centre on the table (m)
+    basket_half: float = 0.10  # inner half width of the basket (m)
+    max_frames: int = 250  # an episode is cut after this many control frames
 
     @property
     def substeps(self) -> int:
@@ -94,6 +101,7 @@ class WorldConfig:
 # ----------------------------------------------------------------------------------------------
 # The scene, written as MJCF
 # ----------------------------------------------------------------------------------------------
+
 
 def _xyaxes(forward, up) -> str:
     """MJCF camera orientation looking along `forward` (cameras look down their -z axis)."""
@@ -106,6 +114,9 @@ def _xyaxes(forward, up) -> str:
 
 def _vec(v) -> str:
     return " ".join(f"{float(x):.6g}" for x in v)
+
+
+HAND_QUAT = _vec((np.cos(-np.pi / 8), 0, 0, np.sin(-np.pi / 8)))  # the hand turned -45 degrees about z
 
 
 def _arm_mjcf() -> str:
@@ -135,7 +146,7 @@ def _arm_mjcf() -> str:
         )
         closing.append("</body>")
     hand = f"""
-      <body name="hand" pos="0 0 {PANDA_FLANGE}" quat="{_vec((np.cos(-np.pi / 8), 0, 0, np.sin(-np.pi / 8)))}" gravcomp="1">
+      <body name="hand" pos="0 0 {PANDA_FLANGE}" quat="{HAND_QUAT}" gravcomp="1">
         <geom class="link" type="cylinder" size="0.04 0.01" pos="0 0 0.01" rgba="0.25 0.25 0.28 1"/>
         <geom class="link" type="box" size="0.022 0.095 0.022" pos="0 0 0.037" rgba="0.95 0.95 0.95 1"/>
         <site name="tcp" pos="0 0 0.1034" size="0.005" rgba="1 0 0 0"/>
@@ -174,8 +185,11 @@ def build_mjcf(cfg: WorldConfig, n_packages: int) -> str:
     walls = "".join(
         f'<geom class="basket" type="box" size="{sx} {sy} 0.05" pos="{px} {py} 0.05"/>'
         for sx, sy, px, py in (
-            (wall, b + wall, bx - b - wall, by), (wall, b + wall, bx + b + wall, by),
-            (b, wall, bx, by - b - wall), (b, wall, bx, by + b + wall))
+            (wall, b + wall, bx - b - wall, by),
+            (wall, b + wall, bx + b + wall, by),
+            (b, wall, bx, by - b - wall),
+            (b, wall, bx, by + b + wall),
+        )
     )
     size = max(cfg.image_size, 64)
     return f"""
@@ -211,14 +225,19 @@ def build_mjcf(cfg: WorldConfig, n_packages: int) -> str:
       <geom class="link" type="cylinder" size="0.07 0.03" pos="0 0 0.03" rgba="0.25 0.25 0.28 1"/>
       {_arm_mjcf()}
     </body>
-    {''.join(packages)}
+    {"".join(packages)}
   </worldbody>
   <equality>
     <joint joint1="finger_left" joint2="finger_right" polycoef="0 1 0 0 0"/>
-    {''.join(welds)}
+    {"".join(welds)}
   </equality>
   <actuator>
-    {''.join(f'<position name="act{i + 1}" joint="joint{i + 1}" ctrlrange="{lo} {hi}"/>' for i, (lo, hi) in enumerate(JOINT_LIMITS))}
+    {
+        "".join(
+            f'<position name="act{i + 1}" joint="joint{i + 1}" ctrlrange="{lo} {hi}"/>'
+            for i, (lo, hi) in enumerate(JOINT_LIMITS)
+        )
+    }
     <position name="hand" joint="finger_left" ctrlrange="0 {FINGER_OPEN}" kp="300" kv="20"/>
   </actuator>
 </mujoco>"""
@@ -228,13 +247,14 @@ def build_mjcf(cfg: WorldConfig, n_packages: int) -> str:
 # The world
 # ----------------------------------------------------------------------------------------------
 
+
 @dataclass
 class Episode:
     """The random draw that makes one episode (all from `seed`)."""
 
     seed: int
     belt_speed: float
-    package_start: np.ndarray   # (K, 2) x, y of each package at t = 0; row 0 is the red one
+    package_start: np.ndarray  # (K, 2) x, y of each package at t = 0; row 0 is the red one
 
 
 class ConveyorWorld:
@@ -266,7 +286,9 @@ class ConveyorWorld:
     # -- geometry groups for the box annotations -------------------------------------------
     def _group_geoms(self) -> dict:
         m = self.model
-        arm_bodies = {m.body(n).id for n in ["hand", "finger_left", "finger_right"] + [f"link{i + 1}" for i in range(7)]}
+        arm_bodies = {
+            m.body(n).id for n in ["hand", "finger_left", "finger_right"] + [f"link{i + 1}" for i in range(7)]
+        }
         hand_bodies = {m.body(n).id for n in ("hand", "finger_left", "finger_right")}
         groups = {"basket": [], "arm": [], "gripper": []}
         for g in range(m.ngeom):
@@ -306,21 +328,21 @@ class ConveyorWorld:
         self.episode = ep = self.sample_episode(seed)
         d.qpos[self.arm_qpos] = HOME_Q
         d.ctrl[:7] = HOME_Q
-        d.qpos[self.finger_qpos: self.finger_qpos + 2] = FINGER_OPEN
+        d.qpos[self.finger_qpos : self.finger_qpos + 2] = FINGER_OPEN
         d.ctrl[self.hand_actuator] = FINGER_OPEN
         d.eq_active[self.weld_ids] = 0
         z = self.cfg.belt_top + self.cfg.package_half[2] + 1e-4
         for k in range(self.MAX_PACKAGES):
             a = self.pkg_qpos[k]
             if k < len(ep.package_start):
-                d.qpos[a: a + 3] = (*ep.package_start[k], z)
+                d.qpos[a : a + 3] = (*ep.package_start[k], z)
             else:  # unused packages rest under the table
-                d.qpos[a: a + 3] = (-2.0 - 0.2 * k, 0.0, -0.72)
-            d.qpos[a + 3: a + 7] = (1, 0, 0, 0)
+                d.qpos[a : a + 3] = (-2.0 - 0.2 * k, 0.0, -0.72)
+            d.qpos[a + 3 : a + 7] = (1, 0, 0, 0)
         self.n_packages = len(ep.package_start)
         self.frame = 0
         self.hand_command = 0.0
-        self.held = -1                       # index of the welded package, -1 for none
+        self.held = -1  # index of the welded package, -1 for none
         self.events = {"grasps": [], "wrong_picks": 0, "drops": 0, "first_grasp_frame": None}
         self._ever_held: set = set()
         mujoco.mj_forward(m, d)
@@ -332,8 +354,10 @@ class ConveyorWorld:
         command (> 0.5 closes). Returns the next observation."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_WIDTH,):
-            raise SimulationError(f"action must have shape ({ACTION_WIDTH},) = {N_JOINTS} joint targets + hand "
-                                  f"command, got {action.shape}")
+            raise SimulationError(
+                f"action must have shape ({ACTION_WIDTH},) = {N_JOINTS} joint targets + hand "
+                f"command, got {action.shape}"
+            )
         if not np.all(np.isfinite(action)):
             raise SimulationError(f"action has non-finite values at frame {self.frame}: {action.tolist()}")
         if self.episode is None:
@@ -355,12 +379,12 @@ class ConveyorWorld:
         for k in range(self.n_packages):
             if k == self.held:
                 continue
-            x, y, z = d.qpos[self.pkg_qpos[k]: self.pkg_qpos[k] + 3]
+            x, y, z = d.qpos[self.pkg_qpos[k] : self.pkg_qpos[k] + 3]
             on_belt = abs(x - cfg.belt_x) < cfg.belt_half_width and -2.3 < y < 1.3 and z < top + 0.01
             if on_belt:
                 v = self.pkg_dof[k]
-                d.qvel[v: v + 2] = (0.0, self.episode.belt_speed)
-                d.qvel[v + 3: v + 6] = 0.0
+                d.qvel[v : v + 2] = (0.0, self.episode.belt_speed)
+                d.qvel[v + 3 : v + 6] = 0.0
 
     def _package_in_hand(self) -> int:
         """Index of the package whose centre lies between the fingers, or -1."""
@@ -369,7 +393,7 @@ class ConveyorWorld:
         R = d.site_xmat[self.tcp_site].reshape(3, 3)
         best, best_dist = -1, np.inf
         for k in range(self.n_packages):
-            rel = R.T @ (d.xpos[self.pkg_body[k]] - p_tcp)   # package centre in the hand frame
+            rel = R.T @ (d.xpos[self.pkg_body[k]] - p_tcp)  # package centre in the hand frame
             if abs(rel[0]) < 0.025 and abs(rel[1]) < 0.03 and abs(rel[2]) < 0.03:
                 if np.linalg.norm(rel) < best_dist:
                     best, best_dist = k, np.linalg.norm(rel)
@@ -379,7 +403,7 @@ class ConveyorWorld:
         """Hand command -> finger target and weld. Closing with a package between the fingers
         welds it to the hand (fingers stop at its faces); opening releases it."""
         d = self.data
-        half_width = self.cfg.package_half[0]   # the fingers close along world x
+        half_width = self.cfg.package_half[0]  # the fingers close along world x
         finger = d.qpos[self.finger_qpos]
         if self.hand_command > 0.5:
             if self.held < 0 and finger < half_width + 0.004:
@@ -470,9 +494,11 @@ class ConveyorWorld:
         ``{"label", "id", "bbox": [x1, y1, x2, y2] (pixels, clipped), "visible"}``. Boxes are the
         projection of each object's geometry; `visible` is False when nothing of it falls in
         the image (its bbox is then null)."""
-        objects = [("basket", "basket", self._annotation_geoms["basket"]),
-                   ("arm", "arm", self._annotation_geoms["arm"]),
-                   ("gripper", "gripper", self._annotation_geoms["gripper"])]
+        objects = [
+            ("basket", "basket", self._annotation_geoms["basket"]),
+            ("arm", "arm", self._annotation_geoms["arm"]),
+            ("gripper", "gripper", self._annotation_geoms["gripper"]),
+        ]
         for k in range(self.n_packages):
             label = "target_package" if k == 0 else "package"
             objects.append((label, f"package{k}", self._annotation_geoms[f"package{k}"]))
@@ -482,10 +508,10 @@ class ConveyorWorld:
         m, d, S = self.model, self.data, self.cfg.image_size
         cam = m.camera(camera).id
         c = d.cam_xpos[cam]
-        R = d.cam_xmat[cam].reshape(3, 3)                  # columns: camera x, y, z in world
+        R = d.cam_xmat[cam].reshape(3, 3)  # columns: camera x, y, z in world
         f = 0.5 * S / np.tan(0.5 * np.deg2rad(m.cam_fovy[cam]))
-        corners = np.concatenate([_geom_corners(m, d, g) for g in geoms])   # (8G, 3)
-        pc = (corners - c) @ R                             # (8G, 3) in the camera frame
+        corners = np.concatenate([_geom_corners(m, d, g) for g in geoms])  # (8G, 3)
+        pc = (corners - c) @ R  # (8G, 3) in the camera frame
         depth = -pc[:, 2]
         front = depth > 1e-3
         result = {"label": label, "id": oid, "bbox": None, "visible": False}
@@ -560,15 +586,17 @@ class IK:
             p = d.site_xpos[self.site]
             R = d.site_xmat[self.site].reshape(3, 3)
             e_pos = p_des - p
-            e_rot = 0.5 * (np.cross(R[:, 0], R_des[:, 0]) + np.cross(R[:, 1], R_des[:, 1]) + np.cross(R[:, 2], R_des[:, 2]))
-            err = np.concatenate([e_pos, e_rot])            # (6,)
+            e_rot = 0.5 * (
+                np.cross(R[:, 0], R_des[:, 0]) + np.cross(R[:, 1], R_des[:, 1]) + np.cross(R[:, 2], R_des[:, 2])
+            )
+            err = np.concatenate([e_pos, e_rot])  # (6,)
             if np.linalg.norm(e_pos) < 1e-4 and np.linalg.norm(e_rot) < 1e-3:
                 break
             mujoco.mj_jacSite(m, d, jacp, jacr, self.site)
-            J = np.vstack([jacp[:, self.dadr], jacr[:, self.dadr]])       # (6, 7)
-            JJt = J @ J.T + self.damping ** 2 * np.eye(6)
-            dq = J.T @ np.linalg.solve(JJt, err)            # (7,) damped least squares
-            if rest is not None:                            # null-space pull toward `rest`
+            J = np.vstack([jacp[:, self.dadr], jacr[:, self.dadr]])  # (6, 7)
+            JJt = J @ J.T + self.damping**2 * np.eye(6)
+            dq = J.T @ np.linalg.solve(JJt, err)  # (7,) damped least squares
+            if rest is not None:  # null-space pull toward `rest`
                 N = np.eye(7) - J.T @ np.linalg.solve(JJt, J)
                 dq += N @ (0.1 * (rest - q))
             q = np.clip(q + dq, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
@@ -585,22 +613,22 @@ def _home_q() -> np.ndarray:
     return IK(model).solve(READY_Q, HOME_TCP, GRASP_ROT, rest=READY_Q, iters=200)
 
 
-HOME_Q = _home_q()   # joint configuration of the home pose (TCP at HOME_TCP, pointing down)
+HOME_Q = _home_q()  # joint configuration of the home pose (TCP at HOME_TCP, pointing down)
 
 
 @dataclass
 class TeleopConfig:
     """How the scripted operator moves."""
 
-    speed: float = 0.45           # max Cartesian TCP speed (m/s)
-    gain: float = 0.35            # fraction of the remaining distance covered per frame
-    hover: float = 0.10           # approach height above the package (m)
-    lift_z: float = 0.30          # carry height of the TCP (m)
-    jitter: float = 0.012         # std of the operator's hand tremor while waiting (rad)
-    ramp_frames: int = 5          # the hand speeds up over this many frames when it starts moving
-    release_frames: int = 8       # hold the open hand over the basket this long
-    return_frames: int = 22       # joint-space return to home takes this many frames
-    settle_frames: int = 3        # rest at home before the episode ends
+    speed: float = 0.45  # max Cartesian TCP speed (m/s)
+    gain: float = 0.35  # fraction of the remaining distance covered per frame
+    hover: float = 0.10  # approach height above the package (m)
+    lift_z: float = 0.30  # carry height of the TCP (m)
+    jitter: float = 0.012  # std of the operator's hand tremor while waiting (rad)
+    ramp_frames: int = 5  # the hand speeds up over this many frames when it starts moving
+    release_frames: int = 8  # hold the open hand over the basket this long
+    return_frames: int = 22  # joint-space return to home takes this many frames
+    settle_frames: int = 3  # rest at home before the episode ends
 
 
 class Teleoperator:
@@ -620,14 +648,14 @@ class Teleoperator:
         self.phase, self.sub = "WAIT", "wait"
         self.p_cmd = HOME_TCP.copy()
         self.counter = 0
-        self.moving = 0               # frames since the hand started moving (for the speed ramp)
+        self.moving = 0  # frames since the hand started moving (for the speed ramp)
         self.done = False
 
     def _move_toward(self, goal, speed=None) -> np.ndarray:
         """One frame of smooth Cartesian motion: a fraction of the remaining distance, capped."""
         step = self.cfg.gain * (goal - self.p_cmd)
         cap = (speed or self.speed) / self.w.cfg.control_hz
-        cap *= min(1.0, (self.moving + 1) / self.cfg.ramp_frames)   # a human accelerates smoothly
+        cap *= min(1.0, (self.moving + 1) / self.cfg.ramp_frames)  # a human accelerates smoothly
         self.moving += 1
         n = np.linalg.norm(step)
         if n > cap:
@@ -647,7 +675,7 @@ class Teleoperator:
         dt = 1.0 / w.cfg.control_hz
         if self.sub == "wait":
             # 1. WAIT: hold home with tremor until the red package is actionable.
-            self.jitter = 0.85 * self.jitter + self.rng.normal(0, cfg.jitter * np.sqrt(1 - 0.85 ** 2), 7)
+            self.jitter = 0.85 * self.jitter + self.rng.normal(0, cfg.jitter * np.sqrt(1 - 0.85**2), 7)
             q = HOME_Q + self.jitter
             if red[1] >= w.cfg.actionable_y:
                 self.phase, self.sub = "ACT", "approach"
@@ -675,7 +703,7 @@ class Teleoperator:
             self.counter += 1
             if w.held == 0 and self.counter >= 2:
                 self.sub = "lift"
-            elif self.counter > 12:     # missed: open and approach again
+            elif self.counter > 12:  # missed: open and approach again
                 self.sub = "approach"
                 hand = 0.0
         elif self.sub == "lift":
@@ -690,7 +718,7 @@ class Teleoperator:
             self._ik(self._move_toward(goal))
             if np.linalg.norm(goal - w.tcp()[0]) < 0.02:
                 self.phase, self.sub, self.counter = "RELEASE", "release", 0
-                hand = 0.0      # the first RELEASE action opens the hand
+                hand = 0.0  # the first RELEASE action opens the hand
         elif self.sub == "release":
             # 3. RELEASE: open over the basket and let the package drop.
             self.counter += 1
@@ -701,7 +729,7 @@ class Teleoperator:
             # 4. RETURN_HOME: minimum-jerk joint interpolation back to the home pose.
             self.counter += 1
             s = min(self.counter / self.return_frames, 1.0)
-            s = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+            s = 10 * s**3 - 15 * s**4 + 6 * s**5
             self.q_cmd = self.q_start + s * (HOME_Q - self.q_start)
             if self.counter >= self.return_frames + cfg.settle_frames:
                 self.done = True
@@ -711,6 +739,7 @@ class Teleoperator:
 # ----------------------------------------------------------------------------------------------
 # A teleoperated episode
 # ----------------------------------------------------------------------------------------------
+
 
 def run_expert_episode(world: ConveyorWorld, seed: int, record: bool = False, frames=None) -> dict:
     """One teleoperated episode. With `record`, returns the per-frame observations, actions,

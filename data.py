@@ -43,9 +43,9 @@ one phase. Metrics use full windows.
 
 WAIT, ACT, RELEASE, RETURN_HOME = range(4)
 IMAGE_KEYS = ("observation.images.head", "observation.images.wrist")
-BOXES_FILE = "annotations/boxes.jsonl"                               # per-frame object boxes
+BOXES_FILE = "annotations/boxes.jsonl"  # per-frame object boxes
 PHASE_LOG_FILE = "annotations/teleop_phase_log.validation_only.parquet"  # never a training input
-EPISODES_FILE = "annotations/episodes.jsonl"                         # seed and belt speed per episode
+EPISODES_FILE = "annotations/episodes.jsonl"  # seed and belt speed per episode
 PAPER_COUNTS = {"episodes": 325, "frames": 40129, "val_windows": 3584, "val_cross_windows": 1613}
 
 
@@ -53,24 +53,25 @@ PAPER_COUNTS = {"episodes": 325, "frames": 40129, "val_windows": 3584, "val_cros
 class DataConfig:
     """How the synthetic demonstration dataset is generated and cut into windows."""
 
-    episodes: int = 100            # demonstrations to record (only successful ones are kept)
-    seed: int = 0                  # episode i is recorded from world seed `seed + i` (+ skips)
-    image_size: int = 64           # head and wrist image size
-    image_storage: str = "image"   # "image" (PNG in parquet) or "video" (AV1 mp4 per camera)
-    H: int = 16                    # chunk length: future positions per window
-    val_fraction: float = 0.1      # episode-level validation split
-    split_seed: int = 0            # fixes which episodes are validation
-    workers: int = 2               # processes recording episodes in parallel
+    episodes: int = 100  # demonstrations to record (only successful ones are kept)
+    seed: int = 0  # episode i is recorded from world seed `seed + i` (+ skips)
+    image_size: int = 64  # head and wrist image size
+    image_storage: str = "image"  # "image" (PNG in parquet) or "video" (AV1 mp4 per camera)
+    H: int = 16  # chunk length: future positions per window
+    val_fraction: float = 0.1  # episode-level validation split
+    split_seed: int = 0  # fixes which episodes are validation
+    workers: int = 2  # processes recording episodes in parallel
 
 
 PRESETS = {
-    "tiny": DataConfig(episodes=6),        # tests: seconds
-    "default": DataConfig(episodes=100),   # the README's main job on a 2-core CPU
-    "paper": DataConfig(episodes=325),     # the paper's scale: 325 episodes, ~40k frames
+    "tiny": DataConfig(episodes=6),  # tests: seconds
+    "default": DataConfig(episodes=100),  # the README's main job on a 2-core CPU
+    "paper": DataConfig(episodes=325),  # the paper's scale: 325 episodes, ~40k frames
 }
 
 
 # ---- Generation: the scripted teleoperator's episodes as a LeRobot dataset -----------------
+
 
 def _record(args) -> dict | None:
     """Worker: one teleoperated episode at world seed `seed` (None if the operator failed)."""
@@ -80,10 +81,17 @@ def _record(args) -> dict | None:
     if not r["success"]:
         return None
     rec = r["record"]
-    return {"seed": seed, "belt_speed": r["belt_speed"], "task": INSTRUCTION,
-            "observation.state": rec["state"], "action": rec["action"],
-            "observation.images.head": rec["head"], "observation.images.wrist": rec["wrist"],
-            "boxes": rec["boxes"], "teleop_phase": rec["phase"]}
+    return {
+        "seed": seed,
+        "belt_speed": r["belt_speed"],
+        "task": INSTRUCTION,
+        "observation.state": rec["state"],
+        "action": rec["action"],
+        "observation.images.head": rec["head"],
+        "observation.images.wrist": rec["wrist"],
+        "boxes": rec["boxes"],
+        "teleop_phase": rec["phase"],
+    }
 
 
 _WORLDS: dict = {}  # one world per worker process
@@ -107,13 +115,14 @@ def generate_dataset(root: str | Path, cfg: DataConfig, overwrite: bool = False,
         bar = tqdm(total=cfg.episodes, desc="recording episodes", unit="ep", disable=not progress)
         seeds = ((cfg.seed + i, cfg.image_size) for i in range(10 * cfg.episodes + 10))
         with ctx.Pool(max(1, cfg.workers)) as pool:
-            for ep in pool.imap(_record, seeds, chunksize=1):   # ordered: same dataset every run
+            for ep in pool.imap(_record, seeds, chunksize=1):  # ordered: same dataset every run
                 if ep is None:
                     continue
                 e = len(meta)
                 meta.append({"episode_index": e, "seed": ep.pop("seed"), "belt_speed": ep.pop("belt_speed")})
-                boxes.extend({"episode_index": e, "frame_index": t, "objects": objs}
-                             for t, objs in enumerate(ep.pop("boxes")))
+                boxes.extend(
+                    {"episode_index": e, "frame_index": t, "objects": objs} for t, objs in enumerate(ep.pop("boxes"))
+                )
                 phases.append(ep.pop("teleop_phase"))
                 bar.update()
                 yield ep
@@ -135,8 +144,12 @@ def generate_dataset(root: str | Path, cfg: DataConfig, overwrite: bool = False,
     (staging / EPISODES_FILE).write_text("".join(json.dumps(m) + "\n" for m in meta))
     ep_col = np.concatenate([np.full(len(p), i) for i, p in enumerate(phases)])
     fr_col = np.concatenate([np.arange(len(p)) for p in phases])
-    pq.write_table(pa.table({"episode_index": ep_col, "frame_index": fr_col,
-                             "teleop_phase": np.concatenate(phases).astype(np.int64)}), staging / PHASE_LOG_FILE)
+    pq.write_table(
+        pa.table(
+            {"episode_index": ep_col, "frame_index": fr_col, "teleop_phase": np.concatenate(phases).astype(np.int64)}
+        ),
+        staging / PHASE_LOG_FILE,
+    )
     if root.exists():
         shutil.rmtree(root)
     staging.rename(root)
@@ -147,8 +160,10 @@ def read_boxes(root: str | Path) -> dict[tuple[int, int], list[dict]]:
     """The box sidecar: (episode_index, frame_index) -> objects [{label, id, bbox, visible}]."""
     path = Path(root) / BOXES_FILE
     if not path.is_file():
-        raise DatasetError(f"{path} not found: phase labels need per-frame object boxes there "
-                           f"(or pass --phase-key with a per-frame phase column)")
+        raise DatasetError(
+            f"{path} not found: phase labels need per-frame object boxes there "
+            f"(or pass --phase-key with a per-frame phase column)"
+        )
     out = {}
     with open(path) as f:
         for n, line in enumerate(f, 1):
@@ -174,18 +189,19 @@ def read_phase_log(root: str | Path) -> dict[int, np.ndarray]:
 
 # ---- Phase labels (Sec. 3.1): boxes + hand state + joint state + temporal rules -------------
 
-@dataclass
+
+@dataclass(frozen=True)
 class LabelRules:
     """Thresholds of the label construction (defaults fit 10 Hz joint-position data)."""
 
-    min_wait: int = 3              # WAIT lasts at least this many frames
-    onset_frames: int = 3          # R1: motion must persist this long to count as onset
-    tremor_factor: float = 3.0     # R1: onset speed > this x the operator's tremor speed
+    min_wait: int = 3  # WAIT lasts at least this many frames
+    onset_frames: int = 3  # R1: motion must persist this long to count as onset
+    tremor_factor: float = 3.0  # R1: onset speed > this x the operator's tremor speed
     min_onset_speed: float = 0.03  # R1: ... and at least this (rad / frame)
-    holding: tuple = (0.1, 0.9)    # R2: hand closure strictly inside this range = holding
-    open_drop: float = 0.05        # R2: a closure drop larger than this = the hand opens
-    min_release: int = 3           # R3: RELEASE lasts at least this many frames
-    rest_speed: float = 1e-3       # R3: joint speed below this = the arm is at rest
+    holding: tuple = (0.1, 0.9)  # R2: hand closure strictly inside this range = holding
+    open_drop: float = 0.05  # R2: a closure drop larger than this = the hand opens
+    min_release: int = 3  # R3: RELEASE lasts at least this many frames
+    rest_speed: float = 1e-3  # R3: joint speed below this = the arm is at rest
 
 
 def _visible_box(objects: list[dict], label: str):
@@ -199,8 +215,9 @@ def _overlap(a, b) -> bool:
     return a is not None and b is not None and min(a[2], b[2]) > max(a[0], b[0]) and min(a[3], b[3]) > max(a[1], b[1])
 
 
-def construct_phase_labels(state: np.ndarray, boxes: list[list[dict]], rules: LabelRules = LabelRules()
-                           ) -> tuple[np.ndarray, str]:
+def construct_phase_labels(
+    state: np.ndarray, boxes: list[list[dict]], rules: LabelRules = LabelRules()
+) -> tuple[np.ndarray, str]:
     """Phase label per frame of one episode, from its joint state, hand state and head-camera
     boxes. Returns (labels (T,) int64, status); status is "ok" or says which rule found nothing
     (the labels then hold the phases found so far, the rest as the last phase found).
@@ -223,35 +240,37 @@ def construct_phase_labels(state: np.ndarray, boxes: list[list[dict]], rules: La
     RETURN_HOME lasts to the end of the episode.
     """
     T = len(state)
-    q, c = state[:, :7].astype(np.float64), state[:, 7].astype(np.float64)       # (T, 7), (T,)
-    speed = np.r_[0.0, np.linalg.norm(np.diff(q, axis=0), axis=1)]              # speed[t] = |q_t - q_{t-1}|
+    q, c = state[:, :7].astype(np.float64), state[:, 7].astype(np.float64)  # (T, 7), (T,)
+    speed = np.r_[0.0, np.linalg.norm(np.diff(q, axis=0), axis=1)]  # speed[t] = |q_t - q_{t-1}|
     labels = np.full(T, WAIT, np.int64)
     # R1: motion onset.
     tremor = np.percentile(speed[1:11], 95) if T > 11 else 0.0
     fast = speed > max(rules.tremor_factor * tremor, rules.min_onset_speed)
     n = rules.onset_frames
-    t_on = next((t for t in range(rules.min_wait + 1, T - n + 1) if fast[t:t + n].all()), None)
+    t_on = next((t for t in range(rules.min_wait + 1, T - n + 1) if fast[t : t + n].all()), None)
     if t_on is None:
         return labels, "R1 found no motion onset: all WAIT"
     # ... then back to where it began: earlier steps that still move along the motion's
     # direction by more than `tremor_factor` x the tremor's spread along that direction.
-    step = np.diff(q, axis=0, prepend=q[:1])                                     # step[t] = q_t - q_{t-1}
+    step = np.diff(q, axis=0, prepend=q[:1])  # step[t] = q_t - q_{t-1}
     u = q[min(t_on + n, T - 1)] - q[t_on - 1]
-    u /= np.linalg.norm(u) + 1e-12                                               # (7,) motion direction
+    u /= np.linalg.norm(u) + 1e-12  # (7,) motion direction
     spread = np.std(step[1:11] @ u) if T > 11 else 0.0
     while t_on - 1 > rules.min_wait and step[t_on - 1] @ u > rules.tremor_factor * spread:
         t_on -= 1
-    labels[t_on - 1:] = ACT
+    labels[t_on - 1 :] = ACT
     # R2: grasp, then the hand opens over the basket.
     gripper = [_visible_box(b, "gripper") for b in boxes]
     target = [_visible_box(b, "target_package") for b in boxes]
     basket = [_visible_box(b, "basket") for b in boxes]
     hold = (c > rules.holding[0]) & (c < rules.holding[1])
-    t_grasp = next((t for t in range(t_on, T - 2) if hold[t:t + 3].all() and _overlap(gripper[t], target[t])), None)
+    t_grasp = next((t for t in range(t_on, T - 2) if hold[t : t + 3].all() and _overlap(gripper[t], target[t])), None)
     if t_grasp is None:
         return labels, "R2 found no grasp of the target: WAIT then ACT"
-    t_open = next((t for t in range(t_grasp, T - 1)
-                   if c[t + 1] < c[t] - rules.open_drop and _overlap(gripper[t], basket[t])), None)
+    t_open = next(
+        (t for t in range(t_grasp, T - 1) if c[t + 1] < c[t] - rules.open_drop and _overlap(gripper[t], basket[t])),
+        None,
+    )
     if t_open is None:
         return labels, "R2 found no release over the basket: WAIT then ACT"
     labels[t_open:] = RELEASE
@@ -259,11 +278,11 @@ def construct_phase_labels(state: np.ndarray, boxes: list[list[dict]], rules: La
     t_rest = next((t for t in range(t_open + rules.min_release, T) if speed[t] < rules.rest_speed), None)
     if t_rest is None:
         return labels, "R3 found no rest after the release: RELEASE to the end"
-    eps = max(3.0 * float(np.median(speed[t_rest:t_rest + 2])), 2e-4)
+    eps = max(3.0 * float(np.median(speed[t_rest : t_rest + 2])), 2e-4)
     t_move = next((t for t in range(t_rest + 1, T) if speed[t] > eps), None)
     if t_move is None:
         return labels, "R3 found no return motion: RELEASE to the end"
-    labels[t_move - 1:] = RETURN_HOME
+    labels[t_move - 1 :] = RETURN_HOME
     return labels, "ok"
 
 
@@ -275,15 +294,21 @@ def label_agreement(labels: dict[int, np.ndarray], reference: dict[int, np.ndarr
         lab = labels[e]
         agree += int((lab == ref).sum())
         total += len(ref)
-        for k in range(1, len(PHASES)):          # the first frame of each phase after WAIT
+        for k in range(1, len(PHASES)):  # the first frame of each phase after WAIT
             if (ref == k).any():
                 boundaries += 1
                 hit += int((lab == k).any() and abs(int(np.argmax(lab == k)) - int(np.argmax(ref == k))) <= tol)
-    return {"frame_agreement": agree / max(total, 1), "boundaries_within_tol": hit / max(boundaries, 1),
-            "tolerance_frames": tol, "frames": total, "boundaries": boundaries}
+    return {
+        "frame_agreement": agree / max(total, 1),
+        "boundaries_within_tol": hit / max(boundaries, 1),
+        "tolerance_frames": tol,
+        "frames": total,
+        "boundaries": boundaries,
+    }
 
 
 # ---- Preprocessing (Sec. 3.1) ---------------------------------------------------------------
+
 
 def preprocess_actions(action: np.ndarray, labels: np.ndarray, blend: int = 5) -> np.ndarray:
     """Remove the operator's tremor from stationary WAIT segments and re-anchor WAIT -> ACT.
@@ -306,27 +331,28 @@ def preprocess_actions(action: np.ndarray, labels: np.ndarray, blend: int = 5) -
         end = t
         while end < T and labels[end] == WAIT:
             end += 1
-        anchor = np.median(action[t:end, :7], axis=0)                    # (7,)
+        anchor = np.median(action[t:end, :7], axis=0)  # (7,)
         out[t:end, :7] = anchor
         if end < T and labels[end] == ACT:
-            delta = anchor - action[end - 1, :7]                         # (7,)
+            delta = anchor - action[end - 1, :7]  # (7,)
             k = np.arange(min(blend, T - end))
-            w = 0.5 * (1 + np.cos(np.pi * (k + 1) / (blend + 1)))        # (k,) from ~1 down to ~0
-            out[end:end + len(k), :7] += w[:, None] * delta
+            w = 0.5 * (1 + np.cos(np.pi * (k + 1) / (blend + 1)))  # (k,) from ~1 down to ~0
+            out[end : end + len(k), :7] += w[:, None] * delta
         t = end
     return out
 
 
 # ---- Demonstrations: loaded, labelled, processed --------------------------------------------
 
+
 @dataclass
 class Demonstrations:
     """A dataset ready for windows: per episode, images, state, processed actions and labels."""
 
     data: LeRobotData
-    labels: list[np.ndarray]          # per episode (T,) int64 phase labels
-    actions: list[np.ndarray]         # per episode (T, d_a) processed actions
-    label_status: list[str]           # per episode: "ok", a rule's note, or the phase column used
+    labels: list[np.ndarray]  # per episode (T,) int64 phase labels
+    actions: list[np.ndarray]  # per episode (T, d_a) processed actions
+    label_status: list[str]  # per episode: "ok", a rule's note, or the phase column used
     image_keys: tuple
 
     @property
@@ -334,23 +360,33 @@ class Demonstrations:
         return self.data.episodes
 
 
-def load_demonstrations(root: str | Path, image_keys=IMAGE_KEYS, state_key="observation.state",
-                        action_key="action", phase_key: str | None = None, rules: LabelRules = LabelRules(),
-                        n_phases: int = len(PHASES)) -> Demonstrations:
+def load_demonstrations(
+    root: str | Path,
+    image_keys=IMAGE_KEYS,
+    state_key="observation.state",
+    action_key="action",
+    phase_key: str | None = None,
+    rules: LabelRules = LabelRules(),
+    n_phases: int = len(PHASES),
+) -> Demonstrations:
     """Load any LeRobot dataset and attach phase labels and processed actions. Labels come from
     the `phase_key` column when given, otherwise from the box sidecar (construct_phase_labels)."""
     data = load_lerobot_dataset(root, tuple(image_keys), state_key, action_key, phase_key)
     for ep in data.episodes:
         if ep.state.shape[1] < 8 and phase_key is None:
-            raise DatasetError(f"{root}: episode {ep.episode_index}: {state_key} has width {ep.state.shape[1]}; "
-                               f"label construction needs 7 joints + hand state (or pass --phase-key)")
+            raise DatasetError(
+                f"{root}: episode {ep.episode_index}: {state_key} has width {ep.state.shape[1]}; "
+                f"label construction needs 7 joints + hand state (or pass --phase-key)"
+            )
     labels, status = [], []
     if phase_key:
         for ep in data.episodes:
             bad = (ep.phase < 0) | (ep.phase >= n_phases)
             if bad.any():
-                raise DatasetError(f"{root}: episode {ep.episode_index}, frame {int(np.argmax(bad))}: "
-                                   f"{phase_key} = {int(ep.phase[bad][0])} is outside 0..{n_phases - 1}")
+                raise DatasetError(
+                    f"{root}: episode {ep.episode_index}, frame {int(np.argmax(bad))}: "
+                    f"{phase_key} = {int(ep.phase[bad][0])} is outside 0..{n_phases - 1}"
+                )
             labels.append(ep.phase.astype(np.int64))
             status.append(f"column {phase_key}")
     else:
@@ -378,6 +414,7 @@ def split_episodes(n_episodes: int, val_fraction: float = 0.1, seed: int = 0) ->
 
 # ---- Windows, normalization and the torch Dataset (Sec. 2.1) --------------------------------
 
+
 @dataclass
 class QuantileNormalizer:
     """pi0.5's quantile normalization: x -> (x - q01) / (q99 - q01 + 1e-6) * 2 - 1."""
@@ -387,10 +424,12 @@ class QuantileNormalizer:
 
     @classmethod
     def fit(cls, demos: Demonstrations, episodes: list[int]) -> "QuantileNormalizer":
-        state = np.concatenate([demos.episodes[i].state for i in episodes])     # (N, d_s)
-        action = np.concatenate([demos.actions[i] for i in episodes])           # (N, d_a)
-        return cls({"state": np.quantile(state, 0.01, 0), "action": np.quantile(action, 0.01, 0)},
-                   {"state": np.quantile(state, 0.99, 0), "action": np.quantile(action, 0.99, 0)})
+        state = np.concatenate([demos.episodes[i].state for i in episodes])  # (N, d_s)
+        action = np.concatenate([demos.actions[i] for i in episodes])  # (N, d_a)
+        return cls(
+            {"state": np.quantile(state, 0.01, 0), "action": np.quantile(action, 0.01, 0)},
+            {"state": np.quantile(state, 0.99, 0), "action": np.quantile(action, 0.99, 0)},
+        )
 
     def normalize(self, x, key: str):
         return (x - self.q01[key]) / (self.q99[key] - self.q01[key] + 1e-6) * 2 - 1
@@ -399,12 +438,17 @@ class QuantileNormalizer:
         return (x + 1) / 2 * (self.q99[key] - self.q01[key] + 1e-6) + self.q01[key]
 
     def to_json(self) -> dict:
-        return {"q01": {k: v.tolist() for k, v in self.q01.items()}, "q99": {k: v.tolist() for k, v in self.q99.items()}}
+        return {
+            "q01": {k: v.tolist() for k, v in self.q01.items()},
+            "q99": {k: v.tolist() for k, v in self.q99.items()},
+        }
 
     @classmethod
     def from_json(cls, d: dict) -> "QuantileNormalizer":
-        return cls({k: np.asarray(v, np.float32) for k, v in d["q01"].items()},
-                   {k: np.asarray(v, np.float32) for k, v in d["q99"].items()})
+        return cls(
+            {k: np.asarray(v, np.float32) for k, v in d["q01"].items()},
+            {k: np.asarray(v, np.float32) for k, v in d["q99"].items()},
+        )
 
 
 def window_index(demos: Demonstrations, episodes: list[int], H: int) -> np.ndarray:
@@ -414,7 +458,7 @@ def window_index(demos: Demonstrations, episodes: list[int], H: int) -> np.ndarr
         lab = demos.labels[i]
         T = len(lab)
         for t in range(T):
-            z = lab[t:t + H]                                        # valid positions' labels
+            z = lab[t : t + H]  # valid positions' labels
             rows.append((i, t, int(t + H <= T), int(len(np.unique(z)) > 1)))
     return np.asarray(rows, np.int64).reshape(-1, 4)
 
@@ -422,17 +466,24 @@ def window_index(demos: Demonstrations, episodes: list[int], H: int) -> np.ndarr
 class WindowDataset:
     """Every frame t of the chosen episodes as one training sample (a torch-style Dataset):
 
-        head, wrist   (3, S, S) float32 in [-1, 1]
-        state         (d_s,) normalized
-        actions       (H, d_a) normalized processed actions a_{t+1..t+H} (rows t..t+H-1)
-        actions_raw   (H, d_a) the same, unnormalized (radians; for metrics)
-        phase         (H,) int64 labels z_{t+h}; valid (H,) bool; full, cross () bool
-        episode, frame, task_index
-        tokens, token_mask   when a `tokenize(text) -> (ids, mask)` function is given
+    head, wrist   (3, S, S) float32 in [-1, 1]
+    state         (d_s,) normalized
+    actions       (H, d_a) normalized processed actions a_{t+1..t+H} (rows t..t+H-1)
+    actions_raw   (H, d_a) the same, unnormalized (radians; for metrics)
+    phase         (H,) int64 labels z_{t+h}; valid (H,) bool; full, cross () bool
+    episode, frame, task_index
+    tokens, token_mask   when a `tokenize(text) -> (ids, mask)` function is given
     """
 
-    def __init__(self, demos: Demonstrations, episodes: list[int], normalizer: QuantileNormalizer,
-                 H: int = 16, tokenize=None, full_only: bool = False):
+    def __init__(
+        self,
+        demos: Demonstrations,
+        episodes: list[int],
+        normalizer: QuantileNormalizer,
+        H: int = 16,
+        tokenize=None,
+        full_only: bool = False,
+    ):
         self.demos, self.norm, self.H, self.tokenize = demos, normalizer, H, tokenize
         self.index = window_index(demos, episodes, H)
         if full_only:
@@ -449,21 +500,23 @@ class WindowDataset:
         i, t, full, cross = (int(v) for v in self.index[n])
         ep, H = self.demos.episodes[i], self.H
         T = len(ep)
-        rows = np.minimum(np.arange(t, t + H), T - 1)               # (H,) frames t .. t+H-1, padded
-        valid = np.arange(t, t + H) < T                             # (H,)
-        raw = self.demos.actions[i][rows]                           # (H, d_a)
+        rows = np.minimum(np.arange(t, t + H), T - 1)  # (H,) frames t .. t+H-1, padded
+        valid = np.arange(t, t + H) < T  # (H,)
+        raw = self.demos.actions[i][rows]  # (H, d_a)
         item = {
             "state": torch.from_numpy(self.norm.normalize(ep.state[t], "state").astype(np.float32)),
             "actions": torch.from_numpy(self.norm.normalize(raw, "action").astype(np.float32)),
             "actions_raw": torch.from_numpy(raw.astype(np.float32)),
             "phase": torch.from_numpy(self.demos.labels[i][rows]),
             "valid": torch.from_numpy(valid),
-            "full": torch.tensor(bool(full)), "cross": torch.tensor(bool(cross)),
-            "episode": torch.tensor(i), "frame": torch.tensor(t),
+            "full": torch.tensor(bool(full)),
+            "cross": torch.tensor(bool(cross)),
+            "episode": torch.tensor(i),
+            "frame": torch.tensor(t),
             "task_index": torch.tensor(self.task_index[ep.task]),
         }
         for key, name in zip(self.demos.image_keys, ("head", "wrist")):
-            img = torch.from_numpy(ep.images[key][t]).permute(2, 0, 1)   # (3, S, S) uint8
+            img = torch.from_numpy(ep.images[key][t]).permute(2, 0, 1)  # (3, S, S) uint8
             item[name] = img.float() / 127.5 - 1.0
         if self.tokenize is not None:
             ids, mask = self.tokenize(ep.task)
@@ -473,6 +526,7 @@ class WindowDataset:
 
 # ---- Command line ---------------------------------------------------------------------------
 
+
 def summarize(demos: Demonstrations, H: int = 16, val_fraction: float = 0.1, split_seed: int = 0) -> dict:
     """Counts a person checks first: episodes, frames, features, phases, windows per split."""
     data = demos.data
@@ -481,18 +535,30 @@ def summarize(demos: Demonstrations, H: int = 16, val_fraction: float = 0.1, spl
     windows = {}
     for name, eps in split.items():
         idx = window_index(demos, eps, H)
-        windows[name] = {"episodes": len(eps), "windows": len(idx), "full_windows": int(idx[:, 2].sum()),
-                         "full_cross_phase_windows": int((idx[:, 2] & idx[:, 3]).sum())}
+        windows[name] = {
+            "episodes": len(eps),
+            "windows": len(idx),
+            "full_windows": int(idx[:, 2].sum()),
+            "full_cross_phase_windows": int((idx[:, 2] & idx[:, 3]).sum()),
+        }
     lengths = [len(ep) for ep in data.episodes]
     return {
-        "root": str(data.root), "codebase_version": data.info.get("codebase_version"),
-        "episodes": len(data.episodes), "frames": data.num_frames, "fps": data.fps,
-        "episode_length": {"min": min(lengths, default=0), "mean": float(np.mean(lengths)) if lengths else 0.0,
-                           "max": max(lengths, default=0), "shorter_than_H": sum(n < H for n in lengths)},
+        "root": str(data.root),
+        "codebase_version": data.info.get("codebase_version"),
+        "episodes": len(data.episodes),
+        "frames": data.num_frames,
+        "fps": data.fps,
+        "episode_length": {
+            "min": min(lengths, default=0),
+            "mean": float(np.mean(lengths)) if lengths else 0.0,
+            "max": max(lengths, default=0),
+            "shorter_than_H": sum(n < H for n in lengths),
+        },
         "features": {k: {"dtype": v.get("dtype"), "shape": v.get("shape")} for k, v in data.info["features"].items()},
         "phase_frames": {p: int((lab == k).sum()) for k, p in enumerate(PHASES)},
         "label_status": {s: demos.label_status.count(s) for s in sorted(set(demos.label_status))},
-        "H": H, "split": windows,
+        "H": H,
+        "split": windows,
     }
 
 
@@ -501,20 +567,26 @@ def _print_summary(s: dict, paper: bool):
     ref = PAPER_COUNTS if paper else {}
     col = lambda k: f"   (paper: {ref[k]:,})" if k in ref else ""
     print(f"episodes     {s['episodes']:,}{col('episodes')}")
-    print(f"frames       {s['frames']:,}{col('frames')}   fps {s['fps']:g}   "
-          f"length {s['episode_length']['min']}-{s['episode_length']['max']} (mean {s['episode_length']['mean']:.1f})")
+    print(
+        f"frames       {s['frames']:,}{col('frames')}   fps {s['fps']:g}   "
+        f"length {s['episode_length']['min']}-{s['episode_length']['max']} (mean {s['episode_length']['mean']:.1f})"
+    )
     print("features     " + ", ".join(f"{k} {v['dtype']}{v['shape']}" for k, v in s["features"].items()))
     total = max(s["frames"], 1)
     print("phases       " + "  ".join(f"{p} {n:,} ({100 * n / total:.1f}%)" for p, n in s["phase_frames"].items()))
     print("labels       " + ", ".join(f"{k}: {v}" for k, v in s["label_status"].items()))
     for name, w in s["split"].items():
-        print(f"{name:<12} {w['episodes']} episodes, {w['windows']:,} windows (H={s['H']}), "
-              f"{w['full_windows']:,} full, of which {w['full_cross_phase_windows']:,} cross phases")
+        print(
+            f"{name:<12} {w['episodes']} episodes, {w['windows']:,} windows (H={s['H']}), "
+            f"{w['full_windows']:,} full, of which {w['full_cross_phase_windows']:,} cross phases"
+        )
     if paper:
         v = s["split"]["val"]
-        print(f"paper        validation: {PAPER_COUNTS['val_windows']:,} windows, "
-              f"{PAPER_COUNTS['val_cross_windows']:,} cross phases; ours: {v['full_windows']:,} and "
-              f"{v['full_cross_phase_windows']:,}")
+        print(
+            f"paper        validation: {PAPER_COUNTS['val_windows']:,} windows, "
+            f"{PAPER_COUNTS['val_cross_windows']:,} cross phases; ours: {v['full_windows']:,} and "
+            f"{v['full_cross_phase_windows']:,}"
+        )
 
 
 def preprocessing_report(demos: Demonstrations) -> dict:
@@ -527,7 +599,7 @@ def preprocessing_report(demos: Demonstrations) -> dict:
             wait = a[lab == WAIT, :7]
             if len(wait) > 1:
                 out[name]["wait_spread"].append(float(wait.std(0).max()))
-            for t in np.flatnonzero((lab[:-1] == WAIT) & (lab[1:] == ACT)) + 1:   # first ACT frame
+            for t in np.flatnonzero((lab[:-1] == WAIT) & (lab[1:] == ACT)) + 1:  # first ACT frame
                 out[name]["boundary_step"].append(float(np.abs(a[t, :7] - a[t - 1, :7]).max()))
         act = ep.action[lab == ACT, :7]
         if len(act) > 1:
@@ -544,10 +616,16 @@ def preprocessing_report(demos: Demonstrations) -> dict:
 def main(argv=None):
     import argparse
 
-    p = argparse.ArgumentParser(description="Build the synthetic demonstration dataset, or summarize any LeRobot dataset.")
+    p = argparse.ArgumentParser(
+        description="Build the synthetic demonstration dataset, or summarize any LeRobot dataset."
+    )
     p.add_argument("--preset", choices=sorted(PRESETS), default="default")
-    p.add_argument("--data", type=Path, default=None,
-                   help="a LeRobot dataset folder to summarize (default: runs/<preset>/dataset, built if absent)")
+    p.add_argument(
+        "--data",
+        type=Path,
+        default=None,
+        help="a LeRobot dataset folder to summarize (default: runs/<preset>/dataset, built if absent)",
+    )
     p.add_argument("--episodes", type=int, default=None, help="override the preset's episode count")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=int, default=None)
@@ -557,12 +635,21 @@ def main(argv=None):
     p.add_argument("--state-key", default="observation.state")
     p.add_argument("--action-key", default="action")
     p.add_argument("--phase-key", default=None, help="use this per-frame phase column instead of constructing labels")
-    p.add_argument("--check-labels", action="store_true",
-                   help="compare the constructed labels with the teleoperator's log and report preprocessing")
+    p.add_argument(
+        "--check-labels",
+        action="store_true",
+        help="compare the constructed labels with the teleoperator's log and report preprocessing",
+    )
     args = p.parse_args(argv)
 
-    cfg = dataclasses.replace(PRESETS[args.preset], **{k: v for k, v in (
-        ("episodes", args.episodes), ("seed", args.seed), ("workers", args.workers)) if v is not None})
+    cfg = dataclasses.replace(
+        PRESETS[args.preset],
+        **{
+            k: v
+            for k, v in (("episodes", args.episodes), ("seed", args.seed), ("workers", args.workers))
+            if v is not None
+        },
+    )
     if args.video:
         cfg = dataclasses.replace(cfg, image_storage="video")
     root = args.data or Path("runs") / args.preset / "dataset"
@@ -571,7 +658,9 @@ def main(argv=None):
         t0 = time.time()
         generate_dataset(root, cfg, overwrite=args.overwrite)
         print(f"built in {time.time() - t0:.1f}s")
-    demos = load_demonstrations(root, tuple(args.image_keys.split(",")), args.state_key, args.action_key, args.phase_key)
+    demos = load_demonstrations(
+        root, tuple(args.image_keys.split(",")), args.state_key, args.action_key, args.phase_key
+    )
     s = summarize(demos, cfg.H, cfg.val_fraction, cfg.split_seed)
     _print_summary(s, paper=args.preset == "paper" and args.data is None)
     if args.check_labels:
@@ -579,12 +668,17 @@ def main(argv=None):
         agreement = label_agreement({ep.episode_index: lab for ep, lab in zip(demos.episodes, demos.labels)}, log)
         s["label_agreement"] = agreement
         s["preprocessing"] = pre = preprocessing_report(demos)
-        print(f"labels vs teleoperator log: frame agreement {100 * agreement['frame_agreement']:.2f}%, "
-              f"boundaries within ±{agreement['tolerance_frames']} frame {100 * agreement['boundaries_within_tol']:.2f}% "
-              f"({agreement['boundaries']} boundaries, {agreement['frames']:,} frames)")
-        print(f"preprocessing: WAIT joint-target spread {pre['wait_spread_raw']:.4f} -> {pre['wait_spread_processed']:.4f} rad; "
-              f"largest WAIT->ACT step {pre['boundary_step_raw_max']:.4f} -> {pre['boundary_step_processed_max']:.4f} rad "
-              f"(typical ACT step {pre['typical_act_step']:.4f} rad)")
+        print(
+            f"labels vs teleoperator log: frame agreement {100 * agreement['frame_agreement']:.2f}%, "
+            f"boundaries within ±{agreement['tolerance_frames']} frame {100 * agreement['boundaries_within_tol']:.2f}% "
+            f"({agreement['boundaries']} boundaries, {agreement['frames']:,} frames)"
+        )
+        print(
+            f"preprocessing: WAIT joint-target spread {pre['wait_spread_raw']:.4f} -> "
+            f"{pre['wait_spread_processed']:.4f} rad; largest WAIT->ACT step {pre['boundary_step_raw_max']:.4f} -> "
+            f"{pre['boundary_step_processed_max']:.4f} rad "
+            f"(typical ACT step {pre['typical_act_step']:.4f} rad)"
+        )
     out = Path(root) / "summary.json" if args.data is None else None
     if out is not None:
         out.write_text(json.dumps(s, indent=2))
@@ -596,4 +690,4 @@ if __name__ == "__main__":
     try:
         main()
     except DatasetError as err:
-        raise SystemExit(f"error: {err}")
+        raise SystemExit(f"error: {err}") from None

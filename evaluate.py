@@ -47,9 +47,11 @@ from trainer import StageError, command, is_finished, opt, run_root
 
 # ---- Configuration ----------------------------------------------------------------------------
 
+
 @dataclass
 class EvalConfig:
     """Offline evaluation of <runs>/<preset>; with --reproduce, first the runs it needs."""
+
     preset: str = opt("default", "model, dataset and run-folder preset", tuple(pp.PRESETS))
     runs: str = opt("runs", "root of the run folders: <runs>/<preset>/...")
     data: str = opt("", "the LeRobot dataset ('' = <runs>/<preset>/dataset, else the one split.json names)")
@@ -57,8 +59,9 @@ class EvalConfig:
     reproduce: bool = opt(False, "first train every missing run the tables need (resumable), then evaluate")
     seeds: int = opt(3, "stage-2 seeds 0..seeds-1 that --reproduce trains and the report expects")
     methods: str = opt(",".join(pp.METHODS), "comma-separated stage-2 methods --reproduce trains")
-    planner_ablations: bool = opt(True, "--reproduce trains planner_interactive and planner_state_language "
-                                  "(--no-planner-ablations skips them)")
+    planner_ablations: bool = opt(
+        True, "--reproduce trains planner_interactive and planner_state_language (--no-planner-ablations skips them)"
+    )
     batch_size: int = opt(256, "windows per inference batch")
     noise_seed: int = opt(0, "seed of the one flow-noise tensor (N, H, d_a) that every method and seed samples from")
     shuffle_seed: int = opt(0, "seed of the fixed permutation giving each window another window's images")
@@ -81,12 +84,14 @@ PLANNERS = {  # variant -> (run folder, images of another window, the paper's nu
     "full": ("planner", False, "acc ≈92.5%, transition type ≈89%, macro-F1 >91%", ()),
     "state_language": ("planner_state_language", False, "macro-F1 ≈43%", ("--inputs", "state_language")),
     "shuffled_rgb": ("planner", True, "macro-F1 ≈36%", ()),
-    "interactive": ("planner_interactive", False, "close to full, slightly lower", ("--queries", "interactive"))}
+    "interactive": ("planner_interactive", False, "close to full, slightly lower", ("--queries", "interactive")),
+}
 # stage-2 runs whose planner is also evaluated after stage 2: the ordered plan conditions the actions through p
 WITH_PLANNER = [m.name for m in pp.METHOD_TABLE if m.planner == "ordered" and m.plan_input == "p"]
 FROZEN_VS_UNFROZEN = {  # planner_frozen -> (how the planner is treated in stage 2, what the paper reports)
     True: ("frozen after stage 1", "better transition type and timing, slightly lower joint error"),
-    False: ("trained on in stage 2", "slightly higher per-position accuracy")}
+    False: ("trained on in stage 2", "slightly higher per-position accuracy"),
+}
 
 
 def parse_config(argv=None) -> EvalConfig:
@@ -101,6 +106,7 @@ def parse_config(argv=None) -> EvalConfig:
 
 # ---- Reproduction: every missing run, resumable -------------------------------------------------
 
+
 def reproduce(cfg: EvalConfig):
     """Train what the tables need and is missing (finished runs are reused), timing each stage."""
     root, flags = run_root(cfg), ["--preset", cfg.preset, "--runs", cfg.runs, "--device", cfg.device, "--resume"]
@@ -110,10 +116,16 @@ def reproduce(cfg: EvalConfig):
         jobs += [(PLANNERS[v][0], train_planner.main, list(PLANNERS[v][3])) for v in ("interactive", "state_language")]
     default_stage1 = pp.METHODS[pp.PROPOSED].planner_run
     runs = dict.fromkeys(pp.METHODS[m].planner_run for m in cfg.method_list if pp.METHODS[m].planner_run)
-    jobs += [(folder, train_planner.main, ["--method", stage1]) for folder, stage1 in runs
-             if (folder, stage1) != default_stage1]                  # e.g. planner_histogram (histogram_film)
-    jobs += [(f"actions/{m}/seed{s}", train_actions.main, ["--method", m, "--seed", str(s)])
-             for m in cfg.method_list for s in range(cfg.seeds)]
+    jobs += [
+        (folder, train_planner.main, ["--method", stage1])
+        for folder, stage1 in runs
+        if (folder, stage1) != default_stage1
+    ]  # e.g. planner_histogram (histogram_film)
+    jobs += [
+        (f"actions/{m}/seed{s}", train_actions.main, ["--method", m, "--seed", str(s)])
+        for m in cfg.method_list
+        for s in range(cfg.seeds)
+    ]
     timings_file = root / "timings.json"
     timings = json.loads(timings_file.read_text()) if timings_file.is_file() else {}
     device = str(trainer.setup_device(cfg.device).device)
@@ -121,22 +133,26 @@ def reproduce(cfg: EvalConfig):
     def timed(name, fn, reused):
         t0 = time.perf_counter()
         fn()
-        if not reused or name not in timings:                        # a reused run keeps its first timing
+        if not reused or name not in timings:  # a reused run keeps its first timing
             timings[name] = {"seconds": round(time.perf_counter() - t0, 2), "reused": reused, "device": device}
             trainer.atomic_write(timings, timings_file)
 
     # 1. the dataset (generated when missing), split.json, normalizer.json
     dataset = Path(cfg.data) if cfg.data else root / "dataset"
-    timed("dataset", lambda: trainer.prepare_data(cfg, trainer.setup_device(cfg.device)),
-          (dataset / "meta" / "info.json").is_file())
+    timed(
+        "dataset",
+        lambda: trainer.prepare_data(cfg, trainer.setup_device(cfg.device)),
+        (dataset / "meta" / "info.json").is_file(),
+    )
     # 2. base, planners, methods x seeds, in dependency order
     for i, (name, main, extra) in enumerate(jobs, 1):
         reused = is_finished(root / name)
         print(f"[{i}/{len(jobs)}] {root / name}: {'finished, reused' if reused else 'training'}", flush=True)
-        timed(name, lambda: main(flags + extra), reused)
+        timed(name, lambda main=main, extra=extra: main(flags + extra), reused)
 
 
 # ---- Inputs: the validation split's full windows, run folders, models ---------------------------
+
 
 def run_folders(root):
     return [root / "base", *sorted(root.glob("planner*")), *sorted(root.glob("actions/*/seed*"))]
@@ -146,8 +162,10 @@ def load_data(cfg, d) -> trainer.Data:
     """The dataset, split and normalizer the runs were made with; nothing is generated here."""
     root = run_root(cfg)
     if not (root / "split.json").is_file() or not any(is_finished(f) for f in run_folders(root)[1:]):
-        raise StageError(f"nothing to evaluate in {root}: run {command('evaluate.py', cfg, '--reproduce')}  "
-                         f"(or {command('train_planner.py', cfg)}, then {command('train_actions.py', cfg)})")
+        raise StageError(
+            f"nothing to evaluate in {root}: run {command('evaluate.py', cfg, '--reproduce')}  "
+            f"(or {command('train_planner.py', cfg)}, then {command('train_actions.py', cfg)})"
+        )
     split = json.loads((root / "split.json").read_text())
     own = root / "dataset"
     folder = cfg.data or (str(own) if (own / "meta" / "info.json").is_file() else split["dataset"])
@@ -160,19 +178,27 @@ def check_runs(cfg, D, mcfg):
     """Refuse run folders made for another preset, dataset or model shape than this folder's."""
     split_file = run_root(cfg) / "split.json"
     model = json.loads(json.dumps(asdict(mcfg)))
-    want = {"script.preset": cfg.preset, "dataset.fingerprint": D.fingerprint,
-            **{f"model.{k}": model[k] for k in trainer.BASE_MODEL_FIELDS}}
+    want = {
+        "script.preset": cfg.preset,
+        "dataset.fingerprint": D.fingerprint,
+        **{f"model.{k}": model[k] for k in trainer.BASE_MODEL_FIELDS},
+    }
     for folder in run_folders(run_root(cfg)):
         if not (folder / "config.json").is_file():
             continue
         r = json.loads((folder / "config.json").read_text())
-        have = {"script.preset": r["script"].get("preset"), "dataset.fingerprint": r["dataset"]["fingerprint"],
-                **{f"model.{k}": r["model"].get(k) for k in trainer.BASE_MODEL_FIELDS}}
+        have = {
+            "script.preset": r["script"].get("preset"),
+            "dataset.fingerprint": r["dataset"]["fingerprint"],
+            **{f"model.{k}": r["model"].get(k) for k in trainer.BASE_MODEL_FIELDS},
+        }
         for key, value in want.items():
             if have[key] != value:
-                raise StageError(f"{folder} was made with {key} = {have[key]!r}, but {split_file} and the "
-                                 f"{cfg.preset} preset have {key} = {value!r}: one configuration per --runs "
-                                 f"folder (move that run away, or retrain it with --overwrite)")
+                raise StageError(
+                    f"{folder} was made with {key} = {have[key]!r}, but {split_file} and the "
+                    f"{cfg.preset} preset have {key} = {value!r}: one configuration per --runs "
+                    f"folder (move that run away, or retrain it with --overwrite)"
+                )
 
 
 def batches(ds, size, perm=None):
@@ -193,7 +219,7 @@ def derangement(n, seed):
     """A fixed permutation without fixed points: one cycle through a random order."""
     order = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
     perm = torch.empty_like(order)
-    perm[order] = order.roll(1)                                      # order[i] -> order[i - 1]
+    perm[order] = order.roll(1)  # order[i] -> order[i - 1]
     return perm
 
 
@@ -204,7 +230,7 @@ def infer(model, ds, cfg, device, noise=None, phases=False, perm=None):
     for n0, batch in batches(ds, cfg.batch_size, perm):
         batch = trainer.to_device(batch, device)
         if noise is not None:
-            eps = noise[n0:n0 + len(batch["state"])].to(device)       # (B, H, d_a), fixed per window
+            eps = noise[n0 : n0 + len(batch["state"])].to(device)  # (B, H, d_a), fixed per window
             out["actions"].append(model.sample_actions(batch, noise=eps).cpu())
         if phases:
             out["p"].append(model.predict_phases(batch).cpu())
@@ -213,6 +239,7 @@ def infer(model, ds, cfg, device, noise=None, phases=False, perm=None):
 
 # ---- Evaluation -------------------------------------------------------------------------------
 
+
 def evaluate_planners(root, cfg, ds, t, device):
     """Phase metrics of every planner variant present, and the full planner's p (N, H, K)."""
     perm, results, p_full = derangement(len(ds), cfg.shuffle_seed), {}, None
@@ -220,35 +247,49 @@ def evaluate_planners(root, cfg, ds, t, device):
         if is_finished(root / folder):
             model = trainer.load_run(root / folder, device, ("encoder", "planner")).model
             p = infer(model, ds, cfg, device, phases=True, perm=perm if shuffled else None)["p"]
-            results[name] = {"run": folder, "shuffled_rgb": shuffled,
-                             **metrics.phase_metrics(t["phase"], p, t["valid"], model.cfg.n_phases)}
+            results[name] = {
+                "run": folder,
+                "shuffled_rgb": shuffled,
+                **metrics.phase_metrics(t["phase"], p, t["valid"], model.cfg.n_phases),
+            }
             p_full = p if name == "full" else p_full
-            print(f"planner {name}: accuracy {100 * results[name]['accuracy']:.1f}%, macro-F1 "
-                  f"{100 * results[name]['macro_f1']:.1f}%", flush=True)
+            print(
+                f"planner {name}: accuracy {100 * results[name]['accuracy']:.1f}%, macro-F1 "
+                f"{100 * results[name]['macro_f1']:.1f}%",
+                flush=True,
+            )
     return results, p_full
 
 
 def evaluate_actions(root, cfg, ds, t, noise, D, device):
     """Action metrics (radians) of every finished method x seed, and their chunks (N, H, d_a)."""
     results, chunks = {}, {}
-    release = t["valid"] & (t["phase"] == data.RELEASE)                # (N, H)
+    release = t["valid"] & (t["phase"] == data.RELEASE)  # (N, H)
     for m in pp.METHODS:
         for folder in sorted((root / "actions" / m).glob("seed*"), key=lambda f: int(f.name[4:])):
             if not is_finished(folder):
                 continue
             model = trainer.load_run(folder, device).model
             out = infer(model, ds, cfg, device, noise, phases=m in WITH_PLANNER)
-            a = D.normalizer.unnormalize(out["actions"], "action")     # (N, H, d_a) radians, hand 0/1
-            r = {**metrics.action_metrics(a, t["actions"], t["phase"], t["valid"]),
-                 "release_hand_accuracy": metrics.hand_accuracy(a, t["actions"], release)}
+            a = D.normalizer.unnormalize(out["actions"], "action")  # (N, H, d_a) radians, hand 0/1
+            r = {
+                **metrics.action_metrics(a, t["actions"], t["phase"], t["valid"]),
+                "release_hand_accuracy": metrics.hand_accuracy(a, t["actions"], release),
+            }
             if "p" in out:
                 ph = metrics.phase_metrics(t["phase"], out["p"], t["valid"], model.cfg.n_phases)
-                r.update({f"planner_{k}": ph[k] for k in ("accuracy", "transition_type_accuracy",
-                                                           "transition_timing_error", "macro_f1")})
+                r.update(
+                    {
+                        f"planner_{k}": ph[k]
+                        for k in ("accuracy", "transition_type_accuracy", "transition_timing_error", "macro_f1")
+                    }
+                )
             results.setdefault(m, {})[int(folder.name[4:])] = r
             chunks[m, int(folder.name[4:])] = a
-            print(f"{m} {folder.name}: joint MAE {r['joint_mae']:.6f} rad, hand {100 * r['hand_accuracy']:.2f}%",
-                  flush=True)
+            print(
+                f"{m} {folder.name}: joint MAE {r['joint_mae']:.6f} rad, hand {100 * r['hand_accuracy']:.2f}%",
+                flush=True,
+            )
     return results, chunks
 
 
@@ -287,38 +328,58 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
     for _, batch in batches(ds, cfg.batch_size):
         for k in cat:
             cat[k].append(batch[k])
-    t = {"actions": torch.cat(cat["actions_raw"]).double().numpy(),   # (N, H, d_a) radians
-         "phase": torch.cat(cat["phase"]).numpy(), "valid": torch.cat(cat["valid"]).numpy()}  # (N, H)
+    t = {
+        "actions": torch.cat(cat["actions_raw"]).double().numpy(),  # (N, H, d_a) radians
+        "phase": torch.cat(cat["phase"]).numpy(),
+        "valid": torch.cat(cat["valid"]).numpy(),
+    }  # (N, H)
     noise = torch.randn((len(ds), mcfg.H, mcfg.d_a), generator=torch.Generator().manual_seed(cfg.noise_seed))
-    idx = data.window_index(D.demos, D.split["val"], mcfg.H)          # (N_all, 4): episode, t, full, cross
+    idx = data.window_index(D.demos, D.split["val"], mcfg.H)  # (N_all, 4): episode, t, full, cross
     paper = {"full": data.PAPER_COUNTS["val_windows"], "full_cross_phase": data.PAPER_COUNTS["val_cross_windows"]}
-    windows = {"episodes": len(D.split["val"]), "all": len(idx), "full": int(idx[:, 2].sum()),
-               "full_cross_phase": int((idx[:, 2] & idx[:, 3]).sum()), "paper": paper}
+    windows = {
+        "episodes": len(D.split["val"]),
+        "all": len(idx),
+        "full": int(idx[:, 2].sum()),
+        "full_cross_phase": int((idx[:, 2] & idx[:, 3]).sum()),
+        "paper": paper,
+    }
     print(f"evaluating {root}: {len(ds)} full validation windows, device {d.device}", flush=True)
     # 3. planner variants, then every method x seed on the same noise
     planners, p_full = evaluate_planners(root, cfg, ds, t, d.device)
     actions, chunks = evaluate_actions(root, cfg, ds, t, noise, D, d.device)
-    identical = {}                                                    # e.g. Ours-P must reproduce Original
+    identical = {}  # e.g. Ours-P must reproduce Original
     for m in (m for m in pp.METHOD_TABLE if m.identical_to):
         shared = sorted(set(actions.get(m.identical_to, {})) & set(actions.get(m.name, {})))
         same = [float(np.abs(chunks[m.name, s] - chunks[m.identical_to, s]).max()) for s in shared]
-        identical[f"{m.name}_equals_{m.identical_to}"] = {"seeds": shared, "max_abs_difference": same,
-                                                          "equal": all(x == 0 for x in same) if same else None}
+        identical[f"{m.name}_equals_{m.identical_to}"] = {
+            "seeds": shared,
+            "max_abs_difference": same,
+            "equal": all(x == 0 for x in same) if same else None,
+        }
     timings_file = root / "timings.json"
     results = {
-        "preset": cfg.preset, "root": str(root), "dataset": {"root": str(D.root), "fingerprint": D.fingerprint},
-        "eval_config": asdict(cfg), "windows": windows, "planner": planners,
+        "preset": cfg.preset,
+        "root": str(root),
+        "dataset": {"root": str(D.root), "fingerprint": D.fingerprint},
+        "eval_config": asdict(cfg),
+        "windows": windows,
+        "planner": planners,
         "actions": {m: {"seeds": sorted(r), "per_seed": r, "mean_spread": over_seeds(r)} for m, r in actions.items()},
         **identical,
-        "missing": missing_runs(root, cfg, planners, actions), "paper_table1": PAPER_TABLE1,
-        "timings": json.loads(timings_file.read_text()) if timings_file.is_file() else {}}
+        "missing": missing_runs(root, cfg, planners, actions),
+        "paper_table1": PAPER_TABLE1,
+        "timings": json.loads(timings_file.read_text()) if timings_file.is_file() else {},
+    }
     # 4. tables (stdout, report.md), metrics.json, plots
     sections = report_sections(results, cfg)
     plots = make_plots(root, results, t, chunks, p_full, ds, cfg)
     for title, body in sections:
         print(f"\n## {title}\n\n{body}")
-    md = [f"# PhasePlan offline evaluation: `{root}`\n", f"Dataset `{D.root}` (fingerprint {D.fingerprint}); "
-          f"{len(ds)} full validation windows; flow noise seed {cfg.noise_seed}, the same for every method and seed.\n"]
+    md = [
+        f"# PhasePlan offline evaluation: `{root}`\n",
+        f"Dataset `{D.root}` (fingerprint {D.fingerprint}); "
+        f"{len(ds)} full validation windows; flow noise seed {cfg.noise_seed}, the same for every method and seed.\n",
+    ]
     md += [f"## {title}\n\n{body}\n" for title, body in sections]
     md += [f"![{name}]({name})\n" for name in plots]
     (root / "report.md").write_text("\n".join(md))
@@ -338,6 +399,7 @@ def jsonable(x):
 
 
 # ---- Tables (stdout and report.md) -------------------------------------------------------------
+
 
 def md_table(header, rows):
     """A Markdown table, padded so that it also reads as plain text."""
@@ -374,31 +436,63 @@ def seeds_cell(res, m):
 def table1(res):
     A = res["actions"]
     ms = {m: A[m]["mean_spread"] for m in A}
-    rows = [[TITLE[m], cell(ms.get(m), "joint_mae"), f"{P[0]:.6f}", cell(ms.get(m), "cross_phase_joint_mae"),
-             f"{P[1]:.6f}", cell(ms.get(m), "hand_accuracy", pct=True), f"{100 * P[2]:.3f}%", seeds_cell(res, m)]
-            for m, P in PAPER_TABLE1.items()]
-    notes = [f"mean ± spread (sample std) over the seeds present; joint MAE in radians over the 7 joints; "
-             f"{res['windows']['full']} full validation windows, {res['windows']['full_cross_phase']} cross-phase"]
+    rows = [
+        [
+            TITLE[m],
+            cell(ms.get(m), "joint_mae"),
+            f"{P[0]:.6f}",
+            cell(ms.get(m), "cross_phase_joint_mae"),
+            f"{P[1]:.6f}",
+            cell(ms.get(m), "hand_accuracy", pct=True),
+            f"{100 * P[2]:.3f}%",
+            seeds_cell(res, m),
+        ]
+        for m, P in PAPER_TABLE1.items()
+    ]
+    notes = [
+        f"mean ± spread (sample std) over the seeds present; joint MAE in radians over the 7 joints; "
+        f"{res['windows']['full']} full validation windows, {res['windows']['full_cross_phase']} cross-phase"
+    ]
     us = pp.PROPOSED
     for ref in TABLE1_REFERENCES:
         if us in ms and ref in ms:
             ours = [100 * (ms[us][k][0] - ms[ref][k][0]) / ms[ref][k][0] for k in ACTION_COLUMNS[:2]]
             paper = [100 * (PAPER_TABLE1[us][i] - PAPER_TABLE1[ref][i]) / PAPER_TABLE1[ref][i] for i in (0, 1)]
-            notes.append(f"{TITLE[us]} vs {TITLE[ref]}: overall joint MAE {ours[0]:+.1f}% (paper {paper[0]:+.1f}%), "
-                         f"cross-phase {ours[1]:+.1f}% (paper {paper[1]:+.1f}%)")
+            notes.append(
+                f"{TITLE[us]} vs {TITLE[ref]}: overall joint MAE {ours[0]:+.1f}% (paper {paper[0]:+.1f}%), "
+                f"cross-phase {ours[1]:+.1f}% (paper {paper[1]:+.1f}%)"
+            )
     for m in (m for m in pp.METHOD_TABLE if m.identical_to):
         eq = res[f"{m.name}_equals_{m.identical_to}"]
-        notes.append(f"{m.title} equals {TITLE[m.identical_to]} exactly: " + (
-            "not checked (needs both with a common seed)" if eq["equal"] is None else
-            f"yes, bit-identical chunks (seeds {', '.join(map(str, eq['seeds']))})" if eq["equal"] else
-            f"NO, max |difference| {max(eq['max_abs_difference']):.3g} rad"))
-    header = ["Method", "overall joint MAE", "paper", "cross-phase joint MAE", "paper", "hand accuracy", "paper",
-              "seeds"]
+        notes.append(
+            f"{m.title} equals {TITLE[m.identical_to]} exactly: "
+            + (
+                "not checked (needs both with a common seed)"
+                if eq["equal"] is None
+                else f"yes, bit-identical chunks (seeds {', '.join(map(str, eq['seeds']))})"
+                if eq["equal"]
+                else f"NO, max |difference| {max(eq['max_abs_difference']):.3g} rad"
+            )
+        )
+    header = [
+        "Method",
+        "overall joint MAE",
+        "paper",
+        "cross-phase joint MAE",
+        "paper",
+        "hand accuracy",
+        "paper",
+        "seeds",
+    ]
     return md_table(header, rows) + "\n\n" + "\n".join(f"- {n}" for n in notes)
 
 
-PLANNER_LABELS = {"full": "full inputs (independent queries)", "state_language": "state + language only",
-                  "shuffled_rgb": "shuffled RGB (full planner)", "interactive": "interactive queries"}
+PLANNER_LABELS = {
+    "full": "full inputs (independent queries)",
+    "state_language": "state + language only",
+    "shuffled_rgb": "shuffled RGB (full planner)",
+    "interactive": "interactive queries",
+}
 
 
 def planner_tables(res):
@@ -409,15 +503,27 @@ def planner_tables(res):
             rows.append([PLANNER_LABELS[name], *"————", paper, f"— run: {res['missing']['planner ' + name]}"])
             continue
         timing = f"{r['transition_timing_error']:.2f}" if finite(r["transition_timing_error"]) else "—"
-        rows.append([PLANNER_LABELS[name], pct(r["accuracy"]), pct(r["transition_type_accuracy"]), timing,
-                     pct(r["macro_f1"]), paper, folder])
+        rows.append(
+            [
+                PLANNER_LABELS[name],
+                pct(r["accuracy"]),
+                pct(r["transition_type_accuracy"]),
+                timing,
+                pct(r["macro_f1"]),
+                paper,
+                folder,
+            ]
+        )
         per_h.append([PLANNER_LABELS[name]] + [f"{100 * a:.1f}" for a in r["accuracy_per_h"]])
-    main = md_table(["Planner", "per-position acc", "transition-type acc", "timing error (steps)", "macro-F1",
-                     "paper", "run"], rows)
+    main = md_table(
+        ["Planner", "per-position acc", "transition-type acc", "timing error (steps)", "macro-F1", "paper", "run"], rows
+    )
     if r := P.get("full"):
-        main += (f"\n\n- transition metrics over the {r['transition_windows']} windows whose ground truth crosses a "
-                 f"boundary; timing over the {r['timing_windows']} whose predicted transition types match; shuffled "
-                 f"RGB: every window gets the head and wrist images of another validation window (a fixed permutation)")
+        main += (
+            f"\n\n- transition metrics over the {r['transition_windows']} windows whose ground truth crosses a "
+            f"boundary; timing over the {r['timing_windows']} whose predicted transition types match; shuffled "
+            f"RGB: every window gets the head and wrist images of another validation window (a fixed permutation)"
+        )
     H = len(next(iter(P.values()))["accuracy_per_h"]) if P else 0
     horizon = md_table(["Planner (accuracy %)"] + [f"h={h}" for h in range(1, H + 1)], per_h) if per_h else "—"
     return main, horizon
@@ -426,39 +532,90 @@ def planner_tables(res):
 def ablation_tables(res):
     A = res["actions"]
     ms = {m: A[m]["mean_spread"] for m in A}
-    rows = [[TITLE[m], cell(ms.get(m), "joint_mae"), cell(ms.get(m), "cross_phase_joint_mae"),
-             cell(ms.get(m), "hand_accuracy", pct=True), cell(ms.get(m), "release_hand_accuracy", pct=True),
-             "(reference)" if m == pp.PROPOSED else pp.METHODS[m].paper, seeds_cell(res, m)]
-            for m in (pp.PROPOSED, *ABLATIONS)]
-    actions = md_table(["Method", "overall joint MAE", "cross-phase joint MAE", "hand accuracy",
-                        "hand accuracy at RELEASE", f"paper, vs {TITLE[pp.PROPOSED]}", "seeds"], rows)
-    rows = [[TITLE[m], *FROZEN_VS_UNFROZEN[pp.METHODS[m].planner_frozen][:1], cell(ms.get(m), "planner_accuracy", pct=True),
-             cell(ms.get(m), "planner_transition_type_accuracy", pct=True),
-             cell(ms.get(m), "planner_transition_timing_error", digits=2), cell(ms.get(m), "joint_mae"),
-             FROZEN_VS_UNFROZEN[pp.METHODS[m].planner_frozen][1]] for m in WITH_PLANNER]
-    planner = md_table(["Method", "planner", "per-position acc", "transition-type acc", "timing error (steps)",
-                        "overall joint MAE", "paper"], rows)
+    rows = [
+        [
+            TITLE[m],
+            cell(ms.get(m), "joint_mae"),
+            cell(ms.get(m), "cross_phase_joint_mae"),
+            cell(ms.get(m), "hand_accuracy", pct=True),
+            cell(ms.get(m), "release_hand_accuracy", pct=True),
+            "(reference)" if m == pp.PROPOSED else pp.METHODS[m].paper,
+            seeds_cell(res, m),
+        ]
+        for m in (pp.PROPOSED, *ABLATIONS)
+    ]
+    actions = md_table(
+        [
+            "Method",
+            "overall joint MAE",
+            "cross-phase joint MAE",
+            "hand accuracy",
+            "hand accuracy at RELEASE",
+            f"paper, vs {TITLE[pp.PROPOSED]}",
+            "seeds",
+        ],
+        rows,
+    )
+    rows = [
+        [
+            TITLE[m],
+            *FROZEN_VS_UNFROZEN[pp.METHODS[m].planner_frozen][:1],
+            cell(ms.get(m), "planner_accuracy", pct=True),
+            cell(ms.get(m), "planner_transition_type_accuracy", pct=True),
+            cell(ms.get(m), "planner_transition_timing_error", digits=2),
+            cell(ms.get(m), "joint_mae"),
+            FROZEN_VS_UNFROZEN[pp.METHODS[m].planner_frozen][1],
+        ]
+        for m in WITH_PLANNER
+    ]
+    planner = md_table(
+        [
+            "Method",
+            "planner",
+            "per-position acc",
+            "transition-type acc",
+            "timing error (steps)",
+            "overall joint MAE",
+            "paper",
+        ],
+        rows,
+    )
     return actions, planner
 
 
 def report_sections(res, cfg):
     """(title, Markdown body) of every table, in the order printed and written."""
     w = res["windows"]
-    counts = md_table(["", "validation episodes", "all windows", "full windows (evaluated)", "full cross-phase"],
-                      [["ours", w["episodes"], f"{w['all']:,}", f"{w['full']:,}", f"{w['full_cross_phase']:,}"],
-                       ["paper", "—", "—", f"{w['paper']['full']:,}", f"{w['paper']['full_cross_phase']:,}"]])
+    counts = md_table(
+        ["", "validation episodes", "all windows", "full windows (evaluated)", "full cross-phase"],
+        [
+            ["ours", w["episodes"], f"{w['all']:,}", f"{w['full']:,}", f"{w['full_cross_phase']:,}"],
+            ["paper", "—", "—", f"{w['paper']['full']:,}", f"{w['paper']['full_cross_phase']:,}"],
+        ],
+    )
     planner, horizon = planner_tables(res)
     actions, frozen = ablation_tables(res)
-    sections = [("Table 1: offline action prediction (validation split)", table1(res)),
-                ("Planner: future-phase prediction", planner), ("Planner accuracy per horizon h", horizon),
-                ("Action ablations", actions), ("Frozen vs unfrozen planner, after stage 2", frozen),
-                ("Validation windows", counts)]
+    sections = [
+        ("Table 1: offline action prediction (validation split)", table1(res)),
+        ("Planner: future-phase prediction", planner),
+        ("Planner accuracy per horizon h", horizon),
+        ("Action ablations", actions),
+        ("Frozen vs unfrozen planner, after stage 2", frozen),
+        ("Validation windows", counts),
+    ]
     if res["timings"]:
-        rows = [[k, f"{v['seconds']:.1f}", v.get("device", ""), "reused" if v["reused"] else ""]
-                for k, v in res["timings"].items()]
+        rows = [
+            [k, f"{v['seconds']:.1f}", v.get("device", ""), "reused" if v["reused"] else ""]
+            for k, v in res["timings"].items()
+        ]
         total = sum(v["seconds"] for v in res["timings"].values())
-        sections.append(("Reproduction wall time", md_table(["stage", "seconds", "device", ""], rows)
-                         + f"\n\n- total {total:.0f} s ({total / 60:.1f} min)"))
+        sections.append(
+            (
+                "Reproduction wall time",
+                md_table(["stage", "seconds", "device", ""], rows)
+                + f"\n\n- total {total:.0f} s ({total / 60:.1f} min)",
+            )
+        )
     if res["missing"]:
         lines = [f"- {k}: `{v}`" for k, v in res["missing"].items()]
         lines.append(f"- all at once: `{command('evaluate.py', cfg, '--reproduce')}`")
@@ -468,23 +625,26 @@ def report_sections(res, cfg):
 
 # ---- Plots --------------------------------------------------------------------------------------
 
+
 def example_windows(t, n):
     """Up to n windows: n - 1 cross-phase ones spread over the split, and one single-phase one."""
-    cross = metrics.cross_phase(t["phase"], t["valid"])               # (N,)
+    cross = metrics.cross_phase(t["phase"], t["valid"])  # (N,)
     c, s = np.flatnonzero(cross), np.flatnonzero(~cross)
     picks = list(c[np.linspace(0, len(c) - 1, n + 1)[1:-1].round().astype(int)]) if len(c) else []
     picks += [s[len(s) // 2]] if len(s) else []
-    picks += [k for k in range(len(cross)) if k not in picks][:max(0, n - len(picks))]
+    picks += [k for k in range(len(cross)) if k not in picks][: max(0, n - len(picks))]
     return sorted({int(k) for k in picks})[:n]
 
 
 def make_plots(root, res, t, chunks, p_full, ds, cfg):
     """PNGs into root (names returned): accuracy vs horizon, the full planner's confusion, examples."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Patch
+
     files, P = [], res["planner"]
 
     def save(fig, name, rect=(0, 0, 1, 1)):
@@ -492,24 +652,36 @@ def make_plots(root, res, t, chunks, p_full, ds, cfg):
         fig.savefig(root / name, dpi=110)
         plt.close(fig)
         files.append(name)
+
     if P:
         fig, ax = plt.subplots(figsize=(6.5, 3.8))
         for name, r in P.items():
-            acc = 100 * np.asarray(r["accuracy_per_h"])               # (H,)
+            acc = 100 * np.asarray(r["accuracy_per_h"])  # (H,)
             ax.plot(np.arange(1, len(acc) + 1), acc, marker="o", ms=3, label=PLANNER_LABELS[name])
-        ax.set(xlabel="future position h", ylabel="phase accuracy (%)", ylim=(0, 100),
-               title="planner accuracy per horizon (full validation windows)")
+        ax.set(
+            xlabel="future position h",
+            ylabel="phase accuracy (%)",
+            ylim=(0, 100),
+            title="planner accuracy per horizon (full validation windows)",
+        )
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         save(fig, "accuracy_vs_horizon.png")
     if "full" in P:
-        cm = np.asarray(P["full"]["confusion"])                      # (K, K) row = truth
+        cm = np.asarray(P["full"]["confusion"])  # (K, K) row = truth
         rate = cm / np.maximum(cm.sum(1, keepdims=True), 1)
         fig, ax = plt.subplots(figsize=(5, 4.4))
         ax.imshow(rate, cmap="Blues", vmin=0, vmax=1)
         for i, j in np.ndindex(cm.shape):
-            ax.text(j, i, f"{100 * rate[i, j]:.0f}%\n{cm[i, j]}", ha="center", va="center", fontsize=8,
-                    color="white" if rate[i, j] > 0.5 else "black")
+            ax.text(
+                j,
+                i,
+                f"{100 * rate[i, j]:.0f}%\n{cm[i, j]}",
+                ha="center",
+                va="center",
+                fontsize=8,
+                color="white" if rate[i, j] > 0.5 else "black",
+            )
         ax.set_xticks(range(len(data.PHASES)), data.PHASES, rotation=20)
         ax.set_yticks(range(len(data.PHASES)), data.PHASES)
         ax.set(xlabel="predicted", ylabel="ground truth", title="full planner: phase confusion (rows = 100%)")
@@ -522,15 +694,23 @@ def make_plots(root, res, t, chunks, p_full, ds, cfg):
     joints = J[np.argsort(-t["actions"][..., J].reshape(-1, len(J)).std(0))[:3]]
     first = {m: chunks[m, s] for m, s in sorted(chunks, key=lambda ms: -ms[1])}  # method -> its lowest seed's
     colors = ListedColormap(["#9e9e9e", "#d62728", "#1f77b4", "#2ca02c"])  # WAIT, ACT, RELEASE, RETURN_HOME
-    fig, axes = plt.subplots(1 + len(joints), len(picks), figsize=(3.4 * len(picks), 1.6 + 2.1 * len(joints)),
-                             squeeze=False, sharex=True)
+    fig, axes = plt.subplots(
+        1 + len(joints), len(picks), figsize=(3.4 * len(picks), 1.6 + 2.1 * len(joints)), squeeze=False, sharex=True
+    )
     h = np.arange(1, H + 1)
     for c, n in enumerate(picks):
         strips = np.stack([t["phase"][n]] + ([p_full[n].argmax(-1)] if p_full is not None else []))  # (1|2, H)
         ax = axes[0, c]
-        ax.imshow(strips, cmap=colors, vmin=0, vmax=len(data.PHASES) - 1, aspect="auto", interpolation="nearest",
-                  extent=(0.5, H + 0.5, len(strips) - 0.5, -0.5))
-        ax.set_yticks(range(len(strips)), ["truth", "planner"][:len(strips)])
+        ax.imshow(
+            strips,
+            cmap=colors,
+            vmin=0,
+            vmax=len(data.PHASES) - 1,
+            aspect="auto",
+            interpolation="nearest",
+            extent=(0.5, H + 0.5, len(strips) - 0.5, -0.5),
+        )
+        ax.set_yticks(range(len(strips)), ["truth", "planner"][: len(strips)])
         ep, t0 = (int(v) for v in ds.index[n][:2])
         kind = "cross-phase" if len(metrics.transitions(t["phase"][n], t["valid"][n])) else "one phase"
         ax.set_title(f"episode #{ep}, t = {t0} ({kind})", fontsize=9)
@@ -552,6 +732,7 @@ def make_plots(root, res, t, chunks, p_full, ds, cfg):
 
 # ---- Command line -------------------------------------------------------------------------------
 
+
 def main(argv=None):
     """Bad input (no runs, mixed configurations, a failing stage) ends as one line, not a traceback."""
     try:
@@ -561,9 +742,9 @@ def main(argv=None):
             reproduce(cfg)
         return evaluate_folder(cfg)
     except StageError as err:
-        raise SystemExit(f"error: {err}")
+        raise SystemExit(f"error: {err}") from None
     except KeyboardInterrupt:
-        raise SystemExit("interrupted: run the same command again to continue (finished runs are reused)")
+        raise SystemExit("interrupted: run the same command again to continue (finished runs are reused)") from None
 
 
 if __name__ == "__main__":

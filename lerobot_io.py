@@ -13,6 +13,7 @@ Usage:
     write_lerobot_dataset("out", episodes, fps=10, image_storage="image")
     ds = load_lerobot_dataset("out", image_keys=("observation.images.head", "observation.images.wrist"))
 """
+
 from __future__ import annotations
 
 import io
@@ -29,8 +30,6 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from PIL import Image
-
-
 
 # ---- LeRobot v3.0 / v2.1 on disk ----------------------------------------------------------
 """
@@ -69,8 +68,13 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 JOINT_NAMES = ["j0", "j1", "j2", "j3", "j4", "j5", "j6", "hand"]  # of an 8-wide state or action
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 IMAGE_ARROW_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
-BOOKKEEPING = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64",
-               "index": "int64", "task_index": "int64"}
+BOOKKEEPING = {
+    "timestamp": "float32",
+    "frame_index": "int64",
+    "episode_index": "int64",
+    "index": "int64",
+    "task_index": "int64",
+}
 
 
 class DatasetError(ValueError):
@@ -109,11 +113,11 @@ class LeRobotData:
 
 # -- statistics --
 
+
 def _numeric_stats(x: np.ndarray) -> dict[str, np.ndarray]:
     """Statistics over the N frames of a (N, d) column, each of shape (d,)."""
     xf = x.astype(np.float64)
-    stats = {"min": x.min(0), "max": x.max(0), "mean": xf.mean(0), "std": xf.std(0),
-             "count": np.array([len(x)])}
+    stats = {"min": x.min(0), "max": x.max(0), "mean": xf.mean(0), "std": xf.std(0), "count": np.array([len(x)])}
     return stats | {name: np.quantile(xf, q, axis=0) for name, q in QUANTILES.items()}
 
 
@@ -128,8 +132,12 @@ def _histogram_stats(hist: np.ndarray, num_frames: int) -> dict[str, np.ndarray]
     n = hist.sum(1)  # (3,) pixels per channel
     mean = hist @ values / n
     present = hist > 0
-    stats = {"min": values[present.argmax(1)], "max": values[255 - present[:, ::-1].argmax(1)],
-             "mean": mean, "std": np.sqrt(np.maximum(hist @ values**2 / n - mean**2, 0.0))}
+    stats = {
+        "min": values[present.argmax(1)],
+        "max": values[255 - present[:, ::-1].argmax(1)],
+        "mean": mean,
+        "std": np.sqrt(np.maximum(hist @ values**2 / n - mean**2, 0.0)),
+    }
     cum = hist.cumsum(1)  # (3, 256): the k-th smallest pixel (from 0) is the first value with cum > k
     for name, q in QUANTILES.items():
         pos = q * (n - 1)  # numpy's "linear" quantile: interpolate between two order statistics
@@ -147,6 +155,7 @@ def _as_lists(stats: dict[str, np.ndarray]) -> dict[str, list]:
 
 
 # -- writer --
+
 
 def _arrow_type(spec: dict) -> pa.DataType:
     """Parquet column type of a feature: PNG struct, scalar, or fixed-size list."""
@@ -196,11 +205,11 @@ def _check_episode(raw: Mapping[str, Any], e: int) -> dict[str, Any]:
             continue
         x = np.asarray(value)
         if x.ndim == 4 and (x.dtype != np.uint8 or x.shape[-1] != 3):
-            raise DatasetError(f"episode {e}: camera {key!r} must be (T, H, W, 3) uint8, "
-                               f"got {x.dtype} {x.shape}")
+            raise DatasetError(f"episode {e}: camera {key!r} must be (T, H, W, 3) uint8, got {x.dtype} {x.shape}")
         if x.ndim not in (1, 2, 4) or x.dtype.kind not in "biuf":
-            raise DatasetError(f"episode {e}: column {key!r} must be numbers (T,), (T, d) or "
-                               f"(T, H, W, 3), got {x.dtype} {x.shape}")
+            raise DatasetError(
+                f"episode {e}: column {key!r} must be numbers (T,), (T, d) or (T, H, W, 3), got {x.dtype} {x.shape}"
+            )
         ep[key] = x if x.ndim == 4 else x.astype(np.float32 if x.dtype.kind == "f" else np.int64)
     T = len(ep["observation.state"])
     for key, x in ep.items():
@@ -212,8 +221,11 @@ def _check_episode(raw: Mapping[str, Any], e: int) -> dict[str, Any]:
 def _infer_features(ep: dict[str, np.ndarray], image_storage: str) -> dict[str, dict]:
     """info.json `features` from the first episode: cameras, then numeric columns, then bookkeeping."""
     image_names = ["height", "width", "channels"]
-    features = {k: {"dtype": image_storage, "shape": list(x.shape[1:]), "names": image_names}
-                for k, x in ep.items() if x.ndim == 4}
+    features = {
+        k: {"dtype": image_storage, "shape": list(x.shape[1:]), "names": image_names}
+        for k, x in ep.items()
+        if x.ndim == 4
+    }
     for key, x in ep.items():
         if x.ndim < 4:
             width = 1 if x.ndim == 1 else x.shape[1]
@@ -268,8 +280,7 @@ class _VideoFiles:
             self.close()
             self.chunk, self.file = _next_file(self.chunk, self.file, self.chunks_size)
         if self.container is None:
-            path = self.root / VIDEO_PATH.format(video_key=self.key, chunk_index=self.chunk,
-                                                 file_index=self.file)
+            path = self.root / VIDEO_PATH.format(video_key=self.key, chunk_index=self.chunk, file_index=self.file)
             path.parent.mkdir(parents=True, exist_ok=True)
             self.first_path = self.first_path or path
             self.container = av.open(str(path), "w", options={"movflags": "faststart"})
@@ -301,10 +312,16 @@ class _VideoFiles:
         """The `info` block of a LeRobot video feature, read back from the first file."""
         with av.open(str(self.first_path)) as container:
             s = container.streams.video[0]
-            return {"video.height": s.height, "video.width": s.width,
-                    "video.codec": s.codec_context.codec.canonical_name, "video.pix_fmt": s.pix_fmt,
-                    "video.is_depth_map": False, "video.fps": int(self.fps), "video.channels": 3,
-                    "has_audio": False}
+            return {
+                "video.height": s.height,
+                "video.width": s.width,
+                "video.codec": s.codec_context.codec.canonical_name,
+                "video.pix_fmt": s.pix_fmt,
+                "video.is_depth_map": False,
+                "video.fps": int(self.fps),
+                "video.channels": 3,
+                "has_audio": False,
+            }
 
 
 def _write_tasks(path: Path, tasks: list[str]) -> None:
@@ -313,12 +330,22 @@ def _write_tasks(path: Path, tasks: list[str]) -> None:
     pandas_meta = {
         "index_columns": ["__index_level_0__"],
         "column_indexes": [{"name": None, "field_name": None, **text, "metadata": {"encoding": "UTF-8"}}],
-        "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-                     "numpy_type": "int64", "metadata": None},
-                    {"name": None, "field_name": "__index_level_0__", **text, "metadata": None}],
-        "attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__}}
-    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
-                      "__index_level_0__": pa.array(tasks, pa.large_string())})
+        "columns": [
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {"name": None, "field_name": "__index_level_0__", **text, "metadata": None},
+        ],
+        "attributes": {},
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+    }
+    table = pa.table(
+        {"task_index": pa.array(range(len(tasks)), pa.int64()), "__index_level_0__": pa.array(tasks, pa.large_string())}
+    )
     pq.write_table(table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)}), path)
 
 
@@ -350,13 +377,22 @@ def write_lerobot_dataset(
     if image_storage not in ("image", "video"):
         raise DatasetError(f"image_storage must be 'image' or 'video', got {image_storage!r}")
     if root.exists() and (not root.is_dir() or (any(root.iterdir()) and not overwrite)):
-        raise DatasetError(f"refusing to overwrite {root}: it exists and is not an empty folder "
-                           f"(pass overwrite=True to replace it)")
+        raise DatasetError(
+            f"refusing to overwrite {root}: it exists and is not an empty folder (pass overwrite=True to replace it)"
+        )
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
     try:
-        writer = _DatasetWriter(tmp, fps, image_storage, video_codec, extra_features or {}, chunks_size,
-                                data_files_size_in_mb, video_files_size_in_mb)
+        writer = _DatasetWriter(
+            tmp,
+            fps,
+            image_storage,
+            video_codec,
+            extra_features or {},
+            chunks_size,
+            data_files_size_in_mb,
+            video_files_size_in_mb,
+        )
         for raw in episodes:
             writer.add(raw)
         writer.finish(robot_type)
@@ -376,11 +412,24 @@ def write_lerobot_dataset(
 class _DatasetWriter:
     """Streams episodes into a v3.0 folder: frames and videos as they come, the metadata at the end."""
 
-    def __init__(self, root: Path, fps: int, image_storage: str, video_codec: str,
-                 extra_features: dict[str, dict], chunks_size: int, data_mb: float, video_mb: float):
+    def __init__(
+        self,
+        root: Path,
+        fps: int,
+        image_storage: str,
+        video_codec: str,
+        extra_features: dict[str, dict],
+        chunks_size: int,
+        data_mb: float,
+        video_mb: float,
+    ):
         self.root, self.fps, self.image_storage, self.video_codec = root, fps, image_storage, video_codec
         self.extra_features, self.chunks_size, self.data_mb, self.video_mb = (
-            extra_features, chunks_size, data_mb, video_mb)
+            extra_features,
+            chunks_size,
+            data_mb,
+            video_mb,
+        )
         self.features: dict[str, dict] = {}  # info.json features, fixed by the first episode
         self.tasks: dict[str, int] = {}  # task string -> task_index, in order of first appearance
         self.rows: list[dict] = []  # meta/episodes rows
@@ -389,16 +438,16 @@ class _DatasetWriter:
         self.total = 0  # frames written so far
 
     def _start(self, ep: dict[str, np.ndarray]) -> None:
-        self.features = _infer_features(ep, self.image_storage) | {
-            k: dict(v) for k, v in self.extra_features.items()}
+        self.features = _infer_features(ep, self.image_storage) | {k: dict(v) for k, v in self.extra_features.items()}
         self.columns = {k: f for k, f in self.features.items() if f["dtype"] != "video"}  # in the parquet
         hf = json.dumps({"info": {"features": {k: _hf_feature(f) for k, f in self.columns.items()}}})
-        self.schema = pa.schema([(k, _arrow_type(f)) for k, f in self.columns.items()],
-                                metadata={"huggingface": hf})
+        self.schema = pa.schema([(k, _arrow_type(f)) for k, f in self.columns.items()], metadata={"huggingface": hf})
         self.data_files = _DataFiles(self.root, self.schema, self.data_mb, self.chunks_size)
-        self.videos = {k: _VideoFiles(self.root, k, self.fps, self.video_codec, self.video_mb,
-                                      self.chunks_size)
-                       for k, f in self.features.items() if f["dtype"] == "video"}
+        self.videos = {
+            k: _VideoFiles(self.root, k, self.fps, self.video_codec, self.video_mb, self.chunks_size)
+            for k, f in self.features.items()
+            if f["dtype"] == "video"
+        }
 
     def add(self, raw: Mapping[str, Any]) -> None:
         e = len(self.rows)
@@ -410,21 +459,39 @@ class _DatasetWriter:
             raise DatasetError(f"episode {e}: columns {sorted(ep)} differ from episode 0's {expected}")
         for key, x in ep.items():
             if (list(x.shape[1:]) or [1]) != self.features[key]["shape"]:
-                raise DatasetError(f"episode {e}: {key!r} has shape {list(x.shape[1:])} per frame, "
-                                   f"the dataset has {self.features[key]['shape']}")
+                raise DatasetError(
+                    f"episode {e}: {key!r} has shape {list(x.shape[1:])} per frame, "
+                    f"the dataset has {self.features[key]['shape']}"
+                )
         T, t = len(ep["observation.state"]), np.arange(len(ep["observation.state"]))
         task_index = self.tasks.setdefault(raw["task"], len(self.tasks))
-        ep |= {"timestamp": t / self.fps, "frame_index": t, "episode_index": np.full(T, e),
-               "index": self.total + t, "task_index": np.full(T, task_index)}
+        ep |= {
+            "timestamp": t / self.fps,
+            "frame_index": t,
+            "episode_index": np.full(T, e),
+            "index": self.total + t,
+            "task_index": np.full(T, task_index),
+        }
 
         table = pa.table({k: _arrow_column(ep[k], f) for k, f in self.columns.items()}, schema=self.schema)
         chunk, file = self.data_files.write(table)
-        row = {"episode_index": e, "tasks": [raw["task"]], "length": T, "data/chunk_index": chunk,
-               "data/file_index": file, "dataset_from_index": self.total, "dataset_to_index": self.total + T}
+        row = {
+            "episode_index": e,
+            "tasks": [raw["task"]],
+            "length": T,
+            "data/chunk_index": chunk,
+            "data/file_index": file,
+            "dataset_from_index": self.total,
+            "dataset_to_index": self.total + T,
+        }
         for key, video in self.videos.items():
             v_chunk, v_file, from_ts, to_ts = video.write(ep[key])
-            row |= {f"videos/{key}/chunk_index": v_chunk, f"videos/{key}/file_index": v_file,
-                    f"videos/{key}/from_timestamp": from_ts, f"videos/{key}/to_timestamp": to_ts}
+            row |= {
+                f"videos/{key}/chunk_index": v_chunk,
+                f"videos/{key}/file_index": v_file,
+                f"videos/{key}/from_timestamp": from_ts,
+                f"videos/{key}/to_timestamp": to_ts,
+            }
         for key, stats in self._episode_stats(ep, T).items():
             row |= {f"stats/{key}/{name}": v for name, v in _as_lists(stats).items()}
         self.rows.append(row | {"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
@@ -451,23 +518,38 @@ class _DatasetWriter:
         for key, video in self.videos.items():
             video.close()
             self.features[key]["info"] = video.info()
-        stats = {k: _histogram_stats(self.hists[k], self.total) if k in self.hists
-                 else _numeric_stats(np.concatenate(self.numeric[k])) for k in self.features}
+        stats = {
+            k: _histogram_stats(self.hists[k], self.total)
+            if k in self.hists
+            else _numeric_stats(np.concatenate(self.numeric[k]))
+            for k in self.features
+        }
         meta = self.root / "meta"
         (meta / "episodes/chunk-000").mkdir(parents=True)
         pq.write_table(pa.Table.from_pylist(self.rows), meta / "episodes/chunk-000/file-000.parquet")
         _write_tasks(meta / "tasks.parquet", list(self.tasks))
         n = len(self.rows)
-        info = {"codebase_version": "v3.0", "robot_type": robot_type, "total_episodes": n,
-                "total_frames": self.total, "total_tasks": len(self.tasks), "chunks_size": self.chunks_size,
-                "data_files_size_in_mb": self.data_mb, "video_files_size_in_mb": self.video_mb,
-                "fps": self.fps, "splits": {"train": f"0:{n}"}, "data_path": DATA_PATH,
-                "video_path": VIDEO_PATH if self.videos else None, "features": self.features}
+        info = {
+            "codebase_version": "v3.0",
+            "robot_type": robot_type,
+            "total_episodes": n,
+            "total_frames": self.total,
+            "total_tasks": len(self.tasks),
+            "chunks_size": self.chunks_size,
+            "data_files_size_in_mb": self.data_mb,
+            "video_files_size_in_mb": self.video_mb,
+            "fps": self.fps,
+            "splits": {"train": f"0:{n}"},
+            "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH if self.videos else None,
+            "features": self.features,
+        }
         (meta / "info.json").write_text(json.dumps(info, indent=4))
         (meta / "stats.json").write_text(json.dumps({k: _as_lists(s) for k, s in stats.items()}, indent=4))
 
 
 # -- reader --
+
 
 def _read_json(path: Path, lines: bool = False) -> Any:
     """A JSON file, or with lines=True a JSON-lines file as a list."""
@@ -489,8 +571,9 @@ def _read_info(root: Path) -> dict:
         if not isinstance(info, dict) or key not in info:
             raise DatasetError(f"{path} has no {key!r} entry")
     if info["codebase_version"] not in ("v3.0", "v2.1", "v2.0"):
-        raise DatasetError(f"{path}: unsupported codebase_version {info['codebase_version']!r} "
-                           f"(readable: v3.0, v2.1, v2.0)")
+        raise DatasetError(
+            f"{path}: unsupported codebase_version {info['codebase_version']!r} (readable: v3.0, v2.1, v2.0)"
+        )
     return info
 
 
@@ -518,26 +601,48 @@ def _episode_refs(root: Path, info: dict, video_keys: list[str]) -> list[dict]:
         if not files:
             raise DatasetError(f"no episode table meta/episodes/chunk-*/file-*.parquet in {root}")
         columns = ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index"]
-        columns += [f"videos/{k}/{c}" for k in video_keys
-                    for c in ("chunk_index", "file_index", "from_timestamp")]
+        columns += [f"videos/{k}/{c}" for k in video_keys for c in ("chunk_index", "file_index", "from_timestamp")]
         for row in (r for path in files for r in _read_table(path, columns).to_pylist()):
-            data = info["data_path"].format(chunk_index=row["data/chunk_index"],
-                                            file_index=row["data/file_index"])
-            videos = {k: (root / info["video_path"].format(video_key=k,
-                                                           chunk_index=row[f"videos/{k}/chunk_index"],
-                                                           file_index=row[f"videos/{k}/file_index"]),
-                          row[f"videos/{k}/from_timestamp"]) for k in video_keys}
-            refs.append({"episode_index": row["episode_index"], "task": (row["tasks"] or [""])[0],
-                         "length": row["length"], "data": root / data, "videos": videos})
+            data = info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+            videos = {
+                k: (
+                    root
+                    / info["video_path"].format(
+                        video_key=k,
+                        chunk_index=row[f"videos/{k}/chunk_index"],
+                        file_index=row[f"videos/{k}/file_index"],
+                    ),
+                    row[f"videos/{k}/from_timestamp"],
+                )
+                for k in video_keys
+            }
+            refs.append(
+                {
+                    "episode_index": row["episode_index"],
+                    "task": (row["tasks"] or [""])[0],
+                    "length": row["length"],
+                    "data": root / data,
+                    "videos": videos,
+                }
+            )
     else:  # v2.x: one parquet and one mp4 per episode, each starting at time 0
         for row in _read_json(root / "meta" / "episodes.jsonl", lines=True):
             e = row["episode_index"]
             chunk = e // info.get("chunks_size", 1000)
             data = info["data_path"].format(episode_chunk=chunk, episode_index=e)
-            videos = {k: (root / info["video_path"].format(episode_chunk=chunk, video_key=k, episode_index=e),
-                          0.0) for k in video_keys}
-            refs.append({"episode_index": e, "task": (row.get("tasks") or [""])[0],
-                         "length": row.get("length"), "data": root / data, "videos": videos})
+            videos = {
+                k: (root / info["video_path"].format(episode_chunk=chunk, video_key=k, episode_index=e), 0.0)
+                for k in video_keys
+            }
+            refs.append(
+                {
+                    "episode_index": e,
+                    "task": (row.get("tasks") or [""])[0],
+                    "length": row.get("length"),
+                    "data": root / data,
+                    "videos": videos,
+                }
+            )
     return sorted(refs, key=lambda r: r["episode_index"])
 
 
@@ -568,15 +673,17 @@ def _episode_rows(episode_col: np.ndarray, frame_col: np.ndarray, ref: dict, pat
         raise DatasetError(f"{path}: no frames of episode {e}")
     gaps = np.flatnonzero(np.diff(rows) != 1)
     if len(gaps):
-        raise DatasetError(f"{path}: frames of episode {e} are not contiguous: "
-                           f"rows {rows[gaps[0]]} and {rows[gaps[0] + 1]} are apart")
+        raise DatasetError(
+            f"{path}: frames of episode {e} are not contiguous: rows {rows[gaps[0]]} and {rows[gaps[0] + 1]} are apart"
+        )
     wrong = np.flatnonzero(frame_col[rows] != np.arange(len(rows)))
     if len(wrong):
-        raise DatasetError(f"{path}: frames of episode {e} are not contiguous: its frame {wrong[0]} "
-                           f"has frame_index {frame_col[rows[wrong[0]]]}")
+        raise DatasetError(
+            f"{path}: frames of episode {e} are not contiguous: its frame {wrong[0]} "
+            f"has frame_index {frame_col[rows[wrong[0]]]}"
+        )
     if ref["length"] is not None and len(rows) != ref["length"]:
-        raise DatasetError(f"{path}: episode {e} has {len(rows)} frames, "
-                           f"its episode metadata says {ref['length']}")
+        raise DatasetError(f"{path}: episode {e} has {len(rows)} frames, its episode metadata says {ref['length']}")
     return slice(int(rows[0]), int(rows[-1]) + 1)
 
 
@@ -597,8 +704,9 @@ def _decode_pngs(column: pa.ChunkedArray, key: str, shape: list[int], e: int, pa
         except (OSError, ValueError) as err:
             raise DatasetError(f"{path}: cannot decode {key!r} of episode {e}, frame {t}: {err}") from None
         if frame.shape != out.shape[1:]:
-            raise DatasetError(f"{path}: {key!r} of episode {e}, frame {t} is {frame.shape}, "
-                               f"meta/info.json says {tuple(shape)}")
+            raise DatasetError(
+                f"{path}: {key!r} of episode {e}, frame {t} is {frame.shape}, meta/info.json says {tuple(shape)}"
+            )
         out[t] = frame
     return out
 
@@ -622,8 +730,9 @@ def _decode_video(path: Path, key: str, e: int) -> tuple[np.ndarray, np.ndarray]
     return np.stack(frames), np.asarray(times)
 
 
-def _frames_at(video: tuple[np.ndarray, np.ndarray], query: np.ndarray, fps: float, path: Path, key: str,
-               e: int) -> np.ndarray:
+def _frames_at(
+    video: tuple[np.ndarray, np.ndarray], query: np.ndarray, fps: float, path: Path, key: str, e: int
+) -> np.ndarray:
     """For each query time (T,), the nearest decoded frame, which must lie within 1 / (2 fps)."""
     frames, times = video
     after = np.searchsorted(times, query).clip(0, len(times) - 1)  # (T,) first frame at or after
@@ -632,10 +741,12 @@ def _frames_at(video: tuple[np.ndarray, np.ndarray], query: np.ndarray, fps: flo
     far = np.flatnonzero(np.abs(times[j] - query) > 0.5 / fps)
     if len(far):
         t = far[0]
-        raise DatasetError(f"video file {path} has no frame at {query[t]:.3f} s for {key!r} of episode {e}, "
-                           f"frame {t} (nearest: {times[j[t]]:.3f} s)")
+        raise DatasetError(
+            f"video file {path} has no frame at {query[t]:.3f} s for {key!r} of episode {e}, "
+            f"frame {t} (nearest: {times[j[t]]:.3f} s)"
+        )
     if len(j) and np.all(np.diff(j) == 1):  # the usual case: a run of frames, returned as a view
-        return frames[j[0]:j[-1] + 1]
+        return frames[j[0] : j[-1] + 1]
     return frames[j]
 
 
@@ -664,8 +775,7 @@ def load_lerobot_dataset(
     extra = [phase_key] if phase_key else []
     for key in (state_key, action_key, *image_keys, *extra):
         if key not in features:
-            raise DatasetError(f"{root / 'meta/info.json'}: no feature {key!r} "
-                               f"(features: {', '.join(features)})")
+            raise DatasetError(f"{root / 'meta/info.json'}: no feature {key!r} (features: {', '.join(features)})")
     png_keys = [k for k in image_keys if features[k]["dtype"] == "image"]
     refs = _episode_refs(root, info, [k for k in image_keys if features[k]["dtype"] == "video"])
     by_file: dict[Path, list[dict]] = {}
@@ -675,8 +785,9 @@ def load_lerobot_dataset(
     videos: dict[Path, tuple[np.ndarray, np.ndarray]] = {}  # decoded mp4 files, shared by their episodes
     episodes = []
     for path, file_refs in by_file.items():
-        table = _read_table(path, [state_key, action_key, "episode_index", "frame_index", *png_keys, *extra],
-                            optional=("timestamp",))
+        table = _read_table(
+            path, [state_key, action_key, "episode_index", "frame_index", *png_keys, *extra], optional=("timestamp",)
+        )
         state = _matrix(table, state_key, features[state_key]["shape"][0], path)  # (N, d_s)
         action = _matrix(table, action_key, features[action_key]["shape"][0], path)  # (N, d_a)
         episode_col, frame_col = table["episode_index"].to_numpy(), table["frame_index"].to_numpy()  # (N,)

@@ -66,8 +66,8 @@ def to_labels(p_or_labels) -> np.ndarray:
 def phase_accuracy(z, z_hat, valid) -> tuple[float, np.ndarray]:
     """Mean of [z_hat = z] over valid positions, and the same per horizon h = 1..H ((H,), NaN if empty)."""
     z, z_hat, valid = np.asarray(z), np.asarray(z_hat), np.asarray(valid, bool)
-    hit = (z == z_hat) & valid                                     # (N, H)
-    n_valid = valid.sum(0)                                         # (H,)
+    hit = (z == z_hat) & valid  # (N, H)
+    n_valid = valid.sum(0)  # (H,)
     overall = hit.sum() / valid.sum() if valid.any() else np.nan
     per_h = np.where(n_valid > 0, hit.sum(0) / np.maximum(n_valid, 1), np.nan)  # (H,)
     return float(overall), per_h
@@ -84,9 +84,9 @@ def confusion_matrix(z, z_hat, valid, K: int) -> np.ndarray:
 def macro_f1(z, z_hat, valid, K: int) -> tuple[float, np.ndarray]:
     """Macro-F1 over the classes present in z or z_hat (valid positions), and F1 per class ((K,), NaN if absent)."""
     cm = confusion_matrix(z, z_hat, valid, K)
-    tp = np.diag(cm).astype(float)                                 # (K,)
-    fp, fn = cm.sum(0) - tp, cm.sum(1) - tp                        # predicted-but-wrong, missed
-    denom = 2 * tp + fp + fn                                       # 0 only when k is absent from both
+    tp = np.diag(cm).astype(float)  # (K,)
+    fp, fn = cm.sum(0) - tp, cm.sum(1) - tp  # predicted-but-wrong, missed
+    denom = 2 * tp + fp + fn  # 0 only when k is absent from both
     f1 = np.full(K, np.nan)
     f1[denom > 0] = 2 * tp[denom > 0] / denom[denom > 0]
     return (float(np.nanmean(f1)) if (denom > 0).any() else np.nan), f1
@@ -94,9 +94,9 @@ def macro_f1(z, z_hat, valid, K: int) -> tuple[float, np.ndarray]:
 
 def transitions(labels, valid) -> list[tuple[int, int, int]]:
     """(from, to, boundary position h) for each change of label over one window's valid positions."""
-    h = np.flatnonzero(np.asarray(valid, bool))                     # valid positions, 0-based
+    h = np.flatnonzero(np.asarray(valid, bool))  # valid positions, 0-based
     s = np.asarray(labels)[h]
-    change = np.flatnonzero(s[1:] != s[:-1]) + 1                   # index of the new run's start
+    change = np.flatnonzero(s[1:] != s[:-1]) + 1  # index of the new run's start
     return [(int(s[i - 1]), int(s[i]), int(h[i]) + 1) for i in change]  # 1-based position h
 
 
@@ -105,22 +105,24 @@ def transition_metrics(z, z_hat, valid) -> dict:
     type_hits, errors = [], []
     for zn, pn, vn in zip(np.asarray(z), np.asarray(z_hat), np.asarray(valid, bool)):
         true, pred = transitions(zn, vn), transitions(pn, vn)
-        if not true:                                               # no boundary: not counted
+        if not true:  # no boundary: not counted
             continue
         match = [(a, b) for a, b, _ in true] == [(a, b) for a, b, _ in pred]
         type_hits.append(match)
         if match:
             errors.append(np.mean([abs(bp - bt) for (_, _, bt), (_, _, bp) in zip(true, pred)]))
-    return {"transition_type_accuracy": float(np.mean(type_hits)) if type_hits else np.nan,
-            "transition_windows": len(type_hits),
-            "transition_timing_error": float(np.mean(errors)) if errors else np.nan,
-            "timing_windows": len(errors)}
+    return {
+        "transition_type_accuracy": float(np.mean(type_hits)) if type_hits else np.nan,
+        "transition_windows": len(type_hits),
+        "transition_timing_error": float(np.mean(errors)) if errors else np.nan,
+        "timing_windows": len(errors),
+    }
 
 
 def cross_phase(z, valid) -> np.ndarray:
     """(N,) bool: the window's ground-truth labels on its valid positions hold more than one phase."""
     z, valid = np.asarray(z), np.asarray(valid, bool)
-    first = z[np.arange(len(z)), valid.argmax(1)]                  # (N,) label at the first valid position
+    first = z[np.arange(len(z)), valid.argmax(1)]  # (N,) label at the first valid position
     return ((z != first[:, None]) & valid).any(1)
 
 
@@ -137,7 +139,7 @@ def joint_mae(a_pred, a_gt, valid, hand: int | None = -1) -> float:
     (radians). The inputs must already be unnormalized; nothing here rescales them."""
     valid, a_pred, a_gt = np.asarray(valid, bool), np.asarray(a_pred, float), np.asarray(a_gt, float)
     J = joint_dims(a_pred.shape[-1], hand)
-    err = np.abs(a_pred[..., J] - a_gt[..., J])                    # (N, H, |J|)
+    err = np.abs(a_pred[..., J] - a_gt[..., J])  # (N, H, |J|)
     return float(err[valid].mean()) if valid.any() else np.nan
 
 
@@ -170,18 +172,25 @@ def phase_metrics(z, p_or_labels, valid, K: int, full=None) -> dict:
     z, z_hat, valid = _select(full, np.asarray(z), to_labels(p_or_labels), np.asarray(valid, bool))
     acc, acc_h = phase_accuracy(z, z_hat, valid)
     f1, f1_k = macro_f1(z, z_hat, valid, K)
-    return {"accuracy": acc, "accuracy_per_h": acc_h, "macro_f1": f1, "f1_per_class": f1_k,
-            **transition_metrics(z, z_hat, valid),
-            "confusion": confusion_matrix(z, z_hat, valid, K), "windows": len(z)}
+    return {
+        "accuracy": acc,
+        "accuracy_per_h": acc_h,
+        "macro_f1": f1,
+        "f1_per_class": f1_k,
+        **transition_metrics(z, z_hat, valid),
+        "confusion": confusion_matrix(z, z_hat, valid, K),
+        "windows": len(z),
+    }
 
 
 def action_metrics(a_pred, a_gt, z, valid, full=None, hand: int | None = -1) -> dict:
     """Joint MAE (overall, cross-phase) and hand accuracy; only full windows when `full` is given."""
     a_pred, a_gt, z, valid = _select(full, a_pred, a_gt, z, np.asarray(valid, bool))
-    cross = cross_phase(z, valid)                                  # (N,) from ground truth only
-    return {"joint_mae": joint_mae(a_pred, a_gt, valid, hand),
-            "cross_phase_joint_mae": joint_mae(a_pred[cross], a_gt[cross], valid[cross], hand),
-            "hand_accuracy": hand_accuracy(a_pred, a_gt, valid, hand),
-            "windows": len(z), "cross_phase_windows": int(cross.sum())}
-
-
+    cross = cross_phase(z, valid)  # (N,) from ground truth only
+    return {
+        "joint_mae": joint_mae(a_pred, a_gt, valid, hand),
+        "cross_phase_joint_mae": joint_mae(a_pred[cross], a_gt[cross], valid[cross], hand),
+        "hand_accuracy": hand_accuracy(a_pred, a_gt, valid, hand),
+        "windows": len(z),
+        "cross_phase_windows": int(cross.sum()),
+    }

@@ -34,6 +34,7 @@ Stages (PhasePlanModel.set_stage / compute_loss): 0 = base pretraining (E + acti
 L_flow, no plan), 1 = planner (L_phase on the frozen base), 2 = action adaptation (L_flow,
 plus the method's auxiliary loss). E is frozen in stages 1 and 2 for every method.
 """
+
 from __future__ import annotations
 
 import math
@@ -48,6 +49,7 @@ BASE_PARTS = ("encoder", "expert")  # E + action expert: same key names in every
 
 
 # ----------------------------------------------------------------------------- the method table
+
 
 @dataclass(frozen=True)
 class Method:
@@ -73,6 +75,7 @@ class Method:
                     or what Sec. 4.3 says about the ablation relative to the proposed method
     identical_to    a method whose actions it must reproduce bit for bit (Ours-P: Original)
     proposed        the paper's method: the reference of every comparison"""
+
     name: str
     title: str
     group: str
@@ -104,44 +107,140 @@ class Method:
 ORDERED, HISTOGRAM = ("planner", "phaseplan"), ("planner_histogram", "histogram_film")
 METHOD_TABLE = (
     Method("original", "Original", "table1", paper=(0.044653, 0.051292, 0.90394)),
-    Method("histogram", "Future-skill histogram", "table1", aux_loss="histogram_kl",
-           paper=(0.039619, 0.046721, 0.91864)),
-    Method("ours_p", "Ours-P", "table1", planner="ordered", planner_run=ORDERED, identical_to="original",
-           paper=(0.044653, 0.051292, 0.90394)),
-    Method("phaseplan", "PhasePlan", "table1", planner="ordered", conditions="per_position", plan_input="p",
-           uses_Q=True, planner_run=ORDERED, paper=(0.034605, 0.041318, 0.93162), proposed=True),
-    Method("phase_id", "Phase ID only", "ablation", planner="ordered", conditions="per_position",
-           plan_input="argmax_p", planner_run=ORDERED, paper="higher joint error (Q adds information beyond p)"),
-    Method("unfrozen", "Unfrozen planner", "ablation", planner="ordered", conditions="per_position", plan_input="p",
-           uses_Q=True, planner_frozen=False, aux_loss="phase", planner_run=ORDERED,
-           paper="slightly higher joint error"),
-    Method("oracle", "Oracle phases", "ablation", planner="ordered", conditions="per_position",
-           plan_input="ground_truth", uses_Q=True, planner_run=ORDERED,
-           paper="lower error (upper bound); largest gap on RELEASE hand"),
-    Method("histogram_film", "Histogram FiLM (control)", "control", planner="window_histogram", conditions="global",
-           plan_input="window_histogram", planner_run=HISTOGRAM,
-           paper="not in the paper (the histogram as one global modulation)"),
+    Method(
+        "histogram", "Future-skill histogram", "table1", aux_loss="histogram_kl", paper=(0.039619, 0.046721, 0.91864)
+    ),
+    Method(
+        "ours_p",
+        "Ours-P",
+        "table1",
+        planner="ordered",
+        planner_run=ORDERED,
+        identical_to="original",
+        paper=(0.044653, 0.051292, 0.90394),
+    ),
+    Method(
+        "phaseplan",
+        "PhasePlan",
+        "table1",
+        planner="ordered",
+        conditions="per_position",
+        plan_input="p",
+        uses_Q=True,
+        planner_run=ORDERED,
+        paper=(0.034605, 0.041318, 0.93162),
+        proposed=True,
+    ),
+    Method(
+        "phase_id",
+        "Phase ID only",
+        "ablation",
+        planner="ordered",
+        conditions="per_position",
+        plan_input="argmax_p",
+        planner_run=ORDERED,
+        paper="higher joint error (Q adds information beyond p)",
+    ),
+    Method(
+        "unfrozen",
+        "Unfrozen planner",
+        "ablation",
+        planner="ordered",
+        conditions="per_position",
+        plan_input="p",
+        uses_Q=True,
+        planner_frozen=False,
+        aux_loss="phase",
+        planner_run=ORDERED,
+        paper="slightly higher joint error",
+    ),
+    Method(
+        "oracle",
+        "Oracle phases",
+        "ablation",
+        planner="ordered",
+        conditions="per_position",
+        plan_input="ground_truth",
+        uses_Q=True,
+        planner_run=ORDERED,
+        paper="lower error (upper bound); largest gap on RELEASE hand",
+    ),
+    Method(
+        "histogram_film",
+        "Histogram FiLM (control)",
+        "control",
+        planner="window_histogram",
+        conditions="global",
+        plan_input="window_histogram",
+        planner_run=HISTOGRAM,
+        paper="not in the paper (the histogram as one global modulation)",
+    ),
 )
-METHODS = {m.name: m for m in METHOD_TABLE}                          # name -> Method, table order
+METHODS = {m.name: m for m in METHOD_TABLE}  # name -> Method, table order
 PROPOSED = next(m.name for m in METHOD_TABLE if m.proposed)
 
 
 def method_table_markdown() -> str:
     """The README's method list, generated from METHOD_TABLE (a test keeps the README in step)."""
     yes = lambda b: "yes" if b else "no"  # noqa: E731
-    rows = ["| `--method` | row | planner (stage 1) | conditions the actions | with Q | planner in stage 2 "
-            "| auxiliary loss |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    rows = [
+        "| `--method` | row | planner (stage 1) | conditions the actions | with Q | planner in stage 2 "
+        "| auxiliary loss |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for m in METHOD_TABLE:
-        cond = "no" if m.conditions is None else f"{m.conditions.replace('_', ' ')}, from {m.plan_input.replace('_', ' ')}"
+        cond = (
+            "no" if m.conditions is None else f"{m.conditions.replace('_', ' ')}, from {m.plan_input.replace('_', ' ')}"
+        )
         frozen = "—" if m.planner is None else ("frozen" if m.planner_frozen else "trained")
-        rows.append(f"| `{m.name}` | {m.title} | {m.planner or '—'} | {cond} | {yes(m.uses_Q)} | {frozen} "
-                    f"| {m.aux_loss or '—'} |")
+        rows.append(
+            f"| `{m.name}` | {m.title} | {m.planner or '—'} | {cond} | {yes(m.uses_Q)} | {frozen} "
+            f"| {m.aux_loss or '—'} |"
+        )
     return "\n".join(rows)
+
+
 PAD, UNK = "<pad>", "<unk>"
-VOCAB = (PAD, UNK, "pick", "up", "grasp", "the", "a", "red", "white", "blue", "package",
-         "packages", "box", "from", "off", "conveyor", "belt", "and", "then", "place", "put",
-         "drop", "it", "in", "into", "on", "to", "basket", "bin", "wait", "for", "release",
-         "return", "home", "move", "ignore", "target", "sort")
+VOCAB = (
+    PAD,
+    UNK,
+    "pick",
+    "up",
+    "grasp",
+    "the",
+    "a",
+    "red",
+    "white",
+    "blue",
+    "package",
+    "packages",
+    "box",
+    "from",
+    "off",
+    "conveyor",
+    "belt",
+    "and",
+    "then",
+    "place",
+    "put",
+    "drop",
+    "it",
+    "in",
+    "into",
+    "on",
+    "to",
+    "basket",
+    "bin",
+    "wait",
+    "for",
+    "release",
+    "return",
+    "home",
+    "move",
+    "ignore",
+    "target",
+    "sort",
+)
 
 
 def tokenize(text, vocab=VOCAB, max_len=16):
@@ -153,53 +252,73 @@ def tokenize(text, vocab=VOCAB, max_len=16):
     ids = torch.full((len(texts), max_len), index[PAD], dtype=torch.long)
     for b, t in enumerate(texts):
         words = re.findall(r"[a-z0-9]+", t.lower())[:max_len]
-        ids[b, :len(words)] = torch.tensor([index.get(w, index[UNK]) for w in words], dtype=torch.long)
+        ids[b, : len(words)] = torch.tensor([index.get(w, index[UNK]) for w in words], dtype=torch.long)
     return ids, ids != index[PAD]
 
 
 @dataclass
 class ModelConfig:
     """Model hyper-parameters; make_config(preset, **overrides) builds one from a preset."""
-    image_size: int = 64          # side S of the square head / wrist images (pixels)
-    d_s: int = 8                  # robot-state dimension (7 joints + hand)
-    d_a: int = 8                  # action dimension (7 joint targets + hand command)
-    H: int = 16                   # action-chunk length = number of phase queries u_1..u_H
-    n_phases: int = 4             # |Z|: WAIT, ACT, RELEASE, RETURN_HOME (data.PHASES)
-    vocab: tuple = VOCAB          # instruction word vocabulary (index 0 <pad>, 1 <unk>)
-    max_tokens: int = 16          # instruction length L (tokenize's max_len)
-    d_model: int = 96             # width of the encoder, planner, plan path and action expert
-    n_heads: int = 4              # attention heads in every attention layer
-    mlp_ratio: int = 4            # MLP hidden width = mlp_ratio * d_model
-    cnn_channels: int = 32        # channels of the image CNN's hidden convolutions
-    cnn_downsample: int = 4       # stride-2 convs; tokens per view = (S / 2**cnn_downsample)**2
-    enc_layers: int = 2           # transformer layers of E over [image, state, word] tokens
-    planner_layers: int = 2       # planner layers (cross-attention to X_t + MLP)
-    expert_layers: int = 3        # action-expert blocks (self-attn, cross-attn to X_t, MLP)
+
+    image_size: int = 64  # side S of the square head / wrist images (pixels)
+    d_s: int = 8  # robot-state dimension (7 joints + hand)
+    d_a: int = 8  # action dimension (7 joint targets + hand command)
+    H: int = 16  # action-chunk length = number of phase queries u_1..u_H
+    n_phases: int = 4  # |Z|: WAIT, ACT, RELEASE, RETURN_HOME (data.PHASES)
+    vocab: tuple = VOCAB  # instruction word vocabulary (index 0 <pad>, 1 <unk>)
+    max_tokens: int = 16  # instruction length L (tokenize's max_len)
+    d_model: int = 96  # width of the encoder, planner, plan path and action expert
+    n_heads: int = 4  # attention heads in every attention layer
+    mlp_ratio: int = 4  # MLP hidden width = mlp_ratio * d_model
+    cnn_channels: int = 32  # channels of the image CNN's hidden convolutions
+    cnn_downsample: int = 4  # stride-2 convs; tokens per view = (S / 2**cnn_downsample)**2
+    enc_layers: int = 2  # transformer layers of E over [image, state, word] tokens
+    planner_layers: int = 2  # planner layers (cross-attention to X_t + MLP)
+    expert_layers: int = 3  # action-expert blocks (self-attn, cross-attn to X_t, MLP)
     planner_queries: str = "independent"  # "independent" (no query-query attention) | "interactive"
     planner_inputs: str = "full"  # "full" X_t | "state_language" (image tokens dropped)
-    method: str = "phaseplan"     # a name of METHOD_TABLE
-    num_steps: int = 10           # Euler steps of the sampler (dt = -1 / num_steps)
+    method: str = "phaseplan"  # a name of METHOD_TABLE
+    num_steps: int = 10  # Euler steps of the sampler (dt = -1 / num_steps)
     time_min_period: float = 4e-3  # sinusoidal time embedding, smallest period (pi0.5)
-    time_max_period: float = 4.0   # sinusoidal time embedding, largest period (pi0.5)
-    hist_weight: float = 1.0      # weight of KL(y || p_hat) added to L_flow (`histogram`, stage 2)
-    phase_weight: float = 1.0     # weight of L_phase added to L_flow (`unfrozen`, stage 2)
+    time_max_period: float = 4.0  # sinusoidal time embedding, largest period (pi0.5)
+    hist_weight: float = 1.0  # weight of KL(y || p_hat) added to L_flow (`histogram`, stage 2)
+    phase_weight: float = 1.0  # weight of L_phase added to L_flow (`unfrozen`, stage 2)
 
     def __post_init__(self):
         assert self.method in METHODS, f"unknown method {self.method!r}"
         assert self.planner_queries in ("independent", "interactive"), self.planner_queries
         assert self.planner_inputs in ("full", "state_language"), self.planner_inputs
-        assert self.image_size % 2 ** self.cnn_downsample == 0 and self.d_model % (2 * self.n_heads) == 0
+        assert self.image_size % 2**self.cnn_downsample == 0 and self.d_model % (2 * self.n_heads) == 0
 
 
 PRESETS = {
     # tests: a few seconds on a CPU (the datasets' 64x64 images, 16 tokens per view)
-    "tiny": dict(image_size=64, cnn_channels=8, cnn_downsample=4, max_tokens=8, d_model=32,
-                 n_heads=2, mlp_ratio=2, enc_layers=1, planner_layers=1, expert_layers=2),
+    "tiny": dict(
+        image_size=64,
+        cnn_channels=8,
+        cnn_downsample=4,
+        max_tokens=8,
+        d_model=32,
+        n_heads=2,
+        mlp_ratio=2,
+        enc_layers=1,
+        planner_layers=1,
+        expert_layers=2,
+    ),
     # the main job: trains in minutes on a 2-core CPU (64x64 images, 16 tokens per view)
     "default": dict(),
     # paper scale (GPU): larger images and widths
-    "paper": dict(image_size=224, cnn_channels=64, cnn_downsample=4, max_tokens=32, d_model=512,
-                  n_heads=8, enc_layers=6, planner_layers=4, expert_layers=6),
+    "paper": dict(
+        image_size=224,
+        cnn_channels=64,
+        cnn_downsample=4,
+        max_tokens=32,
+        d_model=512,
+        n_heads=8,
+        enc_layers=6,
+        planner_layers=4,
+        expert_layers=6,
+    ),
 }
 
 
@@ -210,10 +329,11 @@ def make_config(preset="default", **overrides) -> ModelConfig:
 
 def n_image_tokens(cfg) -> int:
     """Image tokens in X_t: head + wrist views."""
-    return 2 * (cfg.image_size // 2 ** cfg.cnn_downsample) ** 2
+    return 2 * (cfg.image_size // 2**cfg.cnn_downsample) ** 2
 
 
 # ----------------------------------------------------------------------------- building blocks
+
 
 def rms_norm(x, eps=1e-6):
     """RMSNorm without a learned scale (the adaRMSNorm modulation supplies it)."""
@@ -245,13 +365,13 @@ class Attention(nn.Module):
         return self.split(self.W_k(y)), self.split(self.W_v(y))
 
     def forward(self, x, kv, mask=None):
-        q = self.split(self.W_q(x))                                   # (B, heads, N_q, d_h)
-        k, v = kv                                                     # (B, heads, N_k, d_h)
-        scores = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])     # (B, heads, N_q, N_k)
-        if mask is not None:                                          # mask (B, N_k), True = key
+        q = self.split(self.W_q(x))  # (B, heads, N_q, d_h)
+        k, v = kv  # (B, heads, N_k, d_h)
+        scores = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])  # (B, heads, N_q, N_k)
+        if mask is not None:  # mask (B, N_k), True = key
             scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
-        out = scores.softmax(-1) @ v                                  # (B, heads, N_q, d_h)
-        return self.W_o(out.transpose(1, 2).flatten(2))               # (B, N_q, D)
+        out = scores.softmax(-1) @ v  # (B, heads, N_q, d_h)
+        return self.W_o(out.transpose(1, 2).flatten(2))  # (B, N_q, D)
 
 
 class EncoderBlock(nn.Module):
@@ -271,6 +391,7 @@ class EncoderBlock(nn.Module):
 
 # ----------------------------------------------------------------------------- E(o_t) -> X_t
 
+
 class ObservationEncoder(nn.Module):
     """E(o_t) -> X_t (Eq. 1, Sec. 2.2): image tokens of the head and wrist views (a small
     CNN shared by both views + 2-D position and learned view embeddings), one state token,
@@ -284,10 +405,10 @@ class ObservationEncoder(nn.Module):
         layers = []
         for i in range(n):
             layers += [nn.Conv2d(chans[i], chans[i + 1], 3, stride=2, padding=1), nn.GELU()]
-        self.cnn = nn.Sequential(*layers[:-1])      # last conv is the linear token projection
+        self.cnn = nn.Sequential(*layers[:-1])  # last conv is the linear token projection
         self.n_image_tokens = n_image_tokens(cfg)
         self.image_pos = nn.Parameter(0.02 * torch.randn(self.n_image_tokens // 2, D))
-        self.view_emb = nn.Parameter(0.02 * torch.randn(2, D))   # 0 = head, 1 = wrist
+        self.view_emb = nn.Parameter(0.02 * torch.randn(2, D))  # 0 = head, 1 = wrist
         self.state_proj = nn.Linear(cfg.d_s, D)
         self.word_emb = nn.Embedding(len(cfg.vocab), D)
         self.word_pos = nn.Parameter(0.02 * torch.randn(cfg.max_tokens, D))
@@ -298,25 +419,26 @@ class ObservationEncoder(nn.Module):
         self.images_visible = cfg.planner_inputs != "state_language"
 
     def image_tokens(self, image, view):
-        f = self.cnn(image)                                           # (B, D, S', S')
+        f = self.cnn(image)  # (B, D, S', S')
         return f.flatten(2).transpose(1, 2) + self.image_pos + self.view_emb[view]  # (B, S'^2, D)
 
     def forward(self, batch):
-        head = self.image_tokens(batch["head"], 0)                    # (B, N_v, D)
-        wrist = self.image_tokens(batch["wrist"], 1)                  # (B, N_v, D)
-        state = self.state_proj(batch["state"])[:, None]              # (B, 1, D)
+        head = self.image_tokens(batch["head"], 0)  # (B, N_v, D)
+        wrist = self.image_tokens(batch["wrist"], 1)  # (B, N_v, D)
+        state = self.state_proj(batch["state"])[:, None]  # (B, 1, D)
         tokens = batch["tokens"]
-        words = self.word_emb(tokens) + self.word_pos[:tokens.shape[1]]  # (B, L, D)
-        X_t = torch.cat([head, wrist, state, words], 1)               # (B, N, D)
+        words = self.word_emb(tokens) + self.word_pos[: tokens.shape[1]]  # (B, L, D)
+        X_t = torch.cat([head, wrist, state, words], 1)  # (B, N, D)
         always = torch.ones(X_t.shape[0], self.n_image_tokens + 1, dtype=torch.bool, device=X_t.device)
-        always[:, :self.n_image_tokens] = self.images_visible
-        X_mask = torch.cat([always, batch["token_mask"].bool()], 1)   # (B, N)
+        always[:, : self.n_image_tokens] = self.images_visible
+        X_mask = torch.cat([always, batch["token_mask"].bool()], 1)  # (B, N)
         for block in self.blocks:
             X_t = block(X_t, X_mask)
         return self.norm(X_t), X_mask
 
 
 # ----------------------------------------------------------------------------- planner, Eq. (3)-(4)
+
 
 class PlannerLayer(nn.Module):
     """Queries read X_t by cross-attention, then a per-token MLP. Only in interactive mode is
@@ -333,11 +455,11 @@ class PlannerLayer(nn.Module):
         self.norm_m, self.mlp = nn.RMSNorm(D, eps=1e-6), mlp(D, cfg.mlp_ratio * D, D)
 
     def forward(self, q, X_t, X_mask):
-        if self.self_attn is not None:                                # interactive ablation only
+        if self.self_attn is not None:  # interactive ablation only
             h = self.norm_s(q)
-            q = q + self.self_attn(h, self.self_attn.kv(h))           # (B, H, D)
+            q = q + self.self_attn(h, self.self_attn.kv(h))  # (B, H, D)
         q = q + self.cross_attn(self.norm_q(q), self.cross_attn.kv(self.norm_x(X_t)), X_mask)
-        return q + self.mlp(self.norm_m(q))                           # (B, H, D)
+        return q + self.mlp(self.norm_m(q))  # (B, H, D)
 
 
 class OrderedPlanner(nn.Module):
@@ -348,26 +470,26 @@ class OrderedPlanner(nn.Module):
     def __init__(self, cfg, n_queries=None):
         super().__init__()
         n = cfg.H if n_queries is None else n_queries
-        self.u = nn.Parameter(0.02 * torch.randn(n, cfg.d_model))    # (n, D) learnable phase queries
+        self.u = nn.Parameter(0.02 * torch.randn(n, cfg.d_model))  # (n, D) learnable phase queries
         self.layers = nn.ModuleList(PlannerLayer(cfg) for _ in range(cfg.planner_layers))
         self.norm = nn.RMSNorm(cfg.d_model, eps=1e-6)
-        self.W_z = nn.Linear(cfg.d_model, cfg.n_phases)              # W_z, b_z
+        self.W_z = nn.Linear(cfg.d_model, cfg.n_phases)  # W_z, b_z
         self.skip = n_image_tokens(cfg) if cfg.planner_inputs == "state_language" else 0
 
     def forward(self, X_t, X_mask):
-        X_t, X_mask = X_t[:, self.skip:], X_mask[:, self.skip:]       # "state_language": no image tokens
-        q = self.u.expand(X_t.shape[0], -1, -1)                       # (B, H, D)
+        X_t, X_mask = X_t[:, self.skip :], X_mask[:, self.skip :]  # "state_language": no image tokens
+        q = self.u.expand(X_t.shape[0], -1, -1)  # (B, H, D)
         for layer in self.layers:
             q = layer(q, X_t, X_mask)
-        Q = self.norm(q)                                              # (B, H, D) planning representations
-        return Q, self.W_z(Q)                                         # (B, H, K) logits; p = softmax
+        Q = self.norm(q)  # (B, H, D) planning representations
+        return Q, self.W_z(Q)  # (B, H, K) logits; p = softmax
 
 
 def phase_loss(logits, z, valid):
     """Eq. (4): L_phase = -(1 / Σ_t |V_t|) Σ_t Σ_{h ∈ V_t} log p_{t,h}[z_{t+h}].
     logits (B, H, K), z (B, H) long, valid (B, H) bool; invalid positions are never read."""
     z = torch.where(valid, z, torch.zeros_like(z))
-    nll = -logits.log_softmax(-1).gather(-1, z[..., None])[..., 0]   # (B, H)
+    nll = -logits.log_softmax(-1).gather(-1, z[..., None])[..., 0]  # (B, H)
     return torch.where(valid, nll, torch.zeros_like(nll)).sum() / valid.sum().clamp_min(1)
 
 
@@ -384,6 +506,7 @@ def kl_loss(y, log_p_hat):
 
 # ----------------------------------------------------------------------------- plan path, Eq. (5)-(6)
 
+
 class PlanConditioner(nn.Module):
     """Eq. (5)-(6): plan features e and the per-position modulation (gamma, beta) = f_M(e).
     gamma, beta: (B, n, expert_layers, D), one pair per action-expert block; n = H (per
@@ -393,32 +516,33 @@ class PlanConditioner(nn.Module):
         super().__init__()
         D, self.n_layers = cfg.d_model, cfg.expert_layers
         self.E_z = nn.Parameter(0.02 * torch.randn(cfg.n_phases, D))  # (K, D) phase embedding matrix
-        self.W_Q = nn.Linear(D, D) if use_Q else None                  # phase_id / histogram_film: no Q
+        self.W_Q = nn.Linear(D, D) if use_Q else None  # phase_id / histogram_film: no Q
         self.W_P = nn.Linear(D, D)
-        self.f_M = mlp(D, D, 2 * self.n_layers * D)                    # f_{θ_M}, applied per position
-        nn.init.zeros_(self.f_M[-1].weight)                            # final projection zero-initialised:
-        nn.init.zeros_(self.f_M[-1].bias)                              # gamma = beta = 0 at the start
+        self.f_M = mlp(D, D, 2 * self.n_layers * D)  # f_{θ_M}, applied per position
+        nn.init.zeros_(self.f_M[-1].weight)  # final projection zero-initialised:
+        nn.init.zeros_(self.f_M[-1].bias)  # gamma = beta = 0 at the start
 
     def plan_feature(self, Q, p):
-        e_bar = p @ self.E_z                                          # Eq. (5): e_bar = E_z^T p   (B, n, D)
+        e_bar = p @ self.E_z  # Eq. (5): e_bar = E_z^T p   (B, n, D)
         if self.W_Q is None:
-            return self.W_P(e_bar)                                    # (B, n, D)
+            return self.W_P(e_bar)  # (B, n, D)
         # Eq. (5): e_{t,h} = W_Q Q_{t,h} + W_P E_z^T p_{t,h}
-        return self.W_Q(Q) + self.W_P(e_bar)                          # (B, n, D)
+        return self.W_Q(Q) + self.W_P(e_bar)  # (B, n, D)
 
     def forward(self, Q, p):
-        e = self.plan_feature(Q, p)                                   # (B, n, D)
+        e = self.plan_feature(Q, p)  # (B, n, D)
         gamma, beta = self.f_M(e).unflatten(-1, (2, self.n_layers, -1)).unbind(2)  # Eq. (6)  (B, n, L, D)
         return gamma, beta
 
 
 # ----------------------------------------------------------------------------- action expert, flow matching
 
+
 def sinusoidal_time_embedding(tau, dim, min_period=4e-3, max_period=4.0):
     """pi0/pi0.5 sine-cosine embedding of the flow time tau: (B,) -> (B, dim)."""
     fraction = torch.linspace(0.0, 1.0, dim // 2, device=tau.device, dtype=tau.dtype)
-    period = min_period * (max_period / min_period) ** fraction      # (dim / 2,)
-    angle = tau[:, None] * (2 * math.pi / period)[None]               # (B, dim / 2)
+    period = min_period * (max_period / min_period) ** fraction  # (dim / 2,)
+    angle = tau[:, None] * (2 * math.pi / period)[None]  # (B, dim / 2)
     return torch.cat([angle.sin(), angle.cos()], -1)
 
 
@@ -437,8 +561,8 @@ class AdaRMSNorm(nn.Module):
 
     def forward(self, x, c, gamma=None, beta=None):
         scale, shift, *gate = self.mod(c)[:, None].chunk(self.n, -1)  # (B, 1, D) each
-        if gamma is not None:                                         # per position h (or global)
-            scale, shift = scale + gamma, shift + beta                # (B, H, D)
+        if gamma is not None:  # per position h (or global)
+            scale, shift = scale + gamma, shift + beta  # (B, H, D)
         return modulate(x, scale, shift), (gate[0] if gate else None)  # Eq. (7)
 
 
@@ -456,15 +580,15 @@ class ExpertBlock(nn.Module):
 
     def prefix_kv(self, X_t):
         """Keys/values of the prefix: they depend on X_t only, so once per chunk."""
-        return self.cross_attn.kv(self.prefix_norm(X_t))              # 2 x (B, heads, N, d_h)
+        return self.cross_attn.kv(self.prefix_norm(X_t))  # 2 x (B, heads, N, d_h)
 
     def forward(self, x, c, kv, X_mask, gamma=None, beta=None):
         h, g = self.norm1(x, c, gamma, beta)
-        x = x + g * self.self_attn(h, self.self_attn.kv(h))           # (B, H, D)
+        x = x + g * self.self_attn(h, self.self_attn.kv(h))  # (B, H, D)
         h, g = self.norm2(x, c, gamma, beta)
-        x = x + g * self.cross_attn(h, kv, X_mask)                    # (B, H, D)
+        x = x + g * self.cross_attn(h, kv, X_mask)  # (B, H, D)
         h, g = self.norm3(x, c, gamma, beta)
-        return x + g * self.mlp(h)                                    # (B, H, D)
+        return x + g * self.mlp(h)  # (B, H, D)
 
 
 class ActionExpert(nn.Module):
@@ -492,13 +616,13 @@ class ActionExpert(nn.Module):
         return F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(t))))  # (B, D)
 
     def forward(self, x_tau, tau, kv, X_mask, gamma=None, beta=None):
-        x = self.action_in(x_tau) + self.pos_emb                      # (B, H, D) action tokens x_{t,h}
-        c = self.time_condition(tau)                                  # (B, D)
+        x = self.action_in(x_tau) + self.pos_emb  # (B, H, D) action tokens x_{t,h}
+        c = self.time_condition(tau)  # (B, D)
         for l, block in enumerate(self.blocks):
-            g_l = None if gamma is None else gamma[:, :, l]           # (B, H or 1, D)
+            g_l = None if gamma is None else gamma[:, :, l]  # (B, H or 1, D)
             b_l = None if beta is None else beta[:, :, l]
             x = block(x, c, kv[l], X_mask, g_l, b_l)
-        v_t = self.action_out(self.final_norm(x, c)[0])               # (B, H, d_a)
+        v_t = self.action_out(self.final_norm(x, c)[0])  # (B, H, d_a)
         return v_t, x
 
 
@@ -506,21 +630,21 @@ def sample_tau(n, generator=None, device=None):
     """tau ~ Beta(1.5, 1) * 0.999 + 0.001 (pi0/pi0.5). Beta(a, 1) has CDF x^a, so U^(1/a)
     with U ~ U[0, 1) samples it exactly (and honours a torch.Generator)."""
     U = torch.rand(n, generator=generator, device=device)
-    return U.pow(1 / 1.5) * 0.999 + 0.001                            # (n,) in [0.001, 1]
+    return U.pow(1 / 1.5) * 0.999 + 0.001  # (n,) in [0.001, 1]
 
 
 def flow_interpolate(A, eps, tau):
     """Returns x_tau and the target velocity u_t for chunk A (B, H, d_a), noise eps, tau (B,)."""
-    tau = tau[:, None, None]                                          # (B, 1, 1)
+    tau = tau[:, None, None]  # (B, 1, 1)
     # pi0/pi0.5 code convention, OPPOSITE of the pi0 paper's notation: tau = 1 is noise, tau = 0 data
-    x_tau = tau * eps + (1 - tau) * A                                 # (B, H, d_a)
-    u_t = eps - A                                                     # (B, H, d_a)
+    x_tau = tau * eps + (1 - tau) * A  # (B, H, d_a)
+    u_t = eps - A  # (B, H, d_a)
     return x_tau, u_t
 
 
 def flow_loss(v_t, u_t, valid):
     """L_flow = mean over valid positions (and action dims) of ||v_θ(x_tau, tau, o_t) - u_t||^2."""
-    err = (v_t - u_t).pow(2).mean(-1)                                 # (B, H)
+    err = (v_t - u_t).pow(2).mean(-1)  # (B, H)
     return torch.where(valid, err, torch.zeros_like(err)).sum() / valid.sum().clamp_min(1)
 
 
@@ -531,11 +655,12 @@ def euler_sample(velocity, eps, num_steps=10):
     x = eps
     for i in range(num_steps):
         tau = torch.full((x.shape[0],), 1.0 + i * dt, device=x.device, dtype=x.dtype)  # (B,)
-        x = x + dt * velocity(x, tau)                                 # (B, H, d_a)
+        x = x + dt * velocity(x, tau)  # (B, H, d_a)
     return x
 
 
 # ----------------------------------------------------------------------------- the policy and its methods
+
 
 class PhasePlanModel(nn.Module):
     """The base policy (encoder E, action expert) plus the parts of cfg.method:
@@ -565,7 +690,7 @@ class PhasePlanModel(nn.Module):
         # Method parts draw their initialisation from a fork of the CPU generator, so the
         # global random state after construction (hence later noise) is the same for all methods.
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(int(torch.randint(0, 2 ** 62, ())) + 1)
+            torch.manual_seed(int(torch.randint(0, 2**62, ())) + 1)
             self.planner = OrderedPlanner(cfg) if m.planner == "ordered" else None
             self.hist_planner = OrderedPlanner(cfg, n_queries=1) if m.planner == "window_histogram" else None
             self.hist_aux = mlp(D, D, cfg.n_phases) if m.aux_loss == "histogram_kl" else None
@@ -615,17 +740,17 @@ class PhasePlanModel(nn.Module):
             return None, None
         if m.conditions == "global":
             logits = (self.hist_planner(X_t, X_mask) if plan is None else plan)[1]
-            y_hat = logits.softmax(-1)                                # (B, 1, K) window histogram
-            return self.plan_cond(None, y_hat)                        # one global modulation
+            y_hat = logits.softmax(-1)  # (B, 1, K) window histogram
+            return self.plan_cond(None, y_hat)  # one global modulation
         Q, logits = self.planner(X_t, X_mask) if plan is None else plan  # Eq. (3)  (B, H, D), (B, H, K)
         if m.plan_input == "argmax_p":
-            p = F.one_hot(logits.argmax(-1), K).to(Q.dtype)           # (B, H, K) one-hot of argmax p
+            p = F.one_hot(logits.argmax(-1), K).to(Q.dtype)  # (B, H, K) one-hot of argmax p
         elif m.plan_input == "ground_truth":
-            z = batch["phase"].clamp(0, K - 1)                        # padding labels (e.g. -1) -> 0
-            p = F.one_hot(z, K).to(Q.dtype)                           # (B, H, K) ground-truth phases
+            z = batch["phase"].clamp(0, K - 1)  # padding labels (e.g. -1) -> 0
+            p = F.one_hot(z, K).to(Q.dtype)  # (B, H, K) ground-truth phases
         else:
-            p = logits.softmax(-1)                                    # (B, H, K) p_{t,h}
-        return self.plan_cond(Q, p)                                   # Eq. (5)-(6)
+            p = logits.softmax(-1)  # (B, H, K) p_{t,h}
+        return self.plan_cond(Q, p)  # Eq. (5)-(6)
 
     # -- training
     @torch.no_grad()
@@ -635,11 +760,11 @@ class PhasePlanModel(nn.Module):
         Q and logits (histogram_film: its one-query head). compute_loss reads these keys from
         a batch instead of recomputing them."""
         assert stage in (1, 2), "E trains in stage 0: nothing to cache"
-        X_t, X_mask = self.encoder(batch)                             # (B, N, D), (B, N)
+        X_t, X_mask = self.encoder(batch)  # (B, N, D), (B, N)
         out = {"X_t": X_t, "X_mask": X_mask}
         if stage == 2 and self.method.reads_frozen_plan:
             planner = self.planner if self.planner is not None else self.hist_planner
-            out["Q"], out["logits"] = planner(X_t, X_mask)            # (B, n, D), (B, n, K)
+            out["Q"], out["logits"] = planner(X_t, X_mask)  # (B, n, D), (B, n, K)
         return out
 
     def compute_loss(self, batch, stage, generator=None):
@@ -650,25 +775,25 @@ class PhasePlanModel(nn.Module):
         then used instead of running E (stages 1-2) and the frozen planner (stage 2)."""
         m, cfg = self.method, self.cfg
         valid, z = batch["valid"].bool(), batch["phase"]
-        if "X_t" in batch and stage > 0:                              # precomputed: E is frozen
+        if "X_t" in batch and stage > 0:  # precomputed: E is frozen
             X_t, X_mask = batch["X_t"], batch["X_mask"].bool()
         else:
-            X_t, X_mask = self.encoder(batch)                         # (B, N, D), (B, N)
+            X_t, X_mask = self.encoder(batch)  # (B, N, D), (B, N)
         if stage == 1:
             if self.planner is not None:
                 L_phase = phase_loss(self.planner(X_t, X_mask)[1], z, valid)  # Eq. (4)
                 return {"loss": L_phase, "phase": L_phase}
             if self.hist_planner is not None:
-                y = phase_histogram(z, valid, cfg.n_phases)           # (B, K)
+                y = phase_histogram(z, valid, cfg.n_phases)  # (B, K)
                 L_hist = kl_loss(y, self.hist_planner(X_t, X_mask)[1][:, 0].log_softmax(-1))
                 return {"loss": L_hist, "hist": L_hist}
             raise ValueError(f"method {m.name!r} has no stage 1")
-        A = batch["actions"]                                          # (B, H, d_a)
-        tau = sample_tau(A.shape[0], generator, A.device)             # (B,)
+        A = batch["actions"]  # (B, H, d_a)
+        tau = sample_tau(A.shape[0], generator, A.device)  # (B,)
         eps = torch.randn(A.shape, generator=generator, device=A.device, dtype=A.dtype)
         x_tau, u_t = flow_interpolate(A, eps, tau)
-        connected = stage == 2 and m.conditions == "per_position"     # the ordered plan reaches the actions
-        if stage == 2 and "Q" in batch and m.reads_frozen_plan:        # precomputed frozen plan
+        connected = stage == 2 and m.conditions == "per_position"  # the ordered plan reaches the actions
+        if stage == 2 and "Q" in batch and m.reads_frozen_plan:  # precomputed frozen plan
             plan = (batch["Q"], batch["logits"])
         else:
             plan = self.planner(X_t, X_mask) if connected else None  # Eq. (3); ours_p: not connected
@@ -678,13 +803,13 @@ class PhasePlanModel(nn.Module):
         out = {"flow": L_flow}
         loss = L_flow
         if stage == 2 and m.aux_loss == "histogram_kl":
-            w = valid[..., None].to(x.dtype)                          # (B, H, 1)
-            pooled = (x * w).sum(1) / w.sum(1).clamp_min(1)           # (B, D) mean over valid tokens
-            y = phase_histogram(z, valid, cfg.n_phases)               # (B, K)
+            w = valid[..., None].to(x.dtype)  # (B, H, 1)
+            pooled = (x * w).sum(1) / w.sum(1).clamp_min(1)  # (B, D) mean over valid tokens
+            y = phase_histogram(z, valid, cfg.n_phases)  # (B, K)
             out["hist"] = kl_loss(y, self.hist_aux(pooled).log_softmax(-1))
             loss = loss + cfg.hist_weight * out["hist"]
         if stage == 2 and m.aux_loss == "phase":
-            out["phase"] = phase_loss(plan[1], z, valid)              # Eq. (4)
+            out["phase"] = phase_loss(plan[1], z, valid)  # Eq. (4)
             loss = loss + cfg.phase_weight * out["phase"]
         out["loss"] = loss
         return out
@@ -705,20 +830,21 @@ class PhasePlanModel(nn.Module):
         planner (histogram_film: its histogram (B, 1, K); None without a planner)."""
         s = batch["state"]
         shape = (s.shape[0], self.cfg.H, self.cfg.d_a)
-        eps = noise if noise is not None else torch.randn(
-            shape, generator=generator, device=s.device, dtype=s.dtype)  # (B, H, d_a) eps ~ N(0, I)
+        eps = (
+            noise if noise is not None else torch.randn(shape, generator=generator, device=s.device, dtype=s.dtype)
+        )  # (B, H, d_a) eps ~ N(0, I)
         p = None
         if cached or with_plan:
-            X_t, X_mask = self.encoder(batch)                         # once per chunk
+            X_t, X_mask = self.encoder(batch)  # once per chunk
             planner = self.planner if self.planner is not None else self.hist_planner
             plan = planner(X_t, X_mask) if planner is not None else None  # Eq. (3), once per chunk
             p = plan[1].softmax(-1) if plan is not None else None
         if cached:
-            kv = self.expert.prefix_kv(X_t)                           # once per chunk
+            kv = self.expert.prefix_kv(X_t)  # once per chunk
             gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan)  # once per chunk
             velocity = lambda x, tau: self.expert(x, tau, kv, X_mask, gamma, beta)[0]  # noqa: E731
         else:
-            velocity = lambda x, tau: self.velocity(batch, x, tau)    # noqa: E731
+            velocity = lambda x, tau: self.velocity(batch, x, tau)  # noqa: E731
         A = euler_sample(velocity, eps, self.cfg.num_steps)
         return (A, p) if with_plan else A
 
@@ -730,12 +856,13 @@ def random_batch(cfg, batch_size=2, generator=None):
     texts = ["pick the red package from the conveyor and place it in the blue basket", "pick the red package"]
     tokens, token_mask = tokenize([texts[b % 2] for b in range(B)], cfg.vocab, cfg.max_tokens)
     valid = torch.ones(B, cfg.H, dtype=torch.bool)
-    valid[0, cfg.H // 2:] = False
+    valid[0, cfg.H // 2 :] = False
     return {
         "head": torch.rand(B, 3, S, S, generator=g) * 2 - 1,
         "wrist": torch.rand(B, 3, S, S, generator=g) * 2 - 1,
         "state": torch.rand(B, cfg.d_s, generator=g) * 2 - 1,
-        "tokens": tokens, "token_mask": token_mask,
+        "tokens": tokens,
+        "token_mask": token_mask,
         "actions": torch.rand(B, cfg.H, cfg.d_a, generator=g) * 2 - 1,
         "phase": torch.randint(0, cfg.n_phases, (B, cfg.H), generator=g),
         "valid": valid,

@@ -14,6 +14,7 @@ Writes <runs>/<preset>/base/ (config.json, weights.pt = E + action expert, metri
 summary.json) and, once for all stages, <runs>/<preset>/split.json and normalizer.json.
 The run machinery (folders, checkpoints, DDP, the step loop) is in trainer.py.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,11 +22,23 @@ from dataclasses import dataclass
 import torch
 
 import phaseplan as pp
-from trainer import (Run, StageConfig, cli, config_record, flow_loss_on, make_windows, model_config, parse_config,
-                     prepare_data, run_root, setup_device, train)
-
+from trainer import (
+    Run,
+    StageConfig,
+    cli,
+    config_record,
+    flow_loss_on,
+    make_windows,
+    model_config,
+    parse_config,
+    prepare_data,
+    run_root,
+    setup_device,
+    train,
+)
 
 # ----------------------------------------------------------------------------- stage 0: the base policy
+
 
 @dataclass
 class PretrainConfig(StageConfig):
@@ -35,8 +48,7 @@ class PretrainConfig(StageConfig):
 PRESETS = {
     "tiny": dict(steps=8, batch_size=8, warmup=2, log_every=2, eval_every=4, ckpt_every=4),
     "default": dict(steps=4000, batch_size=32, lr=1e-3, warmup=100, eval_every=1000, ckpt_every=500),
-    "paper": dict(steps=30000, batch_size=64, lr=3e-4, warmup=1000, log_every=100, eval_every=2000,
-                  ckpt_every=2000),
+    "paper": dict(steps=30000, batch_size=64, lr=3e-4, warmup=1000, log_every=100, eval_every=2000, ckpt_every=2000),
 }
 
 
@@ -55,16 +67,23 @@ def run_pretraining(cfg: PretrainConfig) -> dict:
     model = pp.PhasePlanModel(mcfg).to(d.device)
     train_w = make_windows(model, D, mcfg, 0, d, cache=False)
     val_w = make_windows(model, D, mcfg, 0, d, cache=False, full_only=True, part="val")
-    d.say(f"pretraining the base policy: {len(train_w)} training windows, {cfg.steps} steps, "
-          f"{sum(p.numel() for p in model.parameters()):,} parameters, {d.device} x {d.world}")
+    d.say(
+        f"pretraining the base policy: {len(train_w)} training windows, {cfg.steps} steps, "
+        f"{sum(p.numel() for p in model.parameters()):,} parameters, {d.device} x {d.world}"
+    )
     # 3. L_flow = ||v(x_tau, tau, o_t) - (eps - A)||^2, x_tau = tau eps + (1 - tau) A (pi0.5), no plan
     evaluate = lambda m: {"val_flow": flow_loss_on(m, val_w, 0, d.device)}  # noqa: E731
     result = train(run, model, 0, train_w, cfg, d, evaluate, desc="pretrain")
     # 4. weights: E + action expert, the initialization every method shares
-    summary = {"stage": "pretrain", "steps": cfg.steps, **result, "train_windows": len(train_w),
-               "val_full_windows": len(val_w)}
+    summary = {
+        "stage": "pretrain",
+        "steps": cfg.steps,
+        **result,
+        "train_windows": len(train_w),
+        "val_full_windows": len(val_w),
+    }
     run.finish(model.part_state_dict(pp.BASE_PARTS), summary)
-    if d.main:                                                        # rank 0 evaluated
+    if d.main:  # rank 0 evaluated
         d.say(f"base policy: val L_flow {result['val']['val_flow']:.4f}; wrote {run.folder}")
     return summary
 

@@ -26,14 +26,22 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 import torch
 
 import data
 import phaseplan as pp
 import trainer
-from conveyor import (ACTION_WIDTH, HOME_TCP, INSTRUCTION, PHASES, ConveyorWorld, SimulationError, WorldConfig,
-                      run_expert_episode)
+from conveyor import (
+    ACTION_WIDTH,
+    HOME_TCP,
+    INSTRUCTION,
+    PHASES,
+    ConveyorWorld,
+    SimulationError,
+    WorldConfig,
+    run_expert_episode,
+)
+
 
 class PolicyError(RuntimeError):
     """A policy produced an action the world cannot execute (NaN, wrong shape)."""
@@ -43,13 +51,16 @@ def check_chunk(chunk, frame: int):
     """(chunk as float64 (H, ACTION_WIDTH), None) or (None, the error) for a policy's output."""
     chunk = np.asarray(chunk, dtype=np.float64)
     if chunk.ndim != 2 or chunk.shape[1] != ACTION_WIDTH or not np.all(np.isfinite(chunk)):
-        return None, (f"policy output at frame {frame} is not a finite (H, {ACTION_WIDTH}) chunk "
-                      f"(shape {chunk.shape}, {int(np.sum(~np.isfinite(chunk)))} non-finite values)")
+        return None, (
+            f"policy output at frame {frame} is not a finite (H, {ACTION_WIDTH}) chunk "
+            f"(shape {chunk.shape}, {int(np.sum(~np.isfinite(chunk)))} non-finite values)"
+        )
     return chunk, None
 
 
-def run_policy_episode(world: ConveyorWorld, policy, seed: int, execute_steps: int | None = None,
-                       frames=None, home_tol: float = 0.06) -> dict:
+def run_policy_episode(
+    world: ConveyorWorld, policy, seed: int, execute_steps: int | None = None, frames=None, home_tol: float = 0.06
+) -> dict:
     """Closed loop (Sec. 4.2, beyond the paper's replay): the policy sees the rendered cameras
     and the simulated state, predicts a chunk of H actions, and the world executes the first
     `execute_steps` of them (all H by default, as in the paper), then the policy is asked again.
@@ -87,8 +98,15 @@ def run_policy_episode(world: ConveyorWorld, policy, seed: int, execute_steps: i
     return out
 
 
-def run_replay_episode(world: ConveyorWorld, policy, seed: int, head: np.ndarray, wrist: np.ndarray,
-                       demo_state: np.ndarray, execute_steps: int | None = None) -> dict:
+def run_replay_episode(
+    world: ConveyorWorld,
+    policy,
+    seed: int,
+    head: np.ndarray,
+    wrist: np.ndarray,
+    demo_state: np.ndarray,
+    execute_steps: int | None = None,
+) -> dict:
     """The paper's MuJoCo check (Sec. 4.2): the policy sees the *recorded* head and wrist images
     of a demonstration (head, wrist: (T, S, S, 3)) with the *simulated* robot's joint and hand
     state, predicts a chunk, the simulated robot executes it, and so on to the recording's end.
@@ -102,8 +120,9 @@ def run_replay_episode(world: ConveyorWorld, policy, seed: int, head: np.ndarray
     plan_at = np.full(T, -1, np.int64)
     t, error = 0, None
     while t < T:
-        chunk, plan = policy.predict({"head": head[t], "wrist": wrist[t], "state": obs["state"],
-                                      "instruction": obs["instruction"]})
+        chunk, plan = policy.predict(
+            {"head": head[t], "wrist": wrist[t], "state": obs["state"], "instruction": obs["instruction"]}
+        )
         chunk, error = check_chunk(chunk, t)
         if error:
             break
@@ -115,12 +134,17 @@ def run_replay_episode(world: ConveyorWorld, policy, seed: int, head: np.ndarray
             obs = world.step(chunk[h])
             t += 1
     done = t
-    err = np.abs(q_sim[:done, :7] - demo_state[:done, :7])               # (T, 7) radians
-    return {"seed": seed, "frames": int(done), "error": error,
-            "tracking_mae_rad": float(err.mean()) if done else float("nan"),
-            "tracking_max_rad": float(err.max()) if done else float("nan"),
-            "hand_state_mae": float(np.abs(q_sim[:done, 7] - demo_state[:done, 7]).mean()) if done else float("nan"),
-            "plan": plan_at.tolist(), "sim_state": q_sim[:done].tolist()}
+    err = np.abs(q_sim[:done, :7] - demo_state[:done, :7])  # (T, 7) radians
+    return {
+        "seed": seed,
+        "frames": int(done),
+        "error": error,
+        "tracking_mae_rad": float(err.mean()) if done else float("nan"),
+        "tracking_max_rad": float(err.max()) if done else float("nan"),
+        "hand_state_mae": float(np.abs(q_sim[:done, 7] - demo_state[:done, 7]).mean()) if done else float("nan"),
+        "plan": plan_at.tolist(),
+        "sim_state": q_sim[:done].tolist(),
+    }
 
 
 def summarize(results: list[dict]) -> dict:
@@ -155,8 +179,8 @@ def write_video(path: Path, frames: list, fps: float, scale: int = 4):
         stream.width, stream.height, stream.pix_fmt = 2 * S, top + S + strip, "yuv420p"
         for f in frames:
             canvas = np.zeros((top + S + strip, 2 * S, 3), np.uint8)
-            canvas[top:top + S, :S] = f["head"].repeat(scale, 0).repeat(scale, 1)
-            canvas[top:top + S, S:] = f["wrist"].repeat(scale, 0).repeat(scale, 1)
+            canvas[top : top + S, :S] = f["head"].repeat(scale, 0).repeat(scale, 1)
+            canvas[top : top + S, S:] = f["wrist"].repeat(scale, 0).repeat(scale, 1)
             img = Image.fromarray(canvas)
             draw = ImageDraw.Draw(img)
             draw.text((6, 5), f["text"], fill=(255, 255, 255))
@@ -185,31 +209,48 @@ class TrainedPolicy:
             raise SimulationError(str(err)) from None
         self.cfg, self.method = run.model.cfg, run.method
         if self.method.needs_ground_truth:
-            raise SimulationError(f"{folder}: {self.method.title} reads ground-truth future phases and cannot "
-                                  f"drive the robot")
-        for name, ours, theirs in (("camera size", world_cfg.image_size, self.cfg.image_size),
-                                   ("action width", ACTION_WIDTH, self.cfg.d_a), ("state width", ACTION_WIDTH, self.cfg.d_s)):
+            raise SimulationError(
+                f"{folder}: {self.method.title} reads ground-truth future phases and cannot drive the robot"
+            )
+        for name, ours, theirs in (
+            ("camera size", world_cfg.image_size, self.cfg.image_size),
+            ("action width", ACTION_WIDTH, self.cfg.d_a),
+            ("state width", ACTION_WIDTH, self.cfg.d_s),
+        ):
             if ours != theirs:
-                raise SimulationError(f"{folder} was trained for {name} {theirs}, this world has {name} {ours} "
-                                      f"(set --image-size {theirs} or use a run of this world)")
-        self.model, self.norm, self.device, self.folder, self.record = run.model, run.normalizer, device, run.folder, run.record
+                raise SimulationError(
+                    f"{folder} was trained for {name} {theirs}, this world has {name} {ours} "
+                    f"(set --image-size {theirs} or use a run of this world)"
+                )
+        self.model, self.norm, self.device, self.folder, self.record = (
+            run.model,
+            run.normalizer,
+            device,
+            run.folder,
+            run.record,
+        )
         self.tokens, self.token_mask = pp.tokenize(INSTRUCTION, self.cfg.vocab, self.cfg.max_tokens)
         self.seed, self.name = seed, f"{self.cfg.method}/{Path(folder).name}"
         self.has_plan = self.model.planner is not None
         self.reset()
 
     def reset(self):
-        self.generator = torch.Generator().manual_seed(self.seed)     # the same noise every episode
+        self.generator = torch.Generator().manual_seed(self.seed)  # the same noise every episode
 
     def predict(self, obs):
         image = lambda x: torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None].float() / 127.5 - 1  # noqa: E731
         state = self.norm.normalize(obs["state"], "state").astype(np.float32)
-        batch = {"head": image(obs["head"]), "wrist": image(obs["wrist"]),
-                 "state": torch.from_numpy(state)[None], "tokens": self.tokens, "token_mask": self.token_mask}
+        batch = {
+            "head": image(obs["head"]),
+            "wrist": image(obs["wrist"]),
+            "state": torch.from_numpy(state)[None],
+            "tokens": self.tokens,
+            "token_mask": self.token_mask,
+        }
         batch = {k: v.to(self.device) for k, v in batch.items()}
         with torch.inference_mode():
             A, p = self.model.sample_actions(batch, generator=self.generator, with_plan=True)  # (1, H, d_a), (1, H, K)
-        plan = p[0].argmax(-1).cpu().numpy() if self.has_plan else None                      # (H,)
+        plan = p[0].argmax(-1).cpu().numpy() if self.has_plan else None  # (H,)
         return self.norm.unnormalize(A[0].cpu().numpy(), "action"), plan
 
 
@@ -221,11 +262,14 @@ def _policy_folder(name: str, runs: Path, preset: str, seed: int) -> Path:
 
 def _print_table(summaries: dict):
     """One column per policy."""
-    rows = [("episodes", lambda s: str(s["episodes"])),
-            ("success rate", lambda s: f"{100 * s['success_rate']:.1f}%"),
-            ("wrong picks", lambda s: str(s["wrong_picks"])), ("drops", lambda s: str(s["drops"])),
-            ("mean cycle time (s)", lambda s: _fmt(s["mean_cycle_time_s"])),
-            ("mean time to first grasp (s)", lambda s: _fmt(s["mean_time_to_first_grasp_s"]))]
+    rows = [
+        ("episodes", lambda s: str(s["episodes"])),
+        ("success rate", lambda s: f"{100 * s['success_rate']:.1f}%"),
+        ("wrong picks", lambda s: str(s["wrong_picks"])),
+        ("drops", lambda s: str(s["drops"])),
+        ("mean cycle time (s)", lambda s: _fmt(s["mean_cycle_time_s"])),
+        ("mean time to first grasp (s)", lambda s: _fmt(s["mean_time_to_first_grasp_s"])),
+    ]
     if any("policy_errors" in s for s in summaries.values()):
         rows.append(("episodes ended by a policy error", lambda s: str(s.get("policy_errors", "-"))))
     width = max(len(r[0]) for r in rows)
@@ -245,9 +289,14 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
     """Every policy of --policy on the same seeds; one table; one video of the first policy."""
     world = ConveyorWorld(cfg)
     names = [n for n in args.policy.split(",") if n]
-    policies = {n: None if n == "expert" else TrainedPolicy(_policy_folder(n, args.runs, args.preset, args.policy_seed),
-                                                              cfg, seed=args.policy_seed, device=args.device)
-                for n in names}
+    policies = {
+        n: None
+        if n == "expert"
+        else TrainedPolicy(
+            _policy_folder(n, args.runs, args.preset, args.policy_seed), cfg, seed=args.policy_seed, device=args.device
+        )
+        for n in names
+    }
     video = args.video if args.video is not None else args.out / f"rollout_{Path(names[0]).name}.mp4"
     frames, results = [], {}
     for n, policy in policies.items():
@@ -260,14 +309,19 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
                 grab = [{"head": h, "wrist": w, "text": ph} for h, w, ph in (grab or [])]
             else:
                 r = run_policy_episode(world, policy, seed, args.execute_steps, frames=grab)
-                grab = [{"head": h, "wrist": w, "plan": plan, "h": k,
-                         "text": "" if plan is None else PHASES[int(plan[k])]} for h, w, plan, k in (grab or [])]
+                grab = [
+                    {"head": h, "wrist": w, "plan": plan, "h": k, "text": "" if plan is None else PHASES[int(plan[k])]}
+                    for h, w, plan, k in (grab or [])
+                ]
             tag = "success" if r["success"] else "failure"
             frames += [dict(f, text=f"{n} seed {seed}  {f['text']}  [{tag}]") for f in grab]
             results[n].append(r)
             note = f"  error: {r['error']}" if r.get("error") else ""
-            print(f"{n:<12} episode {i:3d}  seed {seed:6d}  success={int(r['success'])}  wrong_picks={r['wrong_picks']}  "
-                  f"drops={r['drops']}  frames={r['frames']:3d}  grasp={_fmt(r['time_to_first_grasp_s'])}s{note}", flush=True)
+            print(
+                f"{n:<12} episode {i:3d}  seed {seed:6d}  success={int(r['success'])}  wrong_picks={r['wrong_picks']}  "
+                f"drops={r['drops']}  frames={r['frames']:3d}  grasp={_fmt(r['time_to_first_grasp_s'])}s{note}",
+                flush=True,
+            )
     summaries = {}
     for n, rs in results.items():
         summaries[n] = summarize(rs)
@@ -277,8 +331,13 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
     if frames:
         write_video(video, frames, cfg.control_hz)
         print(f"wrote {video}")
-    return {"mode": "closed_loop", "policies": names, "execute_steps": args.execute_steps,
-            "summary": summaries, "episodes": results}
+    return {
+        "mode": "closed_loop",
+        "policies": names,
+        "execute_steps": args.execute_steps,
+        "summary": summaries,
+        "episodes": results,
+    }
 
 
 def _replay(args, cfg: WorldConfig) -> dict:
@@ -288,45 +347,86 @@ def _replay(args, cfg: WorldConfig) -> dict:
     root = Path(policy.record["dataset"]["root"])
     split = json.loads((trainer.run_root_of(folder) / "split.json").read_text())
     demos = data.load_demonstrations(root)
-    seeds = {m["episode_index"]: m["seed"] for m in map(json.loads, (root / data.EPISODES_FILE).read_text().splitlines())}
+    seeds = {
+        m["episode_index"]: m["seed"] for m in map(json.loads, (root / data.EPISODES_FILE).read_text().splitlines())
+    }
     world, results = ConveyorWorld(cfg), []
     for i in split["val"][: args.episodes]:
         ep = demos.episodes[i]
-        r = run_replay_episode(world, policy, seeds[ep.episode_index], ep.images[data.IMAGE_KEYS[0]],
-                               ep.images[data.IMAGE_KEYS[1]], ep.state, args.execute_steps)
+        r = run_replay_episode(
+            world,
+            policy,
+            seeds[ep.episode_index],
+            ep.images[data.IMAGE_KEYS[0]],
+            ep.images[data.IMAGE_KEYS[1]],
+            ep.state,
+            args.execute_steps,
+        )
         plan, lab = np.asarray(r["plan"][: r["frames"]]), demos.labels[i][: r["frames"]]
         r["plan_accuracy"] = float((plan == lab).mean()) if plan.min() >= 0 else None
         r["episode_index"] = ep.episode_index
         results.append(r)
         acc = "-" if r["plan_accuracy"] is None else f"{100 * r['plan_accuracy']:.1f}%"
-        print(f"episode {ep.episode_index:4d}  frames {r['frames']:3d}  joint tracking MAE {r['tracking_mae_rad']:.4f} rad  "
-              f"(max {r['tracking_max_rad']:.3f})  executed-plan phase accuracy {acc}", flush=True)
-    summary = {"episodes": len(results),
-               "tracking_mae_rad": float(np.mean([r["tracking_mae_rad"] for r in results])) if results else None,
-               "plan_accuracy": (float(np.mean([r["plan_accuracy"] for r in results]))
-                                 if results and all(r["plan_accuracy"] is not None for r in results) else None)}
-    print(f"replay {policy.name}: {summary['episodes']} validation episodes, mean joint tracking MAE "
-          f"{_fmt(summary['tracking_mae_rad'])} rad, executed-plan accuracy {_fmt(summary['plan_accuracy'])}")
-    return {"mode": "replay", "run": str(folder), "summary": summary,
-            "episodes": [{k: v for k, v in r.items() if k != "sim_state"} for r in results]}
+        print(
+            f"episode {ep.episode_index:4d}  frames {r['frames']:3d}  "
+            f"joint tracking MAE {r['tracking_mae_rad']:.4f} rad  "
+            f"(max {r['tracking_max_rad']:.3f})  executed-plan phase accuracy {acc}",
+            flush=True,
+        )
+    summary = {
+        "episodes": len(results),
+        "tracking_mae_rad": float(np.mean([r["tracking_mae_rad"] for r in results])) if results else None,
+        "plan_accuracy": (
+            float(np.mean([r["plan_accuracy"] for r in results]))
+            if results and all(r["plan_accuracy"] is not None for r in results)
+            else None
+        ),
+    }
+    print(
+        f"replay {policy.name}: {summary['episodes']} validation episodes, mean joint tracking MAE "
+        f"{_fmt(summary['tracking_mae_rad'])} rad, executed-plan accuracy {_fmt(summary['plan_accuracy'])}"
+    )
+    return {
+        "mode": "replay",
+        "run": str(folder),
+        "summary": summary,
+        "episodes": [{k: v for k, v in r.items() if k != "sim_state"} for r in results],
+    }
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--mode", choices=["closed_loop", "replay"], default="closed_loop",
-                   help="closed_loop: the policy sees the rendered cameras; replay: recorded validation images")
-    p.add_argument("--policy", default="phaseplan",
-                   help="comma-separated: expert (the teleoperator), a method name (<runs>/<preset>/actions/<name>/"
-                        "seed<policy-seed>) or a run folder")
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--mode",
+        choices=["closed_loop", "replay"],
+        default="closed_loop",
+        help="closed_loop: the policy sees the rendered cameras; replay: recorded validation images",
+    )
+    p.add_argument(
+        "--policy",
+        default="phaseplan",
+        help="comma-separated: expert (the teleoperator), a method name (<runs>/<preset>/actions/<name>/"
+        "seed<policy-seed>) or a run folder",
+    )
     p.add_argument("--run", default="phaseplan", help="replay mode: the policy to replay (method name or folder)")
     p.add_argument("--preset", default="default")
     p.add_argument("--runs", type=Path, default=Path("runs"))
     p.add_argument("--policy-seed", type=int, default=0, help="training seed of the run to load; also its noise seed")
     p.add_argument("--episodes", type=int, default=5)
-    p.add_argument("--seed", type=int, default=100_000,
-                   help="episode i uses world seed seed + i (the datasets use seeds from 0: these are disjoint)")
-    p.add_argument("--execute-steps", type=int, default=None,
-                   help="actions executed per predicted chunk (default: all H, as in the paper)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=100_000,
+        help="episode i uses world seed seed + i (the datasets use seeds from 0: these are disjoint)",
+    )
+    p.add_argument(
+        "--execute-steps",
+        type=int,
+        default=None,
+        help="actions executed per predicted chunk (default: all H, as in the paper)",
+    )
     p.add_argument("--video", type=Path, default=None, help="MP4 of the first policy's episodes ('none': no video)")
     p.add_argument("--out", type=Path, default=None, help="folder for summary.json (default <runs>/<preset>/simulate)")
     p.add_argument("--image-size", type=int, default=WorldConfig.image_size)

@@ -19,6 +19,7 @@ Needs <runs>/<preset>/base and, for the planner methods, <runs>/<preset>/planner
 (histogram_film: planner_histogram); train_planner.py makes them. Writes
 <runs>/<preset>/actions/<method>/seed<k>/.
 """
+
 from __future__ import annotations
 
 import json
@@ -31,14 +32,33 @@ import torch
 
 import data
 import phaseplan as pp
-from trainer import (Run, StageConfig, StageError, cli, command, config_record, flow_loss_on, is_finished, load_base,
-                     load_parent, make_config, make_windows, model_config, opt, parse_config, prepare_data, run_root,
-                     setup_device, train)
+from trainer import (
+    Run,
+    StageConfig,
+    StageError,
+    cli,
+    command,
+    config_record,
+    flow_loss_on,
+    is_finished,
+    load_base,
+    load_parent,
+    make_config,
+    make_windows,
+    model_config,
+    opt,
+    parse_config,
+    prepare_data,
+    run_root,
+    setup_device,
+    train,
+)
 
 
 @dataclass
 class ActionsConfig(StageConfig):
     """Stage 2: L_flow on the expert and the plan path, E and the planner frozen."""
+
     method: str = opt(pp.PROPOSED, "the method or ablation (phaseplan.METHOD_TABLE)", tuple(pp.METHODS))
     base: str = opt("", "base policy run folder ('' = <runs>/<preset>/base)")
     planner: str = opt("", "stage-1 run folder ('' = <runs>/<preset>/planner; histogram_film: planner_histogram)")
@@ -48,13 +68,13 @@ class ActionsConfig(StageConfig):
 PRESETS = {
     "tiny": dict(steps=8, batch_size=8, warmup=2, log_every=2, eval_every=4, ckpt_every=4),
     "default": dict(steps=2000, batch_size=32, lr=3e-4, warmup=100, eval_every=500, ckpt_every=500),
-    "paper": dict(steps=30000, batch_size=64, lr=1e-4, warmup=1000, log_every=100, eval_every=2000,
-                  ckpt_every=2000),
+    "paper": dict(steps=30000, batch_size=64, lr=1e-4, warmup=1000, log_every=100, eval_every=2000, ckpt_every=2000),
 }
 
 # ModelConfig fields a stage-1 planner must share with this run
-PLANNER_MODEL_FIELDS = tuple(f.name for f in fields(pp.ModelConfig)
-                             if f.name not in ("method", "hist_weight", "phase_weight", "num_steps"))
+PLANNER_MODEL_FIELDS = tuple(
+    f.name for f in fields(pp.ModelConfig) if f.name not in ("method", "hist_weight", "phase_weight", "num_steps")
+)
 
 
 def train_planner_default_method():
@@ -75,8 +95,10 @@ def find_planner(cfg):
         raise StageError(f"no finished planner in {folder} (--method {cfg.method} needs one): run: {make_it}")
     record = json.loads((folder / "config.json").read_text())
     if record["script"]["method"] != stage1_method:
-        raise StageError(f"planner {folder} was made with method = {record['script']['method']!r}, "
-                         f"--method {cfg.method} needs method = {stage1_method!r}: run: {make_it}")
+        raise StageError(
+            f"planner {folder} was made with method = {record['script']['method']!r}, "
+            f"--method {cfg.method} needs method = {stage1_method!r}: run: {make_it}"
+        )
     return folder, make_it, {k: record["model"][k] for k in ("planner_queries", "planner_inputs")}
 
 
@@ -84,7 +106,7 @@ def build_model(cfg, mcfg, base_weights, planner_weights, device):
     """The method's model: E + expert from the base, the stage-1 planner, method parts seeded."""
     torch.manual_seed(cfg.seed)
     model = pp.PhasePlanModel(mcfg)
-    model.load_parts(base_weights)                                    # the shared pi0.5 initialization
+    model.load_parts(base_weights)  # the shared pi0.5 initialization
     if planner_weights is not None:
         model.load_parts(planner_weights, ("planner",) if model.planner is not None else ("hist_planner",))
     return model.to(device)
@@ -98,8 +120,9 @@ def main(argv=None):
     # 2. the frozen stage-1 planner the method reads (its ablation settings carry over), the base
     planner_dir, make_planner, ablation = find_planner(cfg)
     mcfg = model_config(cfg, D, method=cfg.method, **ablation)
-    planner_weights = (load_parent(planner_dir, "planner", make_planner, mcfg, PLANNER_MODEL_FIELDS, D)[1]
-                       if planner_dir else None)
+    planner_weights = (
+        load_parent(planner_dir, "planner", make_planner, mcfg, PLANNER_MODEL_FIELDS, D)[1] if planner_dir else None
+    )
     base = Path(cfg.base) if cfg.base else run_root(cfg) / "base"
     base_weights = load_base(base, mcfg, D, command("train_planner.py", cfg) + "   (it pretrains the base first)")
     record = {**config_record("actions", cfg, mcfg, D), "base": str(base), "planner": str(planner_dir)}
@@ -113,25 +136,39 @@ def main(argv=None):
     train_w = make_windows(model, D, mcfg, 2, d, cfg.cache)
     val_w = make_windows(model, D, mcfg, 2, d, cfg.cache, full_only=True, part="val")
     cache_s = time.perf_counter() - t0
-    d.say(f"stage 2 ({cfg.method}, seed {cfg.seed}): {len(train_w)} training windows, {cfg.steps} steps, "
-          f"trains {', '.join(model.trainable_parts(2))}, cache {'on' if cfg.cache else 'off'} "
-          f"({cache_s:.1f}s), {d.device} x {d.world}")
+    d.say(
+        f"stage 2 ({cfg.method}, seed {cfg.seed}): {len(train_w)} training windows, {cfg.steps} steps, "
+        f"trains {', '.join(model.trainable_parts(2))}, cache {'on' if cfg.cache else 'off'} "
+        f"({cache_s:.1f}s), {d.device} x {d.world}"
+    )
     # 4. L_flow on x_tau = tau eps + (1 - tau) A (pi0.5's convention), the expert conditioned per
     #    position by Eq. (5)-(7); + KL(y || p_hat) for histogram, + L_phase, Eq. (4), for unfrozen
     evaluate = lambda mdl: {"val_flow": flow_loss_on(mdl, val_w, 2, d.device)}  # noqa: E731
     result = train(run, model, 2, train_w, cfg, d, evaluate, desc=f"{cfg.method} seed{cfg.seed}")
     # 5. weights: the whole model of the method (E, expert, plan path, planner)
-    summary = {"stage": "actions", "method": cfg.method, "seed": cfg.seed, "steps": cfg.steps, **result,
-               "cache": cfg.cache, "cache_s": cache_s, "train_windows": len(train_w), "val_full_windows": len(val_w)}
+    summary = {
+        "stage": "actions",
+        "method": cfg.method,
+        "seed": cfg.seed,
+        "steps": cfg.steps,
+        **result,
+        "cache": cfg.cache,
+        "cache_s": cache_s,
+        "train_windows": len(train_w),
+        "val_full_windows": len(val_w),
+    }
     run.finish(model.state_dict(), summary)
-    if d.main:                                                        # rank 0 evaluated
-        d.say(f"{cfg.method} seed {cfg.seed}: val L_flow {result['val']['val_flow']:.4f}, train L_flow "
-              f"{result['train']['flow']:.4f}, {result['steps_per_s']:.1f} steps/s; wrote {run.folder}")
+    if d.main:  # rank 0 evaluated
+        d.say(
+            f"{cfg.method} seed {cfg.seed}: val L_flow {result['val']['val_flow']:.4f}, train L_flow "
+            f"{result['train']['flow']:.4f}, {result['steps_per_s']:.1f} steps/s; wrote {run.folder}"
+        )
     return summary
 
 
-def measure_steps_per_second(preset="default", cached=True, steps=30, method="phaseplan", runs="runs",
-                             device="cpu", batch_size=None):
+def measure_steps_per_second(
+    preset="default", cached=True, steps=30, method="phaseplan", runs="runs", device="cpu", batch_size=None
+):
     """Stage-2 optimizer steps per second of the real training loop on the preset's dataset
     (<runs>/<preset>/dataset, generated when missing), from the feature cache or running E
     every step. The model is freshly initialised (speed does not depend on the weights); the
@@ -141,8 +178,21 @@ def measure_steps_per_second(preset="default", cached=True, steps=30, method="ph
         data.generate_dataset(root, data.PRESETS[preset], overwrite=True)
     with tempfile.TemporaryDirectory() as tmp:
         overrides = dict(batch_size=batch_size) if batch_size else {}
-        cfg = make_config(ActionsConfig, PRESETS, preset, runs=tmp, data=str(root), device=device, cache=cached,
-                          method=method, steps=steps, log_every=steps, eval_every=steps, ckpt_every=steps, **overrides)
+        cfg = make_config(
+            ActionsConfig,
+            PRESETS,
+            preset,
+            runs=tmp,
+            data=str(root),
+            device=device,
+            cache=cached,
+            method=method,
+            steps=steps,
+            log_every=steps,
+            eval_every=steps,
+            ckpt_every=steps,
+            **overrides,
+        )
         d = setup_device(device)
         D = prepare_data(cfg, d)
         mcfg = model_config(cfg, D, method=method)

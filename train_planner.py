@@ -15,6 +15,7 @@ Pretrains <runs>/<preset>/base first (pretrain.py) when it has no finished weigh
 --base names one. Writes <runs>/<preset>/planner, or, for the ablations and histogram_film's
 stage-1 head, planner_interactive, planner_state_language, planner_histogram.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -25,9 +26,24 @@ import torch
 import metrics
 import phaseplan as pp
 import pretrain
-from trainer import (Run, StageConfig, cli, command, config_record, is_finished, load_base, make_config, make_windows,
-                     model_config, opt, parse_config, prepare_data, run_root, setup_device, train)
-
+from trainer import (
+    Run,
+    StageConfig,
+    cli,
+    command,
+    config_record,
+    is_finished,
+    load_base,
+    make_config,
+    make_windows,
+    model_config,
+    opt,
+    parse_config,
+    prepare_data,
+    run_root,
+    setup_device,
+    train,
+)
 
 # the train_planner.py --method of every stage-1 run some method reads (phaseplan.METHOD_TABLE)
 STAGE1_METHODS = tuple(dict.fromkeys(m.planner_run[1] for m in pp.METHOD_TABLE if m.planner_run))
@@ -36,13 +52,20 @@ STAGE1_METHODS = tuple(dict.fromkeys(m.planner_run[1] for m in pp.METHOD_TABLE i
 @dataclass
 class PlannerConfig(StageConfig):
     """Stage 1: the planner (or histogram_film's window-histogram head) on the frozen base."""
-    method: str = opt(pp.METHODS[pp.PROPOSED].planner_run[1], "the method whose stage-1 part is trained: "
-                      "phaseplan: the ordered planner, Eq. (3); histogram_film: that method's one-query "
-                      "window-histogram head", STAGE1_METHODS)
-    queries: str = opt("independent", "ablation: independent queries (the paper's) or interactive "
-                       "(self-attention among them)", ("independent", "interactive"))
-    inputs: str = opt("full", "ablation: all of X_t, or its state and language tokens only",
-                      ("full", "state_language"))
+
+    method: str = opt(
+        pp.METHODS[pp.PROPOSED].planner_run[1],
+        "the method whose stage-1 part is trained: "
+        "phaseplan: the ordered planner, Eq. (3); histogram_film: that method's one-query "
+        "window-histogram head",
+        STAGE1_METHODS,
+    )
+    queries: str = opt(
+        "independent",
+        "ablation: independent queries (the paper's) or interactive (self-attention among them)",
+        ("independent", "interactive"),
+    )
+    inputs: str = opt("full", "ablation: all of X_t, or its state and language tokens only", ("full", "state_language"))
     base: str = opt("", "base policy run folder ('' = <runs>/<preset>/base, pretrained when unfinished)")
     cache: bool = opt(True, "train from X_t = E(o_t) computed once (E is frozen); --no-cache runs E every step")
 
@@ -50,8 +73,7 @@ class PlannerConfig(StageConfig):
 PRESETS = {
     "tiny": dict(steps=8, batch_size=8, warmup=2, log_every=2, eval_every=4, ckpt_every=4),
     "default": dict(steps=1500, batch_size=64, lr=1e-3, warmup=100, eval_every=250, ckpt_every=500),
-    "paper": dict(steps=10000, batch_size=64, lr=3e-4, warmup=500, log_every=100, eval_every=1000,
-                  ckpt_every=2000),
+    "paper": dict(steps=10000, batch_size=64, lr=3e-4, warmup=500, log_every=100, eval_every=1000, ckpt_every=2000),
 }
 
 
@@ -74,7 +96,7 @@ def phase_accuracy(model, windows, device):
     (metrics.phase_accuracy). val_acc_h has one entry per h = 1..H; val_acc is the mean."""
     z, z_hat, valid = [], [], []
     for batch in windows.chunks(device):
-        logits = model.planner(*prefix(model, batch))[1]              # Eq. (3)  (B, H, K)
+        logits = model.planner(*prefix(model, batch))[1]  # Eq. (3)  (B, H, K)
         z_hat.append(logits.argmax(-1).cpu())
         z.append(batch["phase"].cpu())
         valid.append(batch["valid"].bool().cpu())
@@ -98,10 +120,15 @@ def histogram_error(model, windows, device):
 def accuracy_table(summary):
     """The final per-position accuracy: a heading and two lines, positions h and percentages."""
     acc_h = summary["val"]["val_acc_h"]
-    return (f"validation per-position phase accuracy ({summary['val_full_windows']} full windows), mean "
-            f"{100 * summary['val']['val_acc']:.1f}%:\n"
-            + "h     " + " ".join(f"{h:>4d}" for h in range(1, len(acc_h) + 1)) + "\n"
-            + "acc % " + " ".join(f"{100 * a:4.1f}" for a in acc_h))
+    return (
+        f"validation per-position phase accuracy ({summary['val_full_windows']} full windows), mean "
+        f"{100 * summary['val']['val_acc']:.1f}%:\n"
+        + "h     "
+        + " ".join(f"{h:>4d}" for h in range(1, len(acc_h) + 1))
+        + "\n"
+        + "acc % "
+        + " ".join(f"{100 * a:4.1f}" for a in acc_h)
+    )
 
 
 def main(argv=None):
@@ -113,8 +140,18 @@ def main(argv=None):
     base = Path(cfg.base) if cfg.base else run_root(cfg) / "base"
     if not cfg.base and not is_finished(base):
         d.say(f"no finished base policy in {base}: pretraining it first ({command('pretrain.py', cfg)})")
-        pretrain.run_pretraining(make_config(pretrain.PretrainConfig, pretrain.PRESETS, cfg.preset, runs=cfg.runs,
-                                             data=cfg.data, device=cfg.device, workers=cfg.workers, resume=True))
+        pretrain.run_pretraining(
+            make_config(
+                pretrain.PretrainConfig,
+                pretrain.PRESETS,
+                cfg.preset,
+                runs=cfg.runs,
+                data=cfg.data,
+                device=cfg.device,
+                workers=cfg.workers,
+                resume=True,
+            )
+        )
     mcfg = model_config(cfg, D, method=cfg.method, planner_queries=cfg.queries, planner_inputs=cfg.inputs)
     base_weights = load_base(base, mcfg, D, command("pretrain.py", cfg))
     record = {**config_record("planner", cfg, mcfg, D), "base": str(base)}
@@ -136,16 +173,26 @@ def main(argv=None):
     hist = pp.METHODS[cfg.method].planner == "window_histogram"
     metric = histogram_error if hist else phase_accuracy
     evaluate = lambda m: metric(m, val_w, d.device)  # noqa: E731
-    d.say(f"stage 1 ({run.folder.name}): {len(train_w)} training windows, {len(val_w)} full validation "
-          f"windows, {cfg.steps} steps, cache {'on' if cfg.cache else 'off'}, {d.device} x {d.world}")
+    d.say(
+        f"stage 1 ({run.folder.name}): {len(train_w)} training windows, {len(val_w)} full validation "
+        f"windows, {cfg.steps} steps, cache {'on' if cfg.cache else 'off'}, {d.device} x {d.world}"
+    )
     # 5. Eq. (3) Q_{t,h} = P(u_h, X_t), p_{t,h} = softmax(W_z Q_{t,h} + b_z); Eq. (4) L_phase
     #    (histogram_film: KL(y || y_hat) of the window histogram)
     result = train(run, model, 1, train_w, cfg, d, evaluate, desc=run.folder.name)
     # 6. weights: E + expert (unchanged) + the trained planner
-    summary = {"stage": "planner", "method": cfg.method, "queries": cfg.queries, "inputs": cfg.inputs,
-               "steps": cfg.steps, **result, "train_windows": len(train_w), "val_full_windows": len(val_w)}
+    summary = {
+        "stage": "planner",
+        "method": cfg.method,
+        "queries": cfg.queries,
+        "inputs": cfg.inputs,
+        "steps": cfg.steps,
+        **result,
+        "train_windows": len(train_w),
+        "val_full_windows": len(val_w),
+    }
     run.finish(model.part_state_dict(pp.BASE_PARTS + model.trainable_parts(1)), summary)
-    if d.main and not hist:                                           # rank 0 evaluated
+    if d.main and not hist:  # rank 0 evaluated
         d.say(accuracy_table(summary))
     d.say(f"wrote {run.folder}")
     return summary

@@ -20,6 +20,7 @@ Usage:
     d = setup_device(cfg.device); D = prepare_data(cfg, d)
     result = train(Run(folder, record, d), model, stage, make_windows(model, D, mcfg, stage, d, True), cfg, d)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,9 +54,11 @@ def opt(default, help, choices=None):
 
 # ----------------------------------------------------------------------------- configuration
 
+
 @dataclass
 class StageConfig:
     """Fields every stage has; each script's config adds its own."""
+
     preset: str = opt("default", "model, dataset and run-folder preset", tuple(pp.PRESETS))
     runs: str = opt("runs", "root of the run folders: <runs>/<preset>/...")
     data: str = opt("", "a LeRobot dataset folder ('' = <runs>/<preset>/dataset, generated when missing)")
@@ -76,8 +79,18 @@ class StageConfig:
 
 
 # How a run executes, not what it computes: not compared when a run folder is reused or resumed.
-RUNTIME_FIELDS = ("runs", "data", "device", "workers", "resume", "overwrite", "log_every", "eval_every",
-                  "ckpt_every", "cache")
+RUNTIME_FIELDS = (
+    "runs",
+    "data",
+    "device",
+    "workers",
+    "resume",
+    "overwrite",
+    "log_every",
+    "eval_every",
+    "ckpt_every",
+    "cache",
+)
 
 
 def make_config(cls, presets, preset="default", **overrides):
@@ -107,9 +120,11 @@ def parse_config(cls, presets, argv, description):
 
 # ----------------------------------------------------------------------------- devices, processes
 
+
 @dataclass
 class Dist:
     """This process's rank among `world` processes (torchrun) and its device."""
+
     rank: int
     world: int
     device: torch.device
@@ -144,6 +159,7 @@ def setup_device(name="auto") -> Dist:
 
 
 # ----------------------------------------------------------------------------- run folders
+
 
 def atomic_write(obj, path):
     """JSON (.json) or torch.save (anything else) into a temporary file, then a rename: a
@@ -182,8 +198,12 @@ def first_difference(saved, current, prefix=""):
 def comparable(record):
     """What two runs must share to be the same run: stage, script config, model, data."""
     script = {k: v for k, v in record["script"].items() if k not in RUNTIME_FIELDS}
-    return {"stage": record["stage"], "script": script, "model": record["model"],
-            "dataset": {"fingerprint": record["dataset"]["fingerprint"]}}
+    return {
+        "stage": record["stage"],
+        "script": script,
+        "model": record["model"],
+        "dataset": {"fingerprint": record["dataset"]["fingerprint"]},
+    }
 
 
 def is_finished(folder):
@@ -202,14 +222,17 @@ class Run:
         d.barrier()
         config = self.folder / "config.json"
         saved = json.loads(config.read_text()) if config.is_file() else None
-        d.barrier()                                                   # every rank looks before rank 0 writes
+        d.barrier()  # every rank looks before rank 0 writes
         if saved is not None:
             if diff := first_difference(comparable(saved), comparable(self.record)):
-                raise StageError(f"{self.folder} holds a run with {diff[0]} = {diff[1]!r}, this run has "
-                                 f"{diff[0]} = {diff[2]!r}: pass --overwrite to replace it")
+                raise StageError(
+                    f"{self.folder} holds a run with {diff[0]} = {diff[1]!r}, this run has "
+                    f"{diff[0]} = {diff[2]!r}: pass --overwrite to replace it"
+                )
             if not self.finished and not resume:
-                raise StageError(f"{self.folder} holds an unfinished run: pass --resume to continue it "
-                                 f"or --overwrite to start over")
+                raise StageError(
+                    f"{self.folder} holds an unfinished run: pass --resume to continue it or --overwrite to start over"
+                )
         elif d.main:
             self.folder.mkdir(parents=True, exist_ok=True)
             atomic_write(self.record, config)
@@ -240,7 +263,7 @@ class Run:
             optimizer.load_state_dict(ckpt["optimizer"])
             step = ckpt["step"]
             self.d.say(f"resuming {self.folder} from step {step}")
-        self.d.barrier()                                              # all have read it
+        self.d.barrier()  # all have read it
         if self.d.main and self.metrics.is_file():
             kept = [ln for ln in self.metrics.read_text().splitlines() if json.loads(ln)["step"] <= step]
             self.metrics.write_text("".join(ln + "\n" for ln in kept))
@@ -269,14 +292,22 @@ def load_parent(folder, what, make_it, mcfg, model_fields, D):
         raise StageError(f"no finished {what} in {folder}: run: {make_it}")
     record = json.loads((folder / "config.json").read_text())
     check_fields(record["model"], json.loads(json.dumps(asdict(mcfg))), model_fields, f"{what} {folder}")
-    check_fields({"dataset.fingerprint": record["dataset"]["fingerprint"]}, {"dataset.fingerprint": D.fingerprint},
-                 ("dataset.fingerprint",), f"{what} {folder}")
+    check_fields(
+        {"dataset.fingerprint": record["dataset"]["fingerprint"]},
+        {"dataset.fingerprint": D.fingerprint},
+        ("dataset.fingerprint",),
+        f"{what} {folder}",
+    )
     return record, torch.load(folder / "weights.pt", map_location="cpu", weights_only=True)
 
 
 # ModelConfig fields that shape E and the action expert (the others belong to the plan path)
-BASE_MODEL_FIELDS = tuple(f.name for f in fields(pp.ModelConfig) if f.name not in (
-    "method", "planner_queries", "planner_inputs", "planner_layers", "hist_weight", "phase_weight", "num_steps"))
+BASE_MODEL_FIELDS = tuple(
+    f.name
+    for f in fields(pp.ModelConfig)
+    if f.name
+    not in ("method", "planner_queries", "planner_inputs", "planner_layers", "hist_weight", "phase_weight", "num_steps")
+)
 
 
 def load_base(folder, mcfg, D, make_it):
@@ -286,27 +317,30 @@ def load_base(folder, mcfg, D, make_it):
 
 # ----------------------------------------------------------------------------- data
 
+
 @dataclass
 class Data:
     """The demonstrations, their episode split and the normalizer, shared by every stage."""
+
     root: Path
     demos: data.Demonstrations
-    split: dict                      # {"train": [...], "val": [...]}: positions into demos.episodes
+    split: dict  # {"train": [...], "val": [...]}: positions into demos.episodes
     normalizer: data.QuantileNormalizer
     config: data.DataConfig
-    fingerprint: str                 # identifies the dataset's content
+    fingerprint: str  # identifies the dataset's content
 
     def windows(self, part, mcfg, full_only=False):
-        words = {}                                                    # instruction -> token ids, once
+        words = {}  # instruction -> token ids, once
 
         def tokenize(text):
             if text not in words:
                 words[text] = tuple(x[0] for x in pp.tokenize(text, mcfg.vocab, mcfg.max_tokens))
             return words[text]
+
         return data.WindowDataset(self.demos, self.split[part], self.normalizer, mcfg.H, tokenize, full_only)
 
 
-_DEMOS = {}   # dataset folder -> loaded demonstrations: stages run in one process load once
+_DEMOS = {}  # dataset folder -> loaded demonstrations: stages run in one process load once
 
 
 def shared_json(path, make, d: Dist):
@@ -325,7 +359,7 @@ def prepare_data(cfg, d: Dist) -> Data:
     if d.main and not cfg.data and not (root / "meta" / "info.json").is_file():
         print(f"no dataset in {root}: generating the {cfg.preset} dataset ({dcfg.episodes} episodes)")
         data.generate_dataset(root, dcfg, overwrite=True)
-    d.barrier()                                                       # rank 0 decided, the others wait
+    d.barrier()  # rank 0 decided, the others wait
     if not (root / "meta" / "info.json").is_file():
         raise StageError(f"--data {root}: no LeRobot dataset there (meta/info.json is missing)")
     key = str(root.resolve())
@@ -333,33 +367,56 @@ def prepare_data(cfg, d: Dist) -> Data:
         _DEMOS[key] = data.load_demonstrations(root)
     demos, n = _DEMOS[key], len(_DEMOS[key].episodes)
     meta = b"".join((root / "meta" / f).read_bytes() for f in ("info.json", "stats.json"))
-    fingerprint = hashlib.sha256(meta).hexdigest()[:16]               # the dataset's content
+    fingerprint = hashlib.sha256(meta).hexdigest()[:16]  # the dataset's content
     split_file = run_root(cfg) / "split.json"
-    split = shared_json(split_file, lambda: {
-        "dataset": str(root), "fingerprint": fingerprint, "episodes": n, "val_fraction": dcfg.val_fraction,
-        "split_seed": dcfg.split_seed, **data.split_episodes(n, dcfg.val_fraction, dcfg.split_seed)}, d)
+    split = shared_json(
+        split_file,
+        lambda: {
+            "dataset": str(root),
+            "fingerprint": fingerprint,
+            "episodes": n,
+            "val_fraction": dcfg.val_fraction,
+            "split_seed": dcfg.split_seed,
+            **data.split_episodes(n, dcfg.val_fraction, dcfg.split_seed),
+        },
+        d,
+    )
     if split["fingerprint"] != fingerprint or split["episodes"] != n:
-        raise StageError(f"{split_file} was made from dataset {split['dataset']} ({split['episodes']} episodes, "
-                         f"fingerprint {split['fingerprint']}), not from {root} ({n} episodes, fingerprint "
-                         f"{fingerprint}): use another --runs folder")
-    norm = shared_json(run_root(cfg) / "normalizer.json",
-                       lambda: data.QuantileNormalizer.fit(demos, split["train"]).to_json(), d)
-    return Data(root, demos, {k: split[k] for k in ("train", "val")},
-                data.QuantileNormalizer.from_json(norm), dcfg, fingerprint)
+        raise StageError(
+            f"{split_file} was made from dataset {split['dataset']} ({split['episodes']} episodes, "
+            f"fingerprint {split['fingerprint']}), not from {root} ({n} episodes, fingerprint "
+            f"{fingerprint}): use another --runs folder"
+        )
+    norm = shared_json(
+        run_root(cfg) / "normalizer.json", lambda: data.QuantileNormalizer.fit(demos, split["train"]).to_json(), d
+    )
+    return Data(
+        root, demos, {k: split[k] for k in ("train", "val")}, data.QuantileNormalizer.from_json(norm), dcfg, fingerprint
+    )
 
 
 def model_config(cfg, D: Data, **overrides) -> pp.ModelConfig:
     """The preset's ModelConfig with image size, state and action widths taken from the data."""
     ep = D.demos.episodes[0]
-    image = ep.images[D.demos.image_keys[0]]                          # (T, S, S, 3)
-    return pp.make_config(cfg.preset, image_size=image.shape[1], d_s=ep.state.shape[1],
-                          d_a=D.demos.actions[0].shape[1], n_phases=len(data.PHASES), **overrides)
+    image = ep.images[D.demos.image_keys[0]]  # (T, S, S, 3)
+    return pp.make_config(
+        cfg.preset,
+        image_size=image.shape[1],
+        d_s=ep.state.shape[1],
+        d_a=D.demos.actions[0].shape[1],
+        n_phases=len(data.PHASES),
+        **overrides,
+    )
 
 
 def config_record(stage, cfg, mcfg, D: Data):
     """config.json: the script config, the ModelConfig, the dataset and how it was generated."""
-    return {"stage": stage, "script": asdict(cfg), "model": asdict(mcfg),
-            "dataset": {"root": str(D.root), "fingerprint": D.fingerprint, "config": asdict(D.config)}}
+    return {
+        "stage": stage,
+        "script": asdict(cfg),
+        "model": asdict(mcfg),
+        "dataset": {"root": str(D.root), "fingerprint": D.fingerprint, "config": asdict(D.config)},
+    }
 
 
 # ----------------------------------------------------------------------------- batches, feature cache
@@ -412,6 +469,7 @@ def make_windows(model, D, mcfg, stage, d, cache, full_only=False, part="train")
 
 # ----------------------------------------------------------------------------- the step loop
 
+
 class StageLoss(torch.nn.Module):
     """compute_loss as a forward pass, so DistributedDataParallel can wrap it."""
 
@@ -451,7 +509,7 @@ class StepBatches(torch.utils.data.Dataset):
         if epoch != self.epoch:
             g = torch.Generator().manual_seed(mix_seed(self.seed, epoch))
             self.epoch, self.order = epoch, torch.randperm(len(self.windows), generator=g)
-        return self.windows.batch(self.order[k * self.B:(k + 1) * self.B][self.d.rank::self.d.world])
+        return self.windows.batch(self.order[k * self.B : (k + 1) * self.B][self.d.rank :: self.d.world])
 
 
 def mean_over_ranks(losses, d: Dist):
@@ -465,8 +523,10 @@ def mean_over_ranks(losses, d: Dist):
 
 def show(metrics):
     """A compact line: per-position lists as percentages, the rest with 4 digits."""
-    return " | ".join(f"{k}[h=1..{len(v)}] " + " ".join(f"{100 * x:.0f}" for x in v) if isinstance(v, list)
-                      else f"{k} {v:.4g}" for k, v in metrics.items())
+    return " | ".join(
+        f"{k}[h=1..{len(v)}] " + " ".join(f"{100 * x:.0f}" for x in v) if isinstance(v, list) else f"{k} {v:.4g}"
+        for k, v in metrics.items()
+    )
 
 
 def train(run, model, stage, windows, cfg, d: Dist, evaluate=None, desc=""):
@@ -475,17 +535,29 @@ def train(run, model, stage, windows, cfg, d: Dist, evaluate=None, desc=""):
     Returns {"train": last logged losses, "val": last evaluation, "steps_per_s", "train_s"}."""
     params = model.set_stage(stage)
     if cfg.batch_size > len(windows) or cfg.batch_size % d.world:
-        raise StageError(f"--batch-size {cfg.batch_size} must be at most the {len(windows)} training windows "
-                         f"and a multiple of the {d.world} processes")
+        raise StageError(
+            f"--batch-size {cfg.batch_size} must be at most the {len(windows)} training windows "
+            f"and a multiple of the {d.world} processes"
+        )
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay, fused=True)
     start = run.restore(model, optimizer)
     net = StageLoss(model, stage)
     if d.world > 1:
         net = DistributedDataParallel(net, device_ids=[d.device.index] if d.device.type == "cuda" else None)
     batches = StepBatches(windows, cfg.batch_size, cfg.seed, d)
-    stream = (iter(torch.utils.data.DataLoader(batches, batch_size=None, sampler=range(start, cfg.steps),
-                                               num_workers=cfg.workers, pin_memory=d.device.type == "cuda"))
-              if windows.cache is None and cfg.workers > 0 else (batches[s] for s in range(start, cfg.steps)))
+    stream = (
+        iter(
+            torch.utils.data.DataLoader(
+                batches,
+                batch_size=None,
+                sampler=range(start, cfg.steps),
+                num_workers=cfg.workers,
+                pin_memory=d.device.type == "cuda",
+            )
+        )
+        if windows.cache is None and cfg.workers > 0
+        else (batches[s] for s in range(start, cfg.steps))
+    )
     noise = torch.Generator(d.device)
     sums, n_sum, logged, val, eval_s = {}, 0, {}, {}, 0.0
     bar = tqdm(total=cfg.steps, initial=start, desc=desc, unit="step", disable=not d.main, dynamic_ncols=True)
@@ -501,23 +573,31 @@ def train(run, model, stage, windows, cfg, d: Dist, evaluate=None, desc=""):
         # 3. stop on a non-finite loss before it reaches the weights; the last checkpoint stays
         values = mean_over_ranks(losses, d)
         if not math.isfinite(values["loss"]):
-            raise StageError(f"loss is {values['loss']} at step {step + 1}: stopped; the last good checkpoint "
-                             f"{run.ckpt} is kept (lower --lr, then --resume)")
+            raise StageError(
+                f"loss is {values['loss']} at step {step + 1}: stopped; the last good checkpoint "
+                f"{run.ckpt} is kept (lower --lr, then --resume)"
+            )
         # 4. backward (DDP averages the gradients over the processes), clip, update
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         if not torch.isfinite(grad_norm):
-            raise StageError(f"gradient norm is {grad_norm.item()} at step {step + 1}: stopped; the last good "
-                             f"checkpoint {run.ckpt} is kept")
+            raise StageError(
+                f"gradient norm is {grad_norm.item()} at step {step + 1}: stopped; the last good "
+                f"checkpoint {run.ckpt} is kept"
+            )
         optimizer.step()
         bar.update()
         # 5. log the interval's mean losses; evaluate
         sums, n_sum, done, line = {k: sums.get(k, 0.0) + v for k, v in values.items()}, n_sum + 1, step + 1, {}
         if done % cfg.log_every == 0 or done == cfg.steps:
             logged, sums, n_sum = {k: v / n_sum for k, v in sums.items()}, {}, 0
-            line = {"step": done, "lr": lr_at(step, cfg), **logged,
-                    "steps_per_s": (done - start) / (time.perf_counter() - t0 - eval_s)}
+            line = {
+                "step": done,
+                "lr": lr_at(step, cfg),
+                **logged,
+                "steps_per_s": (done - start) / (time.perf_counter() - t0 - eval_s),
+            }
             bar.set_postfix(loss=f"{logged['loss']:.4f}")
         if evaluate is not None and d.main and (done % cfg.eval_every == 0 or done == cfg.steps):
             t_eval = time.perf_counter()
@@ -532,7 +612,7 @@ def train(run, model, stage, windows, cfg, d: Dist, evaluate=None, desc=""):
             run.save_checkpoint(done, model, optimizer)
     bar.close()
     train_s = time.perf_counter() - t0 - eval_s
-    if evaluate is not None and d.main and not val:                  # resumed with no step left
+    if evaluate is not None and d.main and not val:  # resumed with no step left
         val = evaluate(model)
     return {"train": logged, "val": val, "steps_per_s": (cfg.steps - start) / max(train_s, 1e-9), "train_s": train_s}
 
@@ -550,14 +630,16 @@ def flow_loss_on(model, windows, stage, device, seed=12345):
 
 # ----------------------------------------------------------------------------- a finished run
 
+
 @dataclass
 class LoadedRun:
     """A finished run folder, ready to predict: what evaluation, execution and serving load."""
+
     folder: Path
-    record: dict                     # its config.json
-    method: pp.Method                # its entry of phaseplan.METHOD_TABLE
-    model: pp.PhasePlanModel         # config.json's ModelConfig, weights.pt, eval mode, on the device
-    normalizer: data.QuantileNormalizer   # normalizer.json of the run root it belongs to
+    record: dict  # its config.json
+    method: pp.Method  # its entry of phaseplan.METHOD_TABLE
+    model: pp.PhasePlanModel  # config.json's ModelConfig, weights.pt, eval mode, on the device
+    normalizer: data.QuantileNormalizer  # normalizer.json of the run root it belongs to
 
 
 def run_root_of(folder) -> Path:
@@ -573,8 +655,10 @@ def load_run(folder, device="cpu", parts=None) -> LoadedRun:
     them, or only `parts`, e.g. ("encoder", "planner")) and the normalizer of its run root."""
     folder = Path(folder)
     if not is_finished(folder):
-        raise StageError(f"no finished run in {folder} (config.json, weights.pt and summary.json): train it with "
-                         f"train_planner.py / train_actions.py (--preset, --method, --seed to match the folder)")
+        raise StageError(
+            f"no finished run in {folder} (config.json, weights.pt and summary.json): train it with "
+            f"train_planner.py / train_actions.py (--preset, --method, --seed to match the folder)"
+        )
     record = json.loads((folder / "config.json").read_text())
     mcfg = pp.ModelConfig(**{**record["model"], "vocab": tuple(record["model"]["vocab"])})
     model = pp.PhasePlanModel(mcfg)
@@ -589,9 +673,11 @@ def cli(main):
     try:
         main()
     except StageError as err:
-        raise SystemExit(f"error: {err}")
+        raise SystemExit(f"error: {err}") from None
     except KeyboardInterrupt:
-        raise SystemExit("interrupted: run the same command with --resume to continue from the last checkpoint")
+        raise SystemExit(
+            "interrupted: run the same command with --resume to continue from the last checkpoint"
+        ) from None
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()

@@ -4,27 +4,30 @@ import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")   # must be set before anything imports mujoco
+os.environ.setdefault("MUJOCO_GL", "egl")  # must be set before anything imports mujoco
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # the tiny models run fastest on one thread
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 import subprocess  # noqa: E402
 
 import pytest  # noqa: E402
 
+import tiny_checksums  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="session")
 def reproduced(tmp_path_factory):
-    """One minimal reproduction on the tiny preset (dataset, base, planner, original / ours_p /
-    phaseplan x one seed) in a fresh process, shared by the evaluation and rollout tests.
-    Returns (<runs>/tiny, the command's stdout)."""
+    """One reproduction on the tiny preset in a fresh process (dataset, base, every planner, every
+    method x seed 0: tests/tiny_checksums.py's command), shared by the evaluation, rollout and
+    layout tests. Returns (<runs>/tiny, the command's stdout)."""
     runs = tmp_path_factory.mktemp("eval_runs")
-    cmd = [sys.executable, "evaluate.py", "--reproduce", "--preset", "tiny", "--runs", str(runs), "--device", "cpu",
-           "--seeds", "1", "--methods", "original,ours_p,phaseplan", "--no-planner-ablations"]
-    out = subprocess.run(cmd, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True,
-                         timeout=600)
+    cmd = [sys.executable, *tiny_checksums.COMMAND, "--runs", str(runs)]
+    out = subprocess.run(
+        cmd, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True, timeout=600
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     return runs / "tiny", out.stdout

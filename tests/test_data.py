@@ -19,8 +19,15 @@ def tiny(tmp_path_factory):
 def test_generated_dataset_layout_and_sidecars(tiny):
     info = json.loads((tiny / "meta" / "info.json").read_text())
     assert info["codebase_version"] == "v3.0" and info["total_episodes"] == 4 and info["fps"] == 10
-    for rel in ("meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet",
-                "data/chunk-000/file-000.parquet", data.BOXES_FILE, data.PHASE_LOG_FILE, data.EPISODES_FILE):
+    for rel in (
+        "meta/stats.json",
+        "meta/tasks.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+        data.BOXES_FILE,
+        data.PHASE_LOG_FILE,
+        data.EPISODES_FILE,
+    ):
         assert (tiny / rel).is_file(), rel
     boxes = data.read_boxes(tiny)
     assert len(boxes) == info["total_frames"]
@@ -35,8 +42,9 @@ def test_generation_is_deterministic_and_refuses_to_overwrite(tiny, tmp_path):
     data.generate_dataset(again, data.DataConfig(episodes=4, workers=1), progress=False)
     a, b = data.load_lerobot_dataset(tiny), data.load_lerobot_dataset(again)
     for ea, eb in zip(a.episodes, b.episodes):
-        assert np.array_equal(ea.action, eb.action) and np.array_equal(ea.images["observation.images.head"],
-                                                                          eb.images["observation.images.head"])
+        assert np.array_equal(ea.action, eb.action) and np.array_equal(
+            ea.images["observation.images.head"], eb.images["observation.images.head"]
+        )
     with pytest.raises(data.DatasetError, match="refusing to overwrite"):
         data.generate_dataset(again, data.DataConfig(episodes=1), progress=False)
 
@@ -56,9 +64,9 @@ def test_label_rules_on_a_hand_made_episode():
     q = np.zeros((T, 7)) + rng.normal(0, 0.003, (T, 7))
     q[20:40] += np.linspace(0.05, 1, 20)[:, None] * np.linspace(1, 2, 7)  # moved at frame 20
     q[40:] = q[39]
-    q[48:] += np.linspace(-0.02, -1, 12)[:, None]                          # moved again at 48
+    q[48:] += np.linspace(-0.02, -1, 12)[:, None]  # moved again at 48
     c = np.zeros(T)
-    c[30:42] = 0.25                                                         # holding, opens at 42
+    c[30:42] = 0.25  # holding, opens at 42
     state = np.concatenate([q, c[:, None]], 1)
     box = lambda x: {"visible": True, "bbox": [x, 0, x + 5, 5]}
     frames = []
@@ -67,8 +75,8 @@ def test_label_rules_on_a_hand_made_episode():
         frames.append([dict(g, label="gripper"), dict(box(10), label="target_package"), dict(box(40), label="basket")])
     lab, status = data.construct_phase_labels(state, frames)
     assert status == "ok"
-    assert int(np.argmax(lab == data.ACT)) == 19          # the state moves at 20 -> the action at 19
-    assert int(np.argmax(lab == data.RELEASE)) == 41      # the closure drops at 42
+    assert int(np.argmax(lab == data.ACT)) == 19  # the state moves at 20 -> the action at 19
+    assert int(np.argmax(lab == data.RELEASE)) == 41  # the closure drops at 42
     assert int(np.argmax(lab == data.RETURN_HOME)) == 47  # the arm moves again at 48
     # no opening over the basket: the rule says so and stops at ACT
     far = [[f[0] | {"bbox": [100, 100, 105, 105]}, f[1], f[2]] for f in frames]
@@ -82,9 +90,9 @@ def test_preprocessing_removes_wait_jitter_and_reanchors(tiny):
     assert rep["wait_spread_raw"] > 1e-3 and rep["wait_spread_processed"] < 1e-6
     assert rep["boundary_step_processed_max"] <= rep["typical_act_step"]
     for ep, proc, lab in zip(demos.episodes, demos.actions, demos.labels):
-        np.testing.assert_array_equal(proc[:, 7], ep.action[:, 7])     # hand command untouched
+        np.testing.assert_array_equal(proc[:, 7], ep.action[:, 7])  # hand command untouched
         late = lab == data.RELEASE
-        np.testing.assert_array_equal(proc[late], ep.action[late])     # only WAIT and the blend change
+        np.testing.assert_array_equal(proc[late], ep.action[late])  # only WAIT and the blend change
 
 
 def test_windows_follow_the_index_convention(tiny):
@@ -97,11 +105,11 @@ def test_windows_follow_the_index_convention(tiny):
     i = split["train"][0]
     T = len(demos.episodes[i])
     assert len(ds) == sum(len(demos.episodes[j]) for j in split["train"])
-    item = ds[5]                                    # episode i, frame 5
+    item = ds[5]  # episode i, frame 5
     np.testing.assert_allclose(item["actions_raw"].numpy(), demos.actions[i][5:21])
     np.testing.assert_array_equal(item["phase"].numpy(), demos.labels[i][5:21])
     assert item["valid"].all() and bool(item["full"])
-    last = ds[T - 3]                                # 3 frames before the end: 3 valid positions
+    last = ds[T - 3]  # 3 frames before the end: 3 valid positions
     assert last["valid"].tolist() == [True] * 3 + [False] * 13 and not bool(last["full"])
     assert item["head"].shape == (3, 64, 64) and -1.0 <= item["head"].min() and item["head"].max() <= 1.0
     back = norm.unnormalize(item["actions"].numpy(), "action")
@@ -109,15 +117,16 @@ def test_windows_follow_the_index_convention(tiny):
     # cross-phase comes from the ground-truth labels of the valid positions
     for n in range(len(ds)):
         e, t, full, cross = ds.index[n]
-        assert cross == (len(set(demos.labels[e][t:t + 16].tolist())) > 1)
+        assert cross == (len(set(demos.labels[e][t : t + 16].tolist())) > 1)
 
 
 def test_short_episode_is_kept_and_masked(tiny):
     demos = data.load_demonstrations(tiny)
     ep = demos.episodes[0]
-    cut = 10                                         # shorter than H
-    demos.data.episodes[0] = data.LeRobotEpisode(ep.episode_index, ep.task, ep.state[:cut], ep.action[:cut],
-                                                 {k: v[:cut] for k, v in ep.images.items()})
+    cut = 10  # shorter than H
+    demos.data.episodes[0] = data.LeRobotEpisode(
+        ep.episode_index, ep.task, ep.state[:cut], ep.action[:cut], {k: v[:cut] for k, v in ep.images.items()}
+    )
     demos.labels[0], demos.actions[0] = demos.labels[0][:cut], demos.actions[0][:cut]
     norm = data.QuantileNormalizer.fit(demos, [1, 2, 3])
     ds = data.WindowDataset(demos, [0], norm, H=16)
@@ -132,9 +141,13 @@ def test_cli_summarizes(tiny, capsys):
 
 
 def _small_dataset(root, skill=None, T=20):
-    ep = {"task": "sort", "observation.state": np.zeros((T, 8), np.float32), "action": np.zeros((T, 8), np.float32),
-          "observation.images.head": np.zeros((T, 8, 8, 3), np.uint8),
-          "observation.images.wrist": np.zeros((T, 8, 8, 3), np.uint8)}
+    ep = {
+        "task": "sort",
+        "observation.state": np.zeros((T, 8), np.float32),
+        "action": np.zeros((T, 8), np.float32),
+        "observation.images.head": np.zeros((T, 8, 8, 3), np.uint8),
+        "observation.images.wrist": np.zeros((T, 8, 8, 3), np.uint8),
+    }
     if skill is not None:
         ep["observation.skill_id"] = np.asarray(skill, np.int64)
     return data.write_lerobot_dataset(root, [ep], fps=10)

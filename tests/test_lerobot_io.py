@@ -27,10 +27,14 @@ def make_episode(T: int, size: int, seed: int, task: str = TASK) -> dict:
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:size, 0:size] * (255 // size)
     head = np.stack([np.stack([(xx + 5 * t) % 256, yy, np.full_like(xx, 40 + 8 * t + seed)], -1) for t in range(T)])
-    return {"task": task, "observation.state": rng.standard_normal((T, 8)).astype(np.float32),
-            "action": rng.standard_normal((T, 8)).astype(np.float32),
-            HEAD: head.astype(np.uint8), WRIST: head[:, ::-1, :, ::-1].astype(np.uint8),
-            "phase": rng.integers(0, 4, T)}
+    return {
+        "task": task,
+        "observation.state": rng.standard_normal((T, 8)).astype(np.float32),
+        "action": rng.standard_normal((T, 8)).astype(np.float32),
+        HEAD: head.astype(np.uint8),
+        WRIST: head[:, ::-1, :, ::-1].astype(np.uint8),
+        "phase": rng.integers(0, 4, T),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +48,9 @@ def image_dataset(tmp_path_factory):
 @pytest.fixture(scope="module")
 def video_dataset(tmp_path_factory):
     episodes = [make_episode(6, 16, seed) for seed in range(2)]
-    root = write_lerobot_dataset(tmp_path_factory.mktemp("video") / "ds", episodes, fps=10,
-                                 image_storage="video", video_codec="h264")
+    root = write_lerobot_dataset(
+        tmp_path_factory.mktemp("video") / "ds", episodes, fps=10, image_storage="video", video_codec="h264"
+    )
     return root, episodes
 
 
@@ -66,6 +71,7 @@ def edit_info(root: Path, edit) -> None:
 
 
 # -- round trips --
+
 
 def test_image_round_trip_is_exact(image_dataset):
     root, episodes = image_dataset
@@ -100,7 +106,10 @@ def test_written_metadata_follows_lerobot_v30(image_dataset):
     assert tasks.column("__index_level_0__").to_pylist() == [TASK, "another task"]
     eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     assert [(r["dataset_from_index"], r["dataset_to_index"], r["tasks"]) for r in eps] == [
-        (0, 8, [TASK]), (8, 14, [TASK]), (14, 21, ["another task"])]
+        (0, 8, [TASK]),
+        (8, 14, [TASK]),
+        (14, 21, ["another task"]),
+    ]
     assert np.shape(eps[0][f"stats/{HEAD}/mean"]) == (3, 1, 1)
     frames = pq.read_table(root / "data/chunk-000/file-000.parquet")
     assert frames.schema.field(HEAD).type == lerobot_io.IMAGE_ARROW_TYPE
@@ -127,7 +136,10 @@ def test_files_roll_over_by_size_and_chunk(tmp_path):
     episodes = [make_episode(5, 16, seed) for seed in range(3)]
     root = write_lerobot_dataset(tmp_path / "ds", episodes, fps=10, chunks_size=2, data_files_size_in_mb=1e-3)
     assert sorted(p.relative_to(root).as_posix() for p in root.glob("data/*/*.parquet")) == [
-        "data/chunk-000/file-000.parquet", "data/chunk-000/file-001.parquet", "data/chunk-001/file-000.parquet"]
+        "data/chunk-000/file-000.parquet",
+        "data/chunk-000/file-001.parquet",
+        "data/chunk-001/file-000.parquet",
+    ]
     loaded = load_lerobot_dataset(root)
     assert all(np.array_equal(ep.images[HEAD], ref[HEAD]) for ep, ref in zip(loaded.episodes, episodes))
 
@@ -135,16 +147,26 @@ def test_files_roll_over_by_size_and_chunk(tmp_path):
 def write_v21(root: Path, episodes: list[dict], fps: int = 10) -> None:
     """A v2.1 dataset by hand: one parquet per episode, PNG head camera, h264 wrist video."""
     state_type = pa.list_(pa.float32())  # v2.x files often hold variable-length lists
-    features = {HEAD: {"dtype": "image", "shape": [16, 16, 3]},
-                WRIST: {"dtype": "video", "shape": [16, 16, 3]},
-                "observation.state": {"dtype": "float32", "shape": [8]}, "action": {"dtype": "float32", "shape": [8]}}
-    info = {"codebase_version": "v2.1", "fps": fps, "chunks_size": 1000, "features": features,
-            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-            "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"}
+    features = {
+        HEAD: {"dtype": "image", "shape": [16, 16, 3]},
+        WRIST: {"dtype": "video", "shape": [16, 16, 3]},
+        "observation.state": {"dtype": "float32", "shape": [8]},
+        "action": {"dtype": "float32", "shape": [8]},
+    }
+    info = {
+        "codebase_version": "v2.1",
+        "fps": fps,
+        "chunks_size": 1000,
+        "features": features,
+        "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+    }
     (root / "meta").mkdir(parents=True)
     (root / "meta/info.json").write_text(json.dumps(info))
     (root / "meta/tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": TASK}) + "\n")
-    lines = [json.dumps({"episode_index": e, "tasks": [TASK], "length": len(ep["action"])}) for e, ep in enumerate(episodes)]
+    lines = [
+        json.dumps({"episode_index": e, "tasks": [TASK], "length": len(ep["action"])}) for e, ep in enumerate(episodes)
+    ]
     (root / "meta/episodes.jsonl").write_text("\n".join(lines) + "\n")
     for e, ep in enumerate(episodes):
         T = len(ep["action"])
@@ -153,11 +175,16 @@ def write_v21(root: Path, episodes: list[dict], fps: int = 10) -> None:
             buf = io.BytesIO()
             Image.fromarray(frame).save(buf, format="PNG")
             pngs.append({"bytes": buf.getvalue(), "path": None})
-        table = pa.table({HEAD: pa.array(pngs, lerobot_io.IMAGE_ARROW_TYPE),
-                          "observation.state": pa.array(ep["observation.state"].tolist(), state_type),
-                          "action": pa.array(ep["action"].tolist(), state_type),
-                          "timestamp": pa.array(np.arange(T, dtype=np.float32) / fps),
-                          "frame_index": pa.array(np.arange(T)), "episode_index": pa.array(np.full(T, e))})
+        table = pa.table(
+            {
+                HEAD: pa.array(pngs, lerobot_io.IMAGE_ARROW_TYPE),
+                "observation.state": pa.array(ep["observation.state"].tolist(), state_type),
+                "action": pa.array(ep["action"].tolist(), state_type),
+                "timestamp": pa.array(np.arange(T, dtype=np.float32) / fps),
+                "frame_index": pa.array(np.arange(T)),
+                "episode_index": pa.array(np.full(T, e)),
+            }
+        )
         (root / "data/chunk-000").mkdir(parents=True, exist_ok=True)
         pq.write_table(table, root / f"data/chunk-000/episode_{e:06d}.parquet")
         video = root / f"videos/chunk-000/{WRIST}/episode_{e:06d}.mp4"
@@ -193,14 +220,22 @@ def test_reads_dataset_written_by_official_lerobot():
     expected = np.load(truth)
     loaded = load_lerobot_dataset(root)
     assert loaded.info["codebase_version"] == "v3.0"
-    joined = {name: np.concatenate([get(ep) for ep in loaded.episodes]) for name, get in {
-        "state": lambda ep: ep.state, "action": lambda ep: ep.action, "head": lambda ep: ep.images[HEAD],
-        "wrist": lambda ep: ep.images[WRIST], "episode_index": lambda ep: np.full(len(ep), ep.episode_index)}.items()}
+    joined = {
+        name: np.concatenate([get(ep) for ep in loaded.episodes])
+        for name, get in {
+            "state": lambda ep: ep.state,
+            "action": lambda ep: ep.action,
+            "head": lambda ep: ep.images[HEAD],
+            "wrist": lambda ep: ep.images[WRIST],
+            "episode_index": lambda ep: np.full(len(ep), ep.episode_index),
+        }.items()
+    }
     for name, value in joined.items():
         assert np.array_equal(value, expected[name]), name
 
 
 # -- errors --
+
 
 def test_missing_folder(tmp_path):
     with pytest.raises(DatasetError, match="nowhere"):
@@ -282,8 +317,10 @@ def test_missing_unreadable_and_misaligned_video(video_dataset, tmp_path):
         load_lerobot_dataset(root)
     shutil.copy(video_dataset[0] / mp4.relative_to(root), mp4)
     column = f"videos/{HEAD}/from_timestamp"
-    edit_table(root / "meta/episodes/chunk-000/file-000.parquet",
-               lambda t: t.set_column(t.column_names.index(column), column, pa.array([0.0, 5.0])))
+    edit_table(
+        root / "meta/episodes/chunk-000/file-000.parquet",
+        lambda t: t.set_column(t.column_names.index(column), column, pa.array([0.0, 5.0])),
+    )
     with pytest.raises(DatasetError, match=f"no frame at 5.000 s for '{HEAD}' of episode 1, frame 0"):
         load_lerobot_dataset(root)
 

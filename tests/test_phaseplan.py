@@ -1,4 +1,5 @@
 """Equation and property tests of phaseplan.py (tiny preset, fixed seeds, CPU, seconds)."""
+
 import copy
 import os
 import sys
@@ -54,12 +55,12 @@ def changed(before, model, part):
 @pytest.mark.parametrize("method", ["phaseplan", "phase_id", "unfrozen", "oracle", "histogram_film"])
 def test_zero_init_modulation_equals_original(method):
     base = build("original", seed=0)
-    randomize_(base.expert)                       # a "pretrained" base: gates are non-zero
+    randomize_(base.expert)  # a "pretrained" base: gates are non-zero
     model = build(method, seed=1)
     model.load_parts(base.state_dict())
     batch, eps = batch_for(model.cfg), noise_for(model.cfg)
     assert torch.equal(base.sample_actions(batch, eps), model.sample_actions(batch, eps))
-    randomize_(model.plan_cond.f_M[-1])           # the path is connected once f_M's last layer is not 0
+    randomize_(model.plan_cond.f_M[-1])  # the path is connected once f_M's last layer is not 0
     assert not torch.allclose(base.sample_actions(batch, eps), model.sample_actions(batch, eps))
 
 
@@ -153,7 +154,7 @@ def test_phase_loss_masks_invalid_positions():
     logits2[~valid] = 1e3 * torch.randn(int((~valid).sum()), K, generator=g)
     z2[~valid] = (z[~valid] + 1) % K
     assert torch.equal(loss, pp.phase_loss(logits2, z2, valid))
-    z2[~valid] = -1                                                 # a padding label is never read
+    z2[~valid] = -1  # a padding label is never read
     assert torch.equal(loss, pp.phase_loss(logits2, z2, valid))
     terms = [-torch.log_softmax(logits[b, h], -1)[z[b, h]] for b in range(B) for h in range(H) if valid[b, h]]
     assert torch.allclose(loss, torch.stack(terms).sum() / len(terms), atol=1e-6)
@@ -171,7 +172,7 @@ def test_flow_matching_conventions():
     assert torch.equal(u_t, eps - A)
     taus = pp.sample_tau(20000, torch.Generator().manual_seed(1))
     assert taus.min() >= 0.001 and taus.max() <= 1.0
-    assert abs(taus.mean().item() - (0.6 * 0.999 + 0.001)) < 0.01   # E[Beta(1.5, 1)] = 0.6
+    assert abs(taus.mean().item() - (0.6 * 0.999 + 0.001)) < 0.01  # E[Beta(1.5, 1)] = 0.6
     valid = torch.ones(4, 16, dtype=torch.bool)
     valid[0, 8:] = False
     v = torch.randn(4, 16, 8, generator=g)
@@ -183,7 +184,7 @@ def test_euler_sampler_point_mass_and_gaussian():
     c = torch.linspace(-1, 1, 8)
     seen = []
 
-    def v_point(x, tau):                     # exact velocity of A ≡ c: E[eps - A | x_tau] = (x - c) / tau
+    def v_point(x, tau):  # exact velocity of A ≡ c: E[eps - A | x_tau] = (x - c) / tau
         seen.append(tau[0].item())
         return (x - c) / tau[:, None, None]
 
@@ -192,12 +193,12 @@ def test_euler_sampler_point_mass_and_gaussian():
     assert torch.allclose(x, c.expand_as(x), atol=1e-5)
     assert len(seen) == 10 and torch.allclose(torch.tensor(seen), torch.linspace(1.0, 0.1, 10))
 
-    m, s = 0.5, 0.3                          # A ~ N(m, s^2), independent of eps
+    m, s = 0.5, 0.3  # A ~ N(m, s^2), independent of eps
 
-    def v_gauss(x, tau):                     # E[eps - A | x_tau] in closed form
+    def v_gauss(x, tau):  # E[eps - A | x_tau] in closed form
         t = tau[:, None, None]
-        r = (x - (1 - t) * m) / (t ** 2 + (1 - t) ** 2 * s ** 2)
-        return t * r - (m + (1 - t) * s ** 2 * r)
+        r = (x - (1 - t) * m) / (t**2 + (1 - t) ** 2 * s**2)
+        return t * r - (m + (1 - t) * s**2 * r)
 
     eps = torch.randn(64, 16, 8, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     # the probability-flow ODE maps eps to m + s * eps; Euler keeps the mean exactly
@@ -212,12 +213,12 @@ def test_ours_p_bit_identical_to_original():
     for method in ("original", "ours_p"):
         torch.manual_seed(0)
         models[method] = pp.PhasePlanModel(tiny(method))
-        actions[method] = models[method].sample_actions(batch)      # noise from the global generator
+        actions[method] = models[method].sample_actions(batch)  # noise from the global generator
     assert models["original"].part_state_dict().keys() == models["ours_p"].part_state_dict().keys()
     for k, v in models["original"].part_state_dict().items():
         assert torch.equal(v, models["ours_p"].part_state_dict()[k])
     assert torch.equal(actions["original"], actions["ours_p"])
-    for method, model in models.items():                           # stage-2 training, same seed
+    for method, model in models.items():  # stage-2 training, same seed
         torch.manual_seed(1)
         opt = torch.optim.Adam(model.set_stage(2), lr=1e-2)
         for step in range(3):
@@ -255,18 +256,24 @@ def test_stage_parameter_selection(method):
             model.compute_loss(batch_for(model.cfg, seed=step), stage)["loss"].backward()
             opt.step()
         trained = model.trainable_parts(stage)
-        assert not changed(before, model, "encoder")                # E is always frozen
+        assert not changed(before, model, "encoder")  # E is always frozen
         for part in ("expert", "planner", "hist_planner", "plan_cond", "hist_aux"):
             if getattr(model, part) is not None:
                 assert changed(before, model, part) == (part in trained), (stage, part)
-    if pp.METHODS[method].trains_planner_in_stage2:                 # L_flow itself reaches the planner
+    if pp.METHODS[method].trains_planner_in_stage2:  # L_flow itself reaches the planner
         randomize_(model.plan_cond.f_M[-1])
         model.zero_grad()
         model.compute_loss(batch_for(model.cfg), 2)["flow"].backward()
         assert model.planner.u.grad is not None and model.planner.u.grad.abs().sum() > 0
-    assert model.trainable_parts(2) == {
-        "phaseplan": ("expert", "plan_cond"), "unfrozen": ("expert", "plan_cond", "planner"),
-        "histogram": ("expert", "hist_aux"), "histogram_film": ("expert", "plan_cond")}[method]
+    assert (
+        model.trainable_parts(2)
+        == {
+            "phaseplan": ("expert", "plan_cond"),
+            "unfrozen": ("expert", "plan_cond", "planner"),
+            "histogram": ("expert", "hist_aux"),
+            "histogram_film": ("expert", "plan_cond"),
+        }[method]
+    )
 
 
 # 9 ------------------------------------------------------------------------------------------
@@ -278,7 +285,7 @@ def test_shapes_of_every_method():
         model = build(method)
         cfg = model.cfg
         keys = set(model.part_state_dict())
-        assert base_keys is None or keys == base_keys               # E + expert names shared
+        assert base_keys is None or keys == base_keys  # E + expert names shared
         base_keys = keys
         X_t, X_mask = model.encoder(batch)
         N = pp.n_image_tokens(cfg) + 1 + cfg.max_tokens
@@ -290,13 +297,14 @@ def test_shapes_of_every_method():
             assert all(v.dim() == 0 and torch.isfinite(v) for v in losses.values()), (method, stage)
         m = pp.METHODS[method]
         assert set(model.compute_loss(batch, 2)) == {"loss", "flow"} | (
-            {"hist"} if m.aux_loss == "histogram_kl" else {"phase"} if m.aux_loss == "phase" else set())
+            {"hist"} if m.aux_loss == "histogram_kl" else {"phase"} if m.aux_loss == "phase" else set()
+        )
         noise = torch.randn(B, cfg.H, cfg.d_a, generator=torch.Generator().manual_seed(1))
         A = model.sample_actions(batch, noise=noise)
         assert A.shape == (B, cfg.H, cfg.d_a)
         gamma, beta = model.plan_modulation(batch, X_t, X_mask)
         if m.conditions is not None:
-            n = 1 if m.conditions == "global" else cfg.H              # one global modulation / per position
+            n = 1 if m.conditions == "global" else cfg.H  # one global modulation / per position
             assert gamma.shape == beta.shape == (B, n, cfg.expert_layers, cfg.d_model)
         else:
             assert gamma is None and beta is None
@@ -331,3 +339,69 @@ def test_load_parts_requires_every_base_key():
     state.pop(next(k for k in state if k.startswith("expert.")))
     with pytest.raises(KeyError):
         model.load_parts(state)
+
+
+# 10 -----------------------------------------------------------------------------------------
+def test_kl_loss_against_a_hand_computed_value():
+    y = torch.tensor([[0.5, 0.5, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+    p_hat = torch.tensor([[0.25, 0.25, 0.25, 0.25], [0.5, 0.25, 0.125, 0.125]])
+    # row 1: 2 * 0.5 * ln(0.5 / 0.25) = ln 2; row 2: 1 * ln(1 / 0.5) = ln 2 (0 log 0 = 0); mean ln 2
+    assert pp.kl_loss(y, p_hat.log()).item() == pytest.approx(0.693147, abs=1e-6)
+    assert pp.kl_loss(p_hat, p_hat.log()).item() == pytest.approx(0.0, abs=1e-7)
+
+
+TOY_H = 8
+
+
+def toy_batch(cfg, B, g):
+    """A toy task whose actions depend only on the phase: the window stays in WAIT until a boundary
+    position b (0..H), then switches to phase k; every action dimension at position h is a level of
+    z_h alone. The state tells b and k; the images and words carry nothing."""
+    b = torch.randint(0, TOY_H + 1, (B,), generator=g)  # (B,)
+    k = torch.randint(1, cfg.n_phases, (B, 1), generator=g)  # (B, 1)
+    z = (torch.arange(TOY_H)[None] >= b[:, None]).long() * k  # (B, H)
+    levels = torch.tensor([-0.8, 0.8, -0.3, 0.3])
+    state = torch.stack([b.float() / TOY_H * 2 - 1, k[:, 0].float() - 2], 1)  # (B, 2)
+    tokens, mask = pp.tokenize(["pick"] * B, cfg.vocab, cfg.max_tokens)
+    S = cfg.image_size
+    return {
+        "head": torch.zeros(B, 3, S, S),
+        "wrist": torch.zeros(B, 3, S, S),
+        "state": state,
+        "tokens": tokens,
+        "token_mask": mask,
+        "actions": levels[z][..., None].expand(B, TOY_H, cfg.d_a).clone(),
+        "phase": z,
+        "valid": torch.ones(B, TOY_H, dtype=torch.bool),
+    }
+
+
+def fit(model, stage, steps, seed=0):
+    opt = torch.optim.Adam(model.set_stage(stage), lr=3e-3)
+    data, noise = torch.Generator().manual_seed(seed), torch.Generator().manual_seed(seed + 1)
+    for _ in range(steps):
+        loss = model.compute_loss(toy_batch(model.cfg, 32, data), stage, noise)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+
+def test_the_plan_path_learns_what_the_actions_need():
+    """Stage 1 then stage 2 on the toy task, every method from the same frozen (random) E and the
+    same steps: the ordered plan hands the expert each position's phase, so PhasePlan and the
+    oracle reach a far lower action error than Original in the same budget."""
+    cfg = lambda m: tiny(m, H=TOY_H, image_size=16, d_s=2, d_a=2)  # noqa: E731
+    torch.manual_seed(0)
+    stage1 = pp.PhasePlanModel(cfg("phaseplan"))
+    fit(stage1, 1, 150)
+    test = toy_batch(stage1.cfg, 512, torch.Generator().manual_seed(99))
+    assert (stage1.predict_phases(test).argmax(-1) == test["phase"]).float().mean() > 0.95
+    eps = torch.randn(test["actions"].shape, generator=torch.Generator().manual_seed(5))
+    mae = {}
+    for method in ("original", "phaseplan", "oracle"):
+        torch.manual_seed(0)
+        model = pp.PhasePlanModel(cfg(method))
+        model.load_parts(stage1.state_dict(), pp.BASE_PARTS + (("planner",) if model.planner is not None else ()))
+        fit(model, 2, 100)
+        mae[method] = (model.sample_actions(test, noise=eps) - test["actions"]).abs().mean().item()
+    assert mae["phaseplan"] < 0.5 * mae["original"] and mae["oracle"] < 0.5 * mae["original"], mae

@@ -18,22 +18,38 @@ def _args(root, *extra):
 def test_tiny_policy_runs_closed_loop_side_by_side_with_a_video(reproduced, tmp_path):
     root = reproduced[0]
     video = tmp_path / "rollout.mp4"
-    out = sim.main(_args(root, "--policy", "phaseplan,original,expert", "--episodes", "1", "--seed", "500",
-                         "--execute-steps", "8", "--video", str(video), "--out", str(tmp_path)))
+    out = sim.main(
+        _args(
+            root,
+            "--policy",
+            "phaseplan,original,expert",
+            "--episodes",
+            "1",
+            "--seed",
+            "500",
+            "--execute-steps",
+            "8",
+            "--video",
+            str(video),
+            "--out",
+            str(tmp_path),
+        )
+    )
     assert set(out["summary"]) == {"phaseplan", "original", "expert"}
     for name, eps in out["episodes"].items():
         assert eps[0]["seed"] == 500 and eps[0]["frames"] > 0, name
     assert out["summary"]["expert"]["success_rate"] == 1.0
     with av.open(str(video)) as c:
         n = sum(1 for _ in c.decode(video=0))
-    assert n == out["episodes"]["phaseplan"][0]["frames"]          # the first policy's frames
+    assert n == out["episodes"]["phaseplan"][0]["frames"]  # the first policy's frames
     saved = json.loads((tmp_path / "summary.json").read_text())
     assert saved["policies"] == ["phaseplan", "original", "expert"] and saved["execute_steps"] == 8
 
 
 def test_replay_mode_on_the_tiny_dataset(reproduced, tmp_path):
-    out = sim.main(_args(reproduced[0], "--mode", "replay", "--run", "phaseplan", "--episodes", "1",
-                         "--out", str(tmp_path)))
+    out = sim.main(
+        _args(reproduced[0], "--mode", "replay", "--run", "phaseplan", "--episodes", "1", "--out", str(tmp_path))
+    )
     ep = out["episodes"][0]
     split = json.loads((reproduced[0] / "split.json").read_text())
     assert out["summary"]["episodes"] == 1 and ep["error"] is None

@@ -36,7 +36,7 @@ def _segmentation_boxes(world):
     r = mujoco.Renderer(m, world.cfg.image_size, world.cfg.image_size)
     r.enable_segmentation_rendering()
     r.update_scene(world.data, camera="head")
-    seg = r.render()[..., 0]                     # (S, S) geom id per pixel, -1 for background
+    seg = r.render()[..., 0]  # (S, S) geom id per pixel, -1 for background
     r.close()
     out = {}
     for k in range(world.n_packages):
@@ -50,7 +50,7 @@ def test_boxes_of_visible_packages_lie_on_their_pixels(world):
     checked = 0
     for seed in range(3):
         world.reset(seed)
-        for _ in range(15):     # let the packages travel into different parts of the image
+        for _ in range(15):  # let the packages travel into different parts of the image
             world.step(np.append(conveyor.HOME_Q, 0.0))
         boxes = {b["id"]: b for b in world.boxes()}
         for oid, (x1, y1, x2, y2) in _segmentation_boxes(world).items():
@@ -70,7 +70,7 @@ def test_boxes_of_visible_packages_lie_on_their_pixels(world):
 def test_package_off_screen_is_invisible(world):
     world.reset(0)
     k = world.n_packages
-    world.data.qpos[world.pkg_qpos[0]: world.pkg_qpos[0] + 3] = (0.55, -2.0, 0.085)
+    world.data.qpos[world.pkg_qpos[0] : world.pkg_qpos[0] + 3] = (0.55, -2.0, 0.085)
     mujoco.mj_forward(world.model, world.data)
     box = next(b for b in world.boxes() if b["id"] == "package0")
     assert k >= 2 and not box["visible"] and box["bbox"] is None
@@ -88,7 +88,7 @@ def test_teleoperator_phases_follow_the_cycle(world):
     r = conveyor.run_expert_episode(world, 4, record=True)
     phases = r["record"]["phase"]
     runs = [int(p) for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
-    assert runs == [0, 1, 2, 3], runs          # WAIT -> ACT -> RELEASE -> RETURN_HOME, once
+    assert runs == [0, 1, 2, 3], runs  # WAIT -> ACT -> RELEASE -> RETURN_HOME, once
     act = r["record"]["action"]
     assert act.shape == (len(phases), 8)
     assert set(np.unique(act[:, 7])) <= {0.0, 1.0}
@@ -119,8 +119,9 @@ def test_cli_writes_summary_and_video(tmp_path):
     import av
 
     video = tmp_path / "demo.mp4"
-    out = sim.main(["--policy", "expert", "--episodes", "1", "--seed", "3", "--out", str(tmp_path),
-                    "--video", str(video)])
+    out = sim.main(
+        ["--policy", "expert", "--episodes", "1", "--seed", "3", "--out", str(tmp_path), "--video", str(video)]
+    )
     data = json.loads((tmp_path / "summary.json").read_text())
     assert data["summary"]["expert"] == out["summary"]["expert"] and data["summary"]["expert"]["episodes"] == 1
     frames = data["episodes"]["expert"][0]["frames"]
@@ -168,6 +169,7 @@ def test_replay_mode_tracks_a_demonstration(world):
     # the recorded actions, executed on the simulated robot, reproduce the recorded states
     assert out["error"] is None and out["frames"] == len(rec["state"])
     assert out["tracking_mae_rad"] < 1e-6 and out["plan"][:3] == [0, 0, 0]
-    late = sim.run_replay_episode(world, _ReplayPolicy(np.roll(rec["action"], 8, axis=0)), 7,
-                                  rec["head"], rec["wrist"], rec["state"])
-    assert late["tracking_mae_rad"] > 1e-3                  # a different action sequence is measured as such
+    late = sim.run_replay_episode(
+        world, _ReplayPolicy(np.roll(rec["action"], 8, axis=0)), 7, rec["head"], rec["wrist"], rec["state"]
+    )
+    assert late["tracking_mae_rad"] > 1e-3  # a different action sequence is measured as such

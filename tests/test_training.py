@@ -1,5 +1,6 @@
 """Training stages (pretrain.py, train_planner.py, train_actions.py) on the tiny preset, CPU:
 smoke runs, frozen parts, Ours-P = Original, resume, bad input, two-process torchrun."""
+
 import json
 import os
 import shutil
@@ -13,9 +14,9 @@ import torch
 
 import phaseplan as pp
 import pretrain
-import trainer
 import train_actions
 import train_planner
+import trainer
 from trainer import StageError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,8 +34,15 @@ def dataset(tmp_path_factory):
 
 def run_with_timeout(cmd, timeout):
     """Run a command in its own process group; on timeout the whole group is killed."""
-    proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"}, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    proc = subprocess.Popen(
+        cmd,
+        cwd=REPO,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -82,7 +90,7 @@ def test_pipeline_writes_its_run_folders(runs, dataset, capsys):
     summary = json.loads((root / "planner" / "summary.json").read_text())
     assert len(summary["val"]["val_acc_h"]) == 16 and 0 <= summary["val"]["val_acc"] <= 1
     assert set(part(weights(root / "planner"), "planner")) and not part(weights(root / "base"), "planner")
-    train_planner.main(flags(runs, dataset))                         # finished: reused, not retrained
+    train_planner.main(flags(runs, dataset))  # finished: reused, not retrained
     assert "reusing" in capsys.readouterr().out
 
 
@@ -92,7 +100,7 @@ def test_stage2_keeps_frozen_parts_bit_identical(runs, dataset):
         summary = train_actions.main(flags(runs, dataset, "--method", method))
         assert summary["method"] == method and summary["val"]["val_flow"] > 0
         state = weights(runs / "tiny" / "actions" / method / "seed0")
-        assert identical(part(state, "encoder"), part(base, "encoder"))     # E never trains
+        assert identical(part(state, "encoder"), part(base, "encoder"))  # E never trains
         assert not identical(part(state, "expert"), part(base, "expert"))
         assert identical(part(state, "planner"), part(planner, "planner")) == pp.METHODS[method].planner_frozen
 
@@ -112,14 +120,15 @@ def test_ours_p_is_bit_identical_to_original(runs, dataset):
 
 
 def test_cached_features_give_the_naive_loss(dataset, tmp_path):
-    cfg = trainer.make_config(train_actions.ActionsConfig, train_actions.PRESETS, "tiny", runs=str(tmp_path),
-                               data=str(dataset))
+    cfg = trainer.make_config(
+        train_actions.ActionsConfig, train_actions.PRESETS, "tiny", runs=str(tmp_path), data=str(dataset)
+    )
     d = trainer.setup_device("cpu")
     D = trainer.prepare_data(cfg, d)
     for method in ("phaseplan", "histogram_film", "oracle"):
         torch.manual_seed(0)
         model = pp.PhasePlanModel(trainer.model_config(cfg, D, method=method))
-        for p in model.parameters():                                   # no zero-initialised path
+        for p in model.parameters():  # no zero-initialised path
             p.data.add_(0.05 * torch.randn(p.shape))
         batch = trainer.Windows(D.windows("train", model.cfg)).batch(range(0, 40, 5))
         cached = {**batch, **model.frozen_features(batch, 2)}
@@ -137,10 +146,11 @@ def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, tmp_path
     module.main(argv(tmp_path / "a"))
     real_lr = trainer.lr_at
 
-    def interrupt_at_step_7(step, cfg):                               # after step 6 was logged
+    def interrupt_at_step_7(step, cfg):  # after step 6 was logged
         if step == 6:
             raise KeyboardInterrupt
         return real_lr(step, cfg)
+
     monkeypatch.setattr(trainer, "lr_at", interrupt_at_step_7)
     with pytest.raises(KeyboardInterrupt):
         module.main(argv(tmp_path / "b"))
@@ -152,7 +162,7 @@ def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, tmp_path
     module.main(argv(tmp_path / "b") + ["--resume"])
     assert identical(weights(folder(tmp_path / "a")), weights(b))
     steps = [json.loads(ln)["step"] for ln in (b / "metrics.jsonl").read_text().splitlines()]
-    assert steps == [2, 4, 6, 8]                                         # step 6 redone, logged once
+    assert steps == [2, 4, 6, 8]  # step 6 redone, logged once
 
 
 @pytest.mark.parametrize("field,value", [("H", 8), ("n_phases", 5), ("d_a", 7)])
@@ -169,10 +179,14 @@ def test_base_from_another_configuration_is_refused(field, value, runs, dataset,
 def test_run_folder_from_another_configuration_is_refused(runs, dataset):
     with pytest.raises(StageError, match=r"script.steps = 8, this run has script.steps = 9: pass --overwrite"):
         train_planner.main(flags(runs, dataset, "--steps", "9"))
-    with pytest.raises(StageError, match=r"method = 'phaseplan', --method histogram_film needs method = "
-                                         r"'histogram_film'"):
-        train_actions.main(flags(runs, dataset, "--method", "histogram_film",
-                                 "--planner", str(runs / "tiny" / "planner")))
+    with pytest.raises(
+        StageError,
+        match=r"method = 'phaseplan', --method histogram_film needs method = "
+        r"'histogram_film'",
+    ):
+        train_actions.main(
+            flags(runs, dataset, "--method", "histogram_film", "--planner", str(runs / "tiny" / "planner"))
+        )
 
 
 def test_split_from_another_dataset_is_refused(runs, dataset):
@@ -193,6 +207,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(dataset, tmp_path, mo
         out = real_forward(self, batch, generator)
         calls.append(1)
         return {**out, "loss": out["loss"] * float("nan")} if len(calls) == 6 else out
+
     monkeypatch.setattr(trainer.StageLoss, "forward", nan_at_step_6)
     with pytest.raises(StageError, match="loss is nan at step 6"):
         pretrain.main(flags(tmp_path, dataset, "--ckpt-every", "2"))
@@ -203,31 +218,48 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(dataset, tmp_path, mo
 
 
 def test_missing_base_or_planner_names_the_command(dataset, tmp_path):
-    with pytest.raises(StageError, match=r"no finished planner in .*planner \(--method phaseplan needs one\): "
-                                         r"run: python train_planner.py --preset tiny"):
+    with pytest.raises(
+        StageError,
+        match=r"no finished planner in .*planner \(--method phaseplan needs one\): "
+        r"run: python train_planner.py --preset tiny",
+    ):
         train_actions.main(flags(tmp_path, dataset))
-    with pytest.raises(StageError, match=r"no finished planner .* run: python train_planner.py --preset tiny "
-                                         r"--method histogram_film"):
+    with pytest.raises(
+        StageError,
+        match=r"no finished planner .* run: python train_planner.py --preset tiny "
+        r"--method histogram_film",
+    ):
         train_actions.main(flags(tmp_path, dataset, "--method", "histogram_film"))
     with pytest.raises(StageError, match=r"no finished base policy in .*base: run: python train_planner.py"):
         train_actions.main(flags(tmp_path, dataset, "--method", "original"))
 
 
 def test_torchrun_two_processes(dataset, tmp_path):
-    for script in ("train_planner.py", "train_actions.py"):               # stages 0 + 1, then stage 2
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-               str(REPO / script), *flags(tmp_path, dataset)]
+    for script in ("train_planner.py", "train_actions.py"):  # stages 0 + 1, then stage 2
+        cmd = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node=2",
+            str(REPO / script),
+            *flags(tmp_path, dataset),
+        ]
         rc, out, err = run_with_timeout(cmd, timeout=240)
         assert rc == 0, err[-3000:]
         if script == "train_planner.py":
-            assert out.count("pretraining it first") == 1                  # rank 0 speaks, once
+            assert out.count("pretraining it first") == 1  # rank 0 speaks, once
     for stage in ("base", "planner", "actions/phaseplan/seed0"):
         folder = tmp_path / "tiny" / stage
         steps = [json.loads(ln)["step"] for ln in (folder / "metrics.jsonl").read_text().splitlines()]
-        assert steps == [2, 4, 6, 8]                                       # written once, not per process
+        assert steps == [2, 4, 6, 8]  # written once, not per process
         assert json.loads((folder / "summary.json").read_text())["steps"] == 8
-        assert sorted(p.name for p in folder.iterdir()) == ["config.json", "metrics.jsonl", "summary.json",
-                                                            "weights.pt"]
+        assert sorted(p.name for p in folder.iterdir()) == [
+            "config.json",
+            "metrics.jsonl",
+            "summary.json",
+            "weights.pt",
+        ]
     state = weights(tmp_path / "tiny" / "actions" / "phaseplan" / "seed0")
     assert identical(part(state, "planner"), part(weights(tmp_path / "tiny" / "planner"), "planner"))
 

@@ -9,6 +9,7 @@ Usage:
 test_refactor.py compares a fresh reproduction with the recorded file when it runs on the
 machine kind and torch build the file was recorded with.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -28,26 +29,52 @@ COMMAND = ["evaluate.py", "--reproduce", "--preset", "tiny", "--device", "cpu", 
 
 def machine() -> dict:
     """What decides whether float results can be bit-identical: CPU model, torch build, threads."""
-    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                if ln.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").is_file() else ""
+    cpu = (
+        next(
+            (
+                ln.split(":", 1)[1].strip()
+                for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                if ln.startswith("model name")
+            ),
+            platform.processor(),
+        )
+        if Path("/proc/cpuinfo").is_file()
+        else ""
+    )
     return {"cpu": cpu, "torch": torch.__version__, "python": platform.python_version(), "threads": 1}
 
 
 def numbers(x, prefix=""):
     """Every number of a metrics.json, flattened to {path: value} (timings and paths left out)."""
     if isinstance(x, dict):
-        return {k: v for key, val in x.items() if key not in ("timings", "root", "eval_config", "dataset", "missing")
-                for k, v in numbers(val, f"{prefix}{key}.").items()}
+        return {
+            k: v
+            for key, val in x.items()
+            if key not in ("timings", "root", "eval_config", "dataset", "missing")
+            for k, v in numbers(val, f"{prefix}{key}.").items()
+        }
     if isinstance(x, list):
         return {k: v for i, val in enumerate(x) for k, v in numbers(val, f"{prefix}{i}.").items()}
     return {prefix[:-1]: x} if isinstance(x, (int, float)) and not isinstance(x, bool) or x is None else {}
 
 
-def checksums(runs: Path) -> dict:
+def reproduce(runs: Path) -> Path:
+    """The command above into `runs`; returns <runs>/tiny."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    subprocess.run([sys.executable, *COMMAND, "--runs", str(runs)], cwd=REPO, env=env, check=True,
-                   stdout=subprocess.DEVNULL)
-    root = runs / "tiny"
+    subprocess.run(
+        [sys.executable, *COMMAND, "--runs", str(runs)],
+        cwd=REPO,
+        env=env,
+        check=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        timeout=900,
+    )
+    return runs / "tiny"
+
+
+def summarize(root: Path) -> dict:
+    """Checksums of the weights of every run under root and of metrics.json's numbers."""
     weights = {}
     for f in sorted(root.rglob("weights.pt")):
         state = torch.load(f, map_location="cpu", weights_only=True)
@@ -57,12 +84,17 @@ def checksums(runs: Path) -> dict:
         weights[str(f.parent.relative_to(root))] = h.hexdigest()[:20]
     metrics = numbers(json.loads((root / "metrics.json").read_text()))
     digest = hashlib.sha256(json.dumps(metrics, sort_keys=True).encode()).hexdigest()[:20]
-    return {"machine": machine(), "command": " ".join(COMMAND), "weights": weights, "metrics_sha256": digest,
-            "metrics": metrics}
+    return {
+        "machine": machine(),
+        "command": " ".join(COMMAND),
+        "weights": weights,
+        "metrics_sha256": digest,
+        "metrics": metrics,
+    }
 
 
 if __name__ == "__main__":
-    result = checksums(Path(sys.argv[1]))
+    result = summarize(reproduce(Path(sys.argv[1])))
     print(json.dumps({k: v for k, v in result.items() if k != "metrics"}, indent=1))
     if "--write" in sys.argv:
         RECORD.write_text(json.dumps(result, indent=1) + "\n")
