@@ -1,6 +1,7 @@
 """Synthetic demonstrations (data.py): generation, phase labels, preprocessing, windows."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -114,10 +115,24 @@ def test_windows_follow_the_index_convention(tiny):
     assert item["head"].shape == (3, 64, 64) and -1.0 <= item["head"].min() and item["head"].max() <= 1.0
     back = norm.unnormalize(item["actions"].numpy(), "action")
     np.testing.assert_allclose(back, item["actions_raw"].numpy(), atol=1e-5)
-    # cross-phase comes from the ground-truth labels of the valid positions
-    for n in range(len(ds)):
-        e, t, full, cross = ds.index[n]
-        assert cross == (len(set(demos.labels[e][t : t + 16].tolist())) > 1)
+
+
+def test_window_index_on_hand_made_labels():
+    """(episode, t, full, cross) of every frame, worked by hand for H = 3: cross-phase comes from
+    the ground-truth labels of the valid positions only."""
+    demos = SimpleNamespace(labels=[np.array([0, 0, 0, 1, 1, 2]), np.array([3, 3])])
+    rows = data.window_index(demos, [0, 1], H=3).tolist()
+    assert rows == [
+        [0, 0, 1, 0],
+        [0, 1, 1, 1],
+        [0, 2, 1, 1],
+        [0, 3, 1, 1],
+        [0, 4, 0, 1],
+        [0, 5, 0, 0],
+        [1, 0, 0, 0],
+        [1, 1, 0, 0],
+    ]
+    assert data.window_index(demos, [1], H=3).tolist() == [[1, 0, 0, 0], [1, 1, 0, 0]]
 
 
 def test_short_episode_is_kept_and_masked(tiny):
