@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from PIL import Image
 
 from conveyor import INSTRUCTION, PHASES, ConveyorWorld, WorldConfig, run_expert_episode
 from lerobot_io import DatasetError, LeRobotData, LeRobotEpisode, load_lerobot_dataset, write_lerobot_dataset
@@ -340,6 +341,29 @@ def preprocess_actions(action: np.ndarray, labels: np.ndarray, blend: int = 5) -
             out[end : end + len(k), :7] += w[:, None] * delta
         t = end
     return out
+
+
+# ---- Images: any size to the model's square input ---------------------------------------------
+
+
+def resize_with_pad(images: np.ndarray, size: int) -> np.ndarray:
+    """(..., h, w, 3) uint8 -> (..., size, size, 3) uint8, openpi's way: scale the longer side to
+    `size` keeping the aspect ratio (bilinear), then pad the shorter side with black, centred.
+    Images already size x size pass through unchanged."""
+    images = np.asarray(images)
+    if images.ndim < 3 or images.shape[-1] != 3 or images.dtype != np.uint8:
+        raise ValueError(f"expected (..., h, w, 3) uint8 images, got {images.dtype} {images.shape}")
+    h, w = images.shape[-3:-1]
+    if (h, w) == (size, size):
+        return images
+    scale = size / max(h, w)
+    nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
+    top, left = (size - nh) // 2, (size - nw) // 2
+    flat = images.reshape(-1, h, w, 3)
+    out = np.zeros((len(flat), size, size, 3), np.uint8)
+    for n, img in enumerate(flat):
+        out[n, top : top + nh, left : left + nw] = np.asarray(Image.fromarray(img).resize((nw, nh), Image.BILINEAR))
+    return out.reshape(*images.shape[:-3], size, size, 3)
 
 
 # ---- Demonstrations: loaded, labelled, processed --------------------------------------------

@@ -185,3 +185,17 @@ def test_missing_boxes_and_bad_phase_values_are_named(tmp_path):
     root = _small_dataset(tmp_path / "b", bad)
     with pytest.raises(data.DatasetError, match="episode 0, frame 7"):
         data.load_demonstrations(root, phase_key="observation.skill_id")
+
+
+def test_resize_with_pad_keeps_the_aspect_and_centres():
+    x = np.full((2, 48, 64, 3), 200, np.uint8)  # landscape: 64 wide -> 32, 48 high -> 24
+    y = data.resize_with_pad(x, 32)
+    assert y.shape == (2, 32, 32, 3) and y.dtype == np.uint8
+    assert (y[:, :4] == 0).all() and (y[:, 28:] == 0).all()  # 4 black rows above and below
+    assert (y[:, 4:28] == 200).all()
+    tall = data.resize_with_pad(np.full((96, 48, 3), 9, np.uint8), 64)  # portrait: padded left and right
+    assert (tall[:, :16] == 0).all() and (tall[:, 16:48] == 9).all() and (tall[:, 48:] == 0).all()
+    same = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    assert data.resize_with_pad(same, 64) is same
+    with pytest.raises(ValueError, match="uint8"):
+        data.resize_with_pad(np.zeros((8, 8, 3), np.float32), 4)
