@@ -650,6 +650,7 @@ def main(argv=None):
         default=None,
         help="a LeRobot dataset folder to summarize (default: runs/<preset>/dataset, built if absent)",
     )
+    p.add_argument("--runs", type=Path, default=Path("runs"), help="the dataset goes to <runs>/<preset>/dataset")
     p.add_argument("--episodes", type=int, default=None, help="override the preset's episode count")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=int, default=None)
@@ -665,6 +666,13 @@ def main(argv=None):
         help="compare the constructed labels with the teleoperator's log and report preprocessing",
     )
     args = p.parse_args(argv)
+    for flag, value, least in (
+        ("--episodes", args.episodes, 1),
+        ("--seed", args.seed, 0),
+        ("--workers", args.workers, 1),
+    ):
+        if value is not None and value < least:
+            raise DatasetError(f"{flag} must be >= {least}, got {value}")
 
     cfg = dataclasses.replace(
         PRESETS[args.preset],
@@ -676,7 +684,7 @@ def main(argv=None):
     )
     if args.video:
         cfg = dataclasses.replace(cfg, image_storage="video")
-    root = args.data or Path("runs") / args.preset / "dataset"
+    root = args.data or args.runs / args.preset / "dataset"
     if args.data is None and (args.overwrite or not (root / "meta" / "info.json").is_file()):
         print(f"building the {args.preset} dataset ({cfg.episodes} episodes) in {root}")
         t0 = time.time()

@@ -741,7 +741,7 @@ def main(argv=None):
         if cfg.reproduce:
             reproduce(cfg)
         return evaluate_folder(cfg)
-    except StageError as err:
+    except (StageError, data.DatasetError) as err:
         raise SystemExit(f"error: {err}") from None
     except KeyboardInterrupt:
         raise SystemExit("interrupted: run the same command again to continue (finished runs are reused)") from None

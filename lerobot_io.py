@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import shutil
+import string
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -591,6 +593,39 @@ def _read_table(path: Path, columns: list[str], optional: tuple[str, ...] = ()) 
         raise DatasetError(f"cannot read {path}: {err}") from None
 
 
+TEMPLATE_FIELDS = {"chunk_index", "file_index", "video_key", "episode_chunk", "episode_index"}
+
+
+def _dataset_path(root: Path, template: str, name: str, **values) -> Path:
+    """A file path from an info.json template (`data_path`, `video_path`), kept inside the dataset:
+    only the known fields with a plain format spec (e.g. {file_index:03d}), no attribute or index
+    access, and the formatted path may not be absolute or climb out of `root`."""
+    where = f"{root / 'meta/info.json'}: {name} {template!r}"
+    if not isinstance(template, str):
+        raise DatasetError(f"{where} is not a string")
+    try:
+        parts = list(string.Formatter().parse(template))
+    except ValueError as err:
+        raise DatasetError(f"{where} is not a valid path template ({err})") from None
+    for _, name_, spec, conversion in parts:
+        if name_ is None:
+            continue
+        if name_ not in TEMPLATE_FIELDS or conversion or not re.fullmatch(r"0?\d*d?", spec or ""):
+            raise DatasetError(
+                f"{where}: field {{{name_}{'!' + conversion if conversion else ''}"
+                f"{':' + spec if spec else ''}}} is not allowed (fields: {', '.join(sorted(TEMPLATE_FIELDS))}, "
+                f"format like :03d)"
+            )
+    try:
+        rel = template.format(**values)
+    except (KeyError, ValueError) as err:
+        raise DatasetError(f"{where} cannot be filled ({err})") from None
+    path = (root / rel).resolve()
+    if Path(rel).is_absolute() or not path.is_relative_to(root.resolve()):
+        raise DatasetError(f"{where} points outside the dataset ({rel})")
+    return root / rel
+
+
 def _episode_refs(root: Path, info: dict, video_keys: list[str]) -> list[dict]:
     """Where each episode lives: index, task, length, data file, and per camera (mp4 path, from_timestamp)."""
     if video_keys and not info.get("video_path"):
@@ -603,11 +638,19 @@ def _episode_refs(root: Path, info: dict, video_keys: list[str]) -> list[dict]:
         columns = ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index"]
         columns += [f"videos/{k}/{c}" for k in video_keys for c in ("chunk_index", "file_index", "from_timestamp")]
         for row in (r for path in files for r in _read_table(path, columns).to_pylist()):
-            data = info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+            data = _dataset_path(
+                root,
+                info["data_path"],
+                "data_path",
+                chunk_index=row["data/chunk_index"],
+                file_index=row["data/file_index"],
+            )
             videos = {
                 k: (
-                    root
-                    / info["video_path"].format(
+                    _dataset_path(
+                        root,
+                        info["video_path"],
+                        "video_path",
                         video_key=k,
                         chunk_index=row[f"videos/{k}/chunk_index"],
                         file_index=row[f"videos/{k}/file_index"],
@@ -621,7 +664,7 @@ def _episode_refs(root: Path, info: dict, video_keys: list[str]) -> list[dict]:
                     "episode_index": row["episode_index"],
                     "task": (row["tasks"] or [""])[0],
                     "length": row["length"],
-                    "data": root / data,
+                    "data": data,
                     "videos": videos,
                 }
             )
@@ -629,9 +672,14 @@ def _episode_refs(root: Path, info: dict, video_keys: list[str]) -> list[dict]:
         for row in _read_json(root / "meta" / "episodes.jsonl", lines=True):
             e = row["episode_index"]
             chunk = e // info.get("chunks_size", 1000)
-            data = info["data_path"].format(episode_chunk=chunk, episode_index=e)
+            data = _dataset_path(root, info["data_path"], "data_path", episode_chunk=chunk, episode_index=e)
             videos = {
-                k: (root / info["video_path"].format(episode_chunk=chunk, video_key=k, episode_index=e), 0.0)
+                k: (
+                    _dataset_path(
+                        root, info["video_path"], "video_path", episode_chunk=chunk, video_key=k, episode_index=e
+                    ),
+                    0.0,
+                )
                 for k in video_keys
             }
             refs.append(

@@ -60,6 +60,7 @@ def run_pretraining(cfg: PretrainConfig) -> dict:
     mcfg = model_config(cfg, D, method="original")
     run = Run(run_root(cfg) / "base", config_record("pretrain", cfg, mcfg, D), d, cfg.resume, cfg.overwrite)
     if run.finished:
+        run.release()
         d.say(f"{run.folder} holds a finished base policy: reusing it (--overwrite retrains)")
         return run.summary()
     # 2. the base policy: E and the action expert, initialised from the seed

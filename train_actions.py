@@ -22,7 +22,6 @@ Needs <runs>/<preset>/base and, for the planner methods, <runs>/<preset>/planner
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from dataclasses import dataclass, fields
@@ -47,8 +46,10 @@ from trainer import (
     make_windows,
     model_config,
     opt,
+    parent,
     parse_config,
     prepare_data,
+    read_json,
     run_root,
     setup_device,
     train,
@@ -93,7 +94,7 @@ def find_planner(cfg):
     make_it = command("train_planner.py", cfg, *([] if stage1_method == default else ["--method", stage1_method]))
     if not is_finished(folder):
         raise StageError(f"no finished planner in {folder} (--method {cfg.method} needs one): run: {make_it}")
-    record = json.loads((folder / "config.json").read_text())
+    record = read_json(folder / "config.json")
     if record["script"]["method"] != stage1_method:
         raise StageError(
             f"planner {folder} was made with method = {record['script']['method']!r}, "
@@ -125,9 +126,16 @@ def main(argv=None):
     )
     base = Path(cfg.base) if cfg.base else run_root(cfg) / "base"
     base_weights = load_base(base, mcfg, D, command("train_planner.py", cfg) + "   (it pretrains the base first)")
-    record = {**config_record("actions", cfg, mcfg, D), "base": str(base), "planner": str(planner_dir)}
+    parents = {"base": parent(base), **({"planner": parent(planner_dir)} if planner_dir else {})}
+    record = {
+        **config_record("actions", cfg, mcfg, D),
+        "base": str(base),
+        "planner": str(planner_dir),
+        "parents": parents,
+    }
     run = Run(run_root(cfg) / "actions" / cfg.method / f"seed{cfg.seed}", record, d, cfg.resume, cfg.overwrite)
     if run.finished:
+        run.release()
         d.say(f"{run.folder} holds a finished run: reusing it (--overwrite retrains)")
         return run.summary()
     model = build_model(cfg, mcfg, base_weights, planner_weights, d.device)

@@ -38,6 +38,7 @@ from trainer import (
     make_windows,
     model_config,
     opt,
+    parent,
     parse_config,
     prepare_data,
     run_root,
@@ -154,9 +155,10 @@ def main(argv=None):
         )
     mcfg = model_config(cfg, D, method=cfg.method, planner_queries=cfg.queries, planner_inputs=cfg.inputs)
     base_weights = load_base(base, mcfg, D, command("pretrain.py", cfg))
-    record = {**config_record("planner", cfg, mcfg, D), "base": str(base)}
+    record = {**config_record("planner", cfg, mcfg, D), "base": str(base), "parents": {"base": parent(base)}}
     run = Run(planner_folder(cfg), record, d, cfg.resume, cfg.overwrite)
     if run.finished:
+        run.release()
         d.say(f"{run.folder} holds a finished planner: reusing it (--overwrite retrains)")
         summary = run.summary()
         if pp.METHODS[cfg.method].planner == "ordered":

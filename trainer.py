@@ -24,6 +24,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import fcntl
 import hashlib
 import json
 import math
@@ -112,10 +113,30 @@ def parse_config(cls, presets, argv, description):
         else:
             p.add_argument(flag, type=type(default), choices=f.metadata["choices"], **kw)
     cfg = cls(**vars(p.parse_args(argv)))
-    for name in ("steps", "batch_size", "log_every", "eval_every", "ckpt_every"):
-        if hasattr(cfg, name) and getattr(cfg, name) < 1:
-            raise StageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+    check_flags(cfg)
     return cfg
+
+
+FLAG_RULES = {  # field -> (test, what it must be); checked before anything is read, written or deleted
+    "steps": (lambda v: v >= 1, ">= 1"),
+    "batch_size": (lambda v: v >= 1, ">= 1"),
+    "log_every": (lambda v: v >= 1, ">= 1"),
+    "eval_every": (lambda v: v >= 1, ">= 1"),
+    "ckpt_every": (lambda v: v >= 1, ">= 1"),
+    "warmup": (lambda v: v >= 0, ">= 0"),
+    "lr": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
+    "weight_decay": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+    "grad_clip": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
+    "workers": (lambda v: v >= 0, ">= 0"),
+    "seed": (lambda v: v >= 0, ">= 0"),
+}
+
+
+def check_flags(cfg):
+    """Refuse a flag value that cannot work, naming the flag (every stage, before it touches a file)."""
+    for name, (ok, rule) in FLAG_RULES.items():
+        if hasattr(cfg, name) and not ok(getattr(cfg, name)):
+            raise StageError(f"--{name.replace('_', '-')} must be {rule}, got {getattr(cfg, name)}")
 
 
 # ----------------------------------------------------------------------------- devices, processes
@@ -172,6 +193,81 @@ def atomic_write(obj, path):
     os.replace(tmp, path)
 
 
+def read_json(path):
+    """A JSON file, or a one-line error naming it."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise StageError(f"{path}: unreadable JSON ({err})") from None
+
+
+def read_weights(path, device="cpu"):
+    """A plain state dict (or checkpoint) saved by torch.save, or a one-line error naming the file."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except (OSError, RuntimeError, EOFError, ValueError, KeyError, AttributeError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise StageError(f"{path}: unreadable weights ({first}); retrain it (--overwrite)") from None
+
+
+def file_digest(*paths) -> str:
+    """sha256 (16 hex digits) of the files' bytes, in order: what a run was made from."""
+    h = hashlib.sha256()
+    for path in paths:
+        with open(path, "rb") as f:
+            while block := f.read(1 << 20):
+                h.update(block)
+    return h.hexdigest()[:16]
+
+
+def dataset_fingerprint(root) -> str:
+    """sha256 of every file of a dataset folder (meta, data, videos, annotations), names and bytes:
+    two datasets share a fingerprint only if they hold the same content."""
+    root, h = Path(root), hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        h.update(str(path.relative_to(root)).encode() + b"\0" + file_digest(path).encode())
+    return h.hexdigest()[:16]
+
+
+class RunLock:
+    """One process per run folder: an exclusive flock on <folder>/.lock. The kernel releases it
+    when the holder exits, however it exits, so a killed process never leaves it stuck."""
+
+    def __init__(self, folder):
+        self.folder, self.file = Path(folder), None
+
+    def acquire(self):
+        self.folder.mkdir(parents=True, exist_ok=True)
+        f = open(self.folder / ".lock", "a+")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "?"
+            f.close()
+            raise StageError(
+                f"{self.folder} is in use by another process (pid {holder}): wait for it, or stop it and --resume"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(str(os.getpid()))
+        f.flush()
+        self.file = f
+
+    def release(self):
+        if self.file is not None:
+            fcntl.flock(self.file, fcntl.LOCK_UN)
+            self.file.close()
+            self.file = None
+
+
+def remove_stale_tmp(folder, names=None):
+    """Temporary files a killed atomic_write left behind (all *.tmp, or only `names`)."""
+    for tmp in Path(folder).glob("*.tmp"):
+        if names is None or tmp.name in names:
+            tmp.unlink(missing_ok=True)
+
+
 def run_root(cfg) -> Path:
     return Path(cfg.runs) / cfg.preset
 
@@ -196,54 +292,94 @@ def first_difference(saved, current, prefix=""):
 
 
 def comparable(record):
-    """What two runs must share to be the same run: stage, script config, model, data."""
-    script = {k: v for k, v in record["script"].items() if k not in RUNTIME_FIELDS}
-    return {
-        "stage": record["stage"],
-        "script": script,
-        "model": record["model"],
-        "dataset": {"fingerprint": record["dataset"]["fingerprint"]},
-    }
+    """What two runs must share to be the same run: stage, script config, model, the dataset's
+    content, the normalizer and the weights of the runs it started from."""
+    try:
+        script = {k: v for k, v in record["script"].items() if k not in RUNTIME_FIELDS}
+        return {
+            "stage": record["stage"],
+            "script": script,
+            "model": record["model"],
+            "dataset": {"fingerprint": record["dataset"]["fingerprint"]},
+            "normalizer": record.get("normalizer"),
+            "parents": {k: v.get("weights_sha256") for k, v in record.get("parents", {}).items()},
+        }
+    except (KeyError, TypeError, AttributeError) as err:
+        raise StageError(f"a config.json lacks the field {err}: not a run of this project") from None
 
 
 def is_finished(folder):
     return (Path(folder) / "summary.json").is_file() and (Path(folder) / "weights.pt").is_file()
 
 
+# Script fields a --resume may change (after a non-finite loss: a lower learning rate)
+RESUMABLE_FIELDS = ("lr",)
+
+
 class Run:
     """A run folder: config.json, checkpoint.pt (while unfinished), weights.pt, metrics.jsonl,
-    summary.json (written last: a run is finished when it exists). Only rank 0 writes."""
+    summary.json (written last: a run is finished when it exists), .lock. Only rank 0 writes.
+
+    Opening a run only reads and checks: it takes the folder's lock (refused while another process
+    holds it) and removes stale *.tmp files. Nothing is written or deleted before begin(), which
+    train() calls once every input has been checked; --overwrite empties the folder there."""
 
     def __init__(self, folder, record, d: Dist, resume=False, overwrite=False):
         self.folder, self.d, self.record = Path(folder), d, json.loads(json.dumps(record))
         self.ckpt, self.metrics = self.folder / "checkpoint.pt", self.folder / "metrics.jsonl"
-        if overwrite and d.main and self.folder.exists():
-            shutil.rmtree(self.folder)
-        d.barrier()
+        self.overwrite, self.lock, self.changed = overwrite, RunLock(self.folder), {}
         config = self.folder / "config.json"
-        saved = json.loads(config.read_text()) if config.is_file() else None
-        d.barrier()  # every rank looks before rank 0 writes
+        saved = read_json(config) if config.is_file() and not overwrite else None
+        if d.main:
+            try:
+                self.lock.acquire()
+            except StageError:
+                if not (saved is not None and is_finished(self.folder) and not diff_of(saved, self.record)):
+                    raise
+                self.lock = None  # a finished run is only read
+            else:
+                remove_stale_tmp(self.folder)
+        d.barrier()
         if saved is not None:
-            if diff := first_difference(comparable(saved), comparable(self.record)):
-                raise StageError(
-                    f"{self.folder} holds a run with {diff[0]} = {diff[1]!r}, this run has "
-                    f"{diff[0]} = {diff[2]!r}: pass --overwrite to replace it"
-                )
-            if not self.finished and not resume:
+            finished = is_finished(self.folder)
+            diff = diff_of(saved, self.record, ignore=RESUMABLE_FIELDS if resume and not finished else ())
+            if diff:
+                self.release()
+                raise StageError(mismatch_message(self.folder, diff))
+            if not finished and not resume:
+                self.release()
                 raise StageError(
                     f"{self.folder} holds an unfinished run: pass --resume to continue it or --overwrite to start over"
                 )
-        elif d.main:
-            self.folder.mkdir(parents=True, exist_ok=True)
-            atomic_write(self.record, config)
-        d.barrier()
+            self.changed = {
+                k: (saved["script"].get(k), self.record["script"].get(k))
+                for k in RESUMABLE_FIELDS
+                if saved["script"].get(k) != self.record["script"].get(k)
+            }
+            self.record = {**self.record, "resumed": saved.get("resumed", [])} if not finished else saved
 
     @property
     def finished(self):
-        return is_finished(self.folder)
+        return not self.overwrite and is_finished(self.folder)
+
+    def begin(self):
+        """The first write: empty the folder (--overwrite), then write config.json."""
+        if self.d.main:
+            if self.overwrite:
+                for path in self.folder.iterdir():
+                    if path.name != ".lock":
+                        shutil.rmtree(path) if path.is_dir() else path.unlink()
+                self.overwrite = False
+            if not (self.folder / "config.json").is_file():
+                atomic_write(self.record, self.folder / "config.json")
+        self.d.barrier()
+
+    def release(self):
+        if self.lock is not None:
+            self.lock.release()
 
     def summary(self):
-        return json.loads((self.folder / "summary.json").read_text())
+        return read_json(self.folder / "summary.json")
 
     def log(self, line):
         if self.d.main:
@@ -255,15 +391,27 @@ class Run:
             atomic_write({"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict()}, self.ckpt)
 
     def restore(self, model, optimizer):
-        """Load the last checkpoint, if any; drop metrics logged after it. Returns its step."""
+        """Load the last checkpoint, if any; drop metrics logged after it. Returns its step.
+        A resume with another learning rate is noted in config.json's "resumed" list."""
         step = 0
         if self.ckpt.is_file():
-            ckpt = torch.load(self.ckpt, map_location=self.d.device, weights_only=True)
-            model.load_state_dict(ckpt["model"])
-            optimizer.load_state_dict(ckpt["optimizer"])
-            step = ckpt["step"]
+            ckpt = read_weights(self.ckpt, self.d.device)
+            try:
+                model.load_state_dict(ckpt["model"])
+                optimizer.load_state_dict(ckpt["optimizer"])
+                step = int(ckpt["step"])
+            except (KeyError, RuntimeError, ValueError, TypeError) as err:
+                raise StageError(
+                    f"{self.ckpt}: not a checkpoint of this run ({str(err).splitlines()[0]}); "
+                    f"start over with --overwrite"
+                ) from None
             self.d.say(f"resuming {self.folder} from step {step}")
         self.d.barrier()  # all have read it
+        if self.changed and self.d.main:
+            note = {"step": step, **{k: {"from": a, "to": b} for k, (a, b) in self.changed.items()}}
+            self.record = {**self.record, "resumed": [*self.record.get("resumed", []), note]}
+            atomic_write(self.record, self.folder / "config.json")
+            self.changed = {}
         if self.d.main and self.metrics.is_file():
             kept = [ln for ln in self.metrics.read_text().splitlines() if json.loads(ln)["step"] <= step]
             self.metrics.write_text("".join(ln + "\n" for ln in kept))
@@ -276,6 +424,28 @@ class Run:
             atomic_write(summary, self.folder / "summary.json")
             self.ckpt.unlink(missing_ok=True)
         self.d.barrier()
+        self.release()
+
+
+def diff_of(saved, current, ignore=()):
+    """The first difference (field, saved, current) between what two runs were made from, or None."""
+    a, b = comparable(saved), comparable(current)
+    for k in ignore:
+        a["script"].pop(k, None)
+        b["script"].pop(k, None)
+    return first_difference(a, b)
+
+
+def mismatch_message(folder, diff):
+    field, was, now = diff
+    if field.startswith("parents."):
+        return (
+            f"{folder} was made from the {field.split('.')[1]} run's weights.pt with sha256 {was}, which has "
+            f"changed (now {now}): retrain it with --overwrite"
+        )
+    return (
+        f"{folder} holds a run with {field} = {was!r}, this run has {field} = {now!r}: pass --overwrite to replace it"
+    )
 
 
 def check_fields(saved, current, names, source):
@@ -290,15 +460,17 @@ def load_parent(folder, what, make_it, mcfg, model_fields, D):
     folder = Path(folder)
     if not is_finished(folder):
         raise StageError(f"no finished {what} in {folder}: run: {make_it}")
-    record = json.loads((folder / "config.json").read_text())
+    record = read_json(folder / "config.json")
     check_fields(record["model"], json.loads(json.dumps(asdict(mcfg))), model_fields, f"{what} {folder}")
-    check_fields(
-        {"dataset.fingerprint": record["dataset"]["fingerprint"]},
-        {"dataset.fingerprint": D.fingerprint},
-        ("dataset.fingerprint",),
-        f"{what} {folder}",
-    )
-    return record, torch.load(folder / "weights.pt", map_location="cpu", weights_only=True)
+    made = {"dataset.fingerprint": record["dataset"]["fingerprint"], "normalizer": record.get("normalizer")}
+    now = {"dataset.fingerprint": D.fingerprint, "normalizer": D.normalizer_sha256}
+    check_fields(made, now, tuple(made), f"{what} {folder}")
+    return record, read_weights(folder / "weights.pt")
+
+
+def parent(folder) -> dict:
+    """How a config.json names a run it started from: the folder and its weights' digest."""
+    return {"folder": str(folder), "weights_sha256": file_digest(Path(folder) / "weights.pt")}
 
 
 # ModelConfig fields that shape E and the action expert (the others belong to the plan path)
@@ -327,7 +499,8 @@ class Data:
     split: dict  # {"train": [...], "val": [...]}: positions into demos.episodes
     normalizer: data.QuantileNormalizer
     config: data.DataConfig
-    fingerprint: str  # identifies the dataset's content
+    fingerprint: str  # identifies the dataset's content (dataset_fingerprint)
+    normalizer_sha256: str  # digest of normalizer.json
 
     def windows(self, part, mcfg, full_only=False):
         words = {}  # instruction -> token ids, once
@@ -349,7 +522,7 @@ def shared_json(path, make, d: Dist):
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(make(), path)
     d.barrier()
-    return json.loads(path.read_text())
+    return read_json(path)
 
 
 def prepare_data(cfg, d: Dist) -> Data:
@@ -366,9 +539,10 @@ def prepare_data(cfg, d: Dist) -> Data:
     if key not in _DEMOS:
         _DEMOS[key] = data.load_demonstrations(root)
     demos, n = _DEMOS[key], len(_DEMOS[key].episodes)
-    meta = b"".join((root / "meta" / f).read_bytes() for f in ("info.json", "stats.json"))
-    fingerprint = hashlib.sha256(meta).hexdigest()[:16]  # the dataset's content
+    fingerprint = dataset_fingerprint(root)  # the dataset's content, every file
     split_file = run_root(cfg) / "split.json"
+    if d.main and run_root(cfg).is_dir():
+        remove_stale_tmp(run_root(cfg), ("split.json.tmp", "normalizer.json.tmp"))
     split = shared_json(
         split_file,
         lambda: {
@@ -387,11 +561,22 @@ def prepare_data(cfg, d: Dist) -> Data:
             f"fingerprint {split['fingerprint']}), not from {root} ({n} episodes, fingerprint "
             f"{fingerprint}): use another --runs folder"
         )
-    norm = shared_json(
-        run_root(cfg) / "normalizer.json", lambda: data.QuantileNormalizer.fit(demos, split["train"]).to_json(), d
-    )
+    norm_file = run_root(cfg) / "normalizer.json"
+    fitted = json.loads(json.dumps(data.QuantileNormalizer.fit(demos, split["train"]).to_json()))
+    norm = shared_json(norm_file, lambda: fitted, d)
+    if diff := first_difference(norm, fitted):  # edited, or made from other data
+        raise StageError(
+            f"{norm_file} has {diff[0]} = {diff[1]}, the training split gives {diff[2]}: it was edited "
+            f"or made from other data (move it away to recompute it, or use another --runs folder)"
+        )
     return Data(
-        root, demos, {k: split[k] for k in ("train", "val")}, data.QuantileNormalizer.from_json(norm), dcfg, fingerprint
+        root,
+        demos,
+        {k: split[k] for k in ("train", "val")},
+        data.QuantileNormalizer.from_json(norm),
+        dcfg,
+        fingerprint,
+        file_digest(norm_file),
     )
 
 
@@ -416,6 +601,7 @@ def config_record(stage, cfg, mcfg, D: Data):
         "script": asdict(cfg),
         "model": asdict(mcfg),
         "dataset": {"root": str(D.root), "fingerprint": D.fingerprint, "config": asdict(D.config)},
+        "normalizer": D.normalizer_sha256,
     }
 
 
@@ -535,10 +721,20 @@ def train(run, model, stage, windows, cfg, d: Dist, evaluate=None, desc=""):
     Returns {"train": last logged losses, "val": last evaluation, "steps_per_s", "train_s"}."""
     params = model.set_stage(stage)
     if cfg.batch_size > len(windows) or cfg.batch_size % d.world:
+        run.release()
         raise StageError(
             f"--batch-size {cfg.batch_size} must be at most the {len(windows)} training windows "
             f"and a multiple of the {d.world} processes"
         )
+    try:
+        return _train(run, model, stage, windows, cfg, d, params, evaluate, desc)
+    except BaseException:
+        run.release()  # another process may now resume it
+        raise
+
+
+def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
+    run.begin()  # every input checked: the first write (--overwrite empties the folder here)
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay, fused=True)
     start = run.restore(model, optimizer)
     net = StageLoss(model, stage)
@@ -573,19 +769,13 @@ def train(run, model, stage, windows, cfg, d: Dist, evaluate=None, desc=""):
         # 3. stop on a non-finite loss before it reaches the weights; the last checkpoint stays
         values = mean_over_ranks(losses, d)
         if not math.isfinite(values["loss"]):
-            raise StageError(
-                f"loss is {values['loss']} at step {step + 1}: stopped; the last good checkpoint "
-                f"{run.ckpt} is kept (lower --lr, then --resume)"
-            )
+            raise StageError(f"loss is {values['loss']} at step {step + 1}: stopped; {kept(run)}")
         # 4. backward (DDP averages the gradients over the processes), clip, update
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         if not torch.isfinite(grad_norm):
-            raise StageError(
-                f"gradient norm is {grad_norm.item()} at step {step + 1}: stopped; the last good "
-                f"checkpoint {run.ckpt} is kept"
-            )
+            raise StageError(f"gradient norm is {grad_norm.item()} at step {step + 1}: stopped; {kept(run)}")
         optimizer.step()
         bar.update()
         # 5. log the interval's mean losses; evaluate
@@ -615,6 +805,13 @@ def train(run, model, stage, windows, cfg, d: Dist, evaluate=None, desc=""):
     if evaluate is not None and d.main and not val:  # resumed with no step left
         val = evaluate(model)
     return {"train": logged, "val": val, "steps_per_s": (cfg.steps - start) / max(train_s, 1e-9), "train_s": train_s}
+
+
+def kept(run):
+    """What a stopped run keeps and how to go on."""
+    if run.ckpt.is_file():
+        return f"the last good checkpoint {run.ckpt} is kept (lower --lr, then --resume)"
+    return "no checkpoint was saved yet: rerun with a lower --lr and --resume (it starts from step 0)"
 
 
 @torch.no_grad()
@@ -659,12 +856,23 @@ def load_run(folder, device="cpu", parts=None) -> LoadedRun:
             f"no finished run in {folder} (config.json, weights.pt and summary.json): train it with "
             f"train_planner.py / train_actions.py (--preset, --method, --seed to match the folder)"
         )
-    record = json.loads((folder / "config.json").read_text())
-    mcfg = pp.ModelConfig(**{**record["model"], "vocab": tuple(record["model"]["vocab"])})
-    model = pp.PhasePlanModel(mcfg)
-    state = torch.load(folder / "weights.pt", map_location="cpu", weights_only=True)
-    model.load_parts(state, parts) if parts else model.load_state_dict(state)
-    normalizer = data.QuantileNormalizer.from_json(json.loads((run_root_of(folder) / "normalizer.json").read_text()))
+    config, weights = folder / "config.json", folder / "weights.pt"
+    record, state = read_json(config), read_weights(weights)
+    read_json(folder / "summary.json")
+    try:
+        mcfg = pp.ModelConfig(**{**record["model"], "vocab": tuple(record["model"]["vocab"])})
+        model = pp.PhasePlanModel(mcfg)
+        model.load_parts(state, parts) if parts else model.load_state_dict(state)
+    except (KeyError, TypeError, ValueError, AssertionError, RuntimeError) as err:
+        first = (str(err).strip() or type(err).__name__).splitlines()[0]
+        raise StageError(f"{weights} does not fit {config} ({first})") from None
+    norm_file = run_root_of(folder) / "normalizer.json"
+    if record.get("normalizer") not in (None, file_digest(norm_file)):
+        raise StageError(
+            f"{norm_file} is not the normalizer {folder} was trained with (sha256 {record['normalizer']}, "
+            f"the file has {file_digest(norm_file)}): it was edited or replaced"
+        )
+    normalizer = data.QuantileNormalizer.from_json(read_json(norm_file))
     return LoadedRun(folder, record, model.method, model.to(device).eval(), normalizer)
 
 
@@ -672,7 +880,7 @@ def cli(main):
     """Run a stage's main: errors as one line, Ctrl-C with the way to continue."""
     try:
         main()
-    except StageError as err:
+    except (StageError, data.DatasetError) as err:
         raise SystemExit(f"error: {err}") from None
     except KeyboardInterrupt:
         raise SystemExit(

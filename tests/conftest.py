@@ -31,3 +31,13 @@ def reproduced(tmp_path_factory):
     )
     assert out.returncode == 0, out.stderr[-3000:]
     return runs / "tiny", out.stdout
+
+
+@pytest.fixture(scope="session")
+def dataset(tmp_path_factory):
+    """The tiny dataset, recorded once per session in a fresh process (its worker pool then
+    forks a process without torch threads or renderers from earlier tests)."""
+    root = tmp_path_factory.mktemp("tiny") / "dataset"
+    code = f"import data; data.generate_dataset({str(root)!r}, data.PRESETS['tiny'], progress=False)"
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=300)
+    return root

@@ -22,16 +22,6 @@ from trainer import StageError
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="session")
-def dataset(tmp_path_factory):
-    """The tiny dataset, recorded once per session in a fresh process (its worker pool then
-    forks a process without torch threads or renderers from earlier tests)."""
-    root = tmp_path_factory.mktemp("tiny") / "dataset"
-    code = f"import data; data.generate_dataset({str(root)!r}, data.PRESETS['tiny'], progress=False)"
-    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=300)
-    return root
-
-
 def run_with_timeout(cmd, timeout):
     """Run a command in its own process group; on timeout the whole group is killed."""
     proc = subprocess.Popen(
@@ -255,6 +245,7 @@ def test_torchrun_two_processes(dataset, tmp_path):
         assert steps == [2, 4, 6, 8]  # written once, not per process
         assert json.loads((folder / "summary.json").read_text())["steps"] == 8
         assert sorted(p.name for p in folder.iterdir()) == [
+            ".lock",  # one process per run folder (trainer.RunLock)
             "config.json",
             "metrics.jsonl",
             "summary.json",
