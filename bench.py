@@ -11,11 +11,14 @@
             phaseplan) with the feature cache (E and the frozen planner run once) and without.
     control policy + physics + rendering: closed-loop control steps per second of a trained
             policy (--policy-run), against the world's own 10 Hz.
+    serve   serve.py's protocol overhead: p50 / p99 of --requests chunk requests at batch 1,
+            in process (ServedPolicy.infer) and as websocket round trips over loopback to a
+            server thread of the same process (--policy-run), and their ratio.
     paper   seconds per base-pretraining step of the paper-preset model (batch 64, 64x64
             images), to size a paper-scale run on this machine (not part of the default run).
 
 Usage:
-    python bench.py [--only world|data|infer|train|control|paper] [--model-preset default] [--cores 1]
+    python bench.py [--only world|data|infer|train|control|serve|paper] [--model-preset default] [--cores 1]
                     [--policy-run runs/default/actions/phaseplan/seed0] [--out runs/bench.json]
 """
 
@@ -171,6 +174,53 @@ def bench_control(run: str, episodes: int) -> dict:
     return {"run": run, "frames": n, "control_steps_per_s": fps, "real_time_factor": fps / world.cfg.control_hz}
 
 
+def bench_serve(run: str, requests: int) -> dict:
+    """Latency of one chunk request, batch 1: in process vs a websocket round trip over loopback
+    (msgpack encoding, the socket, the server's checks, decoding), on the same run and observation."""
+    import numpy as np
+    import torch
+
+    import conveyor
+    import serve
+
+    torch.set_num_threads(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    policy = serve.ServedPolicy.load(Path(run))
+    world = conveyor.ConveyorWorld(conveyor.WorldConfig(image_size=policy.cfg.image_size))
+    request = serve.to_request(world.reset(0))
+
+    def percentiles(call) -> dict:
+        for _ in range(10):  # warm-up
+            call()
+        times = []
+        for _ in range(requests):
+            t0 = time.perf_counter()
+            call()
+            times.append(1000 * (time.perf_counter() - t0))
+        return {"p50_ms": float(np.percentile(times, 50)), "p99_ms": float(np.percentile(times, 99))}
+
+    generator = policy.new_generator()
+    local = percentiles(lambda: policy.infer(request, generator))
+    url, stop = serve.serve_in_thread(policy)
+    try:
+        client = serve.WebsocketPolicy(url)
+        remote = percentiles(lambda: client.infer(request))
+        reply = serve.pack(client.infer(request))
+        client.close()
+    finally:
+        stop()
+    return {
+        "run": run,
+        "requests": requests,
+        "threads": torch.get_num_threads(),
+        "request_bytes": len(serve.pack(request)),
+        "reply_bytes": len(reply),
+        "in_process": local,
+        "websocket": remote,
+        "p50_ratio": remote["p50_ms"] / local["p50_ms"],
+        "p99_ratio": remote["p99_ms"] / local["p99_ms"],
+    }
+
+
 def bench_paper_step(steps: int = 3) -> dict:
     """Wall time of one stage-0 optimizer step (forward + backward + AdamW) of the paper preset."""
     import torch
@@ -198,13 +248,14 @@ def bench_paper_step(steps: int = 3) -> dict:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--only", choices=["world", "data", "infer", "train", "control", "paper"], default=None)
+    p.add_argument("--only", choices=["world", "data", "infer", "train", "control", "serve", "paper"], default=None)
     p.add_argument("--train-steps", type=int, default=60, help="steps timed per variant in the train benchmark")
     p.add_argument(
         "--policy-run",
         default="runs/default/actions/phaseplan/seed0",
-        help="trained stage-2 run for the control benchmark",
+        help="trained stage-2 run for the control and serve benchmarks",
     )
+    p.add_argument("--requests", type=int, default=1000, help="requests timed per path in the serve benchmark")
     p.add_argument("--model-preset", default="default", help="phaseplan.py preset for the inference benchmark")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--episodes", type=int, default=20, help="episodes for the data benchmark")
@@ -262,6 +313,19 @@ def main(argv=None):
                 f"control skipped: no trained policy in {args.policy_run} "
                 "(python train_planner.py && python train_actions.py)"
             )
+    if args.only in (None, "serve"):
+        if (Path(args.policy_run) / "weights.pt").is_file():
+            r = bench_serve(args.policy_run, args.requests)
+            results["serve"] = r
+            print(f"serve   {r['run']}: {r['requests']} requests, batch 1, {r['threads']} thread(s)")
+            for label, key in (("in process", "in_process"), ("websocket, loopback", "websocket")):
+                print(f"  {label:<20}: p50 {r[key]['p50_ms']:7.2f} ms   p99 {r[key]['p99_ms']:7.2f} ms")
+            print(
+                f"  protocol overhead   : p50 {r['p50_ratio']:.2f}x   p99 {r['p99_ratio']:.2f}x   "
+                f"(request {r['request_bytes'] / 1024:.1f} KiB, reply {r['reply_bytes'] / 1024:.1f} KiB)"
+            )
+        else:
+            print(f"serve skipped: no trained policy in {args.policy_run} (python train_actions.py)")
     if args.only == "paper":
         r = bench_paper_step()
         results["paper"] = r

@@ -30,6 +30,7 @@ import torch
 
 import data
 import phaseplan as pp
+import serve
 import trainer
 from conveyor import (
     ACTION_WIDTH,
@@ -42,9 +43,7 @@ from conveyor import (
     run_expert_episode,
 )
 
-
-class PolicyError(RuntimeError):
-    """A policy produced an action the world cannot execute (NaN, wrong shape)."""
+EXPERT = "expert"  # the --policy name of the scripted teleoperator
 
 
 def check_chunk(chunk, frame: int):
@@ -70,6 +69,8 @@ def run_policy_episode(
     (within `home_tol` m), when the red package is lost (off the belt's end or on the floor),
     after `world.cfg.max_frames` frames, or when the policy outputs a non-finite action (a
     failure with a message, not an exception)."""
+    if execute_steps is not None and execute_steps < 1:
+        raise SimulationError(f"execute_steps must be >= 1, got {execute_steps}")
     obs = world.reset(seed)
     if hasattr(policy, "reset"):
         policy.reset()
@@ -112,6 +113,8 @@ def run_replay_episode(
     state, predicts a chunk, the simulated robot executes it, and so on to the recording's end.
     Returns the joint tracking error against the demonstration's state (rad) and the phase
     plan over time (the plan's entry for each executed frame)."""
+    if execute_steps is not None and execute_steps < 1:
+        raise SimulationError(f"execute_steps must be >= 1, got {execute_steps}")
     obs = world.reset(seed)
     if hasattr(policy, "reset"):
         policy.reset()
@@ -231,7 +234,7 @@ class TrainedPolicy:
         )
         self.tokens, self.token_mask = pp.tokenize(INSTRUCTION, self.cfg.vocab, self.cfg.max_tokens)
         self.seed, self.name = seed, f"{self.cfg.method}/{Path(folder).name}"
-        self.has_plan = self.model.planner is not None
+        self.has_plan, self.H = self.model.planner is not None, self.cfg.H
         self.reset()
 
     def reset(self):
@@ -252,6 +255,31 @@ class TrainedPolicy:
             A, p = self.model.sample_actions(batch, generator=self.generator, with_plan=True)  # (1, H, d_a), (1, H, K)
         plan = p[0].argmax(-1).cpu().numpy() if self.has_plan else None  # (H,)
         return self.norm.unnormalize(A[0].cpu().numpy(), "action"), plan
+
+
+def check_execute_steps(execute_steps, policies):
+    """--execute-steps must lie in 1..H of every policy (None: all H)."""
+    for policy in policies:
+        H = policy.H
+        if execute_steps is not None and not 1 <= execute_steps <= H:
+            raise SimulationError(
+                f"--execute-steps must be between 1 and the policy's chunk length H = {H}, "
+                f"got {execute_steps} ({policy.name})"
+            )
+
+
+def make_policy(name: str, args, cfg: WorldConfig):
+    """--policy entry -> None (the teleoperator), a served policy (ws://host:port, serve.py) or a run."""
+    if name == EXPERT:
+        return None
+    if name.startswith(("ws://", "wss://")):
+        try:
+            return serve.WebsocketPolicy(name)
+        except serve.ServeError as err:
+            raise SimulationError(str(err)) from None
+    return TrainedPolicy(
+        _policy_folder(name, args.runs, args.preset, args.policy_seed), cfg, seed=args.policy_seed, device=args.device
+    )
 
 
 def _policy_folder(name: str, runs: Path, preset: str, seed: int) -> Path:
@@ -289,14 +317,8 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
     """Every policy of --policy on the same seeds; one table; one video of the first policy."""
     world = ConveyorWorld(cfg)
     names = [n for n in args.policy.split(",") if n]
-    policies = {
-        n: None
-        if n == "expert"
-        else TrainedPolicy(
-            _policy_folder(n, args.runs, args.preset, args.policy_seed), cfg, seed=args.policy_seed, device=args.device
-        )
-        for n in names
-    }
+    policies = {n: make_policy(n, args, cfg) for n in names}
+    check_execute_steps(args.execute_steps, [p for p in policies.values() if p is not None])
     video = args.video if args.video is not None else args.out / f"rollout_{Path(names[0]).name}.mp4"
     frames, results = [], {}
     for n, policy in policies.items():
@@ -344,6 +366,7 @@ def _replay(args, cfg: WorldConfig) -> dict:
     """Validation episodes of the run's dataset: recorded images, simulated state (Sec. 4.2)."""
     folder = _policy_folder(args.run, args.runs, args.preset, args.policy_seed)
     policy = TrainedPolicy(folder, cfg, seed=args.policy_seed, device=args.device)
+    check_execute_steps(args.execute_steps, [policy])
     root = Path(policy.record["dataset"]["root"])
     split = json.loads((trainer.run_root_of(folder) / "split.json").read_text())
     demos = data.load_demonstrations(root)
@@ -408,7 +431,7 @@ def main(argv=None):
         "--policy",
         default="phaseplan",
         help="comma-separated: expert (the teleoperator), a method name (<runs>/<preset>/actions/<name>/"
-        "seed<policy-seed>) or a run folder",
+        "seed<policy-seed>), a run folder, or a served policy ws://host:port (serve.py)",
     )
     p.add_argument("--run", default="phaseplan", help="replay mode: the policy to replay (method name or folder)")
     p.add_argument("--preset", default="default")
@@ -433,6 +456,10 @@ def main(argv=None):
     p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
     args.out = args.out or args.runs / args.preset / "simulate"
+    if args.episodes < 1:
+        raise SimulationError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.image_size < 16 or args.image_size % 16:
+        raise SimulationError(f"--image-size must be a multiple of 16, got {args.image_size}")
 
     cfg = WorldConfig(image_size=args.image_size)
     t0 = time.time()
@@ -448,5 +475,5 @@ def main(argv=None):
 if __name__ == "__main__":
     try:
         main()
-    except SimulationError as err:
+    except (SimulationError, trainer.StageError, data.DatasetError) as err:
         sys.exit(f"error: {err}")

@@ -25,6 +25,7 @@ PIPELINE = [
     "train_planner",
     "train_actions",
     "evaluate",
+    "serve",
     "simulate",
 ]  # the order a reader walks: world -> ... -> execution
 

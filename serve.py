@@ -1,0 +1,496 @@
+"""Deployment: a trained run served over a websocket with openpi's policy-server protocol
+(inference as in paper Sec. 2.4, Eq. 8: o_t -> (Q, p) -> A_t from one pass of E per chunk).
+
+Any client that speaks to openpi's servers (the unmodified `openpi-client` from PyPI,
+`WebsocketClientPolicy` and `ActionChunkBroker`) can drive a policy trained here:
+
+  * the wire       msgpack with openpi's numpy encoding (``pack``, ``unpack``): an ndarray
+                   is {b"__ndarray__": True, b"data": bytes, b"dtype": str, b"shape": list}
+  * on connect     the server sends one binary frame: the metadata dict (``ServedPolicy.metadata``)
+  * per request    one observation dict in, one reply dict out:
+                     in   observation/head_image, observation/wrist_image  uint8 (h, w, 3), any size
+                          observation/state  (d_s,) unnormalized;  prompt  str
+                     out  actions (H, d_a) float32 unnormalized; phase_plan (H,) int64 and
+                          phase_probs (H, K) float32 (ordered planner); phase_histogram (H, K)
+                          (window-histogram planner, the same row H times); server_timing {infer_ms}
+  * errors         one text frame "error: <field>: <what is wrong>", then the connection closes
+                   (1008 bad request, 1009 too big, 1011 internal); the server goes on serving
+  * GET /healthz   200 OK
+  * noise          every connection has its own generator seeded by --seed: a fresh connection
+                   replays the noise of simulate.TrainedPolicy(seed) after its reset(), so
+                   ``WebsocketPolicy`` (which reconnects on reset) gives the in-process outcomes
+
+Safe defaults: binds 127.0.0.1 (--host 0.0.0.0 to serve the lab network), messages over
+--max-message-mb get a text error (the websocket layer never reads one over twice that),
+at most --max-connections clients at once, inference one request at a time in a worker thread
+while the event loop keeps serving the others. SIGTERM / Ctrl-C close every connection and exit 0.
+
+Usage:
+    python serve.py --run runs/default/actions/phaseplan/seed0 [--port 8000] [--host 127.0.0.1]
+    python serve.py --run phaseplan --preset default          # a method name: <runs>/<preset>/actions/<name>/seed<seed>
+    python simulate.py --policy ws://127.0.0.1:8000           # closed loop through the server
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from http import HTTPStatus
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import torch
+import websockets
+from websockets.asyncio.server import serve
+from websockets.frames import CloseCode
+from websockets.sync.client import connect
+
+import data
+import phaseplan as pp
+import trainer
+
+HEAD, WRIST, STATE, PROMPT = "observation/head_image", "observation/wrist_image", "observation/state", "prompt"
+OBSERVATION_KEYS = (HEAD, WRIST, STATE, PROMPT)
+DEFAULT_FPS = 10  # when the run's dataset (meta/info.json) is not on this machine
+log = logging.getLogger("serve")
+
+
+class ServeError(RuntimeError):
+    """A run cannot be served, or a client's server is unreachable or answered with an error."""
+
+
+class RequestError(ValueError):
+    """A client's message is not a valid observation: one line naming the field."""
+
+
+class MessageTooBig(RequestError):
+    """A client's message is over --max-message-mb."""
+
+
+# ----------------------------------------------------------------------------- the wire: msgpack + numpy
+
+
+def _encode_numpy(obj):
+    """msgpack `default`: ndarrays and numpy scalars as openpi_client.msgpack_numpy writes them."""
+    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in "VOc":
+        raise TypeError(f"cannot send dtype {obj.dtype}")
+    if isinstance(obj, np.ndarray):
+        return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
+    if isinstance(obj, np.generic):
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    raise TypeError(f"cannot send {type(obj).__name__}")
+
+
+def _decode_numpy(obj: dict):
+    """msgpack `object_hook`: openpi's ndarray / numpy-scalar maps back to numpy, checked (the
+    bytes come from the network): numeric dtypes only, shape and byte count consistent."""
+    if b"__ndarray__" not in obj and b"__npgeneric__" not in obj:
+        return obj
+    try:
+        dtype = np.dtype(obj[b"dtype"])
+    except (KeyError, TypeError, ValueError):
+        raise RequestError(f"an encoded array has no valid dtype ({obj.get(b'dtype')!r})") from None
+    if dtype.kind not in "biuf":
+        raise RequestError(f"an encoded array has dtype {dtype} (only bool, int, uint and float arrays are read)")
+    if b"__npgeneric__" in obj:
+        try:
+            return dtype.type(obj.get(b"data"))
+        except (TypeError, ValueError, OverflowError):
+            raise RequestError(f"an encoded {dtype} scalar holds {type(obj.get(b'data')).__name__}") from None
+    shape, buf = obj.get(b"shape"), obj.get(b"data")
+    if not isinstance(shape, (list, tuple)) or len(shape) > 8 or not all(isinstance(n, int) and n >= 0 for n in shape):
+        raise RequestError(f"an encoded array has an invalid shape {shape!r}")
+    if not isinstance(buf, bytes) or len(buf) != math.prod(shape) * dtype.itemsize:
+        raise RequestError(
+            f"an encoded {dtype} array of shape {tuple(shape)} needs {math.prod(shape) * dtype.itemsize} bytes, "
+            f"got {len(buf) if isinstance(buf, bytes) else type(buf).__name__}"
+        )
+    return np.frombuffer(buf, dtype).reshape(shape)
+
+
+def pack(obj) -> bytes:
+    return msgpack.packb(obj, default=_encode_numpy)
+
+
+def unpack(message: bytes):
+    """Decode one message; anything that is not valid msgpack raises RequestError."""
+    try:
+        return msgpack.unpackb(message, object_hook=_decode_numpy)
+    except RequestError:
+        raise
+    except Exception as err:  # msgpack's own errors (ExtraData, FormatError, ValueError, ...)
+        raise RequestError(f"not a msgpack message ({type(err).__name__}: {err})") from None
+
+
+# ----------------------------------------------------------------------------- the policy behind the socket
+
+
+def run_folder(name: str, runs: Path, preset: str, seed: int) -> Path:
+    """A run folder path, or a method name -> <runs>/<preset>/actions/<name>/seed<seed>."""
+    path = Path(name)
+    return path if path.exists() or "/" in name else runs / preset / "actions" / name / f"seed{seed}"
+
+
+class ServedPolicy:
+    """A finished stage-2 run (trainer.load_run) answering openpi-style observation dicts:
+    the observation is checked field by field, images are resized as in training
+    (data.resize_with_pad to the run's image size), the state normalized, and one pass of E
+    yields the chunk and the plan (PhasePlanModel.sample_actions with_plan)."""
+
+    def __init__(self, run: trainer.LoadedRun, seed: int = 0, device: str = "cpu"):
+        if run.method.needs_ground_truth:
+            raise ServeError(f"{run.folder}: {run.method.title} reads ground-truth future phases and cannot be served")
+        self.run, self.cfg, self.seed, self.device = run, run.model.cfg, seed, device
+        self.model, self.norm = run.model, run.normalizer
+        if self.model.planner is not None:
+            self.plan_keys = ["phase_plan", "phase_probs"]
+        elif self.model.hist_planner is not None:
+            self.plan_keys = ["phase_histogram"]
+        else:
+            self.plan_keys = []
+        self.metadata = self._metadata()
+
+    @classmethod
+    def load(cls, folder, seed: int = 0, device: str = "cpu") -> "ServedPolicy":
+        try:
+            return cls(trainer.load_run(folder, device), seed, device)
+        except trainer.StageError as err:
+            raise ServeError(str(err)) from None
+
+    def _metadata(self) -> dict:
+        cfg, S = self.cfg, self.cfg.image_size
+        info = Path(self.run.record["dataset"]["root"]) / "meta" / "info.json"
+        fps = json.loads(info.read_text()).get("fps", DEFAULT_FPS) if info.is_file() else DEFAULT_FPS
+        image = f"uint8 (h, w, 3) RGB, any size: resized with padding to {S}x{S}"
+        return {
+            "method": self.run.method.name,
+            "title": self.run.method.title,
+            "run": f"{self.run.folder.parent.name}/{self.run.folder.name}",
+            "action_horizon": cfg.H,
+            "action_dim": cfg.d_a,
+            "state_dim": cfg.d_s,
+            "image_size": S,
+            "fps": fps,
+            "phases": list(data.PHASES),
+            "planner": self.run.method.planner,
+            "observation_keys": list(OBSERVATION_KEYS),
+            "observation_spec": {
+                HEAD: image,
+                WRIST: image,
+                STATE: f"({cfg.d_s},) numbers, unnormalized (as the dataset's observation.state)",
+                PROMPT: "str, the task instruction",
+            },
+            "reply_keys": ["actions", *self.plan_keys, "server_timing"],
+            "noise_seed": self.seed,
+        }
+
+    def new_generator(self) -> torch.Generator:
+        """One per connection (and per simulate episode): the same noise stream for the same seed."""
+        return torch.Generator().manual_seed(self.seed)
+
+    def check(self, obs) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+        """(head, wrist (S, S, 3) uint8, state (d_s,), prompt) or a RequestError naming the field."""
+        if not isinstance(obs, dict):
+            raise RequestError(f"expected a map of observation keys, got a msgpack {type(obs).__name__}")
+        missing = [k for k in OBSERVATION_KEYS if k not in obs]
+        if missing:
+            raise RequestError(f"missing key {missing[0]!r} (an observation has {', '.join(OBSERVATION_KEYS)})")
+        images = []
+        for key in (HEAD, WRIST):
+            x = obs[key]
+            if not isinstance(x, np.ndarray) or x.dtype != np.uint8 or x.ndim != 3 or x.shape[2] != 3 or 0 in x.shape:
+                got = f"{x.dtype} array {x.shape}" if isinstance(x, np.ndarray) else type(x).__name__
+                raise RequestError(f"{key}: expected a uint8 (h, w, 3) RGB image, got {got}")
+            images.append(data.resize_with_pad(x, self.cfg.image_size))
+        state = obs[STATE]
+        state = np.asarray(state) if isinstance(state, (np.ndarray, list, tuple)) else None
+        if state is None or state.dtype.kind not in "iuf" or state.shape != (self.cfg.d_s,):
+            got = f"{state.dtype} array {state.shape}" if state is not None else type(obs[STATE]).__name__
+            raise RequestError(f"{STATE}: expected {self.cfg.d_s} numbers (shape ({self.cfg.d_s},)), got {got}")
+        bad = int(np.sum(~np.isfinite(state)))
+        if bad:
+            raise RequestError(f"{STATE}: {bad} non-finite value(s) (NaN or inf)")
+        if not isinstance(obs[PROMPT], str):
+            raise RequestError(f"{PROMPT}: expected a str, got {type(obs[PROMPT]).__name__}")
+        return images[0], images[1], state, obs[PROMPT]
+
+    def infer(self, obs: dict, generator: torch.Generator) -> dict:
+        """One observation dict -> the reply dict (module docstring). Noise from `generator`."""
+        t0 = time.perf_counter()
+        head, wrist, state, prompt = self.check(obs)
+        image = lambda x: torch.from_numpy(np.array(x)).permute(2, 0, 1)[None].float() / 127.5 - 1  # noqa: E731
+        tokens, token_mask = pp.tokenize(prompt, self.cfg.vocab, self.cfg.max_tokens)  # (1, L)
+        batch = {
+            "head": image(head),  # (1, 3, S, S) in [-1, 1]
+            "wrist": image(wrist),
+            "state": torch.from_numpy(self.norm.normalize(state, "state").astype(np.float32))[None],  # (1, d_s)
+            "tokens": tokens,
+            "token_mask": token_mask,
+        }
+        batch = {k: v.to(self.device) for k, v in batch.items()}
+        noise = torch.randn((1, self.cfg.H, self.cfg.d_a), generator=generator)  # on the CPU: any device, same noise
+        with torch.inference_mode():
+            A, p = self.model.sample_actions(batch, noise=noise.to(self.device), with_plan=True)  # (1, H, d_a), p
+        reply = {"actions": self.norm.unnormalize(A[0].cpu().numpy(), "action")}  # (H, d_a) float32
+        if self.model.planner is not None:
+            probs = p[0].float().cpu().numpy()  # (H, K)
+            reply.update(phase_plan=probs.argmax(-1).astype(np.int64), phase_probs=probs)
+        elif self.model.hist_planner is not None:  # (1, K): one histogram for the window, on every row
+            reply["phase_histogram"] = np.repeat(p[0].float().cpu().numpy(), self.cfg.H, axis=0)
+        reply["server_timing"] = {"infer_ms": 1000 * (time.perf_counter() - t0)}
+        return reply
+
+    def answer(self, message, generator: torch.Generator, max_bytes: int) -> bytes:
+        """One websocket message -> the packed reply, or RequestError (size, msgpack, fields)."""
+        if isinstance(message, str):
+            raise RequestError("expected a binary msgpack frame, got a text frame")
+        if len(message) > max_bytes:
+            raise MessageTooBig(
+                f"message of {len(message):,} bytes is over the limit of {max_bytes:,} (--max-message-mb)"
+            )
+        return pack(self.infer(unpack(message), generator))
+
+
+# ----------------------------------------------------------------------------- the server
+
+
+def _healthz(connection, request):
+    """process_request hook: GET /healthz -> 200 OK without a websocket handshake."""
+    if request.path == "/healthz":
+        return connection.respond(HTTPStatus.OK, "OK\n")
+    return None
+
+
+async def run_server(
+    policy: ServedPolicy,
+    host: str,
+    port: int,
+    stop: asyncio.Event,
+    max_message_bytes: int = 16 << 20,
+    max_connections: int = 16,
+    on_ready=None,
+):
+    """Serve until `stop` is set. Each connection: metadata, then request -> reply; inference runs
+    in one worker thread (requests of all clients one at a time), each connection with its own
+    noise generator. on_ready(url) once listening (port 0 -> a free port)."""
+    executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="infer")
+    loop = asyncio.get_running_loop()
+    active = set()
+
+    async def handle(ws):
+        peer = "%s:%s" % ws.remote_address[:2]
+        try:
+            if len(active) >= max_connections:
+                await ws.send(f"error: server busy: {max_connections} clients connected (--max-connections)")
+                await ws.close(CloseCode.TRY_AGAIN_LATER, "server busy")
+                return
+            active.add(ws)
+            log.info("%s connected (%d open)", peer, len(active))
+            generator = policy.new_generator()
+            await ws.send(pack(policy.metadata))
+            async for message in ws:
+                try:
+                    reply = await loop.run_in_executor(executor, policy.answer, message, generator, max_message_bytes)
+                except RequestError as err:
+                    log.warning("%s: bad request: %s", peer, err)
+                    await ws.send(f"error: {err}")
+                    too_big = isinstance(err, MessageTooBig)
+                    await ws.close(CloseCode.MESSAGE_TOO_BIG if too_big else CloseCode.POLICY_VIOLATION, "bad request")
+                    return
+                except Exception as err:  # a bug or a device failure: this client learns it, the others go on
+                    log.exception("%s: inference failed", peer)
+                    await ws.send(f"error: internal: {type(err).__name__}: {err}")
+                    await ws.close(CloseCode.INTERNAL_ERROR, "internal error")
+                    return
+                await ws.send(reply)
+        except websockets.exceptions.ConnectionClosedError as err:  # the client vanished, or a frame over 2x the limit
+            log.info("%s: connection closed: %s", peer, err)
+        except websockets.exceptions.ConnectionClosedOK:
+            pass
+        finally:
+            active.discard(ws)
+            log.info("%s disconnected (%d open)", peer, len(active))
+
+    try:
+        async with serve(
+            handle,
+            host,
+            port,
+            process_request=_healthz,
+            compression=None,
+            max_size=2 * max_message_bytes,  # frames over this are never read: closed with 1009
+            max_queue=4,
+        ) as server:
+            bound = server.sockets[0].getsockname()
+            if on_ready is not None:
+                on_ready(f"ws://{host if ':' not in host else f'[{host}]'}:{bound[1]}")
+            await stop.wait()
+    finally:
+        executor.shutdown(wait=True)
+
+
+def serve_in_thread(policy: ServedPolicy, host: str = "127.0.0.1", port: int = 0, **kw):
+    """run_server in a background thread (bench.py): returns (url, stop); stop() closes it."""
+    ready, box = queue.Queue(), {}
+
+    async def until_stopped():
+        box["loop"], box["stop"] = asyncio.get_running_loop(), asyncio.Event()
+        await run_server(policy, host, port, box["stop"], on_ready=ready.put, **kw)
+
+    def target():
+        try:
+            asyncio.run(until_stopped())
+        except Exception as err:
+            ready.put(err)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    url = ready.get(timeout=60)
+    if isinstance(url, Exception):
+        raise ServeError(f"server did not start: {url}")
+
+    def stop():
+        box["loop"].call_soon_threadsafe(box["stop"].set)
+        thread.join(30)
+
+    return url, stop
+
+
+# ----------------------------------------------------------------------------- the client
+
+
+def to_request(obs: dict) -> dict:
+    """conveyor.ConveyorWorld.observe()'s dict (head, wrist, state, instruction) -> the wire's keys."""
+    return {HEAD: obs["head"], WRIST: obs["wrist"], STATE: np.asarray(obs["state"]), PROMPT: obs["instruction"]}
+
+
+class WebsocketPolicy:
+    """A served policy (ws://host:port) with simulate.TrainedPolicy's interface: reset(),
+    predict(obs) -> (chunk (H, d_a) unnormalized, plan (H,) phase ids or None), name.
+    reset() opens a fresh connection when the current one has answered anything, so the
+    server's noise restarts at its --seed every episode, as TrainedPolicy's generator does."""
+
+    def __init__(self, url: str, timeout: float = 60.0):
+        self.url, self.timeout, self.ws, self.used = url, timeout, None, False
+        self._connect()
+        self.name, self.H = f"{self.metadata['method']}@{url}", int(self.metadata["action_horizon"])
+
+    def _connect(self):
+        self.close()
+        try:
+            self.ws = connect(self.url, compression=None, max_size=None, open_timeout=self.timeout)
+        except (OSError, TimeoutError, websockets.exceptions.InvalidHandshake, websockets.exceptions.InvalidURI) as err:
+            raise ServeError(f"cannot connect to {self.url}: {err}") from None
+        self.metadata, self.used = self._recv(), False
+
+    def _recv(self):
+        try:
+            message = self.ws.recv(timeout=self.timeout)
+        except (websockets.exceptions.ConnectionClosed, TimeoutError) as err:
+            raise ServeError(f"{self.url}: connection lost ({err})") from None
+        if isinstance(message, str):
+            raise ServeError(f"{self.url}: {message}")
+        return unpack(message)
+
+    def reset(self):
+        if self.used:
+            self._connect()
+
+    def infer(self, request: dict) -> dict:
+        """One request dict (the wire's keys) -> the reply dict."""
+        self.used = True
+        try:
+            self.ws.send(pack(request))
+        except websockets.exceptions.ConnectionClosed as err:
+            raise ServeError(f"{self.url}: connection lost ({err})") from None
+        return self._recv()
+
+    def predict(self, obs: dict):
+        reply = self.infer(to_request(obs))
+        return reply["actions"], reply.get("phase_plan")
+
+    def close(self):
+        if self.ws is not None:
+            self.ws.close()
+            self.ws = None
+
+
+# ----------------------------------------------------------------------------- the command line
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--run", required=True, help="a stage-2 run folder, or a method name (<runs>/<preset>/actions/...)")
+    p.add_argument("--runs", type=Path, default=Path("runs"), help="root of the run folders (with a method name)")
+    p.add_argument("--preset", default="default", help="preset folder under --runs (with a method name)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="noise seed of every connection (simulate.py's --policy-seed); with a method name also seed<k>",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="address to bind: 127.0.0.1 = this machine only")
+    p.add_argument("--port", type=int, default=8000, help="TCP port (0 = any free port, printed)")
+    p.add_argument(
+        "--max-message-mb",
+        type=float,
+        default=16.0,
+        help="larger requests get a text error (frames over twice this are not read at all)",
+    )
+    p.add_argument("--max-connections", type=int, default=16, help="clients served at once; more get 'server busy'")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where the model runs")
+    args = p.parse_args(argv)
+    if not 0 <= args.port <= 65535:
+        raise ServeError(f"--port must be 0..65535, got {args.port}")
+    if not 0 < args.max_message_mb <= 1024:
+        raise ServeError(f"--max-message-mb must be in (0, 1024], got {args.max_message_mb}")
+    if args.max_connections < 1:
+        raise ServeError(f"--max-connections must be at least 1, got {args.max_connections}")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise ServeError("--device cuda: no CUDA device on this machine")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+
+    policy = ServedPolicy.load(run_folder(args.run, args.runs, args.preset, args.seed), args.seed, args.device)
+    m = policy.metadata
+
+    def ready(url):
+        print(
+            f"serving {m['title']} ({policy.run.folder}) on {url}: H={m['action_horizon']}, action width "
+            f"{m['action_dim']}, images {m['image_size']}x{m['image_size']}, noise seed {args.seed}; "
+            f"GET /healthz; Ctrl-C stops",
+            flush=True,
+        )
+
+    async def serve_until_signal():
+        stop = asyncio.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            asyncio.get_running_loop().add_signal_handler(sig, stop.set)
+        await run_server(
+            policy, args.host, args.port, stop, int(args.max_message_mb * (1 << 20)), args.max_connections, ready
+        )
+
+    try:
+        asyncio.run(serve_until_signal())
+    except OSError as err:  # the port is taken, the address is not this machine's, ...
+        raise ServeError(f"cannot listen on {args.host}:{args.port}: {err}") from None
+    print("stopped", flush=True)
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except ServeError as err:
+        sys.exit(f"error: {err}")
