@@ -31,6 +31,7 @@ from PIL import Image
 
 from conveyor import INSTRUCTION, PHASES, ConveyorWorld, WorldConfig, run_expert_episode
 from lerobot_io import DatasetError, LeRobotData, LeRobotEpisode, load_lerobot_dataset, write_lerobot_dataset
+from metrics import joint_dims
 
 # ---- Index convention, phases, presets ------------------------------------------------------
 """
@@ -311,7 +312,7 @@ def label_agreement(labels: dict[int, np.ndarray], reference: dict[int, np.ndarr
 # ---- Preprocessing (Sec. 3.1) ---------------------------------------------------------------
 
 
-def preprocess_actions(action: np.ndarray, labels: np.ndarray, blend: int = 5) -> np.ndarray:
+def preprocess_actions(action: np.ndarray, labels: np.ndarray, blend: int = 5, hand: int | None = -1) -> np.ndarray:
     """Remove the operator's tremor from stationary WAIT segments and re-anchor WAIT -> ACT.
 
     1. Inside each WAIT segment the joint targets are replaced by their median (the pose the
@@ -319,9 +320,10 @@ def preprocess_actions(action: np.ndarray, labels: np.ndarray, blend: int = 5) -
     2. The ACT motion that follows started from the last *jittered* target, so it is shifted by
        delta = anchor - a_raw[last WAIT frame], with a weight that falls smoothly from 1 to 0
        over `blend` frames (raised cosine): no jump at the boundary, and the motion is unchanged
-       after the blend. The hand command is never changed.
+       after the blend. The hand command (dimension `hand`; None: there is none) is never changed.
     Returns the processed (T, d_a) actions; every method trains on these.
     """
+    J = joint_dims(action.shape[1], hand)  # the joint-target dimensions
     out = action.astype(np.float32).copy()
     T = len(out)
     t = 0
@@ -332,13 +334,13 @@ def preprocess_actions(action: np.ndarray, labels: np.ndarray, blend: int = 5) -
         end = t
         while end < T and labels[end] == WAIT:
             end += 1
-        anchor = np.median(action[t:end, :7], axis=0)  # (7,)
-        out[t:end, :7] = anchor
+        anchor = np.median(action[t:end, J], axis=0)  # (|J|,) joint targets
+        out[t:end, J] = anchor
         if end < T and labels[end] == ACT:
-            delta = anchor - action[end - 1, :7]  # (7,)
+            delta = anchor - action[end - 1, J]  # (|J|,)
             k = np.arange(min(blend, T - end))
             w = 0.5 * (1 + np.cos(np.pi * (k + 1) / (blend + 1)))  # (k,) from ~1 down to ~0
-            out[end : end + len(k), :7] += w[:, None] * delta
+            out[end : end + len(k), J] += w[:, None] * delta
         t = end
     return out
 
@@ -369,6 +371,68 @@ def resize_with_pad(images: np.ndarray, size: int) -> np.ndarray:
 # ---- Demonstrations: loaded, labelled, processed --------------------------------------------
 
 
+@dataclass(frozen=True)
+class DataKeys:
+    """Which features of a LeRobot dataset the pipeline reads, and how (the defaults are this
+    project's own datasets). Every stage records them in split.json and config.json."""
+
+    image_keys: tuple = IMAGE_KEYS  # head and wrist camera features (image or video)
+    state_key: str = "observation.state"  # robot state, unnormalized
+    action_key: str = "action"  # actions, unnormalized
+    phase_key: str = ""  # a per-frame phase column; '' = construct labels from the box sidecar
+    phase_names: str = ""  # value:PHASE pairs mapping the column's values ('' = PHASES names, or 0..K-1)
+    hand_dim: int | None = -1  # the action dimension of the binary hand command; None: no hand
+    image_size: int = 0  # the model's square input side (images are resized with padding); 0 = as stored
+
+
+def parse_hand_dim(text: str) -> int | None:
+    """--hand-dim: 'last' (the default), 'none', or an action dimension (negative counts from the end)."""
+    if text in ("last", ""):
+        return -1
+    if text == "none":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise DatasetError(f"--hand-dim must be 'last', 'none' or an integer, got {text!r}") from None
+
+
+def phase_index_map(values, phase_names: str, where: str) -> dict:
+    """The value -> phase index map of a phase column: from `phase_names` ("value:PHASE,..." with
+    PHASE a name of PHASES or an index), else by PHASES name (strings, any case) or as indices."""
+    if phase_names:
+        out = {}
+        for pair in phase_names.split(","):
+            value, _, phase = pair.rpartition(":")
+            key = phase.strip().upper()
+            index = PHASES.index(key) if key in PHASES else int(phase) if phase.strip().isdigit() else None
+            if not value or index is None or not 0 <= index < len(PHASES):
+                raise DatasetError(f"--phase-names: {pair!r} is not value:PHASE with PHASE one of {', '.join(PHASES)}")
+            out[value.strip()] = index
+        return out
+    if any(isinstance(v, (str, bytes)) for v in values):
+        return {name: k for k, name in enumerate(PHASES)} | {name.lower(): k for k, name in enumerate(PHASES)}
+    return {k: k for k in range(len(PHASES))}
+
+
+def map_phases(column: np.ndarray, mapping: dict, where: str, episode: int, phase_key: str) -> np.ndarray:
+    """(T,) stored phase values -> (T,) int64 indices; a value outside the map names its frame."""
+    out = np.empty(len(column), np.int64)
+    for t, v in enumerate(column):
+        v = v.decode() if isinstance(v, bytes) else v
+        key = v.item() if isinstance(v, np.generic) else v
+        if isinstance(key, float) and key.is_integer():
+            key = int(key)
+        if key not in mapping and str(key) not in mapping:
+            known = ", ".join(map(str, dict.fromkeys(mapping)))
+            raise DatasetError(
+                f"{where}: episode {episode}, frame {t}: {phase_key} = {key!r} is not a phase "
+                f"(known: {known}; map other values with --phase-names value:PHASE,...)"
+            )
+        out[t] = mapping[key] if key in mapping else mapping[str(key)]
+    return out
+
+
 @dataclass
 class Demonstrations:
     """A dataset ready for windows: per episode, images, state, processed actions and labels."""
@@ -378,10 +442,21 @@ class Demonstrations:
     actions: list[np.ndarray]  # per episode (T, d_a) processed actions
     label_status: list[str]  # per episode: "ok", a rule's note, or the phase column used
     image_keys: tuple
+    keys: DataKeys = DataKeys()
 
     @property
     def episodes(self) -> list[LeRobotEpisode]:
         return self.data.episodes
+
+    @property
+    def fps(self) -> float:
+        return self.data.fps
+
+
+NO_LABELS = (
+    "phase labels need a per-frame phase column (--phase-key) or per-frame object boxes in "
+    f"{BOXES_FILE} (its format: README, 'Train PhasePlan on your robot's data')"
+)
 
 
 def load_demonstrations(
@@ -392,28 +467,43 @@ def load_demonstrations(
     phase_key: str | None = None,
     rules: LabelRules = LabelRules(),
     n_phases: int = len(PHASES),
+    keys: DataKeys | None = None,
 ) -> Demonstrations:
     """Load any LeRobot dataset and attach phase labels and processed actions. Labels come from
-    the `phase_key` column when given, otherwise from the box sidecar (construct_phase_labels)."""
-    data = load_lerobot_dataset(root, tuple(image_keys), state_key, action_key, phase_key)
+    the `phase_key` column when given (mapped by `keys.phase_names`), otherwise from the box
+    sidecar (construct_phase_labels). With `keys.image_size`, every camera is resized with
+    padding to that square side. The re-anchoring blend lasts 0.5 s at the dataset's fps."""
+    keys = keys or DataKeys(tuple(image_keys), state_key, action_key, phase_key or "")
+    data = load_lerobot_dataset(root, tuple(keys.image_keys), keys.state_key, keys.action_key, keys.phase_key or None)
+    where = Path(root) / "meta/info.json"
+    d_a = {ep.action.shape[1] for ep in data.episodes}
+    if keys.hand_dim is not None and d_a and not -min(d_a) <= keys.hand_dim < min(d_a):
+        raise DatasetError(f"--hand-dim {keys.hand_dim} is outside the {min(d_a)} dimensions of {keys.action_key}")
     for ep in data.episodes:
-        if ep.state.shape[1] < 8 and phase_key is None:
+        if ep.state.shape[1] < 8 and not keys.phase_key:
             raise DatasetError(
-                f"{root}: episode {ep.episode_index}: {state_key} has width {ep.state.shape[1]}; "
+                f"{root}: episode {ep.episode_index}: {keys.state_key} has width {ep.state.shape[1]}; "
                 f"label construction needs 7 joints + hand state (or pass --phase-key)"
             )
+        if keys.image_size:
+            for k in ep.images:
+                ep.images[k] = resize_with_pad(ep.images[k], keys.image_size)  # (T, S, S, 3)
     labels, status = [], []
-    if phase_key:
+    if keys.phase_key:
+        stored = [v for ep in data.episodes for v in ep.phase[:1000]]
+        mapping = phase_index_map(stored, keys.phase_names, str(where))
         for ep in data.episodes:
-            bad = (ep.phase < 0) | (ep.phase >= n_phases)
-            if bad.any():
+            lab = map_phases(ep.phase, mapping, str(Path(root)), ep.episode_index, keys.phase_key)
+            if (lab >= n_phases).any():
                 raise DatasetError(
-                    f"{root}: episode {ep.episode_index}, frame {int(np.argmax(bad))}: "
-                    f"{phase_key} = {int(ep.phase[bad][0])} is outside 0..{n_phases - 1}"
+                    f"{root}: episode {ep.episode_index}: {keys.phase_key} maps to phase "
+                    f"{int(lab.max())}, outside 0..{n_phases - 1}"
                 )
-            labels.append(ep.phase.astype(np.int64))
-            status.append(f"column {phase_key}")
+            labels.append(lab)
+            status.append(f"column {keys.phase_key}")
     else:
+        if not (Path(root) / BOXES_FILE).is_file():
+            raise DatasetError(f"{root}: {NO_LABELS}")
         boxes = read_boxes(root)
         for ep in data.episodes:
             frames = []
@@ -424,8 +514,9 @@ def load_demonstrations(
             lab, st = construct_phase_labels(ep.state, frames, rules)
             labels.append(lab)
             status.append(st)
-    actions = [preprocess_actions(ep.action, lab) for ep, lab in zip(data.episodes, labels)]
-    return Demonstrations(data, labels, actions, status, tuple(image_keys))
+    blend = max(1, round(0.5 * data.fps))  # 5 frames at 10 Hz
+    actions = [preprocess_actions(ep.action, lab, blend, keys.hand_dim) for ep, lab in zip(data.episodes, labels)]
+    return Demonstrations(data, labels, actions, status, tuple(keys.image_keys), keys)
 
 
 def split_episodes(n_episodes: int, val_fraction: float = 0.1, seed: int = 0) -> dict[str, list[int]]:
@@ -660,6 +751,8 @@ def main(argv=None):
     p.add_argument("--state-key", default="observation.state")
     p.add_argument("--action-key", default="action")
     p.add_argument("--phase-key", default=None, help="use this per-frame phase column instead of constructing labels")
+    p.add_argument("--phase-names", default="", help="value:PHASE pairs mapping the phase column's values")
+    p.add_argument("--hand-dim", default="last", help="action dimension of the hand command: last, none or an index")
     p.add_argument(
         "--check-labels",
         action="store_true",
@@ -690,11 +783,33 @@ def main(argv=None):
         t0 = time.time()
         generate_dataset(root, cfg, overwrite=args.overwrite)
         print(f"built in {time.time() - t0:.1f}s")
-    demos = load_demonstrations(
-        root, tuple(args.image_keys.split(",")), args.state_key, args.action_key, args.phase_key
+    keys = DataKeys(
+        tuple(args.image_keys.split(",")),
+        args.state_key,
+        args.action_key,
+        args.phase_key or "",
+        args.phase_names,
+        parse_hand_dim(args.hand_dim),
     )
+    try:
+        demos, labelled = load_demonstrations(root, keys=keys), True
+    except DatasetError as err:
+        if NO_LABELS not in str(err):
+            raise
+        raw = load_lerobot_dataset(root, keys.image_keys, keys.state_key, keys.action_key)
+        unlabelled = [np.full(len(ep), -1, np.int64) for ep in raw.episodes]  # -1: no phase
+        demos = Demonstrations(
+            raw, unlabelled, [ep.action for ep in raw.episodes], ["no labels"] * len(unlabelled), keys.image_keys, keys
+        )
+        labelled = False
     s = summarize(demos, cfg.H, cfg.val_fraction, cfg.split_seed)
     _print_summary(s, paper=args.preset == "paper" and args.data is None)
+    if not labelled:
+        print(
+            f"no phase labels: pretrain.py, train_planner.py, train_actions.py and evaluate.py need phase labels "
+            f"({NO_LABELS})"
+        )
+        return s
     if args.check_labels:
         log = read_phase_log(root)
         agreement = label_agreement({ep.episode_index: lab for ep, lab in zip(demos.episodes, demos.labels)}, log)

@@ -49,7 +49,7 @@ from trainer import StageError, command, is_finished, opt, run_root
 
 
 @dataclass
-class EvalConfig:
+class EvalConfig(trainer.DataFlags):
     """Offline evaluation of <runs>/<preset>; with --reproduce, first the runs it needs."""
 
     preset: str = opt("default", "model, dataset and run-folder preset", tuple(pp.PRESETS))
@@ -111,6 +111,12 @@ def reproduce(cfg: EvalConfig):
     """Train what the tables need and is missing (finished runs are reused), timing each stage."""
     root, flags = run_root(cfg), ["--preset", cfg.preset, "--runs", cfg.runs, "--device", cfg.device, "--resume"]
     flags += ["--data", cfg.data] if cfg.data else []
+    flags += [
+        w
+        for f in trainer.DATA_KEY_FIELDS
+        if getattr(cfg, f)
+        for w in (f"--{f.replace('_', '-')}", str(getattr(cfg, f)))
+    ]
     jobs = [("base", pretrain.main, []), ("planner", train_planner.main, [])]
     if cfg.planner_ablations:
         jobs += [(PLANNERS[v][0], train_planner.main, list(PLANNERS[v][3])) for v in ("interactive", "state_language")]
@@ -240,8 +246,9 @@ def infer(model, ds, cfg, device, noise=None, phases=False, perm=None):
 # ---- Evaluation -------------------------------------------------------------------------------
 
 
-def evaluate_planners(root, cfg, ds, t, device):
-    """Phase metrics of every planner variant present, and the full planner's p (N, H, K)."""
+def evaluate_planners(root, cfg, ds, t, device, fps):
+    """Phase metrics of every planner variant present, and the full planner's p (N, H, K);
+    the transition timing error also in seconds at the dataset's fps."""
     perm, results, p_full = derangement(len(ds), cfg.shuffle_seed), {}, None
     for name, (folder, shuffled, _, _) in PLANNERS.items():
         if is_finished(root / folder):
@@ -252,6 +259,7 @@ def evaluate_planners(root, cfg, ds, t, device):
                 "shuffled_rgb": shuffled,
                 **metrics.phase_metrics(t["phase"], p, t["valid"], model.cfg.n_phases),
             }
+            results[name]["transition_timing_error_s"] = results[name]["transition_timing_error"] / fps
             p_full = p if name == "full" else p_full
             print(
                 f"planner {name}: accuracy {100 * results[name]['accuracy']:.1f}%, macro-F1 "
@@ -273,8 +281,8 @@ def evaluate_actions(root, cfg, ds, t, noise, D, device):
             out = infer(model, ds, cfg, device, noise, phases=m in WITH_PLANNER)
             a = D.normalizer.unnormalize(out["actions"], "action")  # (N, H, d_a) radians, hand 0/1
             r = {
-                **metrics.action_metrics(a, t["actions"], t["phase"], t["valid"]),
-                "release_hand_accuracy": metrics.hand_accuracy(a, t["actions"], release),
+                **metrics.action_metrics(a, t["actions"], t["phase"], t["valid"], hand=D.demos.keys.hand_dim),
+                "release_hand_accuracy": metrics.hand_accuracy(a, t["actions"], release, D.demos.keys.hand_dim),
             }
             if "p" in out:
                 ph = metrics.phase_metrics(t["phase"], out["p"], t["valid"], model.cfg.n_phases)
@@ -345,7 +353,7 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
     }
     print(f"evaluating {root}: {len(ds)} full validation windows, device {d.device}", flush=True)
     # 3. planner variants, then every method x seed on the same noise
-    planners, p_full = evaluate_planners(root, cfg, ds, t, d.device)
+    planners, p_full = evaluate_planners(root, cfg, ds, t, d.device, D.demos.fps)
     actions, chunks = evaluate_actions(root, cfg, ds, t, noise, D, d.device)
     identical = {}  # e.g. Ours-P must reproduce Original
     for m in (m for m in pp.METHOD_TABLE if m.identical_to):
@@ -502,7 +510,11 @@ def planner_tables(res):
         if r is None:
             rows.append([PLANNER_LABELS[name], *"————", paper, f"— run: {res['missing']['planner ' + name]}"])
             continue
-        timing = f"{r['transition_timing_error']:.2f}" if finite(r["transition_timing_error"]) else "—"
+        timing = (
+            f"{r['transition_timing_error']:.2f} ({r['transition_timing_error_s']:.2f} s)"
+            if finite(r["transition_timing_error"])
+            else "—"
+        )
         rows.append(
             [
                 PLANNER_LABELS[name],

@@ -92,7 +92,7 @@ class LeRobotEpisode:
     state: np.ndarray  # (T, d_s) float32
     action: np.ndarray  # (T, d_a) float32
     images: dict[str, np.ndarray]  # camera key -> (T, H, W, 3) uint8
-    phase: np.ndarray | None = None  # (T,) int64, when a phase column was asked for
+    phase: np.ndarray | None = None  # (T,) the phase column as stored, when one was asked for
 
     def __len__(self) -> int:
         return len(self.state)
@@ -778,6 +778,19 @@ def _decode_video(path: Path, key: str, e: int) -> tuple[np.ndarray, np.ndarray]
     return np.stack(frames), np.asarray(times)
 
 
+def _check_video_shape(frames: np.ndarray, feature: dict, path: Path, key: str, e: int) -> None:
+    """Decoded frames (N, h, w, 3) must have the shape meta/info.json declares for the feature
+    ([h, w, 3], or [3, h, w] where its names say channels come first)."""
+    shape, names = list(feature.get("shape", [])), list(feature.get("names") or [])
+    if len(shape) == 3 and names[:1] in (["channels"], ["channel"], ["c"]):
+        shape = shape[1:] + shape[:1]
+    if list(frames.shape[1:]) != shape:
+        raise DatasetError(
+            f"video file {path} ({key!r}, episode {e}) decodes to frames of shape "
+            f"{tuple(frames.shape[1:])}, meta/info.json declares {tuple(feature.get('shape', []))}"
+        )
+
+
 def _frames_at(
     video: tuple[np.ndarray, np.ndarray], query: np.ndarray, fps: float, path: Path, key: str, e: int
 ) -> np.ndarray:
@@ -809,8 +822,9 @@ def load_lerobot_dataset(
 
     Each episode comes back whole: state (T, d_s) and action (T, d_a) float32, one (T, H, W, 3)
     uint8 array per camera in `image_keys`, its task string, and the `phase_key` column (T,)
-    int64 when given. A video frame is matched by time: frame t of an episode is the decoded frame
-    nearest to from_timestamp + timestamp[t], within half a frame period. Stats come from
+    as stored (ints or strings; data.py maps them to phase indices) when given. A video frame
+    is matched by time: frame t of an episode is the decoded frame nearest to from_timestamp +
+    timestamp[t], within half a frame period. Stats come from
     meta/stats.json; where it lacks state or action (v2.1 keeps per-episode stats only), theirs
     are computed from the loaded arrays. Anything malformed raises DatasetError naming the file
     and the episode, frame or field.
@@ -821,9 +835,20 @@ def load_lerobot_dataset(
     info = _read_info(root)
     features, fps = info["features"], float(info["fps"])
     extra = [phase_key] if phase_key else []
+    where = root / "meta/info.json"
+    if phase_key in BOOKKEEPING:
+        raise DatasetError(
+            f"--phase-key {phase_key!r} is a bookkeeping column ({', '.join(BOOKKEEPING)}), not a per-frame phase label"
+        )
     for key in (state_key, action_key, *image_keys, *extra):
         if key not in features:
-            raise DatasetError(f"{root / 'meta/info.json'}: no feature {key!r} (features: {', '.join(features)})")
+            raise DatasetError(f"{where}: no feature {key!r} (features: {', '.join(features)})")
+    for key in image_keys:
+        if features[key].get("dtype") not in ("image", "video"):
+            raise DatasetError(
+                f"{where}: {key!r} is not a camera (dtype {features[key].get('dtype')!r}; cameras: "
+                f"{', '.join(k for k, f in features.items() if f.get('dtype') in ('image', 'video'))})"
+            )
     png_keys = [k for k in image_keys if features[k]["dtype"] == "image"]
     refs = _episode_refs(root, info, [k for k in image_keys if features[k]["dtype"] == "video"])
     by_file: dict[Path, list[dict]] = {}
@@ -833,9 +858,8 @@ def load_lerobot_dataset(
     videos: dict[Path, tuple[np.ndarray, np.ndarray]] = {}  # decoded mp4 files, shared by their episodes
     episodes = []
     for path, file_refs in by_file.items():
-        table = _read_table(
-            path, [state_key, action_key, "episode_index", "frame_index", *png_keys, *extra], optional=("timestamp",)
-        )
+        columns = list(dict.fromkeys([state_key, action_key, "episode_index", "frame_index", *png_keys, *extra]))
+        table = _read_table(path, columns, optional=("timestamp",))
         state = _matrix(table, state_key, features[state_key]["shape"][0], path)  # (N, d_s)
         action = _matrix(table, action_key, features[action_key]["shape"][0], path)  # (N, d_a)
         episode_col, frame_col = table["episode_index"].to_numpy(), table["frame_index"].to_numpy()  # (N,)
@@ -855,9 +879,10 @@ def load_lerobot_dataset(
                 video_path, from_ts = ref["videos"][key]
                 if video_path not in videos:
                     videos[video_path] = _decode_video(video_path, key, e)
+                    _check_video_shape(videos[video_path][0], features[key], video_path, key, e)
                 query = from_ts + times[rows].astype(np.float64)  # (T,) seconds into the mp4
                 images[key] = _frames_at(videos[video_path], query, fps, video_path, key, e)
-            phase = table[phase_key].to_numpy()[rows].astype(np.int64) if phase_key else None
+            phase = table[phase_key].to_numpy(zero_copy_only=False)[rows] if phase_key else None  # raw values
             episodes.append(LeRobotEpisode(e, ref["task"], ep_state, ep_action, images, phase))
     return LeRobotData(root, fps, info, _read_stats(root, episodes, state_key, action_key), episodes)
 

@@ -365,23 +365,30 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
 def _replay(args, cfg: WorldConfig) -> dict:
     """Validation episodes of the run's dataset: recorded images, simulated state (Sec. 4.2)."""
     folder = _policy_folder(args.run, args.runs, args.preset, args.policy_seed)
+    record = trainer.read_json(Path(folder) / "config.json") if (Path(folder) / "config.json").is_file() else {}
+    # the policy sees the dataset's images (resized as in training), so the world renders at any size
+    cfg = dataclasses.replace(cfg, image_size=record.get("model", {}).get("image_size", cfg.image_size))
     policy = TrainedPolicy(folder, cfg, seed=args.policy_seed, device=args.device)
     check_execute_steps(args.execute_steps, [policy])
-    root = Path(policy.record["dataset"]["root"])
-    split = json.loads((trainer.run_root_of(folder) / "split.json").read_text())
-    demos = data.load_demonstrations(root)
-    seeds = {
-        m["episode_index"]: m["seed"] for m in map(json.loads, (root / data.EPISODES_FILE).read_text().splitlines())
-    }
+    root = Path(args.data) if args.data else Path(policy.record["dataset"]["root"])
+    split = trainer.read_json(trainer.run_root_of(folder) / "split.json")
+    saved = policy.record["dataset"].get("keys")  # the run's dataset mapping
+    keys = data.DataKeys(**{**saved, "image_keys": tuple(saved["image_keys"])}) if saved else data.DataKeys()
+    demos = data.load_demonstrations(root, keys=keys)
+    seeds = {}  # world seed per episode, where recorded
+    if (root / data.EPISODES_FILE).is_file():
+        seeds = {
+            m["episode_index"]: m["seed"] for m in map(json.loads, (root / data.EPISODES_FILE).read_text().splitlines())
+        }
     world, results = ConveyorWorld(cfg), []
     for i in split["val"][: args.episodes]:
         ep = demos.episodes[i]
         r = run_replay_episode(
             world,
             policy,
-            seeds[ep.episode_index],
-            ep.images[data.IMAGE_KEYS[0]],
-            ep.images[data.IMAGE_KEYS[1]],
+            seeds.get(ep.episode_index, ep.episode_index),
+            ep.images[keys.image_keys[0]],
+            ep.images[keys.image_keys[1]],
             ep.state,
             args.execute_steps,
         )
@@ -434,6 +441,12 @@ def main(argv=None):
         "seed<policy-seed>), a run folder, or a served policy ws://host:port (serve.py)",
     )
     p.add_argument("--run", default="phaseplan", help="replay mode: the policy to replay (method name or folder)")
+    p.add_argument(
+        "--data",
+        default="",
+        help="replay mode: the LeRobot dataset (default: the one the run was trained on, "
+        "read with its recorded feature mapping)",
+    )
     p.add_argument("--preset", default="default")
     p.add_argument("--runs", type=Path, default=Path("runs"))
     p.add_argument("--policy-seed", type=int, default=0, help="training seed of the run to load; also its noise seed")

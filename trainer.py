@@ -57,7 +57,22 @@ def opt(default, help, choices=None):
 
 
 @dataclass
-class StageConfig:
+class DataFlags:
+    """Which features of the dataset the stages read; '' = what split.json recorded, else the default."""
+
+    image_keys: str = opt("", "head,wrist camera features (default observation.images.head,observation.images.wrist)")
+    state_key: str = opt("", "robot-state feature (default observation.state)")
+    action_key: str = opt("", "action feature (default action)")
+    phase_key: str = opt("", "a per-frame phase column (default: labels constructed from annotations/boxes.jsonl)")
+    phase_names: str = opt("", "value:PHASE pairs mapping the phase column's values, e.g. reach:ACT,drop:RELEASE")
+    hand_dim: str = opt("", "action dimension of the binary hand command: last (default), none, or an index")
+    image_size: int = opt(
+        0, "model input side; images resized with padding (0 = as stored if square, else the preset's)"
+    )
+
+
+@dataclass
+class StageConfig(DataFlags):
     """Fields every stage has; each script's config adds its own."""
 
     preset: str = opt("default", "model, dataset and run-folder preset", tuple(pp.PRESETS))
@@ -79,6 +94,9 @@ class StageConfig:
     overwrite: bool = opt(False, "retrain even if the run folder holds a finished run")
 
 
+# The dataset mapping: recorded once in split.json, compared there (as dataset.keys), not per script
+DATA_KEY_FIELDS = ("image_keys", "state_key", "action_key", "phase_key", "phase_names", "hand_dim", "image_size")
+
 # How a run executes, not what it computes: not compared when a run folder is reused or resumed.
 RUNTIME_FIELDS = (
     "runs",
@@ -91,6 +109,7 @@ RUNTIME_FIELDS = (
     "eval_every",
     "ckpt_every",
     "cache",
+    *DATA_KEY_FIELDS,
 )
 
 
@@ -300,7 +319,7 @@ def comparable(record):
             "stage": record["stage"],
             "script": script,
             "model": record["model"],
-            "dataset": {"fingerprint": record["dataset"]["fingerprint"]},
+            "dataset": {"fingerprint": record["dataset"]["fingerprint"], "keys": record["dataset"].get("keys")},
             "normalizer": record.get("normalizer"),
             "parents": {k: v.get("weights_sha256") for k, v in record.get("parents", {}).items()},
         }
@@ -535,12 +554,13 @@ def prepare_data(cfg, d: Dist) -> Data:
     d.barrier()  # rank 0 decided, the others wait
     if not (root / "meta" / "info.json").is_file():
         raise StageError(f"--data {root}: no LeRobot dataset there (meta/info.json is missing)")
-    key = str(root.resolve())
+    split_file = run_root(cfg) / "split.json"
+    keys = data_keys(cfg, root, split_file)
+    key = (str(root.resolve()), keys)
     if key not in _DEMOS:
-        _DEMOS[key] = data.load_demonstrations(root)
+        _DEMOS[key] = data.load_demonstrations(root, keys=keys)
     demos, n = _DEMOS[key], len(_DEMOS[key].episodes)
     fingerprint = dataset_fingerprint(root)  # the dataset's content, every file
-    split_file = run_root(cfg) / "split.json"
     if d.main and run_root(cfg).is_dir():
         remove_stale_tmp(run_root(cfg), ("split.json.tmp", "normalizer.json.tmp"))
     split = shared_json(
@@ -551,6 +571,7 @@ def prepare_data(cfg, d: Dist) -> Data:
             "episodes": n,
             "val_fraction": dcfg.val_fraction,
             "split_seed": dcfg.split_seed,
+            "keys": keys_json(keys),
             **data.split_episodes(n, dcfg.val_fraction, dcfg.split_seed),
         },
         d,
@@ -580,6 +601,54 @@ def prepare_data(cfg, d: Dist) -> Data:
     )
 
 
+def keys_json(keys: data.DataKeys) -> dict:
+    return json.loads(json.dumps(asdict(keys)))
+
+
+def data_keys(cfg, root, split_file) -> data.DataKeys:
+    """The dataset mapping of this run root: the flags given, else what split.json recorded, else
+    the defaults; a flag that disagrees with split.json is refused (one mapping per run root).
+    image_size 0 becomes the stored side when the cameras are square, else the preset's."""
+    given = {f: getattr(cfg, f, "") for f in DATA_KEY_FIELDS}
+    saved = read_json(split_file).get("keys") if split_file.is_file() else None
+    if saved is not None:
+        keys = data.DataKeys(**{**saved, "image_keys": tuple(saved["image_keys"])})
+        now = {
+            "image_keys": tuple(given["image_keys"].split(",")) if given["image_keys"] else keys.image_keys,
+            "hand_dim": data.parse_hand_dim(given["hand_dim"]) if given["hand_dim"] else keys.hand_dim,
+        }
+        for f in DATA_KEY_FIELDS:
+            value = now.get(f, given[f] or getattr(keys, f))
+            if value != getattr(keys, f):
+                raise StageError(
+                    f"{split_file} maps the dataset with --{f.replace('_', '-')} {getattr(keys, f)!r}, "
+                    f"this run has {value!r}: one mapping per --runs folder"
+                )
+        return keys
+    d = data.DataKeys()
+    image_keys = tuple(given["image_keys"].split(",")) if given["image_keys"] else d.image_keys
+    if len(image_keys) != 2 or not all(image_keys):
+        raise StageError(f"--image-keys must name two cameras, head,wrist; got {given['image_keys']!r}")
+    size = given["image_size"]
+    if size < 0 or size % 16:
+        raise StageError(f"--image-size must be a multiple of 16 (0 = as stored), got {size}")
+    if not size:
+        feature = read_json(Path(root) / "meta" / "info.json").get("features", {}).get(image_keys[0], {})
+        shape = list(feature.get("shape", []))
+        hw = shape[1:] if (feature.get("names") or [""])[0].startswith("channel") else shape[:2]
+        square = len(hw) == 2 and hw[0] == hw[1] and hw[0] % 16 == 0
+        size = 0 if square else pp.make_config(cfg.preset).image_size
+    return data.DataKeys(
+        image_keys,
+        given["state_key"] or d.state_key,
+        given["action_key"] or d.action_key,
+        given["phase_key"],
+        given["phase_names"],
+        data.parse_hand_dim(given["hand_dim"]) if given["hand_dim"] else d.hand_dim,
+        size,
+    )
+
+
 def model_config(cfg, D: Data, **overrides) -> pp.ModelConfig:
     """The preset's ModelConfig with image size, state and action widths taken from the data."""
     ep = D.demos.episodes[0]
@@ -600,7 +669,13 @@ def config_record(stage, cfg, mcfg, D: Data):
         "stage": stage,
         "script": asdict(cfg),
         "model": asdict(mcfg),
-        "dataset": {"root": str(D.root), "fingerprint": D.fingerprint, "config": asdict(D.config)},
+        "dataset": {
+            "root": str(D.root),
+            "fingerprint": D.fingerprint,
+            "config": asdict(D.config),
+            "keys": keys_json(D.demos.keys),
+            "fps": D.demos.fps,
+        },
         "normalizer": D.normalizer_sha256,
     }
 

@@ -17,9 +17,9 @@ OWN = {p.stem for p in TOP}
 PIPELINE = [
     "conveyor",
     "lerobot_io",
+    "metrics",
     "data",
     "phaseplan",
-    "metrics",
     "trainer",
     "pretrain",
     "train_planner",
@@ -104,5 +104,6 @@ def test_tiny_outputs_match_the_recorded_checksums(reproduced):
         pytest.skip(f"recorded on {record['machine']}, this is {tiny_checksums.machine()}")
     now = tiny_checksums.summarize(reproduced[0])
     assert now["weights"] == record["weights"]
+    # every number recorded then is the same now (numbers added since are not compared)
     diff = {k: (v, now["metrics"].get(k)) for k, v in record["metrics"].items() if now["metrics"].get(k) != v}
-    assert not diff and now["metrics_sha256"] == record["metrics_sha256"], list(diff.items())[:5]
+    assert not diff, list(diff.items())[:5]
