@@ -343,7 +343,7 @@ class ConveyorWorld:
         self.frame = 0
         self.hand_command = 0.0
         self.held = -1  # index of the welded package, -1 for none
-        self.events = {"grasps": [], "wrong_picks": 0, "drops": 0, "first_grasp_frame": None}
+        self.events = {"grasps": [], "wrong_picks": 0, "drops": 0, "first_grasp_frame": None, "closings": []}
         self._ever_held: set = set()
         mujoco.mj_forward(m, d)
         return self.observe()
@@ -364,6 +364,10 @@ class ConveyorWorld:
             raise SimulationError("call reset(seed) before step()")
         m, d = self.model, self.data
         d.ctrl[:7] = np.clip(action[:7], JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+        closing = action[7] > 0.5 and self.hand_command <= 0.5
+        if closing:  # where the red package is when the hand starts to close (failure diagnosis)
+            offset = self.package_pos(0) - self.tcp()[0]  # (3,) world x across, y along the belt, z height
+            self.events["closings"].append({"frame": self.frame, "offset_m": [round(float(v), 4) for v in offset]})
         self.hand_command = float(action[7] > 0.5)
         for _ in range(self.cfg.substeps):
             self._update_grasp()
@@ -474,13 +478,45 @@ class ConveyorWorld:
         b = self.cfg.basket_half
         return k != self.held and abs(x - bx) < b and abs(y - by) < b and z < 0.1
 
+    def arm_home(self) -> bool:
+        """The gripper is back at the home pose (within HOME_TOL)."""
+        return bool(np.linalg.norm(self.tcp()[0] - HOME_TCP) < HOME_TOL)
+
+    def task_done(self) -> bool:
+        """The task's one success rule: the red package rests in the basket and the arm is home."""
+        return bool(self.in_basket(0) and self.arm_home())
+
+    def failure(self) -> str:
+        """Why the episode has not succeeded (so far): the first that applies of FAILURES."""
+        if self.task_done():
+            return "success"
+        red_held = 0 in self._ever_held
+        if self.in_basket(0):
+            return "in basket, arm not home"
+        if self.held == 0:
+            return "still holding it"
+        if red_held:
+            return "dropped"
+        if self.events["wrong_picks"]:
+            return "wrong package"
+        if not self.events["closings"]:
+            return "never closed the hand"
+        dx, dy, dz = self.events["closings"][0]["offset_m"]  # the first closing missed it
+        tol = (self.cfg.package_half[0], self.cfg.package_half[1], self.cfg.package_half[2] + 0.02)
+        worst = int(np.argmax(np.abs([dx, dy, dz]) / np.asarray(tol)))
+        if worst == 1:  # the belt moves +y: a package still short of the hand means it closed early
+            return "missed: closed too early" if dy < 0 else "missed: closed too late"
+        return "missed: off across the belt" if worst == 0 else "missed: off in height"
+
     def outcome(self) -> dict:
         """Task metrics of the episode so far."""
         drops = sum(1 for k in self._ever_held if k != self.held and not self.in_basket(k))
         fps = self.cfg.control_hz
         g = self.events["first_grasp_frame"]
         return {
-            "success": bool(self.in_basket(0)),
+            "success": self.task_done(),
+            "failure": self.failure(),
+            "closings": list(self.events["closings"]),
             "wrong_picks": int(self.events["wrong_picks"]),
             "drops": int(drops),
             "frames": int(self.frame),
@@ -562,6 +598,20 @@ def _make_renderer(model, size: int):
 # The hand points down with the fingers closing across the belt (world x).
 GRASP_ROT = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 HOME_TCP = np.array([0.32, 0.0, 0.42])
+HOME_TOL = 0.06  # m: the arm is home when the gripper is this close to HOME_TCP
+FAILURES = (
+    "success",
+    "in basket, arm not home",
+    "still holding it",
+    "dropped",
+    "wrong package",
+    "never closed the hand",
+    "missed: off across the belt",
+    "missed: closed too early",
+    "missed: closed too late",
+    "missed: off in height",
+    "policy error",
+)
 READY_Q = np.array([0.0, -0.6, 0.0, -2.3, 0.0, 1.7, 0.785 - np.pi / 2])
 
 

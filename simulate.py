@@ -34,7 +34,7 @@ import serve
 import trainer
 from conveyor import (
     ACTION_WIDTH,
-    HOME_TCP,
+    FAILURES,
     INSTRUCTION,
     PHASES,
     ConveyorWorld,
@@ -57,16 +57,14 @@ def check_chunk(chunk, frame: int):
     return chunk, None
 
 
-def run_policy_episode(
-    world: ConveyorWorld, policy, seed: int, execute_steps: int | None = None, frames=None, home_tol: float = 0.06
-) -> dict:
+def run_policy_episode(world: ConveyorWorld, policy, seed: int, execute_steps: int | None = None, frames=None) -> dict:
     """Closed loop (Sec. 4.2, beyond the paper's replay): the policy sees the rendered cameras
     and the simulated state, predicts a chunk of H actions, and the world executes the first
     `execute_steps` of them (all H by default, as in the paper), then the policy is asked again.
 
     `policy.predict(obs) -> (chunk (H, 8) joint targets + hand, plan (H,) phase ids or None)`.
-    The episode ends when the red package lies in the basket and the hand is back home
-    (within `home_tol` m), when the red package is lost (off the belt's end or on the floor),
+    The episode ends when the task is done (ConveyorWorld.task_done: the red package in the
+    basket and the arm home, the one success rule), when the red package is lost (off the belt's end or on the floor),
     after `world.cfg.max_frames` frames, or when the policy outputs a non-finite action (a
     failure with a message, not an exception)."""
     if execute_steps is not None and execute_steps < 1:
@@ -88,14 +86,14 @@ def run_policy_episode(
             if world.frame >= world.cfg.max_frames:
                 break
         red = world.package_pos(0)
-        if world.in_basket(0) and np.linalg.norm(world.tcp()[0] - HOME_TCP) < home_tol:
+        if world.task_done():
             break
         if world.held != 0 and (red[1] > 1.05 or red[2] < 0.0):
             break
     out = world.outcome()
     out.update(seed=seed, belt_speed=world.episode.belt_speed, error=error)
     if error:
-        out["success"] = False
+        out["success"], out["failure"] = False, "policy error"
     return out
 
 
@@ -160,6 +158,7 @@ def summarize(results: list[dict]) -> dict:
         "drops": sum(r["drops"] for r in results),
         "mean_cycle_time_s": float(np.mean([r["cycle_time_s"] for r in ok])) if ok else None,
         "mean_time_to_first_grasp_s": float(np.mean(grasp)) if grasp else None,
+        "failures": {f: n for f in FAILURES[1:] if (n := sum(r.get("failure") == f for r in results))},
     }
 
 
@@ -300,6 +299,8 @@ def _print_table(summaries: dict):
     ]
     if any("policy_errors" in s for s in summaries.values()):
         rows.append(("episodes ended by a policy error", lambda s: str(s.get("policy_errors", "-"))))
+    seen = [f for f in FAILURES[1:] if any(f in s["failures"] for s in summaries.values())]  # the taxonomy
+    rows += [(f"failure: {f}", lambda s, f=f: str(s["failures"].get(f, 0))) for f in seen]
     width = max(len(r[0]) for r in rows)
     cols = [max(len(n), 8) for n in summaries]
     print("-" * (width + 2 + sum(c + 2 for c in cols)))

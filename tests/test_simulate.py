@@ -173,3 +173,48 @@ def test_replay_mode_tracks_a_demonstration(world):
         world, _ReplayPolicy(np.roll(rec["action"], 8, axis=0)), 7, rec["head"], rec["wrist"], rec["state"]
     )
     assert late["tracking_mae_rad"] > 1e-3  # a different action sequence is measured as such
+
+
+class Hold:
+    """A policy that holds the home pose, hand open or closed."""
+
+    def __init__(self, hand):
+        self.hand = hand
+
+    def predict(self, obs):
+        return np.tile(np.append(conveyor.HOME_Q, self.hand), (16, 1)), None
+
+
+def test_success_is_the_package_in_the_basket_and_the_arm_home(world):
+    """One rule (ConveyorWorld.task_done): stopping the teleoperator right after the release leaves
+    the package in the basket but the arm over it, which is not a success."""
+    world.reset(3)
+    op = conveyor.Teleoperator(world, 3)
+    while True:
+        action, phase = op.act()
+        world.step(action)
+        if phase == "RETURN_HOME" and world.in_basket(0):
+            break
+    out = world.outcome()
+    assert not out["success"] and out["failure"] == "in basket, arm not home"
+    while not op.done:
+        world.step(op.act()[0])
+    out = world.outcome()
+    assert out["success"] and out["failure"] == "success"
+    (closing,) = out["closings"]  # one closing, on the package
+    assert all(abs(v) < 0.03 for v in closing["offset_m"][:2])
+
+
+def test_failures_are_diagnosed(world):
+    world.cfg.max_frames, saved = 40, world.cfg.max_frames
+    try:
+        never = sim.run_policy_episode(world, Hold(0.0), seed=5)
+        closed = sim.run_policy_episode(world, Hold(1.0), seed=5)
+    finally:
+        world.cfg.max_frames = saved
+    assert never["failure"] == "never closed the hand" and not never["closings"]
+    assert closed["failure"].startswith("missed: ") and closed["closings"][0]["frame"] == 0
+    dx, dy, dz = closed["closings"][0]["offset_m"]  # the package is far from the home pose
+    assert np.linalg.norm([dx, dy, dz]) > 0.1
+    summary = sim.summarize([never, closed])
+    assert summary["failures"] == {"never closed the hand": 1, closed["failure"]: 1} and summary["success_rate"] == 0
