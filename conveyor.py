@@ -366,8 +366,19 @@ class ConveyorWorld:
         d.ctrl[:7] = np.clip(action[:7], JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
         closing = action[7] > 0.5 and self.hand_command <= 0.5
         if closing:  # where the red package is when the hand starts to close (failure diagnosis)
-            offset = self.package_pos(0) - self.tcp()[0]  # (3,) world x across, y along the belt, z height
-            self.events["closings"].append({"frame": self.frame, "offset_m": [round(float(v), 4) for v in offset]})
+            p_tcp, R = self.tcp()
+            rel = R.T @ (self.package_pos(0) - p_tcp)  # (3,) in the hand frame, as the grasp rule reads it
+            axes = [int(np.argmax(np.abs(R[i]))) for i in range(3)]  # hand axis nearest world x, y, z
+            self.events["closings"].append(
+                {
+                    "frame": self.frame,
+                    "offset_m": [round(float(v), 4) for v in self.package_pos(0) - p_tcp],  # world x, y, z
+                    "hand_offset_m": [round(float(v), 4) for v in rel],
+                    "over_tolerance": [
+                        round(float(abs(rel[a]) / GRASP_TOL[a]), 2) for a in axes
+                    ],  # across, along, height
+                }
+            )
         self.hand_command = float(action[7] > 0.5)
         for _ in range(self.cfg.substeps):
             self._update_grasp()
@@ -398,7 +409,7 @@ class ConveyorWorld:
         best, best_dist = -1, np.inf
         for k in range(self.n_packages):
             rel = R.T @ (d.xpos[self.pkg_body[k]] - p_tcp)  # package centre in the hand frame
-            if abs(rel[0]) < 0.025 and abs(rel[1]) < 0.03 and abs(rel[2]) < 0.03:
+            if np.all(np.abs(rel) < GRASP_TOL):
                 if np.linalg.norm(rel) < best_dist:
                     best, best_dist = k, np.linalg.norm(rel)
         return best
@@ -501,9 +512,9 @@ class ConveyorWorld:
             return "wrong package"
         if not self.events["closings"]:
             return "never closed the hand"
-        dx, dy, dz = self.events["closings"][0]["offset_m"]  # the first closing missed it
-        tol = (self.cfg.package_half[0], self.cfg.package_half[1], self.cfg.package_half[2] + 0.02)
-        worst = int(np.argmax(np.abs([dx, dy, dz]) / np.asarray(tol)))
+        first = self.events["closings"][0]  # the first closing missed it: on which axis was it furthest out?
+        dy = first["offset_m"][1]
+        worst = int(np.argmax(first["over_tolerance"]))  # 0 across the belt, 1 along it, 2 height
         if worst == 1:  # the belt moves +y: a package still short of the hand means it closed early
             return "missed: closed too early" if dy < 0 else "missed: closed too late"
         return "missed: off across the belt" if worst == 0 else "missed: off in height"
@@ -599,6 +610,7 @@ def _make_renderer(model, size: int):
 GRASP_ROT = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 HOME_TCP = np.array([0.32, 0.0, 0.42])
 HOME_TOL = 0.06  # m: the arm is home when the gripper is this close to HOME_TCP
+GRASP_TOL = np.array([0.025, 0.03, 0.03])  # m: a closing hand welds a package whose centre is this close (hand frame)
 FAILURES = (
     "success",
     "in basket, arm not home",

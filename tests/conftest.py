@@ -41,3 +41,19 @@ def dataset(tmp_path_factory):
     code = f"import data; data.generate_dataset({str(root)!r}, data.PRESETS['tiny'], progress=False)"
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=300)
     return root
+
+
+@pytest.fixture
+def nan_at_step_6(monkeypatch):
+    """The training loss turns NaN at the 6th step of the next stage run in this process."""
+    import trainer
+
+    real_forward, calls = trainer.StageLoss.forward, []
+
+    def forward(self, batch, generator=None):
+        out = real_forward(self, batch, generator)
+        calls.append(1)
+        return {**out, "loss": out["loss"] * float("nan")} if len(calls) == 6 else out
+
+    monkeypatch.setattr(trainer.StageLoss, "forward", forward)
+    return real_forward

@@ -160,16 +160,16 @@ def test_bad_mappings_are_named(own):
         data.load_demonstrations(root, keys=data.DataKeys((HEAD, WRIST), STATE, ACTION))
 
 
+def video_dataset(tmp_path, T, seed):
+    """One random episode of T frames with 32 x 32 H.264 cameras."""
+    rng = np.random.default_rng(seed)
+    cams = {k: rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8) for k in data.IMAGE_KEYS}
+    ep = {"task": "t", "observation.state": rng.random((T, 8)), "action": rng.random((T, 8)), **cams}
+    return write_lerobot_dataset(tmp_path / "v", [ep], fps=10, image_storage="video", video_codec="h264")
+
+
 def test_a_video_whose_frames_disagree_with_info_json_is_refused(tmp_path):
-    rng = np.random.default_rng(0)
-    ep = {
-        "task": "t",
-        "observation.state": rng.random((6, 8)),
-        "action": rng.random((6, 8)),
-        "observation.images.head": rng.integers(0, 255, (6, 32, 32, 3), dtype=np.uint8),
-        "observation.images.wrist": rng.integers(0, 255, (6, 32, 32, 3), dtype=np.uint8),
-    }
-    root = write_lerobot_dataset(tmp_path / "v", [ep], fps=10, image_storage="video", video_codec="h264")
+    root = video_dataset(tmp_path, 6, 0)
     info = json.loads((root / "meta" / "info.json").read_text())
     info["features"]["observation.images.head"]["shape"] = [48, 32, 3]
     (root / "meta" / "info.json").write_text(json.dumps(info))
@@ -178,15 +178,7 @@ def test_a_video_whose_frames_disagree_with_info_json_is_refused(tmp_path):
 
 
 def test_an_unreadable_video_is_named(tmp_path):
-    rng = np.random.default_rng(1)
-    ep = {
-        "task": "t",
-        "observation.state": rng.random((4, 8)),
-        "action": rng.random((4, 8)),
-        "observation.images.head": rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8),
-        "observation.images.wrist": rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8),
-    }
-    root = write_lerobot_dataset(tmp_path / "v", [ep], fps=10, image_storage="video", video_codec="h264")
+    root = video_dataset(tmp_path, 4, 1)
     video = next((root / "videos").rglob("*.mp4"))
     video.write_bytes(b"not an mp4")
     with pytest.raises(DatasetError, match=rf"cannot read video file {video}"):

@@ -267,15 +267,8 @@ def test_a_killed_process_leaves_no_stuck_lock(tmp_path):
     lock.release()
 
 
-def test_after_a_nan_loss_resume_with_a_lower_lr(dataset, tmp_path, monkeypatch):
-    real_forward, calls = trainer.StageLoss.forward, []
-
-    def nan_at_step_6(self, batch, generator=None):
-        out = real_forward(self, batch, generator)
-        calls.append(1)
-        return {**out, "loss": out["loss"] * float("nan")} if len(calls) == 6 else out
-
-    monkeypatch.setattr(trainer.StageLoss, "forward", nan_at_step_6)
+def test_after_a_nan_loss_resume_with_a_lower_lr(dataset, tmp_path, monkeypatch, nan_at_step_6):
+    real_forward = nan_at_step_6
     with pytest.raises(StageError, match=r"loss is nan at step 6") as err:
         pretrain.main(flags(tmp_path, dataset, "--ckpt-every", "2"))
     ckpt = tmp_path / "tiny" / "base" / "checkpoint.pt"

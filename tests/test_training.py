@@ -190,15 +190,7 @@ def test_split_from_another_dataset_is_refused(runs, dataset):
         split_file.write_text(saved)
 
 
-def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(dataset, tmp_path, monkeypatch):
-    real_forward, calls = trainer.StageLoss.forward, []
-
-    def nan_at_step_6(self, batch, generator=None):
-        out = real_forward(self, batch, generator)
-        calls.append(1)
-        return {**out, "loss": out["loss"] * float("nan")} if len(calls) == 6 else out
-
-    monkeypatch.setattr(trainer.StageLoss, "forward", nan_at_step_6)
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(dataset, tmp_path, nan_at_step_6):
     with pytest.raises(StageError, match="loss is nan at step 6"):
         pretrain.main(flags(tmp_path, dataset, "--ckpt-every", "2"))
     folder = tmp_path / "tiny" / "base"
