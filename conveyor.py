@@ -691,6 +691,8 @@ class TeleopConfig:
     release_frames: int = 8  # hold the open hand over the basket this long
     return_frames: int = 22  # joint-space return to home takes this many frames
     settle_frames: int = 3  # rest at home before the episode ends
+    fumble_rate: float = 0.0  # share of episodes whose first grasp closes early on purpose, upstream of the
+    #                           package, misses, reopens and grasps again (recovery demonstrations; 0 = never)
 
 
 class Teleoperator:
@@ -712,6 +714,13 @@ class Teleoperator:
         self.counter = 0
         self.moving = 0  # frames since the hand started moving (for the speed ramp)
         self.done = False
+        # Recovery demonstrations draw from a generator of their own: with fumble_rate 0 nothing is drawn
+        # and every episode is the same as without the option.
+        self.fumble = None  # upstream offset (m) of the deliberate early closing, or None
+        if self.cfg.fumble_rate > 0:
+            fumble_rng = np.random.default_rng([seed, 11])
+            if fumble_rng.random() < self.cfg.fumble_rate:
+                self.fumble = float(fumble_rng.uniform(0.06, 0.10))
 
     def _move_toward(self, goal, speed=None) -> np.ndarray:
         """One frame of smooth Cartesian motion: a fraction of the remaining distance, capped."""
@@ -753,6 +762,20 @@ class Teleoperator:
             self._ik(self._move_toward(goal))
             if np.linalg.norm(red + [0, v * 0.3, cfg.hover] - self.p_cmd) < 0.02:
                 self.sub = "descend"
+        elif self.sub == "descend" and self.fumble is not None:
+            # a deliberate miss: close ahead of the package, where it has not arrived yet
+            goal = red + [0, self.fumble, 0]
+            self._ik(self._move_toward(goal, speed=0.3))
+            if abs(w.tcp()[0][2] - red[2]) < 0.012:
+                self.sub, self.counter = "fumble", 0
+        elif self.sub == "fumble":
+            hand = 1.0  # closed on nothing; lift clear of the package, then open and approach again
+            self._ik(self._move_toward(self.p_cmd + [0, 0, 0.08]))
+            self.counter += 1
+            if w.held == 0:
+                self.sub, self.fumble = "lift", None
+            elif self.counter >= 4:
+                self.sub, self.fumble, hand = "approach", None, 0.0
         elif self.sub == "descend":
             goal = red + [0, v * 2 * dt, 0]
             self._ik(self._move_toward(goal, speed=0.3))
@@ -803,11 +826,13 @@ class Teleoperator:
 # ----------------------------------------------------------------------------------------------
 
 
-def run_expert_episode(world: ConveyorWorld, seed: int, record: bool = False, frames=None) -> dict:
+def run_expert_episode(
+    world: ConveyorWorld, seed: int, record: bool = False, frames=None, teleop: TeleopConfig | None = None
+) -> dict:
     """One teleoperated episode. With `record`, returns the per-frame observations, actions,
     teleoperator phases and head-camera boxes as well."""
     obs = world.reset(seed)
-    op = Teleoperator(world, seed)
+    op = Teleoperator(world, seed, teleop)
     rec = {"state": [], "action": [], "head": [], "wrist": [], "phase": [], "boxes": []}
     while not op.done and world.frame < world.cfg.max_frames:
         action, phase = op.act()

@@ -29,7 +29,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
-from conveyor import INSTRUCTION, PHASES, ConveyorWorld, WorldConfig, run_expert_episode
+from conveyor import INSTRUCTION, PHASES, ConveyorWorld, TeleopConfig, WorldConfig, run_expert_episode
 from lerobot_io import DatasetError, LeRobotData, LeRobotEpisode, load_lerobot_dataset, write_lerobot_dataset
 from metrics import joint_dims
 
@@ -63,6 +63,7 @@ class DataConfig:
     val_fraction: float = 0.1  # episode-level validation split
     split_seed: int = 0  # fixes which episodes are validation
     workers: int = 2  # processes recording episodes in parallel
+    recovery_rate: float = 0.0  # share of episodes with a deliberate missed grasp and its recovery (0 = none)
 
 
 PRESETS = {
@@ -77,9 +78,9 @@ PRESETS = {
 
 def _record(args) -> dict | None:
     """Worker: one teleoperated episode at world seed `seed` (None if the operator failed)."""
-    seed, image_size = args
+    seed, image_size, recovery_rate = args
     world = _WORLDS.get(image_size) or _WORLDS.setdefault(image_size, ConveyorWorld(WorldConfig(image_size=image_size)))
-    r = run_expert_episode(world, seed, record=True)
+    r = run_expert_episode(world, seed, record=True, teleop=TeleopConfig(fumble_rate=recovery_rate))
     if not r["success"]:
         return None
     rec = r["record"]
@@ -115,7 +116,7 @@ def generate_dataset(root: str | Path, cfg: DataConfig, overwrite: bool = False,
         # "spawn": a forked child would inherit the parent's OpenGL context and threads, and can hang.
         ctx = mp.get_context("spawn")
         bar = tqdm(total=cfg.episodes, desc="recording episodes", unit="ep", disable=not progress)
-        seeds = ((cfg.seed + i, cfg.image_size) for i in range(10 * cfg.episodes + 10))
+        seeds = ((cfg.seed + i, cfg.image_size, cfg.recovery_rate) for i in range(10 * cfg.episodes + 10))
         with ctx.Pool(max(1, cfg.workers)) as pool:
             for ep in pool.imap(_record, seeds, chunksize=1):  # ordered: same dataset every run
                 if ep is None:
@@ -745,6 +746,12 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=None, help="override the preset's episode count")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=int, default=None)
+    p.add_argument(
+        "--recovery-rate",
+        type=float,
+        default=None,
+        help="share of episodes in which the operator misses its first grasp on purpose and recovers",
+    )
     p.add_argument("--video", action="store_true", help="store cameras as AV1 video instead of PNG")
     p.add_argument("--overwrite", action="store_true", help="rebuild the dataset even if it exists")
     p.add_argument("--image-keys", default=",".join(IMAGE_KEYS), help="comma-separated head,wrist camera features")
@@ -766,12 +773,19 @@ def main(argv=None):
     ):
         if value is not None and value < least:
             raise DatasetError(f"{flag} must be >= {least}, got {value}")
+    if args.recovery_rate is not None and not 0 <= args.recovery_rate <= 1:
+        raise DatasetError(f"--recovery-rate must be in [0, 1], got {args.recovery_rate}")
 
     cfg = dataclasses.replace(
         PRESETS[args.preset],
         **{
             k: v
-            for k, v in (("episodes", args.episodes), ("seed", args.seed), ("workers", args.workers))
+            for k, v in (
+                ("episodes", args.episodes),
+                ("seed", args.seed),
+                ("workers", args.workers),
+                ("recovery_rate", args.recovery_rate),
+            )
             if v is not None
         },
     )

@@ -218,3 +218,14 @@ def test_failures_are_diagnosed(world):
     assert np.linalg.norm([dx, dy, dz]) > 0.1
     summary = sim.summarize([never, closed])
     assert summary["failures"] == {"never closed the hand": 1, closed["failure"]: 1} and summary["success_rate"] == 0
+
+
+def test_recovery_demonstrations_miss_on_purpose_and_grasp_again(world):
+    """fumble_rate 1: the first closing lands ahead of the package (outside the grasp tolerance along
+    the belt), the operator reopens, grasps again and completes the cycle; rate 0 draws nothing."""
+    r = conveyor.run_expert_episode(world, 4, teleop=conveyor.TeleopConfig(fumble_rate=1.0))
+    first, second = r["closings"]
+    assert r["success"] and first["over_tolerance"][1] > 1 and max(second["over_tolerance"]) < 1
+    plain = conveyor.run_expert_episode(world, 4, record=True)
+    same = conveyor.run_expert_episode(world, 4, record=True, teleop=conveyor.TeleopConfig(fumble_rate=0.0))
+    assert np.array_equal(plain["record"]["action"], same["record"]["action"]) and len(plain["closings"]) == 1
