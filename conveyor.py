@@ -11,7 +11,9 @@ This file builds that world in code and a scripted teleoperator that solves it:
   * ``Teleoperator``                  inverse kinematics (damped least squares on MuJoCo's
                                       Jacobians), one WAIT -> ACT -> RELEASE -> RETURN_HOME
                                       cycle per episode; logs its own phase (for validating
-                                      the label construction in data.py only)
+                                      the label construction in data.py only); with
+                                      fumble_rate, some episodes miss the first grasp on
+                                      purpose and recover (recovery demonstrations)
   * ``run_expert_episode``            one teleoperated episode, optionally recorded
 
 The first file of the pipeline: data.py records its episodes, simulate.py runs trained

@@ -13,6 +13,7 @@ Usage:
     python data.py [--preset tiny|default|paper]   # build runs/<preset>/dataset if absent; summary
     python data.py --data PATH [--image-keys K1,K2 --state-key K --action-key K --phase-key K]
     python data.py --preset paper --check-labels   # labels vs the teleoperator's log
+    python data.py --runs runs_recovery --recovery-rate 0.3   # 30% of episodes miss a grasp and recover
 """
 
 from __future__ import annotations

@@ -26,16 +26,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 import data
-import phaseplan as pp
 import serve
 import trainer
 from conveyor import (
     ACTION_WIDTH,
     FAILURES,
-    INSTRUCTION,
     PHASES,
     ConveyorWorld,
     SimulationError,
@@ -202,14 +199,16 @@ def write_video(path: Path, frames: list, fps: float, scale: int = 4):
 class TrainedPolicy:
     """A stage-2 run folder (<runs>/<preset>/actions/<method>/seed<k>, from train_actions.py) as
     a policy for this world: images and state in, an unnormalized (H, d_a) chunk and the
-    planner's phase plan out, from one pass of E and the planner per chunk (10 Euler steps)."""
+    planner's phase plan out, from one pass of E and the planner per chunk (10 Euler steps).
+    The same code answers over the socket (serve.ServedPolicy), so in process and served the
+    policy is one and the same."""
 
     def __init__(self, folder: Path, world_cfg: WorldConfig, seed: int = 0, device: str = "cpu"):
         try:
             run = trainer.load_run(folder, device)
         except trainer.StageError as err:
             raise SimulationError(str(err)) from None
-        self.cfg, self.method = run.model.cfg, run.method
+        self.cfg, self.method, self.folder, self.record = run.model.cfg, run.method, run.folder, run.record
         if self.method.needs_ground_truth:
             raise SimulationError(
                 f"{folder}: {self.method.title} reads ground-truth future phases and cannot drive the robot"
@@ -224,36 +223,16 @@ class TrainedPolicy:
                     f"{folder} was trained for {name} {theirs}, this world has {name} {ours} "
                     f"(set --image-size {theirs} or use a run of this world)"
                 )
-        self.model, self.norm, self.device, self.folder, self.record = (
-            run.model,
-            run.normalizer,
-            device,
-            run.folder,
-            run.record,
-        )
-        self.tokens, self.token_mask = pp.tokenize(INSTRUCTION, self.cfg.vocab, self.cfg.max_tokens)
-        self.seed, self.name = seed, f"{self.cfg.method}/{Path(folder).name}"
-        self.has_plan, self.H = self.model.planner is not None, self.cfg.H
+        self.served = serve.ServedPolicy(run, seed, device)  # noise drawn on the CPU: any device, same stream
+        self.name, self.H = f"{self.cfg.method}/{Path(folder).name}", self.cfg.H
         self.reset()
 
     def reset(self):
-        self.generator = torch.Generator().manual_seed(self.seed)  # the same noise every episode
+        self.generator = self.served.new_generator()  # the same noise every episode
 
     def predict(self, obs):
-        image = lambda x: torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None].float() / 127.5 - 1  # noqa: E731
-        state = self.norm.normalize(obs["state"], "state").astype(np.float32)
-        batch = {
-            "head": image(obs["head"]),
-            "wrist": image(obs["wrist"]),
-            "state": torch.from_numpy(state)[None],
-            "tokens": self.tokens,
-            "token_mask": self.token_mask,
-        }
-        batch = {k: v.to(self.device) for k, v in batch.items()}
-        with torch.inference_mode():
-            A, p = self.model.sample_actions(batch, generator=self.generator, with_plan=True)  # (1, H, d_a), (1, H, K)
-        plan = p[0].argmax(-1).cpu().numpy() if self.has_plan else None  # (H,)
-        return self.norm.unnormalize(A[0].cpu().numpy(), "action"), plan
+        reply = self.served.infer(serve.to_request(obs), self.generator)
+        return reply["actions"], reply.get("phase_plan")  # (H, d_a) unnormalized, (H,) or None
 
 
 def check_execute_steps(execute_steps, policies):

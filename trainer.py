@@ -548,6 +548,9 @@ def prepare_data(cfg, d: Dist) -> Data:
     """The dataset (the preset's one generated when missing), split.json, normalizer.json."""
     dcfg = data.PRESETS[cfg.preset]
     root = Path(cfg.data) if cfg.data else run_root(cfg) / "dataset"
+    made = run_root(cfg) / "split.json"
+    if not cfg.data and not (root / "meta" / "info.json").is_file() and made.is_file():
+        root = Path(read_json(made)["dataset"])  # the dataset this run root was made from (e.g. your own)
     if d.main and not cfg.data and not (root / "meta" / "info.json").is_file():
         print(f"no dataset in {root}: generating the {cfg.preset} dataset ({dcfg.episodes} episodes)")
         data.generate_dataset(root, dcfg, overwrite=True)

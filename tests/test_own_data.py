@@ -73,6 +73,9 @@ def test_stages_and_evaluation_run_on_another_robots_dataset(own, tmp_path):
     split = json.loads((tmp_path / "tiny" / "split.json").read_text())
     assert split["keys"]["image_keys"] == [HEAD, WRIST] and split["keys"]["image_size"] == 64
     train_actions.main(flags(tmp_path, root))  # the mapping comes from split.json
+    # ... and the dataset too: the command evaluate.py prints for a missing run has no --data
+    train_actions.main(["--preset", "tiny", "--runs", str(tmp_path), "--device", "cpu", "--method", "original"])
+    assert not (tmp_path / "tiny" / "dataset").exists()
     config = json.loads((tmp_path / "tiny" / "actions" / "phaseplan" / "seed0" / "config.json").read_text())
     assert config["dataset"]["keys"]["phase_key"] == SKILL and config["dataset"]["fps"] == 15
     assert config["model"]["image_size"] == 64  # 48 x 64 resized with padding
