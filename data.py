@@ -386,6 +386,13 @@ class DataKeys:
     hand_dim: int | None = -1  # the action dimension of the binary hand command; None: no hand
     image_size: int = 0  # the model's square input side (images are resized with padding); 0 = as stored
 
+    def to_json(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_json(cls, d: dict) -> "DataKeys":
+        return cls(**{**d, "image_keys": tuple(d["image_keys"])})
+
 
 def parse_hand_dim(text: str) -> int | None:
     """--hand-dim: 'last' (the default), 'none', or an action dimension (negative counts from the end)."""
@@ -399,7 +406,7 @@ def parse_hand_dim(text: str) -> int | None:
         raise DatasetError(f"--hand-dim must be 'last', 'none' or an integer, got {text!r}") from None
 
 
-def phase_index_map(values, phase_names: str, where: str) -> dict:
+def phase_index_map(values, phase_names: str) -> dict:
     """The value -> phase index map of a phase column: from `phase_names` ("value:PHASE,..." with
     PHASE a name of PHASES or an index), else by PHASES name (strings, any case) or as indices."""
     if phase_names:
@@ -412,27 +419,28 @@ def phase_index_map(values, phase_names: str, where: str) -> dict:
                 raise DatasetError(f"--phase-names: {pair!r} is not value:PHASE with PHASE one of {', '.join(PHASES)}")
             out[value.strip()] = index
         return out
-    if any(isinstance(v, (str, bytes)) for v in values):
+    if np.asarray(values).dtype.kind in "OSU":  # a column of strings
         return {name: k for k, name in enumerate(PHASES)} | {name.lower(): k for k, name in enumerate(PHASES)}
     return {k: k for k in range(len(PHASES))}
 
 
 def map_phases(column: np.ndarray, mapping: dict, where: str, episode: int, phase_key: str) -> np.ndarray:
-    """(T,) stored phase values -> (T,) int64 indices; a value outside the map names its frame."""
-    out = np.empty(len(column), np.int64)
-    for t, v in enumerate(column):
-        v = v.decode() if isinstance(v, bytes) else v
-        key = v.item() if isinstance(v, np.generic) else v
+    """(T,) stored phase values -> (T,) int64 indices; a value outside the map names its frame.
+    Each distinct value is looked up once (a column holds a handful of them)."""
+    values, inverse = np.unique(np.asarray(column), return_inverse=True)  # (V,), (T,)
+    index = np.empty(len(values), np.int64)
+    for j, v in enumerate(values):
+        key = v.decode() if isinstance(v, bytes) else v.item() if isinstance(v, np.generic) else v
         if isinstance(key, float) and key.is_integer():
             key = int(key)
         if key not in mapping and str(key) not in mapping:
             known = ", ".join(map(str, dict.fromkeys(mapping)))
             raise DatasetError(
-                f"{where}: episode {episode}, frame {t}: {phase_key} = {key!r} is not a phase "
-                f"(known: {known}; map other values with --phase-names value:PHASE,...)"
+                f"{where}: episode {episode}, frame {int(np.argmax(inverse == j))}: {phase_key} = {key!r} is not "
+                f"a phase (known: {known}; map other values with --phase-names value:PHASE,...)"
             )
-        out[t] = mapping[key] if key in mapping else mapping[str(key)]
-    return out
+        index[j] = mapping[key] if key in mapping else mapping[str(key)]
+    return index[inverse.reshape(-1)]
 
 
 @dataclass
@@ -477,7 +485,6 @@ def load_demonstrations(
     padding to that square side. The re-anchoring blend lasts 0.5 s at the dataset's fps."""
     keys = keys or DataKeys(tuple(image_keys), state_key, action_key, phase_key or "")
     data = load_lerobot_dataset(root, tuple(keys.image_keys), keys.state_key, keys.action_key, keys.phase_key or None)
-    where = Path(root) / "meta/info.json"
     d_a = {ep.action.shape[1] for ep in data.episodes}
     if keys.hand_dim is not None and d_a and not -min(d_a) <= keys.hand_dim < min(d_a):
         raise DatasetError(f"--hand-dim {keys.hand_dim} is outside the {min(d_a)} dimensions of {keys.action_key}")
@@ -492,8 +499,7 @@ def load_demonstrations(
                 ep.images[k] = resize_with_pad(ep.images[k], keys.image_size)  # (T, S, S, 3)
     labels, status = [], []
     if keys.phase_key:
-        stored = [v for ep in data.episodes for v in ep.phase[:1000]]
-        mapping = phase_index_map(stored, keys.phase_names, str(where))
+        mapping = phase_index_map(data.episodes[0].phase if data.episodes else [], keys.phase_names)
         for ep in data.episodes:
             lab = map_phases(ep.phase, mapping, str(Path(root)), ep.episode_index, keys.phase_key)
             if (lab >= n_phases).any():

@@ -256,14 +256,8 @@ def make_policy(name: str, args, cfg: WorldConfig):
         except serve.ServeError as err:
             raise SimulationError(str(err)) from None
     return TrainedPolicy(
-        _policy_folder(name, args.runs, args.preset, args.policy_seed), cfg, seed=args.policy_seed, device=args.device
+        serve.run_folder(name, args.runs, args.preset, args.policy_seed), cfg, seed=args.policy_seed, device=args.device
     )
-
-
-def _policy_folder(name: str, runs: Path, preset: str, seed: int) -> Path:
-    """A method name (-> <runs>/<preset>/actions/<name>/seed<seed>) or a run folder path."""
-    path = Path(name)
-    return path if path.exists() or "/" in name else runs / preset / "actions" / name / f"seed{seed}"
 
 
 def _print_table(summaries: dict):
@@ -344,7 +338,7 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
 
 def _replay(args, cfg: WorldConfig) -> dict:
     """Validation episodes of the run's dataset: recorded images, simulated state (Sec. 4.2)."""
-    folder = _policy_folder(args.run, args.runs, args.preset, args.policy_seed)
+    folder = serve.run_folder(args.run, args.runs, args.preset, args.policy_seed)
     record = trainer.read_json(Path(folder) / "config.json") if (Path(folder) / "config.json").is_file() else {}
     # the policy sees the dataset's images (resized as in training), so the world renders at any size
     cfg = dataclasses.replace(cfg, image_size=record.get("model", {}).get("image_size", cfg.image_size))
@@ -353,7 +347,7 @@ def _replay(args, cfg: WorldConfig) -> dict:
     root = Path(args.data) if args.data else Path(policy.record["dataset"]["root"])
     split = trainer.read_json(trainer.run_root_of(folder) / "split.json")
     saved = policy.record["dataset"].get("keys")  # the run's dataset mapping
-    keys = data.DataKeys(**{**saved, "image_keys": tuple(saved["image_keys"])}) if saved else data.DataKeys()
+    keys = data.DataKeys.from_json(saved) if saved else data.DataKeys()
     demos = data.load_demonstrations(root, keys=keys)
     seeds = {}  # world seed per episode, where recorded
     if (root / data.EPISODES_FILE).is_file():

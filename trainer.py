@@ -31,7 +31,7 @@ import math
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -532,7 +532,7 @@ class Data:
         return data.WindowDataset(self.demos, self.split[part], self.normalizer, mcfg.H, tokenize, full_only)
 
 
-_DEMOS = {}  # dataset folder -> loaded demonstrations: stages run in one process load once
+_DEMOS = {}  # (dataset folder, mapping) -> (demonstrations, fingerprint): stages in one process load once
 
 
 def shared_json(path, make, d: Dist):
@@ -560,10 +560,9 @@ def prepare_data(cfg, d: Dist) -> Data:
     split_file = run_root(cfg) / "split.json"
     keys = data_keys(cfg, root, split_file)
     key = (str(root.resolve()), keys)
-    if key not in _DEMOS:
-        _DEMOS[key] = data.load_demonstrations(root, keys=keys)
-    demos, n = _DEMOS[key], len(_DEMOS[key].episodes)
-    fingerprint = dataset_fingerprint(root)  # the dataset's content, every file
+    if key not in _DEMOS:  # the dataset's content (every file) hashed once with its loading
+        _DEMOS[key] = data.load_demonstrations(root, keys=keys), dataset_fingerprint(root)
+    (demos, fingerprint), n = _DEMOS[key], len(_DEMOS[key][0].episodes)
     if d.main and run_root(cfg).is_dir():
         remove_stale_tmp(run_root(cfg), ("split.json.tmp", "normalizer.json.tmp"))
     split = shared_json(
@@ -574,7 +573,7 @@ def prepare_data(cfg, d: Dist) -> Data:
             "episodes": n,
             "val_fraction": dcfg.val_fraction,
             "split_seed": dcfg.split_seed,
-            "keys": keys_json(keys),
+            "keys": keys.to_json(),
             **data.split_episodes(n, dcfg.val_fraction, dcfg.split_seed),
         },
         d,
@@ -604,52 +603,38 @@ def prepare_data(cfg, d: Dist) -> Data:
     )
 
 
-def keys_json(keys: data.DataKeys) -> dict:
-    return json.loads(json.dumps(asdict(keys)))
-
-
 def data_keys(cfg, root, split_file) -> data.DataKeys:
     """The dataset mapping of this run root: the flags given, else what split.json recorded, else
     the defaults; a flag that disagrees with split.json is refused (one mapping per run root).
     image_size 0 becomes the stored side when the cameras are square, else the preset's."""
     given = {f: getattr(cfg, f, "") for f in DATA_KEY_FIELDS}
+    given = {f: v for f, v in given.items() if v}  # the flags set, as DataKeys values
+    if "image_keys" in given:
+        given["image_keys"] = tuple(given["image_keys"].split(","))
+    if "hand_dim" in given:
+        given["hand_dim"] = data.parse_hand_dim(given["hand_dim"])
     saved = read_json(split_file).get("keys") if split_file.is_file() else None
     if saved is not None:
-        keys = data.DataKeys(**{**saved, "image_keys": tuple(saved["image_keys"])})
-        now = {
-            "image_keys": tuple(given["image_keys"].split(",")) if given["image_keys"] else keys.image_keys,
-            "hand_dim": data.parse_hand_dim(given["hand_dim"]) if given["hand_dim"] else keys.hand_dim,
-        }
-        for f in DATA_KEY_FIELDS:
-            value = now.get(f, given[f] or getattr(keys, f))
+        keys = data.DataKeys.from_json(saved)
+        for f, value in given.items():
             if value != getattr(keys, f):
                 raise StageError(
                     f"{split_file} maps the dataset with --{f.replace('_', '-')} {getattr(keys, f)!r}, "
                     f"this run has {value!r}: one mapping per --runs folder"
                 )
         return keys
-    d = data.DataKeys()
-    image_keys = tuple(given["image_keys"].split(",")) if given["image_keys"] else d.image_keys
-    if len(image_keys) != 2 or not all(image_keys):
-        raise StageError(f"--image-keys must name two cameras, head,wrist; got {given['image_keys']!r}")
-    size = given["image_size"]
-    if size < 0 or size % 16:
-        raise StageError(f"--image-size must be a multiple of 16 (0 = as stored), got {size}")
-    if not size:
-        feature = read_json(Path(root) / "meta" / "info.json").get("features", {}).get(image_keys[0], {})
+    keys = data.DataKeys(**given)
+    if len(keys.image_keys) != 2 or not all(keys.image_keys):
+        raise StageError(f"--image-keys must name two cameras, head,wrist; got {cfg.image_keys!r}")
+    if keys.image_size < 0 or keys.image_size % 16:
+        raise StageError(f"--image-size must be a multiple of 16 (0 = as stored), got {keys.image_size}")
+    if not keys.image_size:
+        feature = read_json(Path(root) / "meta" / "info.json").get("features", {}).get(keys.image_keys[0], {})
         shape = list(feature.get("shape", []))
         hw = shape[1:] if (feature.get("names") or [""])[0].startswith("channel") else shape[:2]
         square = len(hw) == 2 and hw[0] == hw[1] and hw[0] % 16 == 0
-        size = 0 if square else pp.make_config(cfg.preset).image_size
-    return data.DataKeys(
-        image_keys,
-        given["state_key"] or d.state_key,
-        given["action_key"] or d.action_key,
-        given["phase_key"],
-        given["phase_names"],
-        data.parse_hand_dim(given["hand_dim"]) if given["hand_dim"] else d.hand_dim,
-        size,
-    )
+        keys = replace(keys, image_size=0 if square else pp.make_config(cfg.preset).image_size)
+    return keys
 
 
 def model_config(cfg, D: Data, **overrides) -> pp.ModelConfig:
@@ -676,7 +661,7 @@ def config_record(stage, cfg, mcfg, D: Data):
             "root": str(D.root),
             "fingerprint": D.fingerprint,
             "config": asdict(D.config),
-            "keys": keys_json(D.demos.keys),
+            "keys": D.demos.keys.to_json(),
             "fps": D.demos.fps,
         },
         "normalizer": D.normalizer_sha256,

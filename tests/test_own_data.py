@@ -134,17 +134,17 @@ def test_the_hand_dimension_is_a_flag(own):
 
 def test_phase_columns_of_strings_and_their_errors():
     names = np.array(["WAIT", "act", "RELEASE", "return_home"], dtype=object)
-    mapping = data.phase_index_map(names, "", "info.json")
+    mapping = data.phase_index_map(names, "")
     assert data.map_phases(names, mapping, "ds", 0, "skill").tolist() == [0, 1, 2, 3]
     skills = np.array(["idle", "reach", "grasp", "drop", "home"], dtype=object)
-    mapping = data.phase_index_map(skills, "idle:WAIT,reach:ACT,grasp:ACT,drop:RELEASE,home:RETURN_HOME", "x")
+    mapping = data.phase_index_map(skills, "idle:WAIT,reach:ACT,grasp:ACT,drop:RELEASE,home:RETURN_HOME")
     assert data.map_phases(skills, mapping, "ds", 0, "skill").tolist() == [0, 1, 1, 2, 3]
     with pytest.raises(DatasetError, match=r"ds: episode 4, frame 1: skill = 'wave' is not a phase"):
         data.map_phases(np.array(["idle", "wave"], dtype=object), mapping, "ds", 4, "skill")
     with pytest.raises(DatasetError, match=r"episode 0, frame 2: skill = 7 is not a phase"):
-        data.map_phases(np.array([0, 1, 7]), data.phase_index_map(np.array([0, 1, 7]), "", "x"), "ds", 0, "skill")
+        data.map_phases(np.array([0, 1, 7]), data.phase_index_map(np.array([0, 1, 7]), ""), "ds", 0, "skill")
     with pytest.raises(DatasetError, match="--phase-names: 'reach:GRAB'"):
-        data.phase_index_map(skills, "reach:GRAB", "x")
+        data.phase_index_map(skills, "reach:GRAB")
 
 
 @pytest.mark.parametrize("key", ["frame_index", "episode_index", "timestamp", "index", "task_index"])
