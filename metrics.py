@@ -41,6 +41,12 @@ z_hat[n, h] = argmax_k p[n, h, k]; ties go to the lowest phase index (numpy argm
                         (1/m_n) sum_{i=1..m_n} |b_i(z_hat_n) - b_i(z_n)|   (in steps)
                         with m_n transitions and b_i the i-th boundary position;
                         timing_windows = the number of windows used
+  timing_coverage     = timing_windows / |W_cross|: the share of W_cross the timing error is measured on
+  W_all                         = windows with at least one valid position (every full window)
+  transition_type_accuracy_all  = (1/|W_all|) sum_{n in W_all} [types(z_hat_n) = types(z_n)]
+                        the same match over every window, the empty list ("none") being a type too:
+                        a predicted boundary in a single-phase window is a miss, and so is a
+                        missed boundary in a W_cross window; on W_cross alone it is transition_type_acc
 
   J                = the joint dimensions: every action dimension but `hand` (7 here)
   joint_mae        = (1/(|J||V|)) sum_{(n,h) in V} sum_{j in J} |a_pred[n,h,j] - a_gt[n,h,j]|   (rad)
@@ -49,7 +55,8 @@ z_hat[n, h] = argmax_k p[n, h, k]; ties go to the lowest phase index (numpy argm
   hand_accuracy    = (1/|V|) sum_{(n,h) in V} [(a_pred[n,h,hand] > 0.5) = (a_gt[n,h,hand] > 0.5)]
 
   Over seeds s = 1..S: mean = (1/S) sum_s x_s, spread = sqrt(sum_s (x_s - mean)^2 / (S - 1))
-  (sample std, ddof = 1; 0 for a single seed).
+  (sample std, ddof = 1; 0 for a single seed). evaluate.py also pools the S x D results of S
+  seeds and D flow-noise draws: the same formulas over the S * D values x_{s,d}.
 """
 
 from __future__ import annotations
@@ -101,13 +108,17 @@ def transitions(labels, valid) -> list[tuple[int, int, int]]:
 
 
 def transition_metrics(z, z_hat, valid) -> dict:
-    """Transition-type accuracy over ground-truth-crossing windows, and timing error where types match."""
-    type_hits, errors = [], []
+    """Transition-type accuracy over ground-truth-crossing windows (W_cross) and over all windows
+    (W_all, "none" = no boundary), and the timing error where the types match, with its coverage."""
+    type_hits, all_hits, errors = [], [], []
     for zn, pn, vn in zip(np.asarray(z), np.asarray(z_hat), np.asarray(valid, bool)):
-        true, pred = transitions(zn, vn), transitions(pn, vn)
-        if not true:  # no boundary: not counted
+        if not vn.any():  # no valid position: not a window of any metric
             continue
-        match = [(a, b) for a, b, _ in true] == [(a, b) for a, b, _ in pred]
+        true, pred = transitions(zn, vn), transitions(pn, vn)
+        match = [(a, b) for a, b, _ in true] == [(a, b) for a, b, _ in pred]  # [] == [] for "none"
+        all_hits.append(match)
+        if not true:  # no boundary: only in W_all
+            continue
         type_hits.append(match)
         if match:
             errors.append(np.mean([abs(bp - bt) for (_, _, bt), (_, _, bp) in zip(true, pred)]))
@@ -116,6 +127,9 @@ def transition_metrics(z, z_hat, valid) -> dict:
         "transition_windows": len(type_hits),
         "transition_timing_error": float(np.mean(errors)) if errors else np.nan,
         "timing_windows": len(errors),
+        "timing_coverage": len(errors) / len(type_hits) if type_hits else np.nan,
+        "transition_type_accuracy_all": float(np.mean(all_hits)) if all_hits else np.nan,
+        "transition_windows_all": len(all_hits),
     }
 
 

@@ -86,6 +86,59 @@ def test_transition_type_accuracy_and_timing():
     assert extra["transition_type_accuracy"] == 0.0 and np.isnan(extra["transition_timing_error"])
 
 
+def test_transition_type_accuracy_over_all_windows():
+    """A window in one phase enters only the all-windows figure: a predicted boundary there is a miss."""
+    z = np.array(
+        [
+            [W, W, W, W],  # 1: one phase, a boundary predicted          -> all: miss; not in W_cross
+            [A, A, A, A],  # 2: one phase, none predicted ("none" = "none") -> all: hit; not in W_cross
+            [W, W, A, A],  # 3: W->A, no boundary predicted             -> miss in both
+            [W, A, A, A],  # 4: W->A, predicted one step late           -> hit in both
+            [W, A, R, R],  # 5: W->A->R, only the first boundary predicted -> miss in both
+            [W, A, R, R],  # 6: no valid position                       -> in neither
+        ]
+    )
+    z_hat = np.array([[W, W, A, A], [A, A, A, A], [W, W, W, W], [W, W, A, A], [W, A, A, A], [W, W, W, W]])
+    valid = np.ones((6, 4), bool)
+    valid[5] = F
+    m = ev.transition_metrics(z, z_hat, valid)
+    assert m["transition_windows_all"] == 5 and m["transition_type_accuracy_all"] == pytest.approx(2 / 5)
+    assert m["transition_windows"] == 3 and m["transition_type_accuracy"] == pytest.approx(1 / 3)
+    # window 1's false boundary moves the all-windows figure only; the cross-phase keys stay as they were
+    fixed = z_hat.copy()
+    fixed[0] = W
+    m2 = ev.transition_metrics(z, fixed, valid)
+    assert m2["transition_type_accuracy_all"] == pytest.approx(3 / 5)
+    assert all(m2[k] == m[k] for k in m if not k.endswith("_all"))
+    # every predicted boundary right in a one-phase window: all-windows = cross-phase hits + one-phase hits
+    rng = np.random.default_rng(0)
+    z, z_hat = rng.integers(0, 2, (200, 4)), rng.integers(0, 2, (200, 4))
+    valid = np.ones((200, 4), bool)
+    m = ev.transition_metrics(z, z_hat, valid)
+    single = ~ev.cross_phase(z, valid)
+    quiet = single & (z_hat == z_hat[:, :1]).all(1)  # one-phase windows predicted without a boundary
+    hits = m["transition_type_accuracy"] * m["transition_windows"] + quiet.sum()
+    assert m["transition_windows_all"] == 200 and m["transition_windows"] == (~single).sum()
+    assert m["transition_type_accuracy_all"] == pytest.approx(hits / 200)
+
+
+def test_timing_coverage_is_the_share_of_cross_phase_windows_timed():
+    z = np.array(
+        [
+            [W, W, A, A],  # 1: W->A predicted at h=2                 -> timed (error 1)
+            [W, W, A, A],  # 2: predicted W->RELEASE                  -> not timed
+            [A, A, R, R],  # 3: A->R exact                            -> timed (error 0)
+            [A, R, R, R],  # 4: no boundary predicted                 -> not timed
+            [W, W, W, W],  # 5: one phase, predicted so               -> neither counted nor timed
+        ]
+    )
+    z_hat = np.array([[W, A, A, A], [W, W, R, R], [A, A, R, R], [A, A, A, A], [W, W, W, W]])
+    m = ev.transition_metrics(z, z_hat, np.ones((5, 4), bool))
+    assert m["timing_windows"] == 2 and m["transition_windows"] == 4
+    assert m["timing_coverage"] == pytest.approx(2 / 4) and m["transition_timing_error"] == pytest.approx(0.5)
+    assert np.isnan(ev.transition_metrics(z[4:], z_hat[4:], np.ones((1, 4), bool))["timing_coverage"])  # no W_cross
+
+
 def test_invalid_positions_never_count():
     # window 2 has only 2 valid positions; its invalid positions carry a wrong phase
     z = np.array([[W, W, A, A], [A, R, R, R]])
