@@ -68,6 +68,12 @@ JOINT_LIMITS = np.array(
     ]
 )
 FINGER_OPEN = 0.04  # finger travel per side (m) when open
+COLORS = {
+    "red": "0.85 0.08 0.08 1",
+    "white": "0.93 0.93 0.93 1",
+    "green": "0.1 0.62 0.2 1",
+    "yellow": "0.95 0.78 0.1 1",
+}
 
 
 class SimulationError(RuntimeError):
@@ -94,6 +100,8 @@ class WorldConfig:
     basket_pos: tuple = (0.15, 0.50)  # basket centre on the table (m)
     basket_half: float = 0.10  # inner half width of the basket (m)
     max_frames: int = 250  # an episode is cut after this many control frames
+    colors: tuple = ("red", "white", "white", "white", "white")  # package k's colour (COLORS); 0 is the target
+    instruction: str = INSTRUCTION  # the instruction every observation carries
 
     @property
     def substeps(self) -> int:
@@ -166,15 +174,16 @@ def _arm_mjcf() -> str:
 
 
 def build_mjcf(cfg: WorldConfig, n_packages: int) -> str:
-    """The whole scene. Packages are free bodies; package 0 is red, the rest white. Each package
-    has an (inactive) weld to the hand that the world switches on when it is grasped."""
+    """The whole scene. Packages are free bodies coloured by cfg.colors (the task's: package 0
+    red, the rest white). Each package has an (inactive) weld to the hand that the world switches
+    on when it is grasped."""
     hx, hy, hz = cfg.package_half
     bx, by = cfg.basket_pos
     b = cfg.basket_half
     wall = 0.008
     packages, welds = [], []
     for k in range(n_packages):
-        rgba = "0.85 0.08 0.08 1" if k == 0 else "0.93 0.93 0.93 1"
+        rgba = COLORS[cfg.colors[k]]
         # Parked below the table until reset() places them on the belt.
         packages.append(
             f'<body name="package{k}" pos="{-2.0 - 0.2 * k} 0 -0.5"><freejoint name="package{k}"/>'
@@ -471,7 +480,7 @@ class ConveyorWorld:
         return self.renderer.render().copy()
 
     def observe(self) -> dict:
-        obs = {"state": self.state(), "instruction": INSTRUCTION}
+        obs = {"state": self.state(), "instruction": self.cfg.instruction}
         if self.renderer is not None:
             obs["head"] = self.render("head")
             obs["wrist"] = self.render("wrist")
@@ -490,6 +499,11 @@ class ConveyorWorld:
         bx, by = self.cfg.basket_pos
         b = self.cfg.basket_half
         return k != self.held and abs(x - bx) < b and abs(y - by) < b and z < 0.1
+
+    def on_table_spot(self, k: int) -> bool:
+        """Package k rests on the table at TABLE_SPOT (within TABLE_TOL) and is not held."""
+        x, y, z = self.package_pos(k)
+        return k != self.held and np.hypot(x - TABLE_SPOT[0], y - TABLE_SPOT[1]) < TABLE_TOL and z < 0.05
 
     def arm_home(self) -> bool:
         """The gripper is back at the home pose (within HOME_TOL)."""
@@ -626,6 +640,9 @@ FAILURES = (
     "missed: off in height",
     "policy error",
 )
+GOALS = ("basket", "table", "hover", "home")  # what an episode's operator does: the task's, then the mixture's
+TABLE_SPOT = np.array([0.26, 0.22])  # x, y on the table where "put it on the table" places the package (m)
+TABLE_TOL = 0.08  # m: a package this close to TABLE_SPOT, resting on the table, has been put there
 READY_Q = np.array([0.0, -0.6, 0.0, -2.3, 0.0, 1.7, 0.785 - np.pi / 2])
 
 
@@ -701,8 +718,10 @@ class Teleoperator:
     """The scripted operator. It reads the simulator's true state (as a human sees the scene),
     commands joint targets through IK and logs its own phase per frame."""
 
-    def __init__(self, world: ConveyorWorld, seed: int, cfg: TeleopConfig | None = None):
-        self.w, self.cfg = world, cfg or TeleopConfig()
+    def __init__(self, world: ConveyorWorld, seed: int, cfg: TeleopConfig | None = None, goal: str = "basket"):
+        if goal not in GOALS:
+            raise ValueError(f"goal must be one of {GOALS}, got {goal!r}")
+        self.w, self.cfg, self.goal = world, cfg or TeleopConfig(), goal
         self.rng = np.random.default_rng([seed, 7])
         self.ik = IK(world.model)
         # A human is not a metronome: per-episode pace and pause lengths.
@@ -723,6 +742,10 @@ class Teleoperator:
             fumble_rng = np.random.default_rng([seed, 11])
             if fumble_rng.random() < self.cfg.fumble_rate:
                 self.fumble = float(fumble_rng.uniform(0.06, 0.10))
+        # The pretraining tasks' own durations, also from a generator of their own (basket: nothing drawn).
+        goal_rng = np.random.default_rng([seed, 13])
+        self.hover_frames = int(goal_rng.integers(6, 16)) if goal == "hover" else 0  # follow above the package
+        self.hold_frames = int(goal_rng.integers(25, 46)) if goal == "home" else 0  # hold home this long
 
     def _move_toward(self, goal, speed=None) -> np.ndarray:
         """One frame of smooth Cartesian motion: a fraction of the remaining distance, capped."""
@@ -750,6 +773,10 @@ class Teleoperator:
             # 1. WAIT: hold home with tremor until the red package is actionable.
             self.jitter = 0.85 * self.jitter + self.rng.normal(0, cfg.jitter * np.sqrt(1 - 0.85**2), 7)
             q = HOME_Q + self.jitter
+            if self.goal == "home":  # "stay at the home position": hold it, then the episode ends
+                self.counter += 1
+                self.done = self.counter >= self.hold_frames
+                return np.append(q, 0.0).astype(np.float32), "WAIT"
             if red[1] >= w.cfg.actionable_y:
                 self.phase, self.sub = "ACT", "approach"
                 self.q_cmd = q.copy()
@@ -763,7 +790,14 @@ class Teleoperator:
             goal = red + lead + [0, 0, cfg.hover]
             self._ik(self._move_toward(goal))
             if np.linalg.norm(red + [0, v * 0.3, cfg.hover] - self.p_cmd) < 0.02:
-                self.sub = "descend"
+                self.sub, self.counter = ("hover", 0) if self.goal == "hover" else ("descend", self.counter)
+        elif self.sub == "hover":
+            # "move the gripper above the package": follow it at the approach height, then go home
+            self._ik(self._move_toward(red + [0, v * 0.3, cfg.hover]))
+            self.counter += 1
+            if self.counter >= self.hover_frames:
+                self.phase, self.sub, self.counter = "RETURN_HOME", "return", 0
+                self.q_start = self.q_cmd.copy()
         elif self.sub == "descend" and self.fumble is not None:
             # a deliberate miss: close ahead of the package, where it has not arrived yet
             goal = red + [0, self.fumble, 0]
@@ -800,8 +834,11 @@ class Teleoperator:
                 self.sub = "transport"
         elif self.sub == "transport":
             hand = 1.0
-            bx, by = w.cfg.basket_pos
-            goal = np.array([bx, by, cfg.lift_z - 0.05])
+            if self.goal == "table":  # low over the table spot, then open
+                goal = np.array([*TABLE_SPOT, 0.07])
+            else:
+                bx, by = w.cfg.basket_pos
+                goal = np.array([bx, by, cfg.lift_z - 0.05])
             self._ik(self._move_toward(goal))
             if np.linalg.norm(goal - w.tcp()[0]) < 0.02:
                 self.phase, self.sub, self.counter = "RELEASE", "release", 0
@@ -829,13 +866,20 @@ class Teleoperator:
 
 
 def run_expert_episode(
-    world: ConveyorWorld, seed: int, record: bool = False, frames=None, teleop: TeleopConfig | None = None
+    world: ConveyorWorld,
+    seed: int,
+    record: bool = False,
+    frames=None,
+    teleop: TeleopConfig | None = None,
+    goal: str = "basket",
 ) -> dict:
-    """One teleoperated episode. With `record`, returns the per-frame observations, actions,
-    teleoperator phases and head-camera boxes as well."""
+    """One teleoperated episode toward `goal` (GOALS; the evaluated task: "basket"). With
+    `record`, returns the per-frame observations, actions, teleoperator phases and head-camera
+    boxes as well, and per frame whether a red package rests in the basket."""
     obs = world.reset(seed)
-    op = Teleoperator(world, seed, teleop)
-    rec = {"state": [], "action": [], "head": [], "wrist": [], "phase": [], "boxes": []}
+    op = Teleoperator(world, seed, teleop, goal)
+    reds = [k for k in range(world.n_packages) if world.cfg.colors[k] == "red"]
+    rec = {"state": [], "action": [], "head": [], "wrist": [], "phase": [], "boxes": [], "red_in_basket": []}
     while not op.done and world.frame < world.cfg.max_frames:
         action, phase = op.act()
         if record:
@@ -845,12 +889,97 @@ def run_expert_episode(
             rec["wrist"].append(obs["wrist"])
             rec["phase"].append(PHASES.index(phase))
             rec["boxes"].append(world.boxes())
+            rec["red_in_basket"].append(any(world.in_basket(k) for k in reds))
         if frames is not None:
             frames.append((obs["head"], obs["wrist"], phase))
         obs = world.step(action)
     out = world.outcome()
+    out["success"] = goal_done(world, goal)
+    out["red_in_basket_at_end"] = any(world.in_basket(k) for k in reds)
     out["seed"] = seed
     out["belt_speed"] = world.episode.belt_speed
     if record:
         out["record"] = {k: (np.stack(v) if k != "boxes" else v) for k, v in rec.items()}
     return out
+
+
+def goal_done(world: ConveyorWorld, goal: str) -> bool:
+    """Whether the operator's episode reached `goal`: "basket" is the task's own rule
+    (ConveyorWorld.task_done); "table" puts package 0 at TABLE_SPOT; "hover" and "home" end at
+    home without ever grasping. Every goal ends with the arm home."""
+    if goal == "basket":
+        return world.task_done()
+    if goal == "table":
+        return bool(world.on_table_spot(0) and world.arm_home())
+    return bool(world.arm_home() and not world.events["grasps"])
+
+
+# ----------------------------------------------------------------------------------------------
+# The pretraining mixture: instruction-conditioned tasks in this world that are not the task
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Task:
+    """One instruction-conditioned task in the conveyor world: the operator takes package 0 (of
+    colour `target`) to `goal` on a belt at `belt_speed`, among `n_distractors` other packages."""
+
+    name: str
+    target: str  # colour of package 0, the one the instruction names
+    goal: str  # GOALS: "basket", "table", "hover" (follow above it, no grasp), "home" (hold home)
+    belt_speed: tuple = (0.05, 0.09)  # m/s; (0, 0) is a stopped belt
+    n_distractors: tuple = (1, 4)
+    basket_pos: tuple = (0.15, 0.50)
+    others: tuple = ("red", "white", "green", "yellow")  # colours of packages 1.. (the target's own left out)
+    share: float = 1.0  # relative number of episodes in the mixture
+
+    @property
+    def instruction(self) -> str:
+        belt = "the stopped conveyor" if self.belt_speed[1] == 0 else "the conveyor"
+        if self.goal == "home":
+            return "stay at the home position"
+        if self.goal == "hover":
+            return f"move the gripper above the {self.target} package"
+        place = "in the blue basket" if self.goal == "basket" else "on the table"
+        return f"pick up the {self.target} package from {belt} and put it {place}"
+
+    def world_config(self, image_size: int = 64) -> WorldConfig:
+        """The world of this task: the task's scene with this task's colours, belt and basket."""
+        others = [c for c in self.others if c != self.target]
+        colors = (self.target, *others, "white", "white", "white")[: ConveyorWorld.MAX_PACKAGES]
+        return WorldConfig(
+            image_size=image_size,
+            belt_speed=self.belt_speed,
+            n_distractors=self.n_distractors,
+            basket_pos=self.basket_pos,
+            colors=colors,
+            instruction=self.instruction,
+        )
+
+
+# The evaluated task: the red package from the moving belt into the basket, after waiting for it.
+TASK = Task("red_to_basket", "red", "basket", others=("white",) * 4)
+assert TASK.world_config() == WorldConfig() and TASK.instruction == INSTRUCTION
+
+
+def performs_the_task(task: Task) -> bool:
+    """Whether `task` is the evaluated one: the red package into the basket (from any belt)."""
+    return task.target == "red" and task.goal == "basket"
+
+
+# The mixture the base policy (the pi0.5 stand-in) is pretrained on. Same scene, cameras, arm and
+# objects; other colours, places, belt speeds and basket positions; never the red package into the
+# basket (performs_the_task is False for every entry: checked here, and tested in the world).
+MIXTURE = (
+    Task("green_to_basket", "green", "basket", belt_speed=(0.04, 0.10)),
+    Task("yellow_to_shifted_basket", "yellow", "basket", belt_speed=(0.04, 0.10), basket_pos=(0.08, 0.56)),
+    Task("white_to_basket", "white", "basket", belt_speed=(0.04, 0.10), n_distractors=(0, 3)),
+    Task("red_to_table", "red", "table", belt_speed=(0.04, 0.10)),
+    Task("green_to_table", "green", "table", belt_speed=(0.04, 0.10)),
+    Task("yellow_from_stopped_belt_to_basket", "yellow", "basket", belt_speed=(0.0, 0.0), n_distractors=(0, 3)),
+    Task("red_from_stopped_belt_to_table", "red", "table", belt_speed=(0.0, 0.0), n_distractors=(0, 3)),
+    Task("hover_red", "red", "hover", belt_speed=(0.04, 0.10), share=0.5),
+    Task("hover_green", "green", "hover", belt_speed=(0.04, 0.10), share=0.5),
+    Task("hold_home", "red", "home", share=0.5),
+)
+assert not any(performs_the_task(t) for t in MIXTURE) and INSTRUCTION not in {t.instruction for t in MIXTURE}

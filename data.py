@@ -14,6 +14,7 @@ Usage:
     python data.py --data PATH [--image-keys K1,K2 --state-key K --action-key K --phase-key K]
     python data.py --preset paper --check-labels   # labels vs the teleoperator's log
     python data.py --runs runs_recovery --recovery-rate 0.3   # 30% of episodes miss a grasp and recover
+    python data.py --mixture                        # the base policy's pretraining mixture: tasks, episodes
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
-from conveyor import INSTRUCTION, PHASES, ConveyorWorld, TeleopConfig, WorldConfig, run_expert_episode
+from conveyor import MIXTURE, PHASES, TASK, ConveyorWorld, Task, TeleopConfig, run_expert_episode
 from lerobot_io import DatasetError, LeRobotData, LeRobotEpisode, load_lerobot_dataset, write_lerobot_dataset
 from metrics import joint_dims
 
@@ -65,30 +66,45 @@ class DataConfig:
     split_seed: int = 0  # fixes which episodes are validation
     workers: int = 2  # processes recording episodes in parallel
     recovery_rate: float = 0.0  # share of episodes with a deliberate missed grasp and its recovery (0 = none)
+    mixture_episodes: int = 180  # episodes of the pretraining mixture (conveyor.MIXTURE), shared out by task.share
 
 
 PRESETS = {
-    "tiny": DataConfig(episodes=6),  # tests: seconds
+    "tiny": DataConfig(episodes=6, mixture_episodes=10),  # tests: seconds (one episode per mixture task)
     "default": DataConfig(episodes=100),  # the README's main job on a 2-core CPU
-    "paper": DataConfig(episodes=325),  # the paper's scale: 325 episodes, ~40k frames
+    "paper": DataConfig(episodes=325, mixture_episodes=1000),  # the paper's scale: 325 episodes, ~40k frames
 }
+MIXTURE_SEED = (
+    1_000_000  # mixture task k records from world seeds MIXTURE_SEED + 10,000 k + i (disjoint from all others)
+)
+
+
+def mixture_plan(cfg: DataConfig) -> list[tuple[Task, int, int]]:
+    """(task, episodes, first world seed) per task of the pretraining mixture."""
+    share = np.array([t.share for t in MIXTURE])
+    counts = np.maximum(1, np.round(cfg.mixture_episodes * share / share.sum())).astype(int)
+    return [(t, int(n), MIXTURE_SEED + 10_000 * k) for k, (t, n) in enumerate(zip(MIXTURE, counts))]
 
 
 # ---- Generation: the scripted teleoperator's episodes as a LeRobot dataset -----------------
 
 
 def _record(args) -> dict | None:
-    """Worker: one teleoperated episode at world seed `seed` (None if the operator failed)."""
-    seed, image_size, recovery_rate = args
-    world = _WORLDS.get(image_size) or _WORLDS.setdefault(image_size, ConveyorWorld(WorldConfig(image_size=image_size)))
-    r = run_expert_episode(world, seed, record=True, teleop=TeleopConfig(fumble_rate=recovery_rate))
+    """Worker: one teleoperated episode of `task` at world seed `seed` (None if the operator failed)."""
+    seed, image_size, recovery_rate, task = args
+    key = (image_size, task)
+    world = _WORLDS.get(key) or _WORLDS.setdefault(key, ConveyorWorld(task.world_config(image_size)))
+    r = run_expert_episode(world, seed, record=True, teleop=TeleopConfig(fumble_rate=recovery_rate), goal=task.goal)
     if not r["success"]:
         return None
     rec = r["record"]
+    # the mixture's episodes also say which task they are and whether a red package was ever in the basket
+    extra = {} if task == TASK else {"task": task.name, "red_in_basket_frames": int(rec["red_in_basket"].sum())}
     return {
         "seed": seed,
         "belt_speed": r["belt_speed"],
-        "task": INSTRUCTION,
+        "meta": extra,
+        "task": task.instruction,
         "observation.state": rec["state"],
         "action": rec["action"],
         "observation.images.head": rec["head"],
@@ -98,12 +114,16 @@ def _record(args) -> dict | None:
     }
 
 
-_WORLDS: dict = {}  # one world per worker process
+_WORLDS: dict = {}  # one world per task and worker process
 
 
-def generate_dataset(root: str | Path, cfg: DataConfig, overwrite: bool = False, progress: bool = True) -> Path:
-    """Record `cfg.episodes` successful teleoperator episodes into a LeRobot v3.0 dataset at
-    `root`, with the object boxes and the operator's phase log as sidecar files."""
+def generate_dataset(
+    root: str | Path, cfg: DataConfig, overwrite: bool = False, progress: bool = True, mixture: bool = False
+) -> Path:
+    """Record `cfg.episodes` successful teleoperator episodes of the task (with `mixture`: the
+    pretraining mixture's, mixture_plan) into a LeRobot v3.0 dataset at `root`, with the object
+    boxes and the operator's phase log as sidecar files. Each task keeps the first successful
+    episodes of its world seeds in order."""
     import multiprocessing as mp
 
     from tqdm import tqdm
@@ -111,35 +131,51 @@ def generate_dataset(root: str | Path, cfg: DataConfig, overwrite: bool = False,
     root = Path(root)
     if root.exists() and any(root.iterdir()) and not overwrite:
         raise DatasetError(f"refusing to overwrite {root}: it exists (pass --overwrite to replace it)")
+    plan = mixture_plan(cfg) if mixture else [(TASK, cfg.episodes, cfg.seed)]
+    total = sum(n for _, n, _ in plan)
     boxes, phases, meta = [], [], []
 
     def episodes():
         # "spawn": a forked child would inherit the parent's OpenGL context and threads, and can hang.
         ctx = mp.get_context("spawn")
-        bar = tqdm(total=cfg.episodes, desc="recording episodes", unit="ep", disable=not progress)
-        seeds = ((cfg.seed + i, cfg.image_size, cfg.recovery_rate) for i in range(10 * cfg.episodes + 10))
+        bar = tqdm(total=total, desc="recording episodes", unit="ep", disable=not progress)
         with ctx.Pool(max(1, cfg.workers)) as pool:
-            for ep in pool.imap(_record, seeds, chunksize=1):  # ordered: same dataset every run
-                if ep is None:
-                    continue
-                e = len(meta)
-                meta.append({"episode_index": e, "seed": ep.pop("seed"), "belt_speed": ep.pop("belt_speed")})
-                boxes.extend(
-                    {"episode_index": e, "frame_index": t, "objects": objs} for t, objs in enumerate(ep.pop("boxes"))
-                )
-                phases.append(ep.pop("teleop_phase"))
-                bar.update()
-                yield ep
-                if len(meta) == cfg.episodes:
-                    break
+            for task, n, seed0 in plan:
+                kept, seed = 0, seed0
+                while kept < n and seed < seed0 + 10 * n + 10:  # rounds of the seeds still needed, in order
+                    need = n - kept
+                    args = [(s, cfg.image_size, cfg.recovery_rate, task) for s in range(seed, seed + need)]
+                    seed += need
+                    for ep in pool.imap(_record, args, chunksize=1):  # ordered: same dataset every run
+                        if ep is None:
+                            continue
+                        e, kept = len(meta), kept + 1
+                        meta.append(
+                            {
+                                "episode_index": e,
+                                "seed": ep.pop("seed"),
+                                "belt_speed": ep.pop("belt_speed"),
+                                **ep.pop("meta"),
+                            }
+                        )
+                        boxes.extend(
+                            {"episode_index": e, "frame_index": t, "objects": objs}
+                            for t, objs in enumerate(ep.pop("boxes"))
+                        )
+                        phases.append(ep.pop("teleop_phase"))
+                        bar.update()
+                        yield ep
+                if kept < n:
+                    raise DatasetError(f"the teleoperator succeeded on only {kept} of {n} episodes of {task.name}")
         bar.close()
 
     staging = root.with_name(f".{root.name}.staging")
     shutil.rmtree(staging, ignore_errors=True)
-    write_lerobot_dataset(staging, episodes(), fps=10, image_storage=cfg.image_storage)
-    if len(meta) < cfg.episodes:
+    try:
+        write_lerobot_dataset(staging, episodes(), fps=10, image_storage=cfg.image_storage)
+    except DatasetError:
         shutil.rmtree(staging, ignore_errors=True)
-        raise DatasetError(f"the teleoperator succeeded on only {len(meta)} of the seeds tried")
+        raise
     ann = staging / "annotations"
     ann.mkdir()
     with open(staging / BOXES_FILE, "w") as f:
@@ -527,6 +563,21 @@ def load_demonstrations(
     return Demonstrations(data, labels, actions, status, tuple(keys.image_keys), keys)
 
 
+def load_unlabelled(root: str | Path, keys: DataKeys = DataKeys()) -> Demonstrations:
+    """A dataset without phases (the pretraining mixture, or one with neither boxes nor a phase
+    column): the recorded actions as they are (the task's preprocessing needs phases) and label
+    -1 on every frame. Enough for the base policy's L_flow, which reads no phase."""
+    raw = load_lerobot_dataset(root, tuple(keys.image_keys), keys.state_key, keys.action_key)
+    for ep in raw.episodes:
+        if keys.image_size:
+            for k in ep.images:
+                ep.images[k] = resize_with_pad(ep.images[k], keys.image_size)  # (T, S, S, 3)
+    labels = [np.full(len(ep), -1, np.int64) for ep in raw.episodes]  # -1: no phase
+    return Demonstrations(
+        raw, labels, [ep.action for ep in raw.episodes], ["no labels"] * len(labels), tuple(keys.image_keys), keys
+    )
+
+
 def split_episodes(n_episodes: int, val_fraction: float = 0.1, seed: int = 0) -> dict[str, list[int]]:
     """Episode-level split fixed by `seed`: about `val_fraction` of the episodes (at least one
     when there are two or more) go to validation. Returns positions into the episode list."""
@@ -736,6 +787,25 @@ def preprocessing_report(demos: Demonstrations) -> dict:
     }
 
 
+def mixture_summary(root: Path, cfg: DataConfig, overwrite: bool = False) -> dict:
+    """Build the pretraining mixture if absent; print and return episodes and frames per task."""
+    if overwrite or not (root / "meta" / "info.json").is_file():
+        print(f"building the pretraining mixture ({cfg.mixture_episodes} episodes) in {root}")
+        t0 = time.time()
+        generate_dataset(root, cfg, overwrite=overwrite, mixture=True)
+        print(f"built in {time.time() - t0:.1f}s")
+    raw = load_lerobot_dataset(root, IMAGE_KEYS, "observation.state", "action")
+    rows = {t.instruction: {"task": t.name, "goal": t.goal, "episodes": 0, "frames": 0} for t in MIXTURE}
+    for ep in raw.episodes:
+        rows[ep.task]["episodes"] += 1
+        rows[ep.task]["frames"] += len(ep)
+    print(f"{'task':<36} {'episodes':>8} {'frames':>7}  instruction")
+    for text, r in rows.items():
+        print(f"{r['task']:<36} {r['episodes']:>8} {r['frames']:>7}  {text}")
+    print(f"{'total':<36} {len(raw.episodes):>8} {raw.num_frames:>7}")
+    return {"root": str(root), "episodes": len(raw.episodes), "frames": raw.num_frames, "tasks": rows}
+
+
 def main(argv=None):
     import argparse
 
@@ -758,6 +828,11 @@ def main(argv=None):
         type=float,
         default=None,
         help="share of episodes in which the operator misses its first grasp on purpose and recovers",
+    )
+    p.add_argument(
+        "--mixture",
+        action="store_true",
+        help="build (if absent) and summarize the pretraining mixture <runs>/<preset>/mixture instead",
     )
     p.add_argument("--video", action="store_true", help="store cameras as AV1 video instead of PNG")
     p.add_argument("--overwrite", action="store_true", help="rebuild the dataset even if it exists")
@@ -798,6 +873,8 @@ def main(argv=None):
     )
     if args.video:
         cfg = dataclasses.replace(cfg, image_storage="video")
+    if args.mixture:
+        return mixture_summary(args.runs / args.preset / "mixture", cfg, args.overwrite)
     root = args.data or args.runs / args.preset / "dataset"
     if args.data is None and (args.overwrite or not (root / "meta" / "info.json").is_file()):
         print(f"building the {args.preset} dataset ({cfg.episodes} episodes) in {root}")
@@ -817,12 +894,7 @@ def main(argv=None):
     except DatasetError as err:
         if NO_LABELS not in str(err):
             raise
-        raw = load_lerobot_dataset(root, keys.image_keys, keys.state_key, keys.action_key)
-        unlabelled = [np.full(len(ep), -1, np.int64) for ep in raw.episodes]  # -1: no phase
-        demos = Demonstrations(
-            raw, unlabelled, [ep.action for ep in raw.episodes], ["no labels"] * len(unlabelled), keys.image_keys, keys
-        )
-        labelled = False
+        demos, labelled = load_unlabelled(root, keys), False
     s = summarize(demos, cfg.H, cfg.val_fraction, cfg.split_seed)
     _print_summary(s, paper=args.preset == "paper" and args.data is None)
     if not labelled:

@@ -9,7 +9,8 @@ Usage:
 
 The first evaluates whatever finished runs <runs>/<preset> holds, on the full windows of the
 validation split of <runs>/<preset>/split.json (metrics in radians, normalizer.json's
-unnormalize; one fixed flow-noise tensor shared by every method and seed). The second first
+unnormalize; --noise-draws fixed flow-noise tensors, seeds noise_seed, noise_seed + 1, ..., each
+shared by every method and seed). The second first
 trains what the tables need and is missing, by calling pretrain.py, train_planner.py and
 train_actions.py with --resume (finished runs are reused): the dataset, the base policy, the
 planner and its ablations (planner_interactive, planner_state_language, planner_histogram),
@@ -21,6 +22,23 @@ ablations and the validation window counts; a missing run shows "—" and the co
 makes it. Writes into <runs>/<preset>/: report.md (the tables and plots), metrics.json
 (everything, machine-readable; undefined values are null), accuracy_vs_horizon.png,
 confusion_planner.png, examples.png (ground-truth vs predicted phase plans and joint chunks).
+Into every evaluated run folder: predictions.npz (planner/ also predictions_shuffled_rgb.npz),
+the run's validation predictions; metrics_from_predictions(path) recomputes its metrics.
+
+Spreads: Table 1 and the action ablations show mean ± sample std over every (training seed s,
+noise draw d) result x_{s,d} (metrics.json: actions.<method>.mean_spread_seeds_draws, from
+per_draw.<s>.<noise seed>); the planner metrics (no noise) over the seeds (mean_spread, which
+with per_seed also keeps the first draw's action metrics over the seeds).
+
+predictions.npz (N full validation windows, D noise draws; all actions unnormalized, radians):
+    episode, episode_index, frame (N,)  the window: position in the dataset's episode list (as
+                                        data.WindowDataset's "episode"), LeRobot episode_index, t
+    phase, valid (N, H); full (N,)      ground-truth labels z, valid positions, full windows
+    target (N, H, d_a)                  ground-truth actions a_gt
+    fps (), hand (1,) or (0,)           frame rate; the hand dimension (none: empty)
+    p (N, H, K)                         the planner's probabilities (planner runs; WITH_PLANNER methods)
+    perm (N,)                           shuffled RGB: window n saw the images of window perm[n]
+    actions (D, N, H, d_a), noise_seeds (D,)   predicted chunks a_pred per draw (stage-2 runs)
 
 The metric formulas are in metrics.py.
 """
@@ -29,6 +47,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -55,15 +74,33 @@ class EvalConfig(trainer.DataFlags):
     preset: str = opt("default", "model, dataset and run-folder preset", tuple(pp.PRESETS))
     runs: str = opt("runs", "root of the run folders: <runs>/<preset>/...")
     data: str = opt("", "the LeRobot dataset ('' = <runs>/<preset>/dataset, else the one split.json names)")
+    base_data: str = opt(
+        "mixture",
+        "the regime: runs on the mixture-pretrained base (<runs>/<preset>) or the task-fitted one (-taskbase)",
+        trainer.BASE_DATA,
+    )
+    train_episodes: int = opt(0, "evaluate the runs adapted on the first N training episodes (<root>/train<N>)")
     device: str = opt("auto", "auto = CUDA when present", ("auto", "cpu", "cuda"))
-    reproduce: bool = opt(False, "first train every missing run the tables need (resumable), then evaluate")
+    reproduce: bool = opt(
+        False,
+        "first train every missing run the tables need (resumable: the knob sweep, every method x seed, "
+        "the adaptation-data study), then evaluate",
+    )
+    study: str = opt(
+        "",
+        "run one study and stop: knobs (each extra knob swept on held-out training episodes) or adaptation-data "
+        "(PhasePlan - Original against the number of adaptation episodes)",
+        ("", "knobs", "adaptation-data"),
+    )
+    sizes: str = opt("10,25,50", "adaptation-data: training-episode counts, besides the whole training split")
     seeds: int = opt(3, "stage-2 seeds 0..seeds-1 that --reproduce trains and the report expects")
     methods: str = opt(",".join(pp.METHODS), "comma-separated stage-2 methods --reproduce trains")
     planner_ablations: bool = opt(
         True, "--reproduce trains planner_interactive and planner_state_language (--no-planner-ablations skips them)"
     )
     batch_size: int = opt(256, "windows per inference batch")
-    noise_seed: int = opt(0, "seed of the one flow-noise tensor (N, H, d_a) that every method and seed samples from")
+    noise_seed: int = opt(0, "seed of the first flow-noise tensor (N, H, d_a) that every method and seed samples from")
+    noise_draws: int = opt(3, "flow-noise draws, seeds noise_seed .. noise_seed + noise_draws - 1, each shared by all")
     shuffle_seed: int = opt(0, "seed of the fixed permutation giving each window another window's images")
     examples: int = opt(4, "validation windows drawn in examples.png (all but one cross phases)")
 
@@ -79,7 +116,10 @@ PAPER_TABLE1 = {m.name: m.paper for m in pp.METHOD_TABLE if m.group == "table1"}
 TABLE1_REFERENCES = [m.name for m in pp.METHOD_TABLE if m.group == "table1" and not m.proposed and not m.identical_to]
 ABLATIONS = [m.name for m in pp.METHOD_TABLE if m.group in ("ablation", "control")]
 ACTION_COLUMNS = ("joint_mae", "cross_phase_joint_mae", "hand_accuracy")
-TITLE = {m.name: m.title for m in pp.METHOD_TABLE}
+TITLE = {  # row names; a method whose plan is the ground truth says that it reads the labels
+    m.name: m.title + (" (reads the ground-truth future labels)" if m.needs_ground_truth else "")
+    for m in pp.METHOD_TABLE
+}
 PLANNERS = {  # variant -> (run folder, images of another window, the paper's numbers, train_planner flags)
     "full": ("planner", False, "acc ≈92.5%, transition type ≈89%, macro-F1 >91%", ()),
     "state_language": ("planner_state_language", False, "macro-F1 ≈43%", ("--inputs", "state_language")),
@@ -99,24 +139,64 @@ def parse_config(argv=None) -> EvalConfig:
     cfg = trainer.parse_config(EvalConfig, PRESETS, argv, __doc__.split("\n\n")[0])
     if unknown := set(cfg.method_list) - set(pp.METHODS):
         raise StageError(f"--methods: unknown {', '.join(sorted(unknown))}; choose from {', '.join(pp.METHODS)}")
-    if cfg.seeds < 1 or cfg.batch_size < 1:
-        raise StageError("--seeds and --batch-size must be >= 1")
+    if cfg.seeds < 1 or cfg.batch_size < 1 or cfg.noise_draws < 1:
+        raise StageError("--seeds, --batch-size and --noise-draws must be >= 1")
+    if cfg.train_episodes < 0:
+        raise StageError(f"--train-episodes must be >= 0, got {cfg.train_episodes}")
+    try:
+        sizes = [int(n) for n in cfg.sizes.split(",") if n]
+    except ValueError:
+        raise StageError(f"--sizes must be comma-separated episode counts, got {cfg.sizes!r}") from None
+    if any(n < 1 for n in sizes):
+        raise StageError(f"--sizes must be >= 1, got {cfg.sizes!r}")
     return cfg
 
 
 # ---- Reproduction: every missing run, resumable -------------------------------------------------
 
 
-def reproduce(cfg: EvalConfig):
-    """Train what the tables need and is missing (finished runs are reused), timing each stage."""
-    root, flags = run_root(cfg), ["--preset", cfg.preset, "--runs", cfg.runs, "--device", cfg.device, "--resume"]
+def stage_flags(cfg: EvalConfig) -> list[str]:
+    """The flags every stage script gets from this evaluation's config."""
+    flags = ["--preset", cfg.preset, "--runs", cfg.runs, "--device", cfg.device, "--resume"]
+    flags += ["--base-data", cfg.base_data]
     flags += ["--data", cfg.data] if cfg.data else []
-    flags += [
+    return flags + [
         w
         for f in trainer.DATA_KEY_FIELDS
         if getattr(cfg, f)
         for w in (f"--{f.replace('_', '-')}", str(getattr(cfg, f)))
     ]
+
+
+class Timings:
+    """<root>/timings.json: the wall time of every stage run (a reused run keeps its first timing)."""
+
+    def __init__(self, root, device):
+        self.file, self.device = Path(root) / "timings.json", device
+        self.t = json.loads(self.file.read_text()) if self.file.is_file() else {}
+
+    def run(self, name, fn, reused):
+        t0 = time.perf_counter()
+        out = fn()
+        if not reused or name not in self.t:
+            self.t[name] = {"seconds": round(time.perf_counter() - t0, 2), "reused": reused, "device": self.device}
+            trainer.atomic_write(self.t, self.file)
+        return out
+
+
+def run_jobs(root, jobs, timings, prefix=""):
+    """(name, main, argv) in order; finished runs are reused (the scripts say so)."""
+    for i, (name, main, argv) in enumerate(jobs, 1):
+        reused = is_finished(root / name)
+        print(f"[{i}/{len(jobs)}] {root / name}: {'finished, reused' if reused else 'training'}", flush=True)
+        timings.run(prefix + name, lambda main=main, argv=argv: main(argv), reused)
+
+
+def reproduce(cfg: EvalConfig):
+    """Train what the tables need and is missing (finished runs are reused), timing each stage:
+    the base, the planners, the knob sweep, every method x seed (knob methods at the chosen
+    value), then the adaptation-data study."""
+    root, flags = run_root(cfg), stage_flags(cfg)
     jobs = [("base", pretrain.main, []), ("planner", train_planner.main, [])]
     if cfg.planner_ablations:
         jobs += [(PLANNERS[v][0], train_planner.main, list(PLANNERS[v][3])) for v in ("interactive", "state_language")]
@@ -127,34 +207,259 @@ def reproduce(cfg: EvalConfig):
         for folder, stage1 in runs
         if (folder, stage1) != default_stage1
     ]  # e.g. planner_histogram (histogram_film)
-    jobs += [
-        (f"actions/{m}/seed{s}", train_actions.main, ["--method", m, "--seed", str(s)])
+    timings = Timings(root, str(trainer.setup_device(cfg.device).device))
+    # 1. the dataset (generated when missing), split.json, normalizer.json
+    timings.run(
+        "dataset",
+        lambda: trainer.prepare_data(cfg, trainer.setup_device(cfg.device)),
+        (trainer.task_dataset(cfg) / "meta" / "info.json").is_file(),
+    )
+    # 2. base, planners, in dependency order; the base of the mixture regime is shared (trainer.base_folder)
+    run_jobs(root, [(name, main, flags + extra) for name, main, extra in jobs], timings)
+    # 3. the knob sweep on held-out training episodes, then every method x seed
+    chosen = {m: r["chosen"] for m, r in sweep_knobs(cfg)["methods"].items()}
+    method_jobs = [
+        (f"actions/{m}/seed{s}", train_actions.main, flags + ["--method", m, "--seed", str(s)] + knob_flag(m, chosen))
         for m in cfg.method_list
         for s in range(cfg.seeds)
     ]
-    timings_file = root / "timings.json"
-    timings = json.loads(timings_file.read_text()) if timings_file.is_file() else {}
-    device = str(trainer.setup_device(cfg.device).device)
+    run_jobs(root, method_jobs, timings)
+    # 4. the adaptation-data study (its runs in train<N>/; the whole split's are the ones above)
+    study_adaptation_data(cfg)
 
-    def timed(name, fn, reused):
-        t0 = time.perf_counter()
-        fn()
-        if not reused or name not in timings:  # a reused run keeps its first timing
-            timings[name] = {"seconds": round(time.perf_counter() - t0, 2), "reused": reused, "device": device}
-            trainer.atomic_write(timings, timings_file)
 
-    # 1. the dataset (generated when missing), split.json, normalizer.json
-    dataset = Path(cfg.data) if cfg.data else root / "dataset"
-    timed(
-        "dataset",
-        lambda: trainer.prepare_data(cfg, trainer.setup_device(cfg.device)),
-        (dataset / "meta" / "info.json").is_file(),
+def knob_flag(method, chosen) -> list[str]:
+    """--aux-weight of a method with an extra knob, at the sweep's choice."""
+    return ["--aux-weight", repr(chosen[method])] if method in chosen else []
+
+
+# ---- Studies: the knob sweep (fair baselines) and adaptation data -------------------------------
+
+KNOBS, STUDY = "knobs.json", "adaptation_data.json"  # in the run root
+
+
+def stage_config(cfg: EvalConfig, **fields) -> trainer.StageConfig:
+    """The stages' view of this evaluation (preset, runs, data, mapping, regime) for prepare_data and run_root."""
+    keys = {f: getattr(cfg, f) for f in trainer.DATA_KEY_FIELDS}
+    return trainer.StageConfig(
+        preset=cfg.preset, runs=cfg.runs, data=cfg.data, base_data=cfg.base_data, device=cfg.device, **keys, **fields
     )
-    # 2. base, planners, methods x seeds, in dependency order
-    for i, (name, main, extra) in enumerate(jobs, 1):
-        reused = is_finished(root / name)
-        print(f"[{i}/{len(jobs)}] {root / name}: {'finished, reused' if reused else 'training'}", flush=True)
-        timed(name, lambda main=main, extra=extra: main(flags + extra), reused)
+
+
+def score_runs(cfg: EvalConfig, D, folders) -> dict:
+    """{folder: {noise seed: action metrics}} of finished stage-2 runs on D's full validation
+    windows, on the evaluation's noise draws; each run's predictions.npz goes into its folder."""
+    mcfg = trainer.model_config(cfg, D)
+    ds = D.windows("val", mcfg, full_only=True)
+    W, noises = window_arrays(cfg, D, ds, mcfg), noise_tensors(cfg, len(ds), mcfg)
+    device, out = trainer.setup_device(cfg.device).device, {}
+    for folder in folders:
+        model = trainer.load_run(folder, device).model
+        outs = [infer(model, ds, cfg, device, eps)["actions"] for eps in noises.values()]
+        a = np.stack([D.normalizer.unnormalize(o, "action") for o in outs])  # (D, N, H, d_a) radians
+        P = {**W, "actions": a, "noise_seeds": np.array(list(noises))}
+        write_predictions(P, predictions_file(folder))
+        out[str(folder)] = run_metrics(P)["actions"]
+    return out
+
+
+def mean_over_draws(draws, key) -> float:
+    return float(np.mean([r[key] for r in draws.values()]))
+
+
+def sweep_knobs(cfg: EvalConfig) -> dict:
+    """Fair baselines (--study knobs): every method of --methods with an extra knob
+    (Method.knob, e.g. the histogram's hist_weight) trains at each value of pp.KNOB_VALUES,
+    seed 0, on the training split less its last len(val) episodes (--holdout), and is scored on
+    those held-out training episodes, never on the validation split that Table 1 reports. The
+    value with the lowest overall joint MAE (mean over the noise draws) is chosen. Written to
+    <root>/knobs.json, reused once it covers every such method."""
+    file = run_root(cfg) / KNOBS
+    methods = [m for m in cfg.method_list if pp.METHODS[m].knob]
+    saved = trainer.read_json(file) if file.is_file() else {"methods": {}}
+    if all(m in saved["methods"] for m in methods):
+        return saved
+    hcfg = stage_config(cfg, holdout=True)
+    hold, flags = run_root(hcfg), stage_flags(cfg) + ["--holdout"]
+    default_stage1 = pp.METHODS[pp.PROPOSED].planner_run[1]
+    jobs, names = {}, {}
+    for m in methods:
+        M = pp.METHODS[m]
+        if M.planner_run:  # the planner it reads, trained on the held-in episodes too
+            folder, stage1 = M.planner_run
+            jobs[folder] = (train_planner.main, flags + ([] if stage1 == default_stage1 else ["--method", stage1]))
+        for v in pp.KNOB_VALUES:
+            names[m, v] = name = f"{m}-{M.knob}-{v:g}"
+            argv = ["--method", m, "--aux-weight", repr(v), "--name", name, "--seed", "0"]
+            jobs[f"actions/{name}/seed0"] = (train_actions.main, flags + argv)
+    print(f"knob sweep: {len(names)} runs in {hold}, scored on held-out training episodes", flush=True)
+    run_jobs(hold, [(k, main, argv) for k, (main, argv) in jobs.items()], Timings(hold, cfg.device))
+    D = trainer.prepare_data(hcfg, trainer.setup_device(cfg.device))
+    scores = score_runs(cfg, D, [hold / "actions" / name / "seed0" for name in names.values()])
+    result = {
+        "scored_on": {"episodes": D.split["val"], "what": "held-out training episodes (--holdout)"},
+        "values": list(pp.KNOB_VALUES),
+        "methods": {},
+    }
+    for m in methods:
+        rows = {
+            v: {
+                k: mean_over_draws(scores[str(hold / "actions" / names[m, v] / "seed0")], k)
+                for k in ("joint_mae", "cross_phase_joint_mae", "hand_accuracy")
+            }
+            for v in pp.KNOB_VALUES
+        }
+        chosen = min(rows, key=lambda v: rows[v]["joint_mae"])
+        result["methods"][m] = {
+            "knob": pp.METHODS[m].knob,
+            "scores": {repr(v): r for v, r in rows.items()},
+            "chosen": chosen,
+        }
+    trainer.atomic_write(result, file)
+    print(knob_table(result))
+    return result
+
+
+def knob_table(res) -> str:
+    values = res["values"]
+    rows = [
+        [
+            TITLE[m],
+            f"`{r['knob']}`",
+            *[f"{r['scores'][repr(v)]['joint_mae']:.6f}" for v in values],
+            f"**{r['chosen']:g}**",
+        ]
+        for m, r in res["methods"].items()
+    ]
+    note = (
+        f"\n\nOverall joint MAE (rad, mean over the noise draws) of seed 0 trained on the training split less "
+        f"{len(res['scored_on']['episodes'])} held-out episodes, scored on those; Table 1 trains every seed at the "
+        f"chosen value."
+    )
+    return md_table(["method", "knob", *[f"{v:g}" for v in values], "chosen"], rows) + note
+
+
+STUDY_METRICS = ("joint_mae", "cross_phase_joint_mae", "hand_accuracy")
+
+
+def study_adaptation_data(cfg: EvalConfig) -> dict:
+    """When does the plan help (--study adaptation-data): Original and PhasePlan adapted on the
+    first N training episodes, N in --sizes and the whole training split (Table 1's runs), each
+    with its own stage-1 planner, the same base, budget, validation windows and noise draws,
+    seeds 0..seeds-1. The gap PhasePlan - Original is taken per (seed, noise draw) pair (the same
+    training order and noise) and reported as mean ± sample std. Writes <root>/adaptation_data.json,
+    adaptation_data.md and adaptation_data.png; runs in <root>/train<N>/."""
+    root, flags, d = run_root(cfg), stage_flags(cfg), trainer.setup_device(cfg.device)
+    full = len(trainer.prepare_data(stage_config(cfg), d).split["train"])
+    sizes = sorted({int(n) for n in cfg.sizes.split(",") if n and int(n) < full}) + [full]
+    methods = ("original", pp.PROPOSED)
+    timings = Timings(root, str(d.device))
+    for n in sizes:
+        sub = [] if n == full else ["--train-episodes", str(n)]
+        r = root if n == full else root / f"train{n}"
+        jobs = [("planner", train_planner.main, flags + sub)]
+        jobs += [
+            (f"actions/{m}/seed{s}", train_actions.main, flags + sub + ["--method", m, "--seed", str(s)])
+            for m in methods
+            for s in range(cfg.seeds)
+        ]
+        run_jobs(r, jobs, timings, prefix="" if n == full else f"train{n}/")
+    rows = []
+    for n in sizes:
+        r = root if n == full else root / f"train{n}"
+        D = trainer.prepare_data(stage_config(cfg, train_episodes=0 if n == full else n), d)
+        folders = {(m, s): r / "actions" / m / f"seed{s}" for m in methods for s in range(cfg.seeds)}
+        scores = score_runs(cfg, D, folders.values())
+        per = {ms: scores[str(f)] for ms, f in folders.items()}  # (method, seed) -> {noise seed: metrics}
+        row = {"episodes": n, "windows": int(next(iter(per.values()))[cfg.noise_seed]["windows"])}
+        for k in STUDY_METRICS:
+            for m in methods:
+                row[f"{m}.{k}"] = list(
+                    metrics.mean_and_spread([x[k] for s in range(cfg.seeds) for x in per[m, s].values()])
+                )
+            gap = [
+                per[pp.PROPOSED, s][z][k] - per["original", s][z][k]
+                for s in range(cfg.seeds)
+                for z in per["original", s]
+            ]
+            row[f"gap.{k}"] = list(metrics.mean_and_spread(gap))
+        rows.append(row)
+    result = {
+        "sizes": sizes,
+        "seeds": cfg.seeds,
+        "noise_draws": cfg.noise_draws,
+        "methods": list(methods),
+        "rows": rows,
+    }
+    trainer.atomic_write(result, root / STUDY)
+    (root / "adaptation_data.md").write_text(adaptation_table(result) + "\n")
+    plot_adaptation(root / "adaptation_data.png", result)
+    print(adaptation_table(result))
+    print(f"wrote {root / STUDY}, {root / 'adaptation_data.md'}, {root / 'adaptation_data.png'}")
+    return result
+
+
+def adaptation_table(res) -> str:
+    def ms(x, scale=1.0, digits=6):
+        return f"{scale * x[0]:.{digits}f} ± {scale * x[1]:.{digits}f}" if finite(x[0]) else "—"
+
+    rows = []
+    for r in res["rows"]:
+        rel = 100 * r["gap.joint_mae"][0] / r["original.joint_mae"][0]
+        rows.append(
+            [
+                r["episodes"],
+                ms(r["original.joint_mae"]),
+                ms(r[f"{pp.PROPOSED}.joint_mae"]),
+                f"{ms(r['gap.joint_mae'])} ({rel:+.1f}%)",
+                ms(r["gap.cross_phase_joint_mae"]),
+                ms(r["gap.hand_accuracy"], 100, 2) + " pt",
+            ]
+        )
+    header = [
+        "adaptation episodes",
+        "Original joint MAE",
+        "PhasePlan joint MAE",
+        "gap: joint MAE",
+        "gap: cross-phase MAE",
+        "gap: hand accuracy",
+    ]
+    note = (
+        f"\n\nGap = PhasePlan - Original per (training seed, noise draw) pair, mean ± sample std over "
+        f"{res['seeds']} seeds x {res['noise_draws']} draws; negative joint MAE = PhasePlan better. The same "
+        f"validation windows for every row."
+    )
+    return md_table(header, rows) + note
+
+
+def plot_adaptation(path, res):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = [r["episodes"] for r in res["rows"]]
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))
+    for ax, (k, label, scale) in zip(
+        axes,
+        (
+            ("joint_mae", "overall joint MAE gap (rad)", 1),
+            ("cross_phase_joint_mae", "cross-phase joint MAE gap (rad)", 1),
+            ("hand_accuracy", "hand accuracy gap (points)", 100),
+        ),
+    ):
+        mean = [scale * r[f"gap.{k}"][0] for r in res["rows"]]
+        std = [scale * r[f"gap.{k}"][1] for r in res["rows"]]
+        ax.errorbar(n, mean, yerr=std, marker="o", capsize=3)
+        ax.axhline(0, color="0.5", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xticks(n, [str(x) for x in n])
+        ax.set_xlabel("adaptation episodes")
+        ax.set_title(label, fontsize=9)
+    fig.suptitle("PhasePlan - Original (mean ± std over seeds x noise draws)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 # ---- Inputs: the validation split's full windows, run folders, models ---------------------------
@@ -193,9 +498,10 @@ def check_runs(cfg, D, mcfg):
         if not (folder / "config.json").is_file():
             continue
         r = json.loads((folder / "config.json").read_text())
+        mixture = r["stage"] == "pretrain" and r["script"].get("base_data") == "mixture"  # never saw this data
         have = {
             "script.preset": r["script"].get("preset"),
-            "dataset.fingerprint": r["dataset"]["fingerprint"],
+            "dataset.fingerprint": D.fingerprint if mixture else r["dataset"]["fingerprint"],
             **{f"model.{k}": r["model"].get(k) for k in trainer.BASE_MODEL_FIELDS},
         }
         for key, value in want.items():
@@ -246,20 +552,65 @@ def infer(model, ds, cfg, device, noise=None, phases=False, perm=None):
 # ---- Evaluation -------------------------------------------------------------------------------
 
 
-def evaluate_planners(root, cfg, ds, t, device, fps):
+PREDICTIONS = "predictions.npz"  # in every evaluated run folder (the module docstring lists its arrays)
+
+
+def predictions_file(folder, shuffled=False):
+    return Path(folder) / (PREDICTIONS.replace(".npz", "_shuffled_rgb.npz") if shuffled else PREDICTIONS)
+
+
+def write_predictions(P, path):
+    """The arrays P into path (.npz) through a temporary file and a rename, like trainer.atomic_write."""
+    tmp = Path(f"{path}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **P)
+    os.replace(tmp, path)
+
+
+def run_metrics(P) -> dict:
+    """The metrics of one run's predictions (the arrays of a predictions.npz), full windows only:
+    "phase": metrics.phase_metrics of p (with the timing error in seconds too) when P holds p;
+    "actions": {noise seed: metrics.action_metrics of that draw's chunks, and the hand accuracy
+    on the positions whose ground truth is RELEASE} when P holds actions."""
+    keep = np.asarray(P["full"], bool)  # (N,)
+    z, valid, a_gt = P["phase"][keep], P["valid"][keep], P["target"][keep]
+    hand = int(P["hand"][0]) if len(P["hand"]) else None
+    out = {}
+    if "p" in P:
+        out["phase"] = metrics.phase_metrics(z, P["p"][keep], valid, P["p"].shape[-1])
+        out["phase"]["transition_timing_error_s"] = out["phase"]["transition_timing_error"] / float(P["fps"])
+    if "actions" in P:
+        release = valid & (z == data.RELEASE)  # (N, H)
+        out["actions"] = {
+            int(seed): {
+                **metrics.action_metrics(a[keep], a_gt, z, valid, hand=hand),
+                "release_hand_accuracy": metrics.hand_accuracy(a[keep], a_gt, release, hand),
+            }
+            for seed, a in zip(P["noise_seeds"], P["actions"])
+        }
+    return out
+
+
+def metrics_from_predictions(path) -> dict:
+    """Recompute a run's metrics from its predictions.npz with metrics.py alone (run_metrics):
+    {"phase": ..., "actions": {noise seed: ...}}, the numbers metrics.json holds for that run
+    (planner.<variant>; actions.<method>.per_draw.<seed> and per_seed's planner_* keys)."""
+    with np.load(path) as f:
+        return run_metrics({k: f[k] for k in f.files})
+
+
+def evaluate_planners(root, cfg, ds, W, device):
     """Phase metrics of every planner variant present, and the full planner's p (N, H, K);
-    the transition timing error also in seconds at the dataset's fps."""
+    the transition timing error also in seconds at the dataset's fps. W: the windows' arrays
+    of predictions.npz, which each variant's file gets with its p."""
     perm, results, p_full = derangement(len(ds), cfg.shuffle_seed), {}, None
     for name, (folder, shuffled, _, _) in PLANNERS.items():
         if is_finished(root / folder):
             model = trainer.load_run(root / folder, device, ("encoder", "planner")).model
             p = infer(model, ds, cfg, device, phases=True, perm=perm if shuffled else None)["p"]
-            results[name] = {
-                "run": folder,
-                "shuffled_rgb": shuffled,
-                **metrics.phase_metrics(t["phase"], p, t["valid"], model.cfg.n_phases),
-            }
-            results[name]["transition_timing_error_s"] = results[name]["transition_timing_error"] / fps
+            P = {**W, "p": p, **({"perm": perm.numpy()} if shuffled else {})}
+            write_predictions(P, predictions_file(root / folder, shuffled))
+            results[name] = {"run": folder, "shuffled_rgb": shuffled, **run_metrics(P)["phase"]}
             p_full = p if name == "full" else p_full
             print(
                 f"planner {name}: accuracy {100 * results[name]['accuracy']:.1f}%, macro-F1 "
@@ -269,42 +620,72 @@ def evaluate_planners(root, cfg, ds, t, device, fps):
     return results, p_full
 
 
-def evaluate_actions(root, cfg, ds, t, noise, D, device):
-    """Action metrics (radians) of every finished method x seed, and their chunks (N, H, d_a)."""
-    results, chunks = {}, {}
-    release = t["valid"] & (t["phase"] == data.RELEASE)  # (N, H)
+PLANNER_KEYS = (  # the phase metrics a stage-2 run with a planner reports as planner_<key>
+    "accuracy",
+    "transition_type_accuracy",
+    "transition_type_accuracy_all",
+    "transition_timing_error",
+    "timing_coverage",
+    "macro_f1",
+)
+
+
+def evaluate_actions(root, cfg, ds, W, noises, D, device):
+    """Every finished method x seed on every noise draw: {method: {seed: {noise seed: action
+    metrics (radians)}}}, {method: {seed: planner metrics}} (WITH_PLANNER methods) and the chunks
+    {(method, seed): (D, N, H, d_a)}; each run's predictions.npz goes into its folder."""
+    draws, planner, chunks = {}, {}, {}
     for m in pp.METHODS:
         for folder in sorted((root / "actions" / m).glob("seed*"), key=lambda f: int(f.name[4:])):
             if not is_finished(folder):
                 continue
-            model = trainer.load_run(folder, device).model
-            out = infer(model, ds, cfg, device, noise, phases=m in WITH_PLANNER)
-            a = D.normalizer.unnormalize(out["actions"], "action")  # (N, H, d_a) radians, hand 0/1
-            r = {
-                **metrics.action_metrics(a, t["actions"], t["phase"], t["valid"], hand=D.demos.keys.hand_dim),
-                "release_hand_accuracy": metrics.hand_accuracy(a, t["actions"], release, D.demos.keys.hand_dim),
+            s, model = int(folder.name[4:]), trainer.load_run(folder, device).model
+            outs = [
+                infer(model, ds, cfg, device, eps, phases=m in WITH_PLANNER and d == 0)
+                for d, eps in enumerate(noises.values())
+            ]
+            a = np.stack([D.normalizer.unnormalize(o["actions"], "action") for o in outs])  # (D, N, H, d_a) radians
+            P = {
+                **W,
+                "actions": a,
+                "noise_seeds": np.array(list(noises)),
+                **({"p": outs[0]["p"]} if "p" in outs[0] else {}),
             }
-            if "p" in out:
-                ph = metrics.phase_metrics(t["phase"], out["p"], t["valid"], model.cfg.n_phases)
-                r.update(
-                    {
-                        f"planner_{k}": ph[k]
-                        for k in ("accuracy", "transition_type_accuracy", "transition_timing_error", "macro_f1")
-                    }
-                )
-            results.setdefault(m, {})[int(folder.name[4:])] = r
-            chunks[m, int(folder.name[4:])] = a
+            write_predictions(P, predictions_file(folder))
+            r = run_metrics(P)
+            draws.setdefault(m, {})[s] = r["actions"]
+            if "phase" in r:
+                planner.setdefault(m, {})[s] = {f"planner_{k}": r["phase"][k] for k in PLANNER_KEYS}
+            chunks[m, s] = a
+            mae = ", ".join(f"{x['joint_mae']:.6f}" for x in r["actions"].values())
+            hand = ", ".join(f"{100 * x['hand_accuracy']:.2f}" for x in r["actions"].values())
             print(
-                f"{m} {folder.name}: joint MAE {r['joint_mae']:.6f} rad, hand {100 * r['hand_accuracy']:.2f}%",
+                f"{m} {folder.name}: joint MAE {mae} rad, hand {hand}% (noise draws {', '.join(map(str, noises))})",
                 flush=True,
             )
-    return results, chunks
+    return draws, planner, chunks
 
 
 def over_seeds(per_seed):
     """{metric: [mean, spread]} over the seeds of every scalar metric."""
     keys = [k for k, v in next(iter(per_seed.values())).items() if np.isscalar(v)]
     return {k: list(metrics.mean_and_spread([r[k] for r in per_seed.values()])) for k in keys}
+
+
+def action_results(draws, planner, first):
+    """metrics.json's entry of one method from {seed: {noise seed: action metrics}} and {seed:
+    planner metrics}: per_seed (the first draw's action metrics and the planner's) with
+    mean_spread over the seeds, per_draw, and mean_spread_seeds_draws over every (seed, draw)."""
+    per_seed = {s: {**draws[s][first], **planner.get(s, {})} for s in sorted(draws)}
+    pooled = {f"{s}/{d}": r for s in sorted(draws) for d, r in draws[s].items()}  # S x D results
+    return {
+        "seeds": sorted(draws),
+        "noise_seeds": list(draws[min(draws)]),
+        "per_seed": per_seed,
+        "mean_spread": over_seeds(per_seed),
+        "per_draw": draws,
+        "mean_spread_seeds_draws": over_seeds(pooled),
+    }
 
 
 def missing_runs(root, cfg, planners, actions):
@@ -322,6 +703,34 @@ def missing_runs(root, cfg, planners, actions):
     return missing
 
 
+def window_arrays(cfg, D, ds, mcfg) -> dict:
+    """The windows' arrays of every predictions.npz: ids, labels, masks, targets (radians)."""
+    cat = {k: [] for k in ("actions_raw", "phase", "valid")}
+    for _, batch in batches(ds, cfg.batch_size):
+        for k in cat:
+            cat[k].append(batch[k])
+    hand = D.demos.keys.hand_dim
+    return {
+        "episode": ds.index[:, 0],
+        "episode_index": np.array([D.demos.episodes[i].episode_index for i in ds.index[:, 0]], np.int64),
+        "frame": ds.index[:, 1],
+        "full": ds.index[:, 2].astype(bool),
+        "phase": torch.cat(cat["phase"]).numpy(),  # (N, H)
+        "valid": torch.cat(cat["valid"]).numpy(),  # (N, H)
+        "target": torch.cat(cat["actions_raw"]).double().numpy(),  # (N, H, d_a) radians
+        "fps": np.float64(D.demos.fps),
+        "hand": np.array([] if hand is None else [hand % mcfg.d_a], np.int64),
+    }
+
+
+def noise_tensors(cfg, n, mcfg) -> dict:
+    """noise seed -> (n, H, d_a) flow noise, the same tensor for every method and seed."""
+    return {
+        s: torch.randn((n, mcfg.H, mcfg.d_a), generator=torch.Generator().manual_seed(s))
+        for s in range(cfg.noise_seed, cfg.noise_seed + cfg.noise_draws)
+    }
+
+
 def evaluate_folder(cfg: EvalConfig) -> dict:
     """Evaluate <runs>/<preset>: print the tables, write report.md, metrics.json and the plots."""
     root = run_root(cfg)
@@ -330,18 +739,11 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
     D = load_data(cfg, d)
     mcfg = trainer.model_config(cfg, D)
     check_runs(cfg, D, mcfg)
-    # 2. the full validation windows: targets in radians, one flow noise per window
+    # 2. the full validation windows: targets in radians, per noise draw one flow noise per window
     ds = D.windows("val", mcfg, full_only=True)
-    cat = {k: [] for k in ("actions_raw", "phase", "valid")}
-    for _, batch in batches(ds, cfg.batch_size):
-        for k in cat:
-            cat[k].append(batch[k])
-    t = {
-        "actions": torch.cat(cat["actions_raw"]).double().numpy(),  # (N, H, d_a) radians
-        "phase": torch.cat(cat["phase"]).numpy(),
-        "valid": torch.cat(cat["valid"]).numpy(),
-    }  # (N, H)
-    noise = torch.randn((len(ds), mcfg.H, mcfg.d_a), generator=torch.Generator().manual_seed(cfg.noise_seed))
+    W = window_arrays(cfg, D, ds, mcfg)
+    t = {"actions": W["target"], "phase": W["phase"], "valid": W["valid"]}  # (N, H, d_a) radians; (N, H)
+    noises = noise_tensors(cfg, len(ds), mcfg)
     idx = data.window_index(D.demos, D.split["val"], mcfg.H)  # (N_all, 4): episode, t, full, cross
     paper = {"full": data.PAPER_COUNTS["val_windows"], "full_cross_phase": data.PAPER_COUNTS["val_cross_windows"]}
     windows = {
@@ -352,13 +754,14 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
         "paper": paper,
     }
     print(f"evaluating {root}: {len(ds)} full validation windows, device {d.device}", flush=True)
-    # 3. planner variants, then every method x seed on the same noise
-    planners, p_full = evaluate_planners(root, cfg, ds, t, d.device, D.demos.fps)
-    actions, chunks = evaluate_actions(root, cfg, ds, t, noise, D, d.device)
+    # 3. planner variants, then every method x seed on the same noise draws
+    planners, p_full = evaluate_planners(root, cfg, ds, W, d.device)
+    draws, planner_after, chunks = evaluate_actions(root, cfg, ds, W, noises, D, d.device)
+    actions = {m: action_results(r, planner_after.get(m, {}), cfg.noise_seed) for m, r in draws.items()}
     identical = {}  # e.g. Ours-P must reproduce Original
     for m in (m for m in pp.METHOD_TABLE if m.identical_to):
-        shared = sorted(set(actions.get(m.identical_to, {})) & set(actions.get(m.name, {})))
-        same = [float(np.abs(chunks[m.name, s] - chunks[m.identical_to, s]).max()) for s in shared]
+        shared = sorted(set(draws.get(m.identical_to, {})) & set(draws.get(m.name, {})))
+        same = [float(np.abs(chunks[m.name, s] - chunks[m.identical_to, s]).max()) for s in shared]  # every draw
         identical[f"{m.name}_equals_{m.identical_to}"] = {
             "seeds": shared,
             "max_abs_difference": same,
@@ -372,10 +775,12 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
         "eval_config": asdict(cfg),
         "windows": windows,
         "planner": planners,
-        "actions": {m: {"seeds": sorted(r), "per_seed": r, "mean_spread": over_seeds(r)} for m, r in actions.items()},
+        "actions": actions,
         **identical,
-        "missing": missing_runs(root, cfg, planners, actions),
+        "missing": missing_runs(root, cfg, planners, draws),
         "paper_table1": PAPER_TABLE1,
+        "knobs": trainer.read_json(root / KNOBS) if (root / KNOBS).is_file() else None,
+        "adaptation_data": trainer.read_json(root / STUDY) if (root / STUDY).is_file() else None,
         "timings": json.loads(timings_file.read_text()) if timings_file.is_file() else {},
     }
     # 4. tables (stdout, report.md), metrics.json, plots
@@ -386,7 +791,10 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
     md = [
         f"# PhasePlan offline evaluation: `{root}`\n",
         f"Dataset `{D.root}` (fingerprint {D.fingerprint}); "
-        f"{len(ds)} full validation windows; flow noise seed {cfg.noise_seed}, the same for every method and seed.\n",
+        f"{len(ds)} full validation windows; {cfg.noise_draws} flow-noise draws (seeds "
+        f"{', '.join(map(str, noises))}), each the same for every method and seed. Table 1 and the action "
+        f"ablations: mean ± sample std over every (training seed, noise draw) result; planner metrics: over "
+        f"the training seeds.\n",
     ]
     md += [f"## {title}\n\n{body}\n" for title, body in sections]
     md += [f"![{name}]({name})\n" for name in plots]
@@ -441,9 +849,14 @@ def seeds_cell(res, m):
     return f"— run: {res['missing'][f'{m} seed0']}"
 
 
+def table_spreads(A):
+    """{method: {metric: [mean, spread]}} the tables show: the action metrics over every (seed,
+    noise draw), the planner metrics (no noise) over the seeds."""
+    return {m: {**A[m]["mean_spread"], **A[m]["mean_spread_seeds_draws"]} for m in A}
+
+
 def table1(res):
-    A = res["actions"]
-    ms = {m: A[m]["mean_spread"] for m in A}
+    ms = table_spreads(res["actions"])
     rows = [
         [
             TITLE[m],
@@ -457,9 +870,11 @@ def table1(res):
         ]
         for m, P in PAPER_TABLE1.items()
     ]
+    draws = res["eval_config"]["noise_draws"]
     notes = [
-        f"mean ± spread (sample std) over the seeds present; joint MAE in radians over the 7 joints; "
-        f"{res['windows']['full']} full validation windows, {res['windows']['full_cross_phase']} cross-phase"
+        f"mean ± spread (sample std) over the seeds present × {draws} flow-noise draws (every method on the same "
+        f"draws); joint MAE in radians over the 7 joints; {res['windows']['full']} full validation windows, "
+        f"{res['windows']['full_cross_phase']} cross-phase"
     ]
     us = pp.PROPOSED
     for ref in TABLE1_REFERENCES:
@@ -508,7 +923,7 @@ def planner_tables(res):
     for name, (folder, _, paper, _) in PLANNERS.items():
         r = P.get(name)
         if r is None:
-            rows.append([PLANNER_LABELS[name], *"————", paper, f"— run: {res['missing']['planner ' + name]}"])
+            rows.append([PLANNER_LABELS[name], *"——————", paper, f"— run: {res['missing']['planner ' + name]}"])
             continue
         timing = (
             f"{r['transition_timing_error']:.2f} ({r['transition_timing_error_s']:.2f} s)"
@@ -520,21 +935,34 @@ def planner_tables(res):
                 PLANNER_LABELS[name],
                 pct(r["accuracy"]),
                 pct(r["transition_type_accuracy"]),
+                pct(r["transition_type_accuracy_all"]),
                 timing,
+                pct(r["timing_coverage"]),
                 pct(r["macro_f1"]),
                 paper,
                 folder,
             ]
         )
         per_h.append([PLANNER_LABELS[name]] + [f"{100 * a:.1f}" for a in r["accuracy_per_h"]])
-    main = md_table(
-        ["Planner", "per-position acc", "transition-type acc", "timing error (steps)", "macro-F1", "paper", "run"], rows
-    )
+    header = [
+        "Planner",
+        "per-position acc",
+        "transition type (cross-phase)",
+        "transition type (all windows)",
+        "timing error (steps)",
+        "timing coverage",
+        "macro-F1",
+        "paper",
+        "run",
+    ]
+    main = md_table(header, rows)
     if r := P.get("full"):
         main += (
-            f"\n\n- transition metrics over the {r['transition_windows']} windows whose ground truth crosses a "
-            f"boundary; timing over the {r['timing_windows']} whose predicted transition types match; shuffled "
-            f"RGB: every window gets the head and wrist images of another validation window (a fixed permutation)"
+            f"\n\n- transition type (cross-phase) over the {r['transition_windows']} windows whose ground truth "
+            f"crosses a boundary; (all windows) over all {r['transition_windows_all']}, where a window in one phase "
+            f"must be predicted without a boundary; timing over the {r['timing_windows']} cross-phase windows whose "
+            f"predicted transition types match (timing coverage = their share); shuffled RGB: every window gets "
+            f"the head and wrist images of another validation window (a fixed permutation)"
         )
     H = len(next(iter(P.values()))["accuracy_per_h"]) if P else 0
     horizon = md_table(["Planner (accuracy %)"] + [f"h={h}" for h in range(1, H + 1)], per_h) if per_h else "—"
@@ -542,8 +970,7 @@ def planner_tables(res):
 
 
 def ablation_tables(res):
-    A = res["actions"]
-    ms = {m: A[m]["mean_spread"] for m in A}
+    ms = table_spreads(res["actions"])
     rows = [
         [
             TITLE[m],
@@ -585,7 +1012,7 @@ def ablation_tables(res):
             "Method",
             "planner",
             "per-position acc",
-            "transition-type acc",
+            "transition type (cross-phase)",
             "timing error (steps)",
             "overall joint MAE",
             "paper",
@@ -615,6 +1042,12 @@ def report_sections(res, cfg):
         ("Frozen vs unfrozen planner, after stage 2", frozen),
         ("Validation windows", counts),
     ]
+    if res.get("knobs"):
+        sections.append(
+            ("Knob sweep (held-out training episodes, never the validation split)", knob_table(res["knobs"]))
+        )
+    if res.get("adaptation_data"):
+        sections.append(("Adaptation-data study", adaptation_table(res["adaptation_data"])))
     if res["timings"]:
         rows = [
             [k, f"{v['seconds']:.1f}", v.get("device", ""), "reused" if v["reused"] else ""]
@@ -704,7 +1137,7 @@ def make_plots(root, res, t, chunks, p_full, ds, cfg):
     picks, H = example_windows(t, cfg.examples), t["phase"].shape[1]
     J = np.arange(t["actions"].shape[-1])[metrics.joint_dims(t["actions"].shape[-1])]  # joint dimensions
     joints = J[np.argsort(-t["actions"][..., J].reshape(-1, len(J)).std(0))[:3]]
-    first = {m: chunks[m, s] for m, s in sorted(chunks, key=lambda ms: -ms[1])}  # method -> its lowest seed's
+    first = {m: chunks[m, s][0] for m, s in sorted(chunks, key=lambda ms: -ms[1])}  # method -> lowest seed, draw 0
     colors = ListedColormap(["#9e9e9e", "#d62728", "#1f77b4", "#2ca02c"])  # WAIT, ACT, RELEASE, RETURN_HOME
     fig, axes = plt.subplots(
         1 + len(joints), len(picks), figsize=(3.4 * len(picks), 1.6 + 2.1 * len(joints)), squeeze=False, sharex=True
@@ -749,7 +1182,11 @@ def main(argv=None):
     """Bad input (no runs, mixed configurations, a failing stage) ends as one line, not a traceback."""
     try:
         cfg = parse_config(argv)
-        # 1. --reproduce: train what is missing, resumable; 2. evaluate what exists
+        # a study alone; else 1. --reproduce: train what is missing, resumable; 2. evaluate what exists
+        if cfg.study == "knobs":
+            return sweep_knobs(cfg)
+        if cfg.study == "adaptation-data":
+            return study_adaptation_data(cfg)
         if cfg.reproduce:
             reproduce(cfg)
         return evaluate_folder(cfg)

@@ -51,6 +51,10 @@ BASE_PARTS = ("encoder", "expert")  # E + action expert: same key names in every
 # ----------------------------------------------------------------------------- the method table
 
 
+AUX_WEIGHTS = {"histogram_kl": "hist_weight", "phase": "phase_weight"}  # auxiliary loss -> its ModelConfig weight
+KNOB_VALUES = (0.1, 0.3, 1.0, 3.0)  # the one sweep every method with an extra knob gets (evaluate.py --study knobs)
+
+
 @dataclass(frozen=True)
 class Method:
     """What a compared method has and does. The one place that knows methods by name: the
@@ -85,6 +89,12 @@ class Method:
     uses_Q: bool = False
     planner_frozen: bool = True
     aux_loss: str | None = None
+
+    @property
+    def knob(self) -> str | None:
+        """The ModelConfig field weighting the auxiliary loss: the method's one extra knob (swept)."""
+        return AUX_WEIGHTS.get(self.aux_loss)
+
     planner_run: tuple | None = None
     paper: tuple | str = ()
     identical_to: str | None = None
@@ -240,6 +250,16 @@ VOCAB = (
     "ignore",
     "target",
     "sort",
+    # the pretraining mixture's words (conveyor.MIXTURE), appended so the task's indices stay
+    "green",
+    "yellow",
+    "table",
+    "stopped",
+    "gripper",
+    "above",
+    "stay",
+    "at",
+    "position",
 )
 
 

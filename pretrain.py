@@ -1,17 +1,24 @@
 """Base-policy pretraining, the pi0.5 stand-in (paper Sec. 3.2: "All methods share the pi0.5
 initialization").
 
-The paper starts every method from one pretrained pi0.5, whose weights are not public. This
-script trains a small base policy of the same structure on the demonstrations' training
-split: the observation encoder E(o_t) -> X_t and the flow-matching action expert, with L_flow
-only (PhasePlanModel stage 0, no plan). Both PhasePlan stages start from its weights.
+The paper starts every method from one pretrained pi0.5, a generalist that never saw the
+conveyor task; its weights are not public. This script trains a small base policy of the same
+structure: the observation encoder E(o_t) -> X_t and the flow-matching action expert, with
+L_flow only (PhasePlanModel stage 0, no plan). Both PhasePlan stages start from its weights.
+
+By default (--base-data mixture) it learns from the pretraining mixture, conveyor.MIXTURE:
+instruction-conditioned tasks in the same world (other colours, places, belts, basket
+positions, hovering, holding home) that never perform the evaluated task, recorded by the same
+teleoperator into <runs>/<preset>/mixture (LeRobot v3.0, generated when missing). With
+--base-data task it learns from the task's own training split instead, the second regime
+(runs in <runs>/<preset>-taskbase).
 
 Usage:
-    python pretrain.py [--preset tiny|default|paper] [--steps N] [--device auto|cpu|cuda] [--resume]
+    python pretrain.py [--preset tiny|default|paper] [--base-data mixture|task] [--steps N] [--resume]
     torchrun --nproc_per_node=2 pretrain.py --preset tiny          # the same, DistributedDataParallel
 
 Writes <runs>/<preset>/base/ (config.json, weights.pt = E + action expert, metrics.jsonl,
-summary.json) and, once for all stages, <runs>/<preset>/split.json and normalizer.json.
+summary.json); with --base-data task also <runs>/<preset>-taskbase/split.json and normalizer.json.
 The run machinery (folders, checkpoints, DDP, the step loop) is in trainer.py.
 """
 
@@ -25,6 +32,7 @@ import phaseplan as pp
 from trainer import (
     Run,
     StageConfig,
+    base_folder,
     cli,
     config_record,
     flow_loss_on,
@@ -32,7 +40,7 @@ from trainer import (
     model_config,
     parse_config,
     prepare_data,
-    run_root,
+    prepare_mixture,
     setup_device,
     train,
 )
@@ -42,7 +50,7 @@ from trainer import (
 
 @dataclass
 class PretrainConfig(StageConfig):
-    """Base-policy pretraining (stage 0): E + action expert, L_flow, the training split."""
+    """Base-policy pretraining (stage 0): E + action expert, L_flow, on the mixture or the task's training split."""
 
 
 PRESETS = {
@@ -53,12 +61,12 @@ PRESETS = {
 
 
 def run_pretraining(cfg: PretrainConfig) -> dict:
-    """Pretrain (or reuse) <runs>/<preset>/base; returns its summary."""
-    # 1. device, dataset, split, normalizer
+    """Pretrain (or reuse) the base policy (trainer.base_folder); returns its summary."""
+    # 1. device, dataset (the mixture, or the task's), split, normalizer
     d = setup_device(cfg.device)
-    D = prepare_data(cfg, d)
+    D = prepare_mixture(cfg, d) if cfg.base_data == "mixture" else prepare_data(cfg, d)
     mcfg = model_config(cfg, D, method="original")
-    run = Run(run_root(cfg) / "base", config_record("pretrain", cfg, mcfg, D), d, cfg.resume, cfg.overwrite)
+    run = Run(base_folder(cfg), config_record("pretrain", cfg, mcfg, D), d, cfg.resume, cfg.overwrite)
     if run.finished:
         run.release()
         d.say(f"{run.folder} holds a finished base policy: reusing it (--overwrite retrains)")
@@ -80,6 +88,8 @@ def run_pretraining(cfg: PretrainConfig) -> dict:
         "stage": "pretrain",
         "steps": cfg.steps,
         **result,
+        "data": cfg.base_data,
+        "tasks": len({ep.task for ep in D.demos.episodes}),
         "train_windows": len(train_w),
         "val_full_windows": len(val_w),
     }

@@ -35,6 +35,7 @@ from trainer import (
     Run,
     StageConfig,
     StageError,
+    base_folder,
     cli,
     command,
     config_record,
@@ -64,6 +65,11 @@ class ActionsConfig(StageConfig):
     base: str = opt("", "base policy run folder ('' = <runs>/<preset>/base)")
     planner: str = opt("", "stage-1 run folder ('' = <runs>/<preset>/planner; histogram_film: planner_histogram)")
     cache: bool = opt(True, "train from X_t (and the frozen Q, p) computed once; --no-cache runs E every step")
+    aux_weight: float = opt(
+        1.0,
+        "weight of the method's auxiliary loss, its one extra knob (histogram: hist_weight, unfrozen: phase_weight)",
+    )
+    name: str = opt("", "run folder <runs>/<preset>/actions/<name>/seed<k> ('' = the method's name)")
 
 
 PRESETS = {
@@ -115,16 +121,19 @@ def build_model(cfg, mcfg, base_weights, planner_weights, device):
 
 def main(argv=None):
     cfg = parse_config(ActionsConfig, PRESETS, argv, __doc__.split("\n\n")[0])
+    knob = pp.METHODS[cfg.method].knob
+    if knob is None and cfg.aux_weight != 1.0:
+        raise StageError(f"--aux-weight: --method {cfg.method} has no auxiliary loss to weight")
     # 1. device, dataset, split, normalizer
     d = setup_device(cfg.device)
     D = prepare_data(cfg, d)
     # 2. the frozen stage-1 planner the method reads (its ablation settings carry over), the base
     planner_dir, make_planner, ablation = find_planner(cfg)
-    mcfg = model_config(cfg, D, method=cfg.method, **ablation)
+    mcfg = model_config(cfg, D, method=cfg.method, **ablation, **({knob: cfg.aux_weight} if knob else {}))
     planner_weights = (
         load_parent(planner_dir, "planner", make_planner, mcfg, PLANNER_MODEL_FIELDS, D)[1] if planner_dir else None
     )
-    base = Path(cfg.base) if cfg.base else run_root(cfg) / "base"
+    base = Path(cfg.base) if cfg.base else base_folder(cfg)
     base_weights = load_base(base, mcfg, D, command("train_planner.py", cfg) + "   (it pretrains the base first)")
     parents = {"base": parent(base), **({"planner": parent(planner_dir)} if planner_dir else {})}
     record = {
@@ -133,7 +142,9 @@ def main(argv=None):
         "planner": str(planner_dir),
         "parents": parents,
     }
-    run = Run(run_root(cfg) / "actions" / cfg.method / f"seed{cfg.seed}", record, d, cfg.resume, cfg.overwrite)
+    run = Run(
+        run_root(cfg) / "actions" / (cfg.name or cfg.method) / f"seed{cfg.seed}", record, d, cfg.resume, cfg.overwrite
+    )
     if run.finished:
         run.release()
         d.say(f"{run.folder} holds a finished run: reusing it (--overwrite retrains)")

@@ -29,6 +29,7 @@ import pretrain
 from trainer import (
     Run,
     StageConfig,
+    base_folder,
     cli,
     command,
     config_record,
@@ -138,7 +139,7 @@ def main(argv=None):
     d = setup_device(cfg.device)
     D = prepare_data(cfg, d)
     # 2. the shared base policy (pretrained first when there is none)
-    base = Path(cfg.base) if cfg.base else run_root(cfg) / "base"
+    base = Path(cfg.base) if cfg.base else base_folder(cfg)
     if not cfg.base and not is_finished(base):
         d.say(f"no finished base policy in {base}: pretraining it first ({command('pretrain.py', cfg)})")
         pretrain.run_pretraining(
@@ -148,6 +149,8 @@ def main(argv=None):
                 cfg.preset,
                 runs=cfg.runs,
                 data=cfg.data,
+                base_data=cfg.base_data,
+                holdout=cfg.holdout,
                 device=cfg.device,
                 workers=cfg.workers,
                 resume=True,

@@ -29,6 +29,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -71,6 +72,9 @@ class DataFlags:
     )
 
 
+BASE_DATA = ("mixture", "task")  # what the base policy is pretrained on (--base-data)
+
+
 @dataclass
 class StageConfig(DataFlags):
     """Fields every stage has; each script's config adds its own."""
@@ -78,6 +82,18 @@ class StageConfig(DataFlags):
     preset: str = opt("default", "model, dataset and run-folder preset", tuple(pp.PRESETS))
     runs: str = opt("runs", "root of the run folders: <runs>/<preset>/...")
     data: str = opt("", "a LeRobot dataset folder ('' = <runs>/<preset>/dataset, generated when missing)")
+    base_data: str = opt(
+        "mixture",
+        "the base policy's pretraining data: the conveyor mixture, never the task (the pi0.5 stand-in; runs in "
+        "<runs>/<preset>), or the task's own training split (runs in <runs>/<preset>-taskbase)",
+        BASE_DATA,
+    )
+    holdout: bool = opt(
+        False, "validate on held-out training episodes, never the reported validation split (the knob sweep)"
+    )
+    train_episodes: int = opt(
+        0, "adapt on only the first N episodes of the training split (0 = all; the adaptation-data study)"
+    )
     steps: int = opt(2000, "optimizer steps")
     batch_size: int = opt(32, "windows per step, summed over all processes")
     lr: float = opt(1e-3, "peak learning rate (AdamW)")
@@ -148,6 +164,9 @@ FLAG_RULES = {  # field -> (test, what it must be); checked before anything is r
     "grad_clip": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
     "workers": (lambda v: v >= 0, ">= 0"),
     "seed": (lambda v: v >= 0, ">= 0"),
+    "train_episodes": (lambda v: v >= 0, ">= 0"),
+    "aux_weight": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+    "name": (lambda v: v == "" or (re.fullmatch(r"[A-Za-z0-9_.=+-]+", v) and v.strip(".")), "a plain folder name"),
 }
 
 
@@ -288,13 +307,39 @@ def remove_stale_tmp(folder, names=None):
 
 
 def run_root(cfg) -> Path:
-    return Path(cfg.runs) / cfg.preset
+    """Where a config's runs live: <runs>/<preset> on the generalist (mixture) base,
+    <runs>/<preset>-taskbase on the task-fitted one; below either, the knob sweep's (--holdout) in
+    holdout/ and the adaptation-data study's (--train-episodes N) in train<N>/."""
+    root = Path(cfg.runs) / (
+        cfg.preset if getattr(cfg, "base_data", "mixture") == "mixture" else f"{cfg.preset}-taskbase"
+    )
+    root = root / "holdout" if getattr(cfg, "holdout", False) else root
+    return root / f"train{cfg.train_episodes}" if getattr(cfg, "train_episodes", 0) else root
+
+
+def base_folder(cfg) -> Path:
+    """The base policy a config's stages start from. The mixture's never saw the task, so every
+    run root of a preset shares one; a task-fitted base belongs to its run root's training split."""
+    if getattr(cfg, "base_data", "mixture") == "mixture":
+        return Path(cfg.runs) / cfg.preset / "base"
+    return run_root(cfg) / "base"
+
+
+def task_dataset(cfg) -> Path:
+    """The task's dataset: --data, else <runs>/<preset>/dataset (shared by every run root of the preset)."""
+    return Path(cfg.data) if cfg.data else Path(cfg.runs) / cfg.preset / "dataset"
+
+
+def mixture_dataset(cfg) -> Path:
+    return Path(cfg.runs) / cfg.preset / "mixture"
 
 
 def command(script, cfg, *extra):
     """The command line that makes a missing run, for error messages."""
     words = ["python", script, "--preset", cfg.preset, *extra]
     words += ["--runs", cfg.runs] if cfg.runs != "runs" else []
+    words += ["--base-data", cfg.base_data] if getattr(cfg, "base_data", "mixture") != "mixture" else []
+    words += ["--holdout"] if getattr(cfg, "holdout", False) else []
     return " ".join(words + (["--data", cfg.data] if cfg.data else []))
 
 
@@ -473,14 +518,16 @@ def check_fields(saved, current, names, source):
         raise StageError(f"{source} was made with {diff[0]} = {diff[1]!r}, this run has {diff[0]} = {diff[2]!r}")
 
 
-def load_parent(folder, what, make_it, mcfg, model_fields, D):
+def load_parent(folder, what, make_it, mcfg, model_fields, D, same_data=True):
     """(config record, state dict) of the finished run a stage starts from; refused when it
-    was made with other values of `model_fields` or from another dataset."""
+    was made with other values of `model_fields` or (same_data) from another dataset."""
     folder = Path(folder)
     if not is_finished(folder):
         raise StageError(f"no finished {what} in {folder}: run: {make_it}")
     record = read_json(folder / "config.json")
     check_fields(record["model"], json.loads(json.dumps(asdict(mcfg))), model_fields, f"{what} {folder}")
+    if not same_data:
+        return record, read_weights(folder / "weights.pt")
     made = {"dataset.fingerprint": record["dataset"]["fingerprint"], "normalizer": record.get("normalizer")}
     now = {"dataset.fingerprint": D.fingerprint, "normalizer": D.normalizer_sha256}
     check_fields(made, now, tuple(made), f"{what} {folder}")
@@ -502,8 +549,18 @@ BASE_MODEL_FIELDS = tuple(
 
 
 def load_base(folder, mcfg, D, make_it):
-    """E + action-expert weights of a finished base policy that fits mcfg and the dataset."""
-    return load_parent(folder, "base policy", make_it, mcfg, BASE_MODEL_FIELDS, D)[1]
+    """E + action-expert weights of a finished base policy that fits mcfg; a task-fitted base must
+    also come from this dataset and normalizer (a mixture base never saw the task's data)."""
+    record = read_json(Path(folder) / "config.json") if is_finished(folder) else {}
+    mixture = record.get("script", {}).get("base_data") == "mixture"
+    try:
+        return load_parent(folder, "base policy", make_it, mcfg, BASE_MODEL_FIELDS, D, same_data=not mixture)[1]
+    except StageError as err:
+        if not mixture:
+            raise
+        raise StageError(
+            f"{err} (the mixture base fits the conveyor world's data; on yours pass --base-data task)"
+        ) from None
 
 
 # ----------------------------------------------------------------------------- data
@@ -547,7 +604,7 @@ def shared_json(path, make, d: Dist):
 def prepare_data(cfg, d: Dist) -> Data:
     """The dataset (the preset's one generated when missing), split.json, normalizer.json."""
     dcfg = data.PRESETS[cfg.preset]
-    root = Path(cfg.data) if cfg.data else run_root(cfg) / "dataset"
+    root = task_dataset(cfg)
     made = run_root(cfg) / "split.json"
     if not cfg.data and not (root / "meta" / "info.json").is_file() and made.is_file():
         root = Path(read_json(made)["dataset"])  # the dataset this run root was made from (e.g. your own)
@@ -574,7 +631,7 @@ def prepare_data(cfg, d: Dist) -> Data:
             "val_fraction": dcfg.val_fraction,
             "split_seed": dcfg.split_seed,
             "keys": keys.to_json(),
-            **data.split_episodes(n, dcfg.val_fraction, dcfg.split_seed),
+            **split_of(n, dcfg, getattr(cfg, "holdout", False), getattr(cfg, "train_episodes", 0)),
         },
         d,
     )
@@ -601,6 +658,44 @@ def prepare_data(cfg, d: Dist) -> Data:
         fingerprint,
         file_digest(norm_file),
     )
+
+
+def split_of(n, dcfg, holdout=False, train_episodes=0) -> dict:
+    """The episode split; with `holdout`, the training split less its last len(val) episodes,
+    which become the validation part (the reported validation episodes are not used at all);
+    with `train_episodes` N, only the first N training episodes (the same validation part)."""
+    split = data.split_episodes(n, dcfg.val_fraction, dcfg.split_seed)
+    if holdout:
+        k = len(split["val"])
+        if len(split["train"]) <= k:
+            raise StageError(f"--holdout needs more than {2 * k} episodes, the dataset has {n}")
+        split = {"train": split["train"][:-k], "val": split["train"][-k:], "unused_val": split["val"]}
+    if train_episodes:
+        if train_episodes > len(split["train"]):
+            raise StageError(f"--train-episodes {train_episodes}: the training split has {len(split['train'])}")
+        split = {**split, "train": split["train"][:train_episodes], "unused_train": split["train"][train_episodes:]}
+    return split
+
+
+def prepare_mixture(cfg, d: Dist) -> Data:
+    """The pretraining mixture (generated when missing): unlabelled, its own episode split and
+    normalizer (kept in the base's config.json, as a pretrained model carries its own)."""
+    dcfg = data.PRESETS[cfg.preset]
+    root = mixture_dataset(cfg)
+    if d.main and not (root / "meta" / "info.json").is_file():
+        n, tasks = dcfg.mixture_episodes, len(data.MIXTURE)
+        print(f"no pretraining mixture in {root}: generating it ({n} episodes of {tasks} tasks)")
+        data.generate_dataset(root, dcfg, overwrite=True, mixture=True)
+    d.barrier()
+    keys = data.DataKeys()  # recorded by data.py: the default features, images as stored
+    key = (str(root.resolve()), keys)
+    if key not in _DEMOS:
+        _DEMOS[key] = data.load_unlabelled(root, keys), dataset_fingerprint(root)
+    demos, fingerprint = _DEMOS[key]
+    split = data.split_episodes(len(demos.episodes), dcfg.val_fraction, dcfg.split_seed)
+    norm = data.QuantileNormalizer.fit(demos, split["train"])
+    digest = hashlib.sha256(json.dumps(norm.to_json(), sort_keys=True).encode()).hexdigest()
+    return Data(root, demos, split, norm, dcfg, fingerprint, digest)
 
 
 def data_keys(cfg, root, split_file) -> data.DataKeys:

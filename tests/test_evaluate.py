@@ -1,10 +1,13 @@
 """evaluate.py on the tiny preset (paper Sec. 3.2, 4): --reproduce of every method, the report
-and its files, Table 1's Ours-P = Original, spreads over seeds, shared noise, missing runs, bad input."""
+and its files, Table 1's Ours-P = Original, spreads over seeds and noise draws, shared noise,
+predictions.npz, missing runs, bad input."""
 
 import json
 import math
 import shutil
+import statistics
 
+import numpy as np
 import pytest
 import torch
 
@@ -19,8 +22,8 @@ def metrics(root):
 
 def test_reproduce_writes_report_metrics_and_plots(reproduced):
     root, stdout = reproduced
-    jobs = 2 + 2 + 1 + len(pp.METHODS)  # base, planner, 2 planner ablations, planner_histogram, every method
-    assert "[1/" in stdout and f"[{jobs}/{jobs}]" in stdout and "Table 1" in stdout  # progress, then tables
+    stage1, methods = 2 + 2 + 1, len(pp.METHODS)  # base, planner, 2 planner ablations, planner_histogram; methods
+    assert f"[{stage1}/{stage1}]" in stdout and f"[{methods}/{methods}]" in stdout and "Table 1" in stdout
     for name in ("report.md", "metrics.json", "accuracy_vs_horizon.png", "confusion_planner.png", "examples.png"):
         assert (root / name).stat().st_size > 0, name
     report = (root / "report.md").read_text()
@@ -34,6 +37,7 @@ def test_reproduce_writes_report_metrics_and_plots(reproduced):
 def test_ours_p_row_equals_original_exactly(reproduced):
     m = metrics(reproduced[0])["actions"]
     assert m["ours_p"]["mean_spread"] == m["original"]["mean_spread"]
+    assert m["ours_p"]["mean_spread_seeds_draws"] == m["original"]["mean_spread_seeds_draws"]
     assert metrics(reproduced[0])["ours_p_equals_original"] == {
         "seeds": [0],
         "max_abs_difference": [0.0],
@@ -85,6 +89,8 @@ def test_spread_over_seeds_is_the_sample_std(reproduced, tmp_path):
         a, b = m["per_seed"]["0"][key], m["per_seed"]["1"][key]
         mean, spread = m["mean_spread"][key]
         assert mean == pytest.approx((a + b) / 2) and spread == pytest.approx(abs(a - b) / math.sqrt(2))
+        x = [m["per_draw"][s][d][key] for s in ("0", "1") for d in ("0", "1", "2")]  # 2 seeds x 3 draws
+        assert m["mean_spread_seeds_draws"][key] == pytest.approx([statistics.mean(x), statistics.stdev(x)])
     assert m["mean_spread"]["joint_mae"][1] > 0  # two seeds do differ
 
 
@@ -105,6 +111,79 @@ def test_every_method_and_seed_samples_the_same_noise(reproduced, tmp_path, monk
     assert first.std() > 0.5  # real Gaussian noise
     for method, chunks in seen.items():
         assert torch.equal(torch.cat(chunks), first), method
+    # three draws, one after the other: the tensors of seeds noise_seed, noise_seed + 1, noise_seed + 2
+    N = metrics(root)["windows"]["full"]
+    draws = first.reshape(3, N, *first.shape[1:])
+    for d in range(3):
+        assert torch.equal(draws[d], torch.randn(draws[d].shape, generator=torch.Generator().manual_seed(d)))
+    assert not torch.equal(draws[0], draws[1])
+
+
+def test_spread_over_seeds_and_noise_draws_is_the_sample_std(reproduced):
+    """One seed x 3 noise draws: Table 1's mean ± spread is the sample std over the 3 draws, and
+    the first draw is what per_seed (and the recorded checksums) hold."""
+    m = metrics(reproduced[0])
+    assert m["eval_config"]["noise_draws"] == 3 and m["eval_config"]["noise_seed"] == 0
+    report = (reproduced[0] / "report.md").read_text()
+    for method, r in m["actions"].items():
+        assert r["noise_seeds"] == [0, 1, 2] and list(r["per_draw"]["0"]) == ["0", "1", "2"]
+        for key in evaluate.ACTION_COLUMNS:
+            x = [r["per_draw"]["0"][d][key] for d in ("0", "1", "2")]
+            assert r["mean_spread_seeds_draws"][key] == pytest.approx([statistics.mean(x), statistics.stdev(x)])
+            assert x[0] == r["per_seed"]["0"][key] and r["mean_spread"][key] == [x[0], 0.0]
+        assert r["mean_spread_seeds_draws"]["joint_mae"][1] > 0, method  # the draws do differ
+    mean, spread = m["actions"][pp.PROPOSED]["mean_spread_seeds_draws"]["joint_mae"]
+    row = next(ln for ln in report.splitlines() if ln.startswith(f"| {pp.METHODS[pp.PROPOSED].title} "))
+    assert f"{mean:.6f} ± {spread:.6f}" in row
+    assert "× 3 flow-noise draws" in report and "over every (training seed, noise draw) result" in report
+
+
+def test_predictions_npz_recompute_metrics_json(reproduced):
+    """Every evaluated run folder holds its validation predictions; metrics.py recomputes from them
+    exactly the numbers of metrics.json."""
+    root, m = reproduced[0], metrics(reproduced[0])
+    N, H = m["windows"]["full"], 16
+    for name, (folder, shuffled, _, _) in evaluate.PLANNERS.items():
+        path = evaluate.predictions_file(root / folder, shuffled)
+        with np.load(path) as f:
+            assert f["p"].shape == (N, H, 4) and f["phase"].shape == f["valid"].shape == (N, H)
+            assert ("perm" in f.files) == shuffled and "actions" not in f.files
+        again = evaluate.jsonable(evaluate.metrics_from_predictions(path)["phase"])
+        assert again == {k: v for k, v in m["planner"][name].items() if k not in ("run", "shuffled_rgb")}, name
+    for method in pp.METHOD_TABLE:
+        path = root / "actions" / method.name / "seed0" / "predictions.npz"
+        with np.load(path) as f:
+            assert f["actions"].shape == (3, N, H, 8) and f["target"].shape == (N, H, 8)
+            assert f["noise_seeds"].tolist() == [0, 1, 2] and f["full"].all() and f["hand"].tolist() == [7]
+            assert set(np.unique(f["target"][..., 7])) <= {0.0, 1.0}  # unnormalized: the hand command is 0/1
+            assert len({(e, t) for e, t in zip(f["episode"], f["frame"])}) == N  # one window per (episode, t)
+            assert ("p" in f.files) == (method.name in evaluate.WITH_PLANNER)
+        again = evaluate.jsonable(evaluate.metrics_from_predictions(path))
+        r = m["actions"][method.name]
+        assert again["actions"] == r["per_draw"]["0"], method.name
+        if "phase" in again:
+            assert {f"planner_{k}": again["phase"][k] for k in evaluate.PLANNER_KEYS} == {
+                k: v for k, v in r["per_seed"]["0"].items() if k.startswith("planner_")
+            }
+    assert not list(root.rglob("*.npz.tmp"))  # written through a rename
+
+
+def test_report_names_the_new_planner_columns_and_the_oracle_input(reproduced):
+    m, report = metrics(reproduced[0]), (reproduced[0] / "report.md").read_text()
+    full = m["planner"]["full"]
+    assert full["timing_coverage"] == full["timing_windows"] / full["transition_windows"]
+    cells = lambda ln: [c.strip() for c in ln.split("|")]  # noqa: E731
+    header = cells(next(ln for ln in report.splitlines() if ln.startswith("| Planner ")))
+    row = cells(next(ln for ln in report.splitlines() if ln.startswith(f"| {evaluate.PLANNER_LABELS['full']} ")))
+    shown = dict(zip(header, row))
+    assert shown["transition type (cross-phase)"] == evaluate.pct(full["transition_type_accuracy"])
+    assert shown["transition type (all windows)"] == evaluate.pct(full["transition_type_accuracy_all"])
+    assert shown["timing coverage"] == evaluate.pct(full["timing_coverage"])
+    for method in pp.METHOD_TABLE:  # the row of a method that reads the labels says so
+        says = "(reads the ground-truth future labels)" in evaluate.TITLE[method.name]
+        assert says == method.needs_ground_truth, method.name
+        if method.needs_ground_truth:
+            assert f"| {evaluate.TITLE[method.name]} " in report
 
 
 def test_missing_run_row_shows_the_command(reproduced, tmp_path):
@@ -148,3 +227,45 @@ def test_mixed_configurations_are_refused(folder, section, field, value, reprodu
     (root / folder / "config.json").write_text(json.dumps(config))
     with pytest.raises(SystemExit, match=rf"{folder} was made with {section}.{field} = {value!r}, but .*split.json"):
         evaluate.main(["--preset", "tiny", "--runs", str(tmp_path), "--device", "cpu"])
+
+
+def test_knob_sweep_scores_on_held_out_training_episodes_and_table1_uses_the_choice(reproduced):
+    root = reproduced[0]
+    knobs = json.loads((root / "knobs.json").read_text())
+    split, held = (json.loads((r / "split.json").read_text()) for r in (root, root / "holdout"))
+    assert knobs["scored_on"]["episodes"] == held["val"]
+    assert not set(held["val"]) & set(split["val"]) and set(held["val"]) <= set(split["train"])
+    assert sorted(held["train"] + held["val"]) == sorted(split["train"])
+    assert set(knobs["methods"]) == {m.name for m in pp.METHOD_TABLE if m.knob}
+    for m, r in knobs["methods"].items():
+        scores = {float(v): s["joint_mae"] for v, s in r["scores"].items()}
+        assert set(scores) == set(pp.KNOB_VALUES) and r["chosen"] == min(scores, key=scores.get)
+        config = json.loads((root / "actions" / m / "seed0" / "config.json").read_text())
+        assert config["model"][pp.METHODS[m].knob] == r["chosen"]  # Table 1's run trained at the choice
+        # the score is the held-out run's own predictions, recomputed
+        name = f"{m}-{r['knob']}-{r['chosen']:g}"
+        again = evaluate.metrics_from_predictions(root / "holdout" / "actions" / name / "seed0" / "predictions.npz")
+        assert np.mean([x["joint_mae"] for x in again["actions"].values()]) == scores[r["chosen"]]
+    assert "Knob sweep" in (root / "report.md").read_text()
+
+
+def test_adaptation_data_study_gaps_are_paired_differences(reproduced, tmp_path):
+    shutil.copytree(reproduced[0], tmp_path / "tiny")
+    root = tmp_path / "tiny"
+    argv = ["--preset", "tiny", "--runs", str(tmp_path), "--device", "cpu", "--seeds", "1", "--sizes", "2,99"]
+    res = evaluate.main([*argv, "--study", "adaptation-data"])
+    split, part = (json.loads((r / "split.json").read_text()) for r in (root, root / "train2"))
+    assert res["sizes"] == [2, len(split["train"])]  # sizes beyond the split are dropped; the whole split last
+    assert part["train"] == split["train"][:2] and part["val"] == split["val"]
+    for row, r in zip(res["rows"], (root / "train2", root)):
+        pred = {
+            m: evaluate.metrics_from_predictions(r / "actions" / m / "seed0" / "predictions.npz")["actions"]
+            for m in ("original", "phaseplan")
+        }
+        for k in ("joint_mae", "hand_accuracy"):
+            gaps = [pred["phaseplan"][z][k] - pred["original"][z][k] for z in pred["original"]]
+            assert row[f"gap.{k}"][0] == pytest.approx(np.mean(gaps), abs=1e-12)
+            assert row[f"gap.{k}"][1] == pytest.approx(np.std(gaps, ddof=1), abs=1e-12)
+    assert (root / "adaptation_data.png").stat().st_size > 0 and "gap" in (root / "adaptation_data.md").read_text()
+    with pytest.raises(SystemExit, match="--sizes"):
+        evaluate.main([*argv[:-1], "ten", "--study", "adaptation-data"])
