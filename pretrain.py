@@ -64,6 +64,8 @@ def run_pretraining(cfg: PretrainConfig) -> dict:
     """Pretrain (or reuse) the base policy (trainer.base_folder); returns its summary."""
     # 1. device, dataset (the mixture, or the task's), split, normalizer
     d = setup_device(cfg.device)
+    if cfg.base_data == "mixture" and cfg.data:
+        d.say(f"pretraining on the mixture: --data {cfg.data} is what stages 1 and 2 adapt on, not read here")
     D = prepare_mixture(cfg, d) if cfg.base_data == "mixture" else prepare_data(cfg, d)
     mcfg = model_config(cfg, D, method="original")
     run = Run(base_folder(cfg), config_record("pretrain", cfg, mcfg, D), d, cfg.resume, cfg.overwrite)

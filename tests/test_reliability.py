@@ -294,12 +294,17 @@ def test_a_nan_loss_before_any_checkpoint_says_so(dataset, tmp_path, monkeypatch
 
 def test_stale_tmp_files_are_removed_by_the_next_run(dataset, tmp_path):
     """A write killed between the temporary file and the rename leaves *.tmp; the stage's next run
-    (here one that reuses the finished run and writes nothing) removes them."""
+    (here one that reuses the finished run and writes nothing) removes them. The task-fitted base
+    also owns its run root's normalizer.json."""
+    task = ["--base-data", "task"]
     pretrain.main(flags(tmp_path, dataset))
+    pretrain.main(flags(tmp_path, dataset, *task))
     (tmp_path / "tiny" / "base" / "weights.pt.tmp").write_bytes(b"half a file")
-    (tmp_path / "tiny" / "normalizer.json.tmp").write_text("{")
+    (tmp_path / "tiny-taskbase" / "base" / "weights.pt.tmp").write_bytes(b"half a file")
+    (tmp_path / "tiny-taskbase" / "normalizer.json.tmp").write_text("{")
     pretrain.main(flags(tmp_path, dataset))
-    assert not list((tmp_path / "tiny").rglob("*.tmp"))
+    pretrain.main(flags(tmp_path, dataset, *task))
+    assert not list(tmp_path.rglob("*.tmp"))
 
 
 # ---- the dataset: paths stay inside it; errors are one line -----------------------------------
@@ -328,5 +333,6 @@ def test_a_dataset_error_in_a_training_script_is_one_line(dataset, tmp_path):
     root = tmp_path / "ds"
     shutil.copytree(dataset, root)
     (root / "meta" / "stats.json").write_text("{broken")
-    for script in (["pretrain.py"], ["train_planner.py"], ["train_actions.py"], ["evaluate.py", "--reproduce"]):
+    stages = (["pretrain.py", "--base-data", "task"], ["train_planner.py"], ["train_actions.py"])  # the mixture base
+    for script in (*stages, ["evaluate.py", "--reproduce"]):  # reads no --data: pretrain.py is tried on the task
         one_line_error(run([*script, *flags(tmp_path / "runs", root)], timeout=120), "stats.json")
