@@ -15,6 +15,9 @@ This file builds that world in code and a scripted teleoperator that solves it:
                                       fumble_rate, some episodes miss the first grasp on
                                       purpose and recover (recovery demonstrations)
   * ``run_expert_episode``            one teleoperated episode, optionally recorded
+  * ``TASK``, ``MIXTURE``             the evaluated task, and the instruction-conditioned tasks
+                                      of the base policy's pretraining mixture (other colours,
+                                      places, belts; never the red package into the basket)
 
 The first file of the pipeline: data.py records its episodes, simulate.py runs trained
 policies in it. It imports nothing of the project.

@@ -5,7 +5,10 @@ Table 1, Sec. 4.3 ablations).
 Usage:
     python evaluate.py [--preset tiny|default|paper] [--runs runs] [--device auto|cpu|cuda]
     python evaluate.py --reproduce [--preset tiny|default|paper] [--seeds 3]
-        [--methods original,histogram,...] [--no-planner-ablations]
+        [--methods original,histogram,...] [--no-planner-ablations] [--sizes 10,30]
+    python evaluate.py --base-data task [--reproduce]      # the task-fitted regime, <runs>/<preset>-taskbase
+    python evaluate.py --study knobs                       # each extra knob swept on held-out training episodes
+    python evaluate.py --study adaptation-data --sizes 10,30   # PhasePlan - Original vs adaptation episodes
 
 The first evaluates whatever finished runs <runs>/<preset> holds, on the full windows of the
 validation split of <runs>/<preset>/split.json (metrics in radians, normalizer.json's
@@ -14,7 +17,8 @@ shared by every method and seed). The second first
 trains what the tables need and is missing, by calling pretrain.py, train_planner.py and
 train_actions.py with --resume (finished runs are reused): the dataset, the base policy, the
 planner and its ablations (planner_interactive, planner_state_language, planner_histogram),
-then every method x seeds 0..seeds-1; each stage's wall time goes to timings.json.
+the knob sweep (knobs.json), every method x seeds 0..seeds-1 (a method with an extra knob at
+the sweep's choice), then the adaptation-data study; each stage's wall time goes to timings.json.
 
 Prints Table 1 (with the paper's numbers beside ours), the planner table (full inputs,
 state + language, shuffled RGB, interactive queries; accuracy per horizon h), the action

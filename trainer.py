@@ -9,6 +9,10 @@ runs with load_run.
     StageConfig, parse_config, make_config   fields every stage has, presets, command-line flags
     setup_device                             --device auto|cpu|cuda; torchrun -> DDP (gloo / NCCL)
     prepare_data, model_config               dataset (generated when missing), split, normalizer
+    prepare_mixture                          the base policy's pretraining mixture (unlabelled)
+    run_root, base_folder, split_of          where runs live: <runs>/<preset> (generalist base),
+                                             <preset>-taskbase (task-fitted base), holdout/ and
+                                             train<N>/ below (the knob sweep, the data study)
     Run, load_parent, load_base              run folders, checkpoints, configuration checks
     Windows, make_windows                    batches of windows; E's outputs precomputed once
     train, flow_loss_on                      the step loop; validation flow loss
