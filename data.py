@@ -578,6 +578,16 @@ def load_unlabelled(root: str | Path, keys: DataKeys = DataKeys()) -> Demonstrat
     )
 
 
+def phase_position_counts(demos: Demonstrations, episodes: list[int], H: int, K: int) -> np.ndarray:
+    """(K,) how many valid positions of the training windows carry each phase label: frame j of an
+    episode is position h of the windows t = j - h + 1 >= 0, so it counts min(j, H - 1) + 1 times."""
+    counts = np.zeros(K, np.int64)
+    for i in episodes:
+        lab = demos.labels[i]
+        np.add.at(counts, lab, np.minimum(np.arange(len(lab)), H - 1) + 1)
+    return counts
+
+
 def split_episodes(n_episodes: int, val_fraction: float = 0.1, seed: int = 0) -> dict[str, list[int]]:
     """Episode-level split fixed by `seed`: about `val_fraction` of the episodes (at least one
     when there are two or more) go to validation. Returns positions into the episode list."""

@@ -92,9 +92,9 @@ class EvalConfig(trainer.DataFlags):
     )
     study: str = opt(
         "",
-        "run one study and stop: knobs (each extra knob swept on held-out training episodes) or adaptation-data "
-        "(PhasePlan - Original against the number of adaptation episodes)",
-        ("", "knobs", "adaptation-data"),
+        "run one study and stop: knobs (each extra knob swept on held-out training episodes), adaptation-data "
+        "(PhasePlan - Original against the number of adaptation episodes) or design (the paper's design studies)",
+        ("", "knobs", "adaptation-data", "design"),
     )
     sizes: str = opt("10,25,50", "adaptation-data: training-episode counts, besides the whole training split")
     seeds: int = opt(3, "stage-2 seeds 0..seeds-1 that --reproduce trains and the report expects")
@@ -228,8 +228,9 @@ def reproduce(cfg: EvalConfig):
         for s in range(cfg.seeds)
     ]
     run_jobs(root, method_jobs, timings)
-    # 4. the adaptation-data study (its runs in train<N>/; the whole split's are the ones above)
+    # 4. the adaptation-data study (its runs in train<N>/; the whole split's are the ones above), the design studies
     study_adaptation_data(cfg)
+    study_design(cfg)
 
 
 def knob_flag(method, chosen) -> list[str]:
@@ -239,7 +240,7 @@ def knob_flag(method, chosen) -> list[str]:
 
 # ---- Studies: the knob sweep (fair baselines) and adaptation data -------------------------------
 
-KNOBS, STUDY = "knobs.json", "adaptation_data.json"  # in the run root
+KNOBS, STUDY, DESIGN = "knobs.json", "adaptation_data.json", "design_studies.json"  # in the run root
 
 
 def stage_config(cfg: EvalConfig, **fields) -> trainer.StageConfig:
@@ -464,6 +465,77 @@ def plot_adaptation(path, res):
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+DESIGN_METRICS = ("release_hand_accuracy", "joint_mae", "cross_phase_joint_mae")
+
+
+def study_design(cfg: EvalConfig) -> dict:
+    """The paper's design studies (Sec. 4.3), on the default base, Table 1's windows, noise draws
+    and budget, seeds 0..seeds-1. Inverse-phase-frequency weighting: PhasePlan trained with
+    --phase-weighting inverse_frequency (actions/phaseplan-ipf/) against Table 1's PhasePlan;
+    hand accuracy at the RELEASE positions, overall and cross-phase joint MAE, mean ± sample std
+    over seeds x draws. Writes <root>/design_studies.json and design_studies.md."""
+    root, flags, d = run_root(cfg), stage_flags(cfg), trainer.setup_device(cfg.device)
+    name, seeds = f"{pp.PROPOSED}-ipf", range(cfg.seeds)
+    variants = {"without": pp.PROPOSED, "with": name}
+    jobs = [("planner", train_planner.main, flags)]
+    for variant, folder in variants.items():
+        extra = ["--phase-weighting", "inverse_frequency", "--name", name] if variant == "with" else []
+        jobs += [
+            (
+                f"actions/{folder}/seed{s}",
+                train_actions.main,
+                flags + ["--method", pp.PROPOSED, "--seed", str(s), *extra],
+            )
+            for s in seeds
+        ]
+    run_jobs(root, jobs, Timings(root, str(d.device)))
+    D = trainer.prepare_data(stage_config(cfg), d)
+    folders = {(v, s): root / "actions" / f / f"seed{s}" for v, f in variants.items() for s in seeds}
+    scores = score_runs(cfg, D, folders.values())
+    rows = {
+        v: {
+            k: list(metrics.mean_and_spread([x[k] for s in seeds for x in scores[str(folders[v, s])].values()]))
+            for k in DESIGN_METRICS
+        }
+        for v in variants
+    }
+    weights = trainer.read_json(folders["with", 0] / "summary.json")["phase_weights"]
+    result = {"inverse_frequency": {"rows": rows, "phase_weights": weights, "seeds": list(seeds)}}
+    result["inverse_frequency"]["noise_draws"] = cfg.noise_draws
+    trainer.atomic_write(result, root / DESIGN)
+    (root / "design_studies.md").write_text(design_table(result) + "\n")
+    print(design_table(result))
+    return result
+
+
+def design_table(res) -> str:
+    r = res["inverse_frequency"]["rows"]
+    rel = 100 * (r["with"]["joint_mae"][0] / r["without"]["joint_mae"][0] - 1)
+
+    def ms(x, scale=1.0, digits=6, unit=""):
+        return f"{scale * x[0]:.{digits}f} ± {scale * x[1]:.{digits}f}{unit}"
+
+    rows = [
+        [
+            f"inverse-phase-frequency weighting, {v}",
+            ms(r[v]["release_hand_accuracy"], 100, 2, "%"),
+            ms(r[v]["joint_mae"]),
+            ms(r[v]["cross_phase_joint_mae"]),
+            paper,
+        ]
+        for v, paper in (("without", "82.6% RELEASE hand"), ("with", "84.3% RELEASE hand, joint MAE +1.3%"))
+    ]
+    w = ", ".join(f"{p} {x:.2f}" for p, x in zip(data.PHASES, res["inverse_frequency"]["phase_weights"]))
+    note = (
+        f"\n\nPhasePlan with each valid position's flow loss weighted by its phase's inverse frequency in the "
+        f"training windows (weights {w}; mean 1) vs without; overall joint MAE {rel:+.1f}%. Mean ± sample std over "
+        f"{len(res['inverse_frequency']['seeds'])} seeds x {res['inverse_frequency']['noise_draws']} noise draws. "
+        f"Box-level attention supervision (the other design study): not implemented yet."
+    )
+    header = ["design study", "hand accuracy at RELEASE", "overall joint MAE", "cross-phase joint MAE", "paper"]
+    return md_table(header, rows) + note
 
 
 # ---- Inputs: the validation split's full windows, run folders, models ---------------------------
@@ -785,6 +857,7 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
         "paper_table1": PAPER_TABLE1,
         "knobs": trainer.read_json(root / KNOBS) if (root / KNOBS).is_file() else None,
         "adaptation_data": trainer.read_json(root / STUDY) if (root / STUDY).is_file() else None,
+        "design_studies": trainer.read_json(root / DESIGN) if (root / DESIGN).is_file() else None,
         "timings": json.loads(timings_file.read_text()) if timings_file.is_file() else {},
     }
     # 4. tables (stdout, report.md), metrics.json, plots
@@ -1052,6 +1125,8 @@ def report_sections(res, cfg):
         )
     if res.get("adaptation_data"):
         sections.append(("Adaptation-data study", adaptation_table(res["adaptation_data"])))
+    if res.get("design_studies"):
+        sections.append(("Design studies", design_table(res["design_studies"])))
     if res["timings"]:
         rows = [
             [k, f"{v['seconds']:.1f}", v.get("device", ""), "reused" if v["reused"] else ""]
@@ -1191,6 +1266,8 @@ def main(argv=None):
             return sweep_knobs(cfg)
         if cfg.study == "adaptation-data":
             return study_adaptation_data(cfg)
+        if cfg.study == "design":
+            return study_design(cfg)
         if cfg.reproduce:
             reproduce(cfg)
         return evaluate_folder(cfg)

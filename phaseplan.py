@@ -662,10 +662,25 @@ def flow_interpolate(A, eps, tau):
     return x_tau, u_t
 
 
-def flow_loss(v_t, u_t, valid):
-    """L_flow = mean over valid positions (and action dims) of ||v_θ(x_tau, tau, o_t) - u_t||^2."""
+def flow_loss(v_t, u_t, valid, w=None):
+    """L_flow = mean over valid positions (and action dims) of ||v_θ(x_tau, tau, o_t) - u_t||^2;
+    with w (B, H), each position's term weighted by w (still divided by the number of valid
+    positions, so weights of mean 1 keep the loss's scale and move its share between positions)."""
     err = (v_t - u_t).pow(2).mean(-1)  # (B, H)
+    err = err if w is None else err * w
     return torch.where(valid, err, torch.zeros_like(err)).sum() / valid.sum().clamp_min(1)
+
+
+def inverse_frequency_weights(counts) -> torch.Tensor:
+    """Inverse-phase-frequency weights (paper Sec. 4.3): w_k = (1 / f_k) / K', f_k = counts_k / sum(counts)
+    the share of valid training positions labelled k, K' the number of phases present (absent
+    phases get 0). Then sum_k f_k w_k = 1: the mean weight over the training positions is 1."""
+    counts = torch.as_tensor(counts, dtype=torch.float64)
+    f = counts / counts.sum()
+    present = f > 0
+    w = torch.zeros_like(f)
+    w[present] = 1.0 / (f[present] * present.sum())
+    return w.float()
 
 
 def euler_sample(velocity, eps, num_steps=10):
@@ -715,6 +730,7 @@ class PhasePlanModel(nn.Module):
             self.hist_planner = OrderedPlanner(cfg, n_queries=1) if m.planner == "window_histogram" else None
             self.hist_aux = mlp(D, D, cfg.n_phases) if m.aux_loss == "histogram_kl" else None
             self.plan_cond = PlanConditioner(cfg, m.uses_Q) if m.conditions is not None else None
+        self.phase_weights = None  # (K,) stage-2 flow-loss weight per phase (inverse_frequency_weights), or None
 
     # -- parameter groups and weights
     def trainable_parts(self, stage):
@@ -819,7 +835,10 @@ class PhasePlanModel(nn.Module):
             plan = self.planner(X_t, X_mask) if connected else None  # Eq. (3); ours_p: not connected
         gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan) if stage == 2 else (None, None)
         v_t, x = self.expert(x_tau, tau, self.expert.prefix_kv(X_t), X_mask, gamma, beta)
-        L_flow = flow_loss(v_t, u_t, valid)
+        w = None  # --phase-weighting: each position's flow term weighted by its phase's weight
+        if stage == 2 and self.phase_weights is not None:
+            w = self.phase_weights.to(v_t.device)[z.clamp_min(0)]  # (B, H)
+        L_flow = flow_loss(v_t, u_t, valid, w)
         out = {"flow": L_flow}
         loss = L_flow
         if stage == 2 and m.aux_loss == "histogram_kl":

@@ -70,6 +70,12 @@ class ActionsConfig(StageConfig):
         "weight of the method's auxiliary loss, its one extra knob (histogram: hist_weight, unfrozen: phase_weight)",
     )
     name: str = opt("", "run folder <runs>/<preset>/actions/<name>/seed<k> ('' = the method's name)")
+    phase_weighting: str = opt(
+        "none",
+        "each valid position's flow loss weighted by the inverse frequency of its phase label in the training "
+        "windows, mean weight 1 (inverse_frequency; the paper's design study, Sec. 4.3), or not (none)",
+        ("none", "inverse_frequency"),
+    )
 
 
 PRESETS = {
@@ -150,6 +156,12 @@ def main(argv=None):
         d.say(f"{run.folder} holds a finished run: reusing it (--overwrite retrains)")
         return run.summary()
     model = build_model(cfg, mcfg, base_weights, planner_weights, d.device)
+    if cfg.phase_weighting == "inverse_frequency":
+        counts = data.phase_position_counts(D.demos, D.split["train"], mcfg.H, mcfg.n_phases)
+        model.phase_weights = pp.inverse_frequency_weights(counts)  # (K,), sum_k f_k w_k = 1
+        d.say(
+            f"phase weights (inverse frequency) {model.phase_weights.tolist()} from position counts {counts.tolist()}"
+        )
     # 3. X_t = E(o_t) and the frozen plan (Q_{t,h}, p_{t,h}) of every window, once
     t0 = time.perf_counter()
     train_w = make_windows(model, D, mcfg, 2, d, cfg.cache)
@@ -173,6 +185,7 @@ def main(argv=None):
         **result,
         "cache": cfg.cache,
         "cache_s": cache_s,
+        "phase_weights": None if model.phase_weights is None else model.phase_weights.tolist(),
         "train_windows": len(train_w),
         "val_full_windows": len(val_w),
     }

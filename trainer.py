@@ -495,9 +495,17 @@ class Run:
         self.release()
 
 
+# Script fields added after runs were made, with the value that makes what such a run made: a saved
+# run without the field is the same run as one with it at this value.
+ADDED_FIELDS = {"phase_weighting": "none"}
+
+
 def diff_of(saved, current, ignore=()):
     """The first difference (field, saved, current) between what two runs were made from, or None."""
     a, b = comparable(saved), comparable(current)
+    for k, v in ADDED_FIELDS.items():
+        if k not in a["script"] and b["script"].get(k) == v:
+            a["script"][k] = v
     for k in ignore:
         a["script"].pop(k, None)
         b["script"].pop(k, None)

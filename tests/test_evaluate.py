@@ -269,3 +269,16 @@ def test_adaptation_data_study_gaps_are_paired_differences(reproduced, tmp_path)
     assert (root / "adaptation_data.png").stat().st_size > 0 and "gap" in (root / "adaptation_data.md").read_text()
     with pytest.raises(SystemExit, match="--sizes"):
         evaluate.main([*argv[:-1], "ten", "--study", "adaptation-data"])
+
+
+def test_design_study_compares_weighted_and_plain_phaseplan_on_the_same_draws(reproduced):
+    root = reproduced[0]
+    res = json.loads((root / "design_studies.json").read_text())["inverse_frequency"]
+    for variant, folder in (("without", "phaseplan"), ("with", "phaseplan-ipf")):
+        pred = evaluate.metrics_from_predictions(root / "actions" / folder / "seed0" / "predictions.npz")["actions"]
+        for k in ("release_hand_accuracy", "joint_mae"):
+            values = [x[k] for x in pred.values()]
+            assert res["rows"][variant][k] == pytest.approx([np.mean(values), np.std(values, ddof=1)], abs=1e-12)
+    config = json.loads((root / "actions" / "phaseplan-ipf" / "seed0" / "config.json").read_text())
+    assert config["script"]["phase_weighting"] == "inverse_frequency" and len(res["phase_weights"]) == 4
+    assert "Design studies" in (root / "report.md").read_text()

@@ -3,7 +3,9 @@
 import copy
 import os
 import sys
+import types
 
+import numpy as np
 import pytest
 import torch
 
@@ -405,3 +407,34 @@ def test_the_plan_path_learns_what_the_actions_need():
         fit(model, 2, 100)
         mae[method] = (model.sample_actions(test, noise=eps) - test["actions"]).abs().mean().item()
     assert mae["phaseplan"] < 0.5 * mae["original"] and mae["oracle"] < 0.5 * mae["original"], mae
+
+
+def test_inverse_frequency_weights_have_mean_one_and_raise_a_rare_phase():
+    counts = torch.tensor([600, 300, 100, 0])  # WAIT, ACT, RELEASE (rare), RETURN_HOME absent
+    w = pp.inverse_frequency_weights(counts)
+    f = counts / counts.sum()
+    assert float((f * w).sum()) == pytest.approx(1.0) and w[3] == 0 and w[2] > w[1] > w[0]
+    # positions labelled in exactly these proportions, every position's squared error 1
+    z = torch.repeat_interleave(torch.arange(4), counts).reshape(50, 20)  # (B, H)
+    valid = torch.ones_like(z, dtype=torch.bool)
+    u_t = torch.zeros(50, 20, 8)
+    weights = w[z]
+    assert float(pp.flow_loss(torch.ones_like(u_t), u_t, valid, weights)) == pytest.approx(1.0)  # the scale stays
+    rare = (z == 2)[..., None].float()  # error only on the rare positions
+    share = float(pp.flow_loss(rare, u_t, valid, weights)) / float(
+        pp.flow_loss(torch.ones_like(u_t), u_t, valid, weights)
+    )
+    assert share > float(pp.flow_loss(rare, u_t, valid)) == pytest.approx(0.1)  # unweighted: its 10%
+    assert share == pytest.approx(1 / 3)  # each present phase now carries an equal share
+
+
+def test_phase_position_counts_match_counting_the_windows():
+    import data
+
+    labels = [np.array([0, 0, 1, 1, 2, 3, 3]), np.array([1, 2, 2])]
+    demos = types.SimpleNamespace(labels=labels, episodes=[None, None])
+    H, counts = 3, np.zeros(4, np.int64)
+    for i, t, _, _ in data.window_index(demos, [0, 1], H):  # every window, its valid positions
+        for z in labels[i][t : t + H]:
+            counts[z] += 1
+    assert data.phase_position_counts(demos, [0, 1], H, 4).tolist() == counts.tolist()

@@ -253,3 +253,30 @@ def test_seeds_give_different_data_order_and_noise():
     a = torch.randn(4, generator=torch.Generator().manual_seed(trainer.mix_seed(0, 5)))
     b = torch.randn(4, generator=torch.Generator().manual_seed(trainer.mix_seed(1, 5)))
     assert not torch.equal(a, b)
+
+
+def test_inverse_frequency_weighting_trains_its_own_run(runs, dataset):
+    extra = ("--method", "phaseplan", "--phase-weighting", "inverse_frequency", "--name", "phaseplan-ipf")
+    summary = train_actions.main(flags(runs, dataset, *extra))
+    w = torch.tensor(summary["phase_weights"])
+    assert (
+        len(w) == 4 and (w >= 0).all() and not torch.allclose(w[w > 0], w[w > 0][0])
+    )  # unequal: phases differ in frequency
+    plain = train_actions.main(flags(runs, dataset, "--method", "phaseplan"))
+    assert plain["phase_weights"] is None
+    a, b = (
+        weights(runs / "tiny" / "actions" / "phaseplan-ipf" / "seed0"),
+        weights(runs / "tiny" / "actions" / "phaseplan" / "seed0"),
+    )
+    assert not identical(part(a, "expert"), part(b, "expert"))  # the weighting changed what was learned
+
+
+def test_a_run_made_before_a_field_existed_is_reused_at_its_default(runs, dataset):
+    train_actions.main(flags(runs, dataset, "--method", "original"))
+    config = runs / "tiny" / "actions" / "original" / "seed0" / "config.json"
+    record = json.loads(config.read_text())
+    del record["script"]["phase_weighting"]  # as a run made before --phase-weighting existed
+    config.write_text(json.dumps(record))
+    assert train_actions.main(flags(runs, dataset, "--method", "original"))["method"] == "original"  # reused
+    with pytest.raises(StageError, match="phase_weighting"):
+        train_actions.main(flags(runs, dataset, "--method", "original", "--phase-weighting", "inverse_frequency"))
