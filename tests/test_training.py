@@ -272,11 +272,11 @@ def test_inverse_frequency_weighting_trains_its_own_run(runs, dataset):
 
 
 def test_a_run_made_before_a_field_existed_is_reused_at_its_default(runs, dataset):
-    train_actions.main(flags(runs, dataset, "--method", "original"))
+    first = train_actions.main(flags(runs, dataset, "--method", "original"))
     config = runs / "tiny" / "actions" / "original" / "seed0" / "config.json"
     record = json.loads(config.read_text())
     del record["script"]["phase_weighting"]  # as a run made before --phase-weighting existed
     config.write_text(json.dumps(record))
-    assert train_actions.main(flags(runs, dataset, "--method", "original"))["method"] == "original"  # reused
+    assert train_actions.main(flags(runs, dataset, "--method", "original")) == first  # reused, not refused
     with pytest.raises(StageError, match="phase_weighting"):
         train_actions.main(flags(runs, dataset, "--method", "original", "--phase-weighting", "inverse_frequency"))
