@@ -96,7 +96,7 @@ class EvalConfig(trainer.DataFlags):
         "(PhasePlan - Original against the number of adaptation episodes) or design (the paper's design studies)",
         ("", "knobs", "adaptation-data", "design"),
     )
-    sizes: str = opt("10,25,50", "adaptation-data: training-episode counts, besides the whole training split")
+    sizes: str = opt("10,30", "adaptation-data: training-episode counts, besides the whole training split")
     seeds: int = opt(3, "stage-2 seeds 0..seeds-1 that --reproduce trains and the report expects")
     methods: str = opt(",".join(pp.METHODS), "comma-separated stage-2 methods --reproduce trains")
     planner_ablations: bool = opt(
