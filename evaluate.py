@@ -257,15 +257,19 @@ def score_runs(cfg: EvalConfig, D, folders) -> dict:
     mcfg = trainer.model_config(cfg, D)
     ds = D.windows("val", mcfg, full_only=True)
     W, noises = window_arrays(cfg, D, ds, mcfg), noise_tensors(cfg, len(ds), mcfg)
-    device, out = trainer.setup_device(cfg.device).device, {}
-    for folder in folders:
-        model = trainer.load_run(folder, device).model
-        outs = [infer(model, ds, cfg, device, eps)["actions"] for eps in noises.values()]
-        a = np.stack([D.normalizer.unnormalize(o, "action") for o in outs])  # (D, N, H, d_a) radians
-        P = {**W, "actions": a, "noise_seeds": np.array(list(noises))}
-        write_predictions(P, predictions_file(folder))
-        out[str(folder)] = run_metrics(P)["actions"]
-    return out
+    device = trainer.setup_device(cfg.device).device
+    return {str(f): predict_run(f, ds, cfg, device, W, noises, D)["actions"] for f in folders}
+
+
+def predict_run(folder, ds, cfg, device, W, noises, D, phases=False) -> dict:
+    """One stage-2 run on every noise draw (and its planner's p on the first, with `phases`):
+    its predictions.npz written into the folder, and run_metrics of it."""
+    model = trainer.load_run(folder, device).model
+    outs = [infer(model, ds, cfg, device, eps, phases=phases and d == 0) for d, eps in enumerate(noises.values())]
+    a = np.stack([D.normalizer.unnormalize(o["actions"], "action") for o in outs])  # (D, N, H, d_a) radians
+    P = {**W, "actions": a, "noise_seeds": np.array(list(noises)), **({"p": outs[0]["p"]} if "p" in outs[0] else {})}
+    write_predictions(P, predictions_file(folder))
+    return {**run_metrics(P), "chunks": a}
 
 
 def mean_over_draws(draws, key) -> float:
@@ -715,20 +719,9 @@ def evaluate_actions(root, cfg, ds, W, noises, D, device):
         for folder in sorted((root / "actions" / m).glob("seed*"), key=lambda f: int(f.name[4:])):
             if not is_finished(folder):
                 continue
-            s, model = int(folder.name[4:]), trainer.load_run(folder, device).model
-            outs = [
-                infer(model, ds, cfg, device, eps, phases=m in WITH_PLANNER and d == 0)
-                for d, eps in enumerate(noises.values())
-            ]
-            a = np.stack([D.normalizer.unnormalize(o["actions"], "action") for o in outs])  # (D, N, H, d_a) radians
-            P = {
-                **W,
-                "actions": a,
-                "noise_seeds": np.array(list(noises)),
-                **({"p": outs[0]["p"]} if "p" in outs[0] else {}),
-            }
-            write_predictions(P, predictions_file(folder))
-            r = run_metrics(P)
+            s = int(folder.name[4:])
+            r = predict_run(folder, ds, cfg, device, W, noises, D, phases=m in WITH_PLANNER)
+            a = r["chunks"]
             draws.setdefault(m, {})[s] = r["actions"]
             if "phase" in r:
                 planner.setdefault(m, {})[s] = {f"planner_{k}": r["phase"][k] for k in PLANNER_KEYS}
