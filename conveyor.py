@@ -749,6 +749,13 @@ class Teleoperator:
         goal_rng = np.random.default_rng([seed, 13])
         self.hover_frames = int(goal_rng.integers(6, 16)) if goal == "hover" else 0  # follow above the package
         self.hold_frames = int(goal_rng.integers(25, 46)) if goal == "home" else 0  # hold home this long
+        # What the human operator varies per episode; the scripted one keeps TeleopConfig's values.
+        self.hover, self.lift_z, self.carry_drop = self.cfg.hover, self.cfg.lift_z, 0.05  # heights (m)
+        self.descend_speed, self.grasp_frames = 0.3, 2  # m/s; frames closed before lifting
+        self.release_xy = np.zeros(2)  # release point relative to the basket centre (m)
+        self.home_q, self.settle_frames = HOME_Q, self.cfg.settle_frames  # where and how long the return ends
+        self.reaction = 0  # frames between the package becoming actionable and the first motion
+        self.seen = 0  # frames since the package became actionable
 
     def _move_toward(self, goal, speed=None) -> np.ndarray:
         """One frame of smooth Cartesian motion: a fraction of the remaining distance, capped."""
@@ -780,7 +787,8 @@ class Teleoperator:
                 self.counter += 1
                 self.done = self.counter >= self.hold_frames
                 return np.append(q, 0.0).astype(np.float32), "WAIT"
-            if red[1] >= w.cfg.actionable_y:
+            self.seen += red[1] >= w.cfg.actionable_y
+            if self.seen > self.reaction:
                 self.phase, self.sub = "ACT", "approach"
                 self.q_cmd = q.copy()
                 self.p_cmd = self.ik.fk(q)[0]
@@ -790,13 +798,13 @@ class Teleoperator:
             # 2. ACT: intercept above the moving package, leading it by the remaining travel time.
             dist = np.linalg.norm(red[:2] - self.p_cmd[:2])
             lead = np.array([0.0, v * (0.3 + dist / self.speed), 0.0])
-            goal = red + lead + [0, 0, cfg.hover]
+            goal = red + lead + [0, 0, self.hover]
             self._ik(self._move_toward(goal))
-            if np.linalg.norm(red + [0, v * 0.3, cfg.hover] - self.p_cmd) < 0.02:
+            if np.linalg.norm(red + [0, v * 0.3, self.hover] - self.p_cmd) < 0.02:
                 self.sub, self.counter = ("hover", 0) if self.goal == "hover" else ("descend", self.counter)
         elif self.sub == "hover":
             # "move the gripper above the package": follow it at the approach height, then go home
-            self._ik(self._move_toward(red + [0, v * 0.3, cfg.hover]))
+            self._ik(self._move_toward(red + [0, v * 0.3, self.hover]))
             self.counter += 1
             if self.counter >= self.hover_frames:
                 self.phase, self.sub, self.counter = "RETURN_HOME", "return", 0
@@ -817,31 +825,31 @@ class Teleoperator:
                 self.sub, self.fumble, hand = "approach", None, 0.0
         elif self.sub == "descend":
             goal = red + [0, v * 2 * dt, 0]
-            self._ik(self._move_toward(goal, speed=0.3))
+            self._ik(self._move_toward(goal, speed=self.descend_speed))
             tcp = w.tcp()[0]
             if abs(tcp[2] - red[2]) < 0.012 and np.linalg.norm(tcp[:2] - red[:2]) < 0.015:
                 self.sub, self.counter = "grasp", 0
         elif self.sub == "grasp":
             hand = 1.0
-            self._ik(self._move_toward(red + [0, v * 2 * dt, 0], speed=0.3))
+            self._ik(self._move_toward(red + [0, v * 2 * dt, 0], speed=self.descend_speed))
             self.counter += 1
-            if w.held == 0 and self.counter >= 2:
+            if w.held == 0 and self.counter >= self.grasp_frames:
                 self.sub = "lift"
             elif self.counter > 12:  # missed: open and approach again
                 self.sub = "approach"
                 hand = 0.0
         elif self.sub == "lift":
             hand = 1.0
-            self._ik(self._move_toward(np.array([self.p_cmd[0], self.p_cmd[1], cfg.lift_z])))
-            if self.p_cmd[2] > cfg.lift_z - 0.05:
+            self._ik(self._move_toward(np.array([self.p_cmd[0], self.p_cmd[1], self.lift_z])))
+            if self.p_cmd[2] > self.lift_z - 0.05:
                 self.sub = "transport"
         elif self.sub == "transport":
             hand = 1.0
             if self.goal == "table":  # low over the table spot, then open
                 goal = np.array([*TABLE_SPOT, 0.07])
             else:
-                bx, by = w.cfg.basket_pos
-                goal = np.array([bx, by, cfg.lift_z - 0.05])
+                bx, by = np.asarray(w.cfg.basket_pos) + self.release_xy
+                goal = np.array([bx, by, self.lift_z - self.carry_drop])
             self._ik(self._move_toward(goal))
             if np.linalg.norm(goal - w.tcp()[0]) < 0.02:
                 self.phase, self.sub, self.counter = "RELEASE", "release", 0
@@ -857,10 +865,98 @@ class Teleoperator:
             self.counter += 1
             s = min(self.counter / self.return_frames, 1.0)
             s = 10 * s**3 - 15 * s**4 + 6 * s**5
-            self.q_cmd = self.q_start + s * (HOME_Q - self.q_start)
-            if self.counter >= self.return_frames + cfg.settle_frames:
+            self.q_cmd = self.q_start + s * (self.home_q - self.q_start)
+            if self.counter >= self.return_frames + self.settle_frames:
                 self.done = True
         return np.append(self.q_cmd, hand).astype(np.float32), self.phase
+
+
+@dataclass(frozen=True)
+class OperatorStyle:
+    """One kind of human operator: the ranges its episodes draw from (uniform, per episode)."""
+
+    name: str
+    pace: tuple  # speed multiplier of the episode (x TeleopConfig.speed)
+    reaction: tuple  # frames from "the package is actionable" to the first motion
+    pause_rate: float  # chance per frame of stopping mid-motion (approach, lift, carry, return)
+    pause_frames: tuple  # how long such a stop lasts
+    curve: tuple  # sideways bow of the hand's path, as a share of the distance still to go
+
+
+STYLES = (  # a careful operator, a quick one, an unsure one; each episode is one of the three
+    OperatorStyle("steady", pace=(0.8, 1.0), reaction=(1, 5), pause_rate=0.01, pause_frames=(2, 5), curve=(0.0, 0.15)),
+    OperatorStyle("brisk", pace=(1.0, 1.3), reaction=(0, 3), pause_rate=0.005, pause_frames=(1, 3), curve=(0.1, 0.3)),
+    OperatorStyle(
+        "hesitant", pace=(0.6, 0.85), reaction=(3, 12), pause_rate=0.04, pause_frames=(3, 10), curve=(0.0, 0.25)
+    ),
+)
+OPERATORS = ("human", "scripted")  # the demonstrations' operator: HumanTeleoperator (default), Teleoperator
+PAUSABLE = ("approach", "lift", "transport", "return")  # where a human stops mid-motion; never at the grasp
+
+
+class HumanTeleoperator(Teleoperator):
+    """An operator model of human teleoperation (README "The operator"): one of STYLES per episode,
+    and per episode its own pace, approach height, grasp and lift timing, carrying height, release
+    point, return time and home pose (within HOME_TOL); within the episode the pace drifts
+    (hesitations), the hand stops at random points mid-motion and paths bow sideways. It reads the
+    same true state and keeps the same phase log as Teleoperator, and draws all of this from a
+    generator of its own, [seed, 17]."""
+
+    def __init__(self, world: ConveyorWorld, seed: int, cfg: TeleopConfig | None = None, goal: str = "basket"):
+        super().__init__(world, seed, cfg, goal)
+        rng = self.hrng = np.random.default_rng([seed, 17])
+        self.style = STYLES[int(rng.integers(len(STYLES)))]
+        st, c = self.style, self.cfg
+        self.speed = c.speed * rng.uniform(*st.pace)
+        self.reaction = int(rng.integers(st.reaction[0], st.reaction[1] + 1))
+        self.hover = rng.uniform(0.07, 0.13)  # approach height above the package
+        self.descend_speed = rng.uniform(0.22, 0.34)
+        self.grasp_frames = int(rng.integers(2, 6))  # a firm squeeze before lifting: 2-5 frames
+        self.lift_z = rng.uniform(0.27, 0.36)  # carrying height (the basket rim is far below)
+        self.carry_drop = rng.uniform(0.02, 0.08)  # how far the hand sinks over the basket before opening
+        self.release_xy = rng.uniform(-0.035, 0.035, 2)  # anywhere well inside the basket
+        self.release_frames = int(rng.integers(6, 15))
+        self.return_frames = int(rng.integers(16, 33))
+        self.settle_frames = int(rng.integers(3, 10))
+        off = rng.normal(size=3)
+        off *= rng.uniform(0.0, 0.03) / np.linalg.norm(off)  # home held within 3 cm (HOME_TOL 6 cm)
+        self.home_q = self.ik.solve(HOME_Q, HOME_TCP + off, GRASP_ROT, rest=HOME_Q, iters=50)
+        self.bow = rng.uniform(*st.curve) * rng.choice([-1.0, 1.0])
+        self.drift, self.pause, self.last = 1.0, 0, None
+
+    def _move_toward(self, goal, speed=None) -> np.ndarray:
+        d = goal - self.p_cmd
+        side = np.array([-d[1], d[0], 0.0])  # horizontal, perpendicular to the way still to go
+        bent = goal + self.bow * side if speed is None else goal  # slow, precise moves go straight
+        return super()._move_toward(bent, speed)
+
+    def act(self) -> tuple[np.ndarray, str]:
+        rng, st = self.hrng, self.style
+        if self.pause > 0:  # stopped: the same command again
+            self.pause -= 1
+            return self.last, self.phase
+        # the pace drifts slowly around the episode's own (hesitation and hurry), 0.7-1.3 x
+        self.drift = float(np.clip(self.drift + 0.1 * (1.0 - self.drift) + rng.normal(0, 0.05), 0.7, 1.3))
+        base = self.speed
+        self.speed = base * self.drift
+        started = self.moving > 6 and (self.sub != "return" or self.counter > 4)
+        if self.sub in PAUSABLE and started and rng.random() < st.pause_rate and self.last is not None:
+            self.pause = int(rng.integers(st.pause_frames[0], st.pause_frames[1] + 1)) - 1
+            self.moving = 0  # after a stop the hand accelerates again
+            self.speed = base
+            return self.last, self.phase
+        action, phase = super().act()
+        self.speed, self.last = base, action
+        return action, phase
+
+
+def make_operator(
+    world: ConveyorWorld, seed: int, cfg: TeleopConfig | None = None, goal: str = "basket", operator: str = "human"
+) -> Teleoperator:
+    """The demonstrations' operator of OPERATORS."""
+    if operator not in OPERATORS:
+        raise ValueError(f"operator must be one of {OPERATORS}, got {operator!r}")
+    return (HumanTeleoperator if operator == "human" else Teleoperator)(world, seed, cfg, goal)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -875,12 +971,13 @@ def run_expert_episode(
     frames=None,
     teleop: TeleopConfig | None = None,
     goal: str = "basket",
+    operator: str = "human",
 ) -> dict:
     """One teleoperated episode toward `goal` (GOALS; the evaluated task: "basket"). With
     `record`, returns the per-frame observations, actions, teleoperator phases and head-camera
     boxes as well, and per frame whether a red package rests in the basket."""
     obs = world.reset(seed)
-    op = Teleoperator(world, seed, teleop, goal)
+    op = make_operator(world, seed, teleop, goal, operator)
     reds = [k for k in range(world.n_packages) if world.cfg.colors[k] == "red"]
     rec = {"state": [], "action": [], "head": [], "wrist": [], "phase": [], "boxes": [], "red_in_basket": []}
     while not op.done and world.frame < world.cfg.max_frames:
@@ -901,6 +998,8 @@ def run_expert_episode(
     out["red_in_basket_at_end"] = any(world.in_basket(k) for k in reds)
     out["seed"] = seed
     out["belt_speed"] = world.episode.belt_speed
+    if isinstance(op, HumanTeleoperator):
+        out["style"] = op.style.name
     if record:
         out["record"] = {k: (np.stack(v) if k != "boxes" else v) for k, v in rec.items()}
     return out

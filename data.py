@@ -1,7 +1,7 @@
 """Demonstration data for PhasePlan: recorded episodes, phase labels, preprocessing, H-step
 windows (paper Sec. 2.1, 3.1).
 
-  * generate_dataset        the scripted teleoperator's episodes (conveyor.py) written as a
+  * generate_dataset        the teleoperator's episodes (conveyor.py; human model or scripted) as a
                             LeRobot v3.0 dataset (lerobot_io.py), with object boxes and the
                             operator's phase log (validation only) as sidecar files
   * construct_phase_labels  the four phases from boxes + hand state + joint state + rules
@@ -15,6 +15,7 @@ Usage:
     python data.py --preset paper --check-labels   # labels vs the teleoperator's log
     python data.py --runs runs_recovery --recovery-rate 0.3   # 30% of episodes miss a grasp and recover
     python data.py --mixture                        # the base policy's pretraining mixture: tasks, episodes
+    python data.py --operator scripted              # the scripted operator's data, in runs/<preset>-scripted
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
-from conveyor import MIXTURE, PHASES, TASK, ConveyorWorld, Task, TeleopConfig, run_expert_episode
+from conveyor import MIXTURE, OPERATORS, PHASES, TASK, ConveyorWorld, Task, TeleopConfig, run_expert_episode
 from lerobot_io import DatasetError, LeRobotData, LeRobotEpisode, load_lerobot_dataset, write_lerobot_dataset
 from metrics import joint_dims
 
@@ -67,6 +68,7 @@ class DataConfig:
     workers: int = 2  # processes recording episodes in parallel
     recovery_rate: float = 0.0  # share of episodes with a deliberate missed grasp and its recovery (0 = none)
     mixture_episodes: int = 180  # episodes of the pretraining mixture (conveyor.MIXTURE), shared out by task.share
+    operator: str = "human"  # who demonstrates (conveyor.OPERATORS): the human operator model, or "scripted"
 
 
 PRESETS = {
@@ -86,20 +88,41 @@ def mixture_plan(cfg: DataConfig) -> list[tuple[Task, int, int]]:
     return [(t, int(n), MIXTURE_SEED + 10_000 * k) for k, (t, n) in enumerate(zip(MIXTURE, counts))]
 
 
-# ---- Generation: the scripted teleoperator's episodes as a LeRobot dataset -----------------
+def preset_folder(runs: str | Path, preset: str, operator: str = "human") -> Path:
+    """Where a preset's datasets and runs live: <runs>/<preset> on the human operator's data,
+    <runs>/<preset>-scripted on the scripted operator's (--operator scripted)."""
+    return Path(runs) / (preset if operator == "human" else f"{preset}-{operator}")
+
+
+def dataset_operator(root: str | Path) -> str | None:
+    """The operator that recorded a dataset made by data.py (annotations/episodes.jsonl), else None;
+    a dataset recorded before the operator was written down is the scripted operator's."""
+    file = Path(root) / EPISODES_FILE
+    if not file.is_file():
+        return None
+    with open(file) as f:
+        first = f.readline()
+    return json.loads(first).get("operator", "scripted") if first.strip() else None
+
+
+# ---- Generation: the teleoperator's episodes as a LeRobot dataset ---------------------------
 
 
 def _record(args) -> dict | None:
     """Worker: one teleoperated episode of `task` at world seed `seed` (None if the operator failed)."""
-    seed, image_size, recovery_rate, task = args
+    seed, image_size, recovery_rate, task, operator = args
     key = (image_size, task)
     world = _WORLDS.get(key) or _WORLDS.setdefault(key, ConveyorWorld(task.world_config(image_size)))
-    r = run_expert_episode(world, seed, record=True, teleop=TeleopConfig(fumble_rate=recovery_rate), goal=task.goal)
+    teleop = TeleopConfig(fumble_rate=recovery_rate)
+    r = run_expert_episode(world, seed, record=True, teleop=teleop, goal=task.goal, operator=operator)
     if not r["success"]:
         return None
     rec = r["record"]
-    # the mixture's episodes also say which task they are and whether a red package was ever in the basket
-    extra = {} if task == TASK else {"task": task.name, "red_in_basket_frames": int(rec["red_in_basket"].sum())}
+    # who demonstrated (and in which style); the mixture's episodes also say which task they are and
+    # whether a red package was ever in the basket
+    extra = {"operator": operator, **({"style": r["style"]} if "style" in r else {})}
+    if task != TASK:
+        extra |= {"task": task.name, "red_in_basket_frames": int(rec["red_in_basket"].sum())}
     return {
         "seed": seed,
         "belt_speed": r["belt_speed"],
@@ -131,6 +154,8 @@ def generate_dataset(
     root = Path(root)
     if root.exists() and any(root.iterdir()) and not overwrite:
         raise DatasetError(f"refusing to overwrite {root}: it exists (pass --overwrite to replace it)")
+    if cfg.operator not in OPERATORS:
+        raise DatasetError(f"operator must be one of {OPERATORS}, got {cfg.operator!r}")
     plan = mixture_plan(cfg) if mixture else [(TASK, cfg.episodes, cfg.seed)]
     total = sum(n for _, n, _ in plan)
     boxes, phases, meta = [], [], []
@@ -144,7 +169,8 @@ def generate_dataset(
                 kept, seed = 0, seed0
                 while kept < n and seed < seed0 + 10 * n + 10:  # rounds of the seeds still needed, in order
                     need = n - kept
-                    args = [(s, cfg.image_size, cfg.recovery_rate, task) for s in range(seed, seed + need)]
+                    jobs = range(seed, seed + need)
+                    args = [(s, cfg.image_size, cfg.recovery_rate, task, cfg.operator) for s in jobs]
                     seed += need
                     for ep in pool.imap(_record, args, chunksize=1):  # ordered: same dataset every run
                         if ep is None:
@@ -743,7 +769,27 @@ def summarize(demos: Demonstrations, H: int = 16, val_fraction: float = 0.1, spl
         "label_status": {s: demos.label_status.count(s) for s in sorted(set(demos.label_status))},
         "H": H,
         "split": windows,
+        "cross_phase_share": sum(w["full_cross_phase_windows"] for w in windows.values())
+        / max(sum(w["full_windows"] for w in windows.values()), 1),
+        "trajectory_spread": trajectory_spread(demos) if demos.labels else {},
     }
+
+
+def trajectory_spread(demos: Demonstrations, points=(0.1, 0.3, 0.5, 0.7, 0.9)) -> dict:
+    """How varied the demonstrations are, per phase: the spread (std across episodes, rad) of the
+    joint configuration at the same progress u through the phase (frame start + u (length - 1)),
+    averaged over the 7 joints and the progress points. A stereotyped operator gives ~0 for phases
+    that do not depend on the package."""
+    out = {}
+    for k, p in enumerate(PHASES):
+        q = []  # (episodes, points, 7)
+        for ep, lab in zip(demos.data.episodes, demos.labels):
+            where = np.flatnonzero(lab == k)
+            if len(where) >= 2:
+                t = where[0] + np.round(np.asarray(points) * (len(where) - 1)).astype(int)
+                q.append(np.asarray(ep.state, np.float64)[t, :7])
+        out[p] = float(np.std(np.stack(q), axis=0).mean()) if len(q) >= 2 else float("nan")
+    return out
 
 
 def _print_summary(s: dict, paper: bool):
@@ -764,6 +810,10 @@ def _print_summary(s: dict, paper: bool):
             f"{name:<12} {w['episodes']} episodes, {w['windows']:,} windows (H={s['H']}), "
             f"{w['full_windows']:,} full, of which {w['full_cross_phase_windows']:,} cross phases"
         )
+    print(f"cross-phase  {100 * s['cross_phase_share']:.1f}% of the full windows (paper: 45%)")
+    if s["trajectory_spread"]:
+        spread = "  ".join(f"{p} {v:.3f}" for p, v in s["trajectory_spread"].items())
+        print(f"spread       joint configuration at the same phase progress, std across episodes (rad): {spread}")
     if paper:
         v = s["split"]["val"]
         print(
@@ -827,7 +877,7 @@ def main(argv=None):
         "--data",
         type=Path,
         default=None,
-        help="a LeRobot dataset folder to summarize (default: runs/<preset>/dataset, built if absent)",
+        help="a LeRobot dataset folder to summarize (default: <runs>/<preset>/dataset, built if absent)",
     )
     p.add_argument("--runs", type=Path, default=Path("runs"), help="the dataset goes to <runs>/<preset>/dataset")
     p.add_argument("--episodes", type=int, default=None, help="override the preset's episode count")
@@ -843,6 +893,13 @@ def main(argv=None):
         "--mixture",
         action="store_true",
         help="build (if absent) and summarize the pretraining mixture <runs>/<preset>/mixture instead",
+    )
+    p.add_argument(
+        "--operator",
+        choices=OPERATORS,
+        default=None,
+        help="who demonstrates: the human operator model (default; <runs>/<preset>) or the scripted one "
+        "(<runs>/<preset>-scripted)",
     )
     p.add_argument("--video", action="store_true", help="store cameras as AV1 video instead of PNG")
     p.add_argument("--overwrite", action="store_true", help="rebuild the dataset even if it exists")
@@ -877,15 +934,17 @@ def main(argv=None):
                 ("seed", args.seed),
                 ("workers", args.workers),
                 ("recovery_rate", args.recovery_rate),
+                ("operator", args.operator),
             )
             if v is not None
         },
     )
     if args.video:
         cfg = dataclasses.replace(cfg, image_storage="video")
+    folder = preset_folder(args.runs, args.preset, cfg.operator)
     if args.mixture:
-        return mixture_summary(args.runs / args.preset / "mixture", cfg, args.overwrite)
-    root = args.data or args.runs / args.preset / "dataset"
+        return mixture_summary(folder / "mixture", cfg, args.overwrite)
+    root = args.data or folder / "dataset"
     if args.data is None and (args.overwrite or not (root / "meta" / "info.json").is_file()):
         print(f"building the {args.preset} dataset ({cfg.episodes} episodes) in {root}")
         t0 = time.time()

@@ -66,7 +66,7 @@ import pretrain
 import train_actions
 import train_planner
 import trainer
-from trainer import StageError, command, is_finished, opt, run_root
+from trainer import OPERATORS, StageError, command, is_finished, opt, run_root
 
 # ---- Configuration ----------------------------------------------------------------------------
 
@@ -84,6 +84,9 @@ class EvalConfig(trainer.DataFlags):
         trainer.BASE_DATA,
     )
     train_episodes: int = opt(0, "evaluate the runs adapted on the first N training episodes (<root>/train<N>)")
+    operator: str = opt(
+        "human", "the demonstrations' operator: the human model (<runs>/<preset>) or scripted (-scripted)", OPERATORS
+    )
     device: str = opt("auto", "auto = CUDA when present", ("auto", "cpu", "cuda"))
     reproduce: bool = opt(
         False,
@@ -162,7 +165,7 @@ def parse_config(argv=None) -> EvalConfig:
 def stage_flags(cfg: EvalConfig) -> list[str]:
     """The flags every stage script gets from this evaluation's config."""
     flags = ["--preset", cfg.preset, "--runs", cfg.runs, "--device", cfg.device, "--resume"]
-    flags += ["--base-data", cfg.base_data]
+    flags += ["--base-data", cfg.base_data, "--operator", cfg.operator]
     flags += ["--data", cfg.data] if cfg.data else []
     return flags + [
         w
@@ -247,7 +250,14 @@ def stage_config(cfg: EvalConfig, **fields) -> trainer.StageConfig:
     """The stages' view of this evaluation (preset, runs, data, mapping, regime) for prepare_data and run_root."""
     keys = {f: getattr(cfg, f) for f in trainer.DATA_KEY_FIELDS}
     return trainer.StageConfig(
-        preset=cfg.preset, runs=cfg.runs, data=cfg.data, base_data=cfg.base_data, device=cfg.device, **keys, **fields
+        preset=cfg.preset,
+        runs=cfg.runs,
+        data=cfg.data,
+        base_data=cfg.base_data,
+        operator=cfg.operator,
+        device=cfg.device,
+        **keys,
+        **fields,
     )
 
 

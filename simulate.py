@@ -33,6 +33,7 @@ import trainer
 from conveyor import (
     ACTION_WIDTH,
     FAILURES,
+    OPERATORS,
     PHASES,
     ConveyorWorld,
     SimulationError,
@@ -40,7 +41,7 @@ from conveyor import (
     run_expert_episode,
 )
 
-EXPERT = "expert"  # the --policy name of the scripted teleoperator
+EXPERT = "expert"  # the --policy name of the teleoperator (--operator: human or scripted)
 
 
 def check_chunk(chunk, frame: int):
@@ -256,7 +257,7 @@ def make_policy(name: str, args, cfg: WorldConfig):
         except serve.ServeError as err:
             raise SimulationError(str(err)) from None
     return TrainedPolicy(
-        serve.run_folder(name, args.runs, args.preset, args.policy_seed), cfg, seed=args.policy_seed, device=args.device
+        serve.run_folder(name, args.runs, args.folder, args.policy_seed), cfg, seed=args.policy_seed, device=args.device
     )
 
 
@@ -301,7 +302,7 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
             seed = args.seed + i
             grab = [] if n == names[0] and args.video != Path("none") else None
             if policy is None:
-                r = run_expert_episode(world, seed, frames=grab)
+                r = run_expert_episode(world, seed, frames=grab, operator=args.operator)
                 grab = [{"head": h, "wrist": w, "text": ph} for h, w, ph in (grab or [])]
             else:
                 r = run_policy_episode(world, policy, seed, args.execute_steps, frames=grab)
@@ -338,7 +339,7 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
 
 def _replay(args, cfg: WorldConfig) -> dict:
     """Validation episodes of the run's dataset: recorded images, simulated state (Sec. 4.2)."""
-    folder = serve.run_folder(args.run, args.runs, args.preset, args.policy_seed)
+    folder = serve.run_folder(args.run, args.runs, args.folder, args.policy_seed)
     record = trainer.read_json(Path(folder) / "config.json") if (Path(folder) / "config.json").is_file() else {}
     # the policy sees the dataset's images (resized as in training), so the world renders at any size
     cfg = dataclasses.replace(cfg, image_size=record.get("model", {}).get("image_size", cfg.image_size))
@@ -422,6 +423,12 @@ def main(argv=None):
         "read with its recorded feature mapping)",
     )
     p.add_argument("--preset", default="default")
+    p.add_argument(
+        "--operator",
+        choices=OPERATORS,
+        default="human",
+        help="the expert's operator, and whose data the runs were trained on (scripted: <runs>/<preset>-scripted)",
+    )
     p.add_argument("--runs", type=Path, default=Path("runs"))
     p.add_argument("--policy-seed", type=int, default=0, help="training seed of the run to load; also its noise seed")
     p.add_argument("--episodes", type=int, default=5)
@@ -442,7 +449,8 @@ def main(argv=None):
     p.add_argument("--image-size", type=int, default=WorldConfig.image_size)
     p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
-    args.out = args.out or args.runs / args.preset / "simulate"
+    args.folder = data.preset_folder("", args.preset, args.operator).name  # the runs' folder under --runs
+    args.out = args.out or args.runs / args.folder / "simulate"
     if args.episodes < 1:
         raise SimulationError(f"--episodes must be >= 1, got {args.episodes}")
     if args.image_size < 16 or args.image_size % 16:

@@ -77,6 +77,7 @@ class DataFlags:
 
 
 BASE_DATA = ("mixture", "task")  # what the base policy is pretrained on (--base-data)
+OPERATORS = data.OPERATORS  # who demonstrated the generated data (--operator)
 
 
 @dataclass
@@ -91,6 +92,12 @@ class StageConfig(DataFlags):
         "the base policy's pretraining data: the conveyor mixture, never the task (the pi0.5 stand-in; runs in "
         "<runs>/<preset>), or the task's own training split (runs in <runs>/<preset>-taskbase)",
         BASE_DATA,
+    )
+    operator: str = opt(
+        "human",
+        "who demonstrates in the generated data: the human operator model, or the scripted operator (runs in "
+        "<runs>/<preset>-scripted)",
+        OPERATORS,
     )
     holdout: bool = opt(
         False, "validate on held-out training episodes, never the reported validation split (the knob sweep)"
@@ -310,13 +317,17 @@ def remove_stale_tmp(folder, names=None):
             tmp.unlink(missing_ok=True)
 
 
+def preset_root(cfg) -> Path:
+    """<runs>/<preset>, or <runs>/<preset>-scripted on the scripted operator's data."""
+    return data.preset_folder(cfg.runs, cfg.preset, getattr(cfg, "operator", "human"))
+
+
 def run_root(cfg) -> Path:
-    """Where a config's runs live: <runs>/<preset> on the generalist (mixture) base,
-    <runs>/<preset>-taskbase on the task-fitted one; below either, the knob sweep's (--holdout) in
-    holdout/ and the adaptation-data study's (--train-episodes N) in train<N>/."""
-    root = Path(cfg.runs) / (
-        cfg.preset if getattr(cfg, "base_data", "mixture") == "mixture" else f"{cfg.preset}-taskbase"
-    )
+    """Where a config's runs live: preset_root on the generalist (mixture) base, with -taskbase
+    appended on the task-fitted one; below either, the knob sweep's (--holdout) in holdout/ and
+    the adaptation-data study's (--train-episodes N) in train<N>/."""
+    root = preset_root(cfg)
+    root = root if getattr(cfg, "base_data", "mixture") == "mixture" else root.with_name(f"{root.name}-taskbase")
     root = root / "holdout" if getattr(cfg, "holdout", False) else root
     return root / f"train{cfg.train_episodes}" if getattr(cfg, "train_episodes", 0) else root
 
@@ -325,17 +336,28 @@ def base_folder(cfg) -> Path:
     """The base policy a config's stages start from. The mixture's never saw the task, so every
     run root of a preset shares one; a task-fitted base belongs to its run root's training split."""
     if getattr(cfg, "base_data", "mixture") == "mixture":
-        return Path(cfg.runs) / cfg.preset / "base"
+        return preset_root(cfg) / "base"
     return run_root(cfg) / "base"
 
 
 def task_dataset(cfg) -> Path:
-    """The task's dataset: --data, else <runs>/<preset>/dataset (shared by every run root of the preset)."""
-    return Path(cfg.data) if cfg.data else Path(cfg.runs) / cfg.preset / "dataset"
+    """The task's dataset: --data, else <preset_root>/dataset (shared by every run root of the preset)."""
+    return Path(cfg.data) if cfg.data else preset_root(cfg) / "dataset"
 
 
 def mixture_dataset(cfg) -> Path:
-    return Path(cfg.runs) / cfg.preset / "mixture"
+    return preset_root(cfg) / "mixture"
+
+
+def check_operator(cfg, root: Path):
+    """Refuse a generated dataset recorded by another operator than --operator asks for."""
+    made = data.dataset_operator(root)
+    want = getattr(cfg, "operator", "human")
+    if not cfg.data and made is not None and made != want:
+        raise StageError(
+            f"{root}: recorded by the {made} operator, but --operator is {want} (move it away, or pass "
+            f"--operator {made})"
+        )
 
 
 def command(script, cfg, *extra):
@@ -343,6 +365,7 @@ def command(script, cfg, *extra):
     words = ["python", script, "--preset", cfg.preset, *extra]
     words += ["--runs", cfg.runs] if cfg.runs != "runs" else []
     words += ["--base-data", cfg.base_data] if getattr(cfg, "base_data", "mixture") != "mixture" else []
+    words += ["--operator", cfg.operator] if getattr(cfg, "operator", "human") != "human" else []
     words += ["--holdout"] if getattr(cfg, "holdout", False) else []
     return " ".join(words + (["--data", cfg.data] if cfg.data else []))
 
@@ -622,10 +645,11 @@ def prepare_data(cfg, d: Dist) -> Data:
         root = Path(read_json(made)["dataset"])  # the dataset this run root was made from (e.g. your own)
     if d.main and not cfg.data and not (root / "meta" / "info.json").is_file():
         print(f"no dataset in {root}: generating the {cfg.preset} dataset ({dcfg.episodes} episodes)")
-        data.generate_dataset(root, dcfg, overwrite=True)
+        data.generate_dataset(root, replace(dcfg, operator=cfg.operator), overwrite=True)
     d.barrier()  # rank 0 decided, the others wait
     if not (root / "meta" / "info.json").is_file():
         raise StageError(f"--data {root}: no LeRobot dataset there (meta/info.json is missing)")
+    check_operator(cfg, root)
     split_file = run_root(cfg) / "split.json"
     keys = data_keys(cfg, root, split_file)
     key = (str(root.resolve()), keys)
@@ -697,8 +721,9 @@ def prepare_mixture(cfg, d: Dist) -> Data:
     if d.main and not (root / "meta" / "info.json").is_file():
         n, tasks = dcfg.mixture_episodes, len(data.MIXTURE)
         print(f"no pretraining mixture in {root}: generating it ({n} episodes of {tasks} tasks)")
-        data.generate_dataset(root, dcfg, overwrite=True, mixture=True)
+        data.generate_dataset(root, replace(dcfg, operator=cfg.operator), overwrite=True, mixture=True)
     d.barrier()
+    check_operator(cfg, root)
     keys = data.DataKeys()  # recorded by data.py: the default features, images as stored
     key = (str(root.resolve()), keys)
     if key not in _DEMOS:
