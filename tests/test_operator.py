@@ -83,7 +83,8 @@ def test_operator_picks_the_folders_and_a_mismatched_dataset_is_refused(tmp_path
     assert trainer.task_dataset(scripted) == tmp_path / "tiny-scripted" / "dataset"
     assert trainer.base_folder(scripted) == tmp_path / "tiny-scripted" / "base"
     assert trainer.mixture_dataset(scripted) == tmp_path / "tiny-scripted" / "mixture"
-    assert trainer.run_root(SimpleNamespace(**{**vars(scripted), "base_data": "task"})) == tmp_path / "tiny-scripted-taskbase"
+    task_base = SimpleNamespace(**{**vars(scripted), "base_data": "task"})
+    assert trainer.run_root(task_base) == tmp_path / "tiny-scripted-taskbase"
     root = trainer.task_dataset(human)
     (root / "annotations").mkdir(parents=True)
     (root / data.EPISODES_FILE).write_text(json.dumps({"episode_index": 0, "operator": "scripted"}) + "\n")
@@ -98,7 +99,7 @@ def test_trajectory_spread_is_the_std_across_episodes_at_equal_phase_progress():
     """Two episodes whose ACT differs by a constant 0.2 rad on every joint: spread 0.1 (the std
     of two values 0.2 apart); identical WAIT segments of different lengths: spread 0."""
     eps, labels = [], []
-    for k, (n_wait, shift) in enumerate([(5, 0.0), (9, 0.2)]):
+    for n_wait, shift in [(5, 0.0), (9, 0.2)]:
         n_act = 11
         q = np.concatenate([np.zeros((n_wait, 7)), np.linspace(0, 1, n_act)[:, None] + shift + np.zeros((n_act, 7))])
         state = np.concatenate([q, np.zeros((len(q), 1))], 1).astype(np.float32)
