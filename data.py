@@ -373,6 +373,39 @@ def label_agreement(labels: dict[int, np.ndarray], reference: dict[int, np.ndarr
     }
 
 
+BOX_LABELS = ("target_package", "gripper", "basket")  # the regions box-level supervision attends to
+
+
+def box_token_masks(root: str | Path, demos: Demonstrations, grid: int, labels=BOX_LABELS) -> list[np.ndarray]:
+    """Per episode (T, grid * grid) bool: which tokens of the head image's grid x grid token map
+    (row-major, as the encoder flattens it) overlap a visible box of `labels` at frame t, from the
+    box sidecar (boxes in the stored image's pixels, mapped through resize_with_pad's scale and
+    padding when the model reads another size). Token (i, j) covers pixels [j c, (j + 1) c) x
+    [i c, (i + 1) c), c = size / grid; it is inside when it overlaps a box with positive area."""
+    boxes = read_boxes(root)
+    key = demos.image_keys[0]
+    h, w = demos.data.info["features"][key]["shape"][:2]  # as stored
+    size = demos.episodes[0].images[key].shape[1] if demos.episodes else w  # as the model reads it
+    scale = size / max(h, w)
+    top, left = (size - max(1, round(h * scale))) // 2, (size - max(1, round(w * scale))) // 2
+    edges = np.arange(grid + 1) * size / grid  # (grid + 1,) cell borders in pixels
+    out = []
+    for ep in demos.episodes:
+        masks = np.zeros((len(ep), grid, grid), bool)
+        for t in range(len(ep)):
+            objects = boxes.get((ep.episode_index, t))
+            if objects is None:
+                raise DatasetError(f"{Path(root) / BOXES_FILE}: no boxes for episode {ep.episode_index}, frame {t}")
+            for o in objects:
+                if o.get("label") in labels and o.get("visible") and o.get("bbox") is not None:
+                    x1, y1, x2, y2 = (np.asarray(o["bbox"], float) * scale) + [left, top, left, top]
+                    cols = (edges[1:] > x1) & (edges[:-1] < x2)  # (grid,)
+                    rows = (edges[1:] > y1) & (edges[:-1] < y2)  # (grid,)
+                    masks[t] |= rows[:, None] & cols[None, :]
+        out.append(masks.reshape(len(ep), grid * grid))
+    return out
+
+
 # ---- Preprocessing (Sec. 3.1) ---------------------------------------------------------------
 
 
@@ -683,6 +716,7 @@ class WindowDataset:
     phase         (H,) int64 labels z_{t+h}; valid (H,) bool; full, cross () bool
     episode, frame, task_index
     tokens, token_mask   when a `tokenize(text) -> (ids, mask)` function is given
+    box_mask      (N_v,) bool when `box_masks` are given (box-level supervision)
     """
 
     def __init__(
@@ -693,8 +727,10 @@ class WindowDataset:
         H: int = 16,
         tokenize=None,
         full_only: bool = False,
+        box_masks: list[np.ndarray] | None = None,
     ):
         self.demos, self.norm, self.H, self.tokenize = demos, normalizer, H, tokenize
+        self.box_masks = box_masks  # per episode (T, N_v) bool (box_token_masks), or None
         self.index = window_index(demos, episodes, H)
         if full_only:
             self.index = self.index[self.index[:, 2] == 1]
@@ -728,6 +764,8 @@ class WindowDataset:
         for key, name in zip(self.demos.image_keys, ("head", "wrist")):
             img = torch.from_numpy(ep.images[key][t]).permute(2, 0, 1)  # (3, S, S) uint8
             item[name] = img.float() / 127.5 - 1.0
+        if self.box_masks is not None:
+            item["box_mask"] = torch.from_numpy(self.box_masks[i][t])  # (N_v,) head tokens inside boxes at t
         if self.tokenize is not None:
             ids, mask = self.tokenize(ep.task)
             item["tokens"], item["token_mask"] = torch.as_tensor(ids), torch.as_tensor(mask)

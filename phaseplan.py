@@ -18,6 +18,7 @@ Equation map:
     Eq. (2) A_t = (a_{t+1}, ..., a_{t+H})              batch["actions"]; sample_actions
     Eq. (3) Q_{t,h} = P(u_h, X_t), p = softmax(W_z Q)  OrderedPlanner
     Eq. (4) L_phase                                    phase_loss
+    Sec. 4.3 box-level supervision, attention share    box_attention_share, box_loss
     Eq. (5) e_bar = E_z^T p, e = W_Q Q + W_P e_bar     PlanConditioner.plan_feature
     Eq. (6) (gamma, beta) = f_M(e)                     PlanConditioner.forward
     Eq. (7) x~ = (1 + gamma) * RMSNorm(x) + beta       modulate, AdaRMSNorm, ExpertBlock
@@ -384,14 +385,16 @@ class Attention(nn.Module):
     def kv(self, y):
         return self.split(self.W_k(y)), self.split(self.W_v(y))
 
-    def forward(self, x, kv, mask=None):
+    def forward(self, x, kv, mask=None, weights=False):
+        """(B, N_q, D); with `weights`, also the attention probabilities (B, heads, N_q, N_k)."""
         q = self.split(self.W_q(x))  # (B, heads, N_q, d_h)
         k, v = kv  # (B, heads, N_k, d_h)
         scores = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])  # (B, heads, N_q, N_k)
         if mask is not None:  # mask (B, N_k), True = key
             scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
-        out = scores.softmax(-1) @ v  # (B, heads, N_q, d_h)
-        return self.W_o(out.transpose(1, 2).flatten(2))  # (B, N_q, D)
+        alpha = scores.softmax(-1)  # (B, heads, N_q, N_k)
+        out = self.W_o((alpha @ v).transpose(1, 2).flatten(2))  # (B, N_q, D)
+        return (out, alpha) if weights else out
 
 
 class EncoderBlock(nn.Module):
@@ -475,11 +478,13 @@ class PlannerLayer(nn.Module):
         self.norm_m, self.mlp = nn.RMSNorm(D, eps=1e-6), mlp(D, cfg.mlp_ratio * D, D)
 
     def forward(self, q, X_t, X_mask):
+        """(B, H, D) and the cross-attention probabilities over X_t (B, heads, H, N)."""
         if self.self_attn is not None:  # interactive ablation only
             h = self.norm_s(q)
             q = q + self.self_attn(h, self.self_attn.kv(h))  # (B, H, D)
-        q = q + self.cross_attn(self.norm_q(q), self.cross_attn.kv(self.norm_x(X_t)), X_mask)
-        return q + self.mlp(self.norm_m(q))  # (B, H, D)
+        read, alpha = self.cross_attn(self.norm_q(q), self.cross_attn.kv(self.norm_x(X_t)), X_mask, weights=True)
+        q = q + read
+        return q + self.mlp(self.norm_m(q)), alpha  # (B, H, D), (B, heads, H, N)
 
 
 class OrderedPlanner(nn.Module):
@@ -496,13 +501,40 @@ class OrderedPlanner(nn.Module):
         self.W_z = nn.Linear(cfg.d_model, cfg.n_phases)  # W_z, b_z
         self.skip = n_image_tokens(cfg) if cfg.planner_inputs == "state_language" else 0
 
-    def forward(self, X_t, X_mask):
+    def forward(self, X_t, X_mask, attention=False):
+        """With `attention`, also alpha (B, H, N): each query's cross-attention over X_t's N tokens,
+        averaged over heads and layers (the image tokens come first; "state_language" has none)."""
         X_t, X_mask = X_t[:, self.skip :], X_mask[:, self.skip :]  # "state_language": no image tokens
         q = self.u.expand(X_t.shape[0], -1, -1)  # (B, H, D)
+        alphas = []
         for layer in self.layers:
-            q = layer(q, X_t, X_mask)
+            q, alpha = layer(q, X_t, X_mask)
+            alphas.append(alpha.mean(1))  # (B, H, N)
         Q = self.norm(q)  # (B, H, D) planning representations
+        if attention:
+            return Q, self.W_z(Q), torch.stack(alphas).mean(0)
         return Q, self.W_z(Q)  # (B, H, K) logits; p = softmax
+
+
+def box_attention_share(alpha, box_mask):
+    """Box-level supervision (paper Sec. 4.3): the share of a query's attention over the head
+    image that falls on tokens inside annotated boxes,
+        a_{t,h} = sum_{n in M_t} alpha_{t,h,n} / sum_{n in I_head} alpha_{t,h,n},
+    alpha (B, H, N) cross-attention (head-image tokens first), box_mask (B, N_v) bool: the N_v
+    head-image tokens covered by the frame's boxes (data.box_token_masks). Returns (B, H)."""
+    head = alpha[..., : box_mask.shape[1]]  # (B, H, N_v)
+    inside = (head * box_mask[:, None, :].to(head.dtype)).sum(-1)  # (B, H)
+    return inside / head.sum(-1).clamp_min(1e-12)
+
+
+def box_loss(alpha, box_mask):
+    """L_box = -mean over frames with a box and positions h of log a_{t,h} (box_attention_share):
+    pulls the planner queries' attention over the head image into the annotated regions."""
+    share = box_attention_share(alpha, box_mask)  # (B, H)
+    has_box = box_mask.any(-1)  # (B,)
+    if not has_box.any():
+        return share.sum() * 0.0
+    return -share[has_box].clamp_min(1e-6).log().mean()
 
 
 def phase_loss(logits, z, valid):
@@ -731,6 +763,7 @@ class PhasePlanModel(nn.Module):
             self.hist_aux = mlp(D, D, cfg.n_phases) if m.aux_loss == "histogram_kl" else None
             self.plan_cond = PlanConditioner(cfg, m.uses_Q) if m.conditions is not None else None
         self.phase_weights = None  # (K,) stage-2 flow-loss weight per phase (inverse_frequency_weights), or None
+        self.box_weight = 0.0  # stage-1 weight of box_loss (train_planner.py --box-weight); 0 = no box supervision
 
     # -- parameter groups and weights
     def trainable_parts(self, stage):
@@ -816,6 +849,10 @@ class PhasePlanModel(nn.Module):
         else:
             X_t, X_mask = self.encoder(batch)  # (B, N, D), (B, N)
         if stage == 1:
+            if self.planner is not None and self.box_weight > 0:  # with box-level supervision
+                _, logits, alpha = self.planner(X_t, X_mask, attention=True)
+                L_phase, L_box = phase_loss(logits, z, valid), box_loss(alpha, batch["box_mask"].bool())
+                return {"loss": L_phase + self.box_weight * L_box, "phase": L_phase, "box": L_box}
             if self.planner is not None:
                 L_phase = phase_loss(self.planner(X_t, X_mask)[1], z, valid)  # Eq. (4)
                 return {"loss": L_phase, "phase": L_phase}

@@ -10,6 +10,7 @@ Usage:
     python train_planner.py [--preset tiny|default|paper] [--queries independent|interactive]
         [--inputs full|state_language] [--method phaseplan|histogram_film] [--base PATH]
         [--steps N] [--no-cache] [--device auto|cpu|cuda] [--resume] [--overwrite]
+    python train_planner.py --box-weight 0.1 --name planner_box   # box-level supervision (Sec. 4.3)
 
 Pretrains <runs>/<preset>/base first (pretrain.py) when it has no finished weights, unless
 --base names one. Writes <runs>/<preset>/planner, or, for the ablations and histogram_film's
@@ -18,17 +19,19 @@ stage-1 head, planner_interactive, planner_state_language, planner_histogram.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
 
+import data
 import metrics
 import phaseplan as pp
 import pretrain
 from trainer import (
     Run,
     StageConfig,
+    StageError,
     base_folder,
     cli,
     command,
@@ -70,6 +73,12 @@ class PlannerConfig(StageConfig):
     inputs: str = opt("full", "ablation: all of X_t, or its state and language tokens only", ("full", "state_language"))
     base: str = opt("", "base policy run folder ('' = <runs>/<preset>/base, pretrained when unfinished)")
     cache: bool = opt(True, "train from X_t = E(o_t) computed once (E is frozen); --no-cache runs E every step")
+    box_weight: float = opt(
+        0.0,
+        "design study (Sec. 4.3): weight of box-level supervision, L_phase + w L_box on the queries' attention over "
+        "the head image's tokens inside the target-package, gripper and basket boxes (0 = none)",
+    )
+    name: str = opt("", "run folder <runs>/<preset>/<name> ('' = planner, planner_interactive, ... by method)")
 
 
 PRESETS = {
@@ -80,7 +89,9 @@ PRESETS = {
 
 
 def planner_folder(cfg) -> Path:
-    """planner, planner_histogram, planner_interactive, planner_state_language, ..."""
+    """planner, planner_histogram, planner_interactive, planner_state_language, ... (or --name)"""
+    if cfg.name:
+        return run_root(cfg) / cfg.name
     name = pp.METHODS[cfg.method].planner_run[0]
     name += "_interactive" if cfg.queries == "interactive" else ""
     name += "_state_language" if cfg.inputs == "state_language" else ""
@@ -95,15 +106,20 @@ def prefix(model, batch):
 @torch.no_grad()
 def phase_accuracy(model, windows, device):
     """Per-position accuracy on full validation windows: argmax_k p_{t,h} = z_{t+h}
-    (metrics.phase_accuracy). val_acc_h has one entry per h = 1..H; val_acc is the mean."""
-    z, z_hat, valid = [], [], []
+    (metrics.phase_accuracy). val_acc_h has one entry per h = 1..H; val_acc is the mean. With
+    box masks in the windows, also val_box_share: the mean attention share inside the boxes."""
+    z, z_hat, valid, share = [], [], [], []
     for batch in windows.chunks(device):
-        logits = model.planner(*prefix(model, batch))[1]  # Eq. (3)  (B, H, K)
+        Q, logits, alpha = model.planner(*prefix(model, batch), attention=True)  # Eq. (3)  (B, H, K)
         z_hat.append(logits.argmax(-1).cpu())
         z.append(batch["phase"].cpu())
         valid.append(batch["valid"].bool().cpu())
+        if "box_mask" in batch:
+            box = batch["box_mask"].bool()
+            share.append(pp.box_attention_share(alpha, box)[box.any(-1)].cpu())
     acc, acc_h = metrics.phase_accuracy(torch.cat(z).numpy(), torch.cat(z_hat).numpy(), torch.cat(valid).numpy())
-    return {"val_acc": acc, "val_acc_h": acc_h.tolist()}
+    out = {"val_acc": acc, "val_acc_h": acc_h.tolist()}
+    return out | ({"val_box_share": float(torch.cat(share).mean())} if share else {})
 
 
 @torch.no_grad()
@@ -135,6 +151,10 @@ def accuracy_table(summary):
 
 def main(argv=None):
     cfg = parse_config(PlannerConfig, PRESETS, argv, __doc__.split("\n\n")[0])
+    if cfg.box_weight and (cfg.inputs != "full" or pp.METHODS[cfg.method].planner != "ordered"):
+        raise StageError(
+            "--box-weight needs the ordered planner that reads the images (--method phaseplan, --inputs full)"
+        )
     # 1. device, dataset, split, normalizer
     d = setup_device(cfg.device)
     D = prepare_data(cfg, d)
@@ -172,7 +192,12 @@ def main(argv=None):
     model = pp.PhasePlanModel(mcfg)
     model.load_parts(base_weights)
     model.to(d.device)
-    # 4. X_t = E(o_t) of every window, once: E is frozen in stage 1
+    # 4. X_t = E(o_t) of every window, once: E is frozen in stage 1 (with --box-weight, each
+    #    window also carries its frame's box mask over the head image's token grid)
+    if cfg.box_weight:
+        grid = mcfg.image_size // 2**mcfg.cnn_downsample
+        D = replace(D, box_masks=data.box_token_masks(D.root, D.demos, grid))
+        model.box_weight = cfg.box_weight
     train_w = make_windows(model, D, mcfg, 1, d, cfg.cache)
     val_w = make_windows(model, D, mcfg, 1, d, cfg.cache, full_only=True, part="val")
     hist = pp.METHODS[cfg.method].planner == "window_histogram"

@@ -177,6 +177,7 @@ FLAG_RULES = {  # field -> (test, what it must be); checked before anything is r
     "seed": (lambda v: v >= 0, ">= 0"),
     "train_episodes": (lambda v: v >= 0, ">= 0"),
     "aux_weight": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+    "box_weight": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
     "name": (lambda v: v == "" or (re.fullmatch(r"[A-Za-z0-9_.=+-]+", v) and v.strip(".")), "a plain folder name"),
 }
 
@@ -269,11 +270,15 @@ def file_digest(*paths) -> str:
     return h.hexdigest()[:16]
 
 
+SUMMARY_FILE = "summary.json"  # data.py's report at a dataset's top: written on every summary, not content
+
+
 def dataset_fingerprint(root) -> str:
     """sha256 of every file of a dataset folder (meta, data, videos, annotations), names and bytes:
-    two datasets share a fingerprint only if they hold the same content."""
+    two datasets share a fingerprint only if they hold the same content. data.py's summary.json
+    is left out: summarizing a dataset again must not make it another dataset."""
     root, h = Path(root), hashlib.sha256()
-    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and p != root / SUMMARY_FILE):
         h.update(str(path.relative_to(root)).encode() + b"\0" + file_digest(path).encode())
     return h.hexdigest()[:16]
 
@@ -520,7 +525,7 @@ class Run:
 
 # Script fields added after runs were made, with the value that makes what such a run made: a saved
 # run without the field is the same run as one with it at this value.
-ADDED_FIELDS = {"phase_weighting": "none"}
+ADDED_FIELDS = {"phase_weighting": "none", "box_weight": 0.0, "name": ""}
 
 
 def diff_of(saved, current, ignore=()):
@@ -612,6 +617,7 @@ class Data:
     config: data.DataConfig
     fingerprint: str  # identifies the dataset's content (dataset_fingerprint)
     normalizer_sha256: str  # digest of normalizer.json
+    box_masks: list | None = None  # per episode (T, N_v) head tokens inside boxes (box-level supervision)
 
     def windows(self, part, mcfg, full_only=False):
         words = {}  # instruction -> token ids, once
@@ -621,7 +627,9 @@ class Data:
                 words[text] = tuple(x[0] for x in pp.tokenize(text, mcfg.vocab, mcfg.max_tokens))
             return words[text]
 
-        return data.WindowDataset(self.demos, self.split[part], self.normalizer, mcfg.H, tokenize, full_only)
+        return data.WindowDataset(
+            self.demos, self.split[part], self.normalizer, mcfg.H, tokenize, full_only, self.box_masks
+        )
 
 
 _DEMOS = {}  # (dataset folder, mapping) -> (demonstrations, fingerprint): stages in one process load once
@@ -819,7 +827,8 @@ class Windows:
         if self.cache is not None:
             return {k: v[torch.as_tensor(idx, device=v.device)] for k, v in self.cache.items()}
         items = [self.dataset[int(i)] for i in idx]
-        return {k: torch.stack([it[k] for it in items]) for k in MODEL_KEYS}
+        keys = MODEL_KEYS + (("box_mask",) if "box_mask" in items[0] else ())
+        return {k: torch.stack([it[k] for it in items]) for k in keys}
 
     def chunks(self, device, size=256):
         """Every window once, in order, as batches on `device` (caches, validation)."""
@@ -842,7 +851,8 @@ def make_windows(model, D, mcfg, stage, d, cache, full_only=False, part="train")
         return windows
     parts = {}
     for batch in windows.chunks(d.device):
-        out = {**model.frozen_features(batch, stage), **{k: batch[k] for k in ("actions", "phase", "valid")}}
+        targets = ("actions", "phase", "valid") + (("box_mask",) if "box_mask" in batch else ())
+        out = {**model.frozen_features(batch, stage), **{k: batch[k] for k in targets}}
         for k, v in out.items():
             parts.setdefault(k, []).append(v)
     return Windows(windows.dataset, {k: torch.cat(v) for k, v in parts.items()})

@@ -158,6 +158,18 @@ def test_changed_parquet_data_is_another_dataset(finished, dataset, tmp_path):
         train_actions.main(flags(runs, changed, "--method", "phaseplan"))
 
 
+def test_summarizing_the_dataset_again_keeps_its_fingerprint(dataset, tmp_path):
+    """data.py rewrites <dataset>/summary.json on every summary: that must not make the runs refuse
+    the dataset (found: a summary after training changed the fingerprint); a data file still does."""
+    copy = tmp_path / "dataset"
+    shutil.copytree(dataset, copy)
+    before = trainer.dataset_fingerprint(copy)
+    (copy / "summary.json").write_text('{"rewritten": true}')
+    assert trainer.dataset_fingerprint(copy) == before
+    (copy / "annotations" / "episodes.jsonl").write_text("{}\n")
+    assert trainer.dataset_fingerprint(copy) != before
+
+
 def test_edited_normalizer_is_refused_by_training_and_execution(finished, dataset, tmp_path):
     runs = copy_runs(finished, tmp_path)
     norm = runs / "tiny" / "normalizer.json"
