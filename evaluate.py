@@ -484,16 +484,35 @@ def plot_adaptation(path, res):
 DESIGN_METRICS = ("release_hand_accuracy", "joint_mae", "cross_phase_joint_mae")
 
 
+BOX_WEIGHT = 1.0  # λ_box of the design study: L_phase and L_box are both negative log-likelihoods (not tuned)
+
+
+def box_planners(seeds) -> dict:
+    """(variant, seed) -> the planner folder of the box-supervision study: without (Table 1's
+    planner for seed 0) and with --box-weight BOX_WEIGHT."""
+    out = {("without", s): "planner" if s == 0 else f"planner-seed{s}" for s in seeds}
+    return out | {("with", s): f"planner-box-seed{s}" for s in seeds}
+
+
 def study_design(cfg: EvalConfig) -> dict:
     """The paper's design studies (Sec. 4.3), on the default base, Table 1's windows, noise draws
     and budget, seeds 0..seeds-1. Inverse-phase-frequency weighting: PhasePlan trained with
     --phase-weighting inverse_frequency (actions/phaseplan-ipf/) against Table 1's PhasePlan;
     hand accuracy at the RELEASE positions, overall and cross-phase joint MAE, mean ± sample std
-    over seeds x draws. Writes <root>/design_studies.json and design_studies.md."""
+    over seeds x draws. Box-level supervision: planners of seeds 0..seeds-1 without and with
+    --box-weight (their attention share inside the boxes and phase metrics, over planner seeds),
+    and PhasePlan's stage 2 (seeds 0..seeds-1) on the seed-0 box planner (actions/phaseplan-box/)
+    against Table 1's PhasePlan, which uses the seed-0 planner. Writes <root>/design_studies.json,
+    design_studies.md and attention_maps.png."""
     root, flags, d = run_root(cfg), stage_flags(cfg), trainer.setup_device(cfg.device)
     name, seeds = f"{pp.PROPOSED}-ipf", range(cfg.seeds)
+    planners = box_planners(seeds)
     variants = {"without": pp.PROPOSED, "with": name}
     jobs = [("planner", train_planner.main, flags)]
+    for (v, s), folder in planners.items():
+        box = ["--box-weight", repr(BOX_WEIGHT)] if v == "with" else []
+        if folder != "planner":
+            jobs.append((folder, train_planner.main, flags + ["--seed", str(s), "--name", folder, *box]))
     for variant, folder in variants.items():
         extra = ["--phase-weighting", "inverse_frequency", "--name", name] if variant == "with" else []
         jobs += [
@@ -504,24 +523,120 @@ def study_design(cfg: EvalConfig) -> dict:
             )
             for s in seeds
         ]
+    box_actions = f"{pp.PROPOSED}-box"
+    jobs += [
+        (
+            f"actions/{box_actions}/seed{s}",
+            train_actions.main,
+            flags
+            + ["--method", pp.PROPOSED, "--seed", str(s), "--name", box_actions]
+            + ["--planner", str(root / planners["with", 0])],
+        )
+        for s in seeds
+    ]
     run_jobs(root, jobs, Timings(root, str(d.device)))
     D = trainer.prepare_data(stage_config(cfg), d)
     folders = {(v, s): root / "actions" / f / f"seed{s}" for v, f in variants.items() for s in seeds}
+    folders |= {("box", s): root / "actions" / box_actions / f"seed{s}" for s in seeds}
     scores = score_runs(cfg, D, folders.values())
-    rows = {
-        v: {
-            k: list(metrics.mean_and_spread([x[k] for s in seeds for x in scores[str(folders[v, s])].values()]))
-            for k in DESIGN_METRICS
+
+    def rows_of(names):
+        return {
+            v: {
+                k: list(metrics.mean_and_spread([x[k] for s in seeds for x in scores[str(folders[n, s])].values()]))
+                for k in DESIGN_METRICS
+            }
+            for v, n in names.items()
         }
-        for v in variants
-    }
+
     weights = trainer.read_json(folders["with", 0] / "summary.json")["phase_weights"]
-    result = {"inverse_frequency": {"rows": rows, "phase_weights": weights, "seeds": list(seeds)}}
-    result["inverse_frequency"]["noise_draws"] = cfg.noise_draws
+    result = {"inverse_frequency": {"rows": rows_of({"without": "without", "with": "with"}), "phase_weights": weights}}
+    result["inverse_frequency"] |= {"seeds": list(seeds), "noise_draws": cfg.noise_draws}
+    result["box_supervision"] = {
+        "box_weight": BOX_WEIGHT,
+        "labels": list(data.BOX_LABELS),
+        "planners": box_attention(cfg, D, {k: root / f for k, f in planners.items()}, d.device, root),
+        "actions": rows_of({"without": "without", "with": "box"}),
+        "seeds": list(seeds),
+        "noise_draws": cfg.noise_draws,
+    }
     trainer.atomic_write(result, root / DESIGN)
     (root / "design_studies.md").write_text(design_table(result) + "\n")
     print(design_table(result))
     return result
+
+
+@torch.no_grad()
+def attention_share(model, ds, cfg, device) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The planner's box attention share per window with a box (phaseplan.box_attention_share,
+    mean over h), its p (N, H, K) and its attention over the head image, mean over h (N, N_v)."""
+    shares, ps, maps = [], [], []
+    for _, batch in batches(ds, cfg.batch_size):
+        batch = trainer.to_device(batch, device)
+        _, logits, alpha = model.planner(*model.encoder(batch), attention=True)  # alpha (B, H, N)
+        box = batch["box_mask"].bool()  # (B, N_v)
+        shares.append(pp.box_attention_share(alpha, box).mean(-1)[box.any(-1)].cpu())
+        ps.append(logits.softmax(-1).cpu())
+        maps.append(alpha[..., : box.shape[1]].mean(1).cpu())
+    return torch.cat(shares).double().numpy(), torch.cat(ps).double().numpy(), torch.cat(maps).numpy()
+
+
+def box_attention(cfg, D, planners, device, root) -> dict:
+    """Attention share inside the boxes, accuracy and macro-F1 of each planner on the full
+    validation windows; mean ± sample std over seeds per variant; the maps' picture."""
+    mcfg = trainer.model_config(cfg, D)
+    grid = mcfg.image_size // 2**mcfg.cnn_downsample
+    ds = replace(D, box_masks=data.box_token_masks(D.root, D.demos, grid)).windows("val", mcfg, full_only=True)
+    W = window_arrays(cfg, D, ds, mcfg)
+    per, maps = {}, {}
+    for (v, s), folder in planners.items():
+        model = trainer.load_run(folder, device, ("encoder", "planner")).model
+        share, p, maps[v, s] = attention_share(model, ds, cfg, device)
+        ph = run_metrics({**W, "p": p})["phase"]
+        per.setdefault(v, []).append({"attention_share": float(share.mean()), **{k: ph[k] for k in BOX_KEYS[1:]}})
+    plot_attention(root / "attention_maps.png", ds, maps[("without", 0)], maps[("with", 0)], grid)
+    return {
+        v: {k: list(metrics.mean_and_spread([r[k] for r in runs])) for k in BOX_KEYS} | {"per_seed": runs}
+        for v, runs in per.items()
+    }
+
+
+BOX_KEYS = ("attention_share", "accuracy", "macro_f1")
+
+
+def plot_attention(path, ds, without, with_box, grid, n=3):
+    """Head images of n validation windows (in ACT, boxes visible) with the planner's attention
+    over the head image's tokens (mean over h), without and with box-level supervision; the
+    annotated boxes drawn on top."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    boxes = data.read_boxes(ds.demos.data.root)
+    pick = [n_ for n_ in range(len(ds)) if int(ds[n_]["phase"][0]) == data.ACT and ds[n_]["box_mask"].any()]
+    pick = [pick[int(k)] for k in np.linspace(0, len(pick) - 1, n).round()] if pick else []
+    fig, axes = plt.subplots(2, max(len(pick), 1), figsize=(3 * max(len(pick), 1), 6.2), squeeze=False)
+    for col, w in enumerate(pick):
+        item = ds[w]
+        img = ((item["head"].permute(1, 2, 0).numpy() + 1) * 127.5).clip(0, 255).astype(np.uint8)
+        S = img.shape[0]
+        i, t = (int(x) for x in ds.index[w][:2])
+        objects = boxes[(ds.demos.episodes[i].episode_index, t)]
+        for row, (name, maps) in enumerate((("without", without), ("with box supervision", with_box))):
+            ax = axes[row, col]
+            ax.imshow(img)
+            ax.imshow(maps[w].reshape(grid, grid), cmap="magma", alpha=0.55, extent=(0, S, S, 0))
+            for o in objects:
+                if o["label"] in data.BOX_LABELS and o["visible"] and o["bbox"]:
+                    x1, y1, x2, y2 = o["bbox"]
+                    ax.add_patch(Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, color="cyan", lw=1))
+            ax.set_title(f"{name}\nepisode {ds.demos.episodes[i].episode_index}, frame {t}", fontsize=8)
+            ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def design_table(res) -> str:
@@ -545,11 +660,35 @@ def design_table(res) -> str:
     note = (
         f"\n\nPhasePlan with each valid position's flow loss weighted by its phase's inverse frequency in the "
         f"training windows (weights {w}; mean 1) vs without; overall joint MAE {rel:+.1f}%. Mean ± sample std over "
-        f"{len(res['inverse_frequency']['seeds'])} seeds x {res['inverse_frequency']['noise_draws']} noise draws. "
-        f"Box-level attention supervision (the other design study): not implemented yet."
+        f"{len(res['inverse_frequency']['seeds'])} seeds x {res['inverse_frequency']['noise_draws']} noise draws."
     )
     header = ["design study", "hand accuracy at RELEASE", "overall joint MAE", "cross-phase joint MAE", "paper"]
-    return md_table(header, rows) + note
+    out = md_table(header, rows) + note
+    b = res.get("box_supervision")
+    if not b:
+        return out + " Box-level attention supervision: not run (evaluate.py --study design)."
+    P, A = b["planners"], b["actions"]
+    rows = [
+        [
+            f"box-level supervision, {v}",
+            ms(P[v]["attention_share"], 100, 1, "%"),
+            ms(P[v]["accuracy"], 100, 1, "%"),
+            ms(P[v]["macro_f1"], 100, 1, "%"),
+            ms(A[v]["joint_mae"]),
+            ms(A[v]["cross_phase_joint_mae"]),
+            paper,
+        ]
+        for v, paper in (("without", "≈8.5% of attention inside"), ("with", "≈81.2% inside; action metrics comparable"))
+    ]
+    header = ["design study", "attention inside boxes", "planner accuracy", "macro-F1", "joint MAE", "cross-phase MAE"]
+    note = (
+        f"\n\nThe planner queries' cross-attention over the head image's tokens (mean over layers, heads and h), "
+        f"share on tokens inside the {', '.join(b['labels'])} boxes, on the full validation windows with a box; "
+        f"L_phase + {b['box_weight']:g} L_box in stage 1. Planner columns: mean ± sample std over planner seeds "
+        f"{b['seeds']}; action columns: PhasePlan's stage 2, seeds {b['seeds']} x {b['noise_draws']} noise draws, on "
+        f"the seed-0 planner of each row. Picture: attention_maps.png."
+    )
+    return out + "\n\n" + md_table(header + ["paper"], rows) + note
 
 
 # ---- Inputs: the validation split's full windows, run folders, models ---------------------------
@@ -606,7 +745,7 @@ def check_runs(cfg, D, mcfg):
 def batches(ds, size, perm=None):
     """(first window, batch) over the windows in order; with perm (N,), window n gets the head
     and wrist images of window perm[n] (shuffled RGB)."""
-    keys = trainer.MODEL_KEYS + ("actions_raw",)
+    keys = trainer.MODEL_KEYS + ("actions_raw",) + (("box_mask",) if ds.box_masks is not None else ())
     for n0 in range(0, len(ds), size):
         idx = range(n0, min(n0 + size, len(ds)))
         items = [ds[n] for n in idx]

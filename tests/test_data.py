@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import data
+import lerobot_io
 
 
 @pytest.fixture(scope="module")
@@ -199,3 +200,32 @@ def test_resize_with_pad_keeps_the_aspect_and_centres():
     assert data.resize_with_pad(same, 64) is same
     with pytest.raises(ValueError, match="uint8"):
         data.resize_with_pad(np.zeros((8, 8, 3), np.float32), 4)
+
+
+def test_box_token_masks_map_the_boxes_onto_each_token_grid(tmp_path):
+    """A target box x 10-30, y 20-25 px on a 64-px head image: on the 8 x 8 grid (8-px cells) it
+    overlaps columns 1-3 of rows 2-3; the arm's box and an invisible basket never count. Read at
+    32 px (grid 4 x 4, the box halved to x 5-15, y 10-12.5) it overlaps columns 0-1 of row 1."""
+    objects = [
+        {"label": "target_package", "bbox": [10, 20, 30, 25], "visible": True},
+        {"label": "arm", "bbox": [0, 0, 64, 64], "visible": True},
+        {"label": "basket", "bbox": None, "visible": False},
+    ]
+    (tmp_path / "annotations").mkdir()
+    (tmp_path / data.BOXES_FILE).write_text(json.dumps({"episode_index": 7, "frame_index": 0, "objects": objects}))
+    key = data.IMAGE_KEYS[0]
+
+    def demos(size):  # one episode of one frame, its head image read at `size` px
+        images = {key: np.zeros((1, size, size, 3), np.uint8)}
+        ep = lerobot_io.LeRobotEpisode(7, "task", np.zeros((1, 8), np.float32), np.zeros((1, 8), np.float32), images)
+        info = {"features": {key: {"shape": [64, 64, 3]}}}
+        return SimpleNamespace(image_keys=(key,), data=SimpleNamespace(info=info), episodes=[ep])
+
+    (m8,) = data.box_token_masks(tmp_path, demos(64), 8)
+    want = np.zeros((8, 8), bool)
+    want[2:4, 1:4] = True
+    assert m8.shape == (1, 64) and (m8[0].reshape(8, 8) == want).all()
+    (m4,) = data.box_token_masks(tmp_path, demos(32), 4)
+    want = np.zeros((4, 4), bool)
+    want[1, 0:2] = True
+    assert (m4[0].reshape(4, 4) == want).all()

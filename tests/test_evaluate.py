@@ -282,3 +282,26 @@ def test_design_study_compares_weighted_and_plain_phaseplan_on_the_same_draws(re
     config = json.loads((root / "actions" / "phaseplan-ipf" / "seed0" / "config.json").read_text())
     assert config["script"]["phase_weighting"] == "inverse_frequency" and len(res["phase_weights"]) == 4
     assert "Design studies" in (root / "report.md").read_text()
+
+
+def test_box_supervision_study_measures_both_planners_on_the_same_windows(reproduced):
+    root = reproduced[0]
+    box = json.loads((root / "design_studies.json").read_text())["box_supervision"]
+    for variant in ("without", "with"):
+        shares = [r["attention_share"] for r in box["planners"][variant]["per_seed"]]
+        assert len(shares) == len(box["seeds"]) and all(0 < x < 1 for x in shares)
+        assert box["planners"][variant]["attention_share"][0] == pytest.approx(np.mean(shares), abs=1e-12)
+    for s in box["seeds"]:
+        config = json.loads((root / f"planner-box-seed{s}" / "config.json").read_text())["script"]
+        assert config["box_weight"] == evaluate.BOX_WEIGHT and config["seed"] == s
+        summary = json.loads((root / f"planner-box-seed{s}" / "summary.json").read_text())
+        assert summary["val"]["val_box_share"] == pytest.approx(
+            box["planners"]["with"]["per_seed"][s]["attention_share"], abs=1e-6
+        )
+    pred = evaluate.metrics_from_predictions(root / "actions" / "phaseplan-box" / "seed0" / "predictions.npz")[
+        "actions"
+    ]
+    values = [x["joint_mae"] for x in pred.values()]
+    assert box["actions"]["with"]["joint_mae"] == pytest.approx([np.mean(values), np.std(values, ddof=1)], abs=1e-12)
+    assert (root / "attention_maps.png").stat().st_size > 0
+    assert "attention inside boxes" in (root / "design_studies.md").read_text()

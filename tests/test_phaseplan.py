@@ -1,6 +1,7 @@
 """Equation and property tests of phaseplan.py (tiny preset, fixed seeds, CPU, seconds)."""
 
 import copy
+import math
 import os
 import sys
 import types
@@ -438,3 +439,44 @@ def test_phase_position_counts_match_counting_the_windows():
         for z in labels[i][t : t + H]:
             counts[z] += 1
     assert data.phase_position_counts(demos, [0, 1], H, 4).tolist() == counts.tolist()
+
+
+# ---- Box-level supervision (Sec. 4.3): the attention share and its loss --------------------
+
+
+def test_box_attention_share_on_a_hand_made_map():
+    """4 head-image tokens, then 4 wrist tokens and 2 others; the box covers head tokens 1 and 2.
+    Query 0: head mass 0.1 + 0.2 + 0.05 + 0.05 = 0.4, of it 0.25 inside -> 0.625; query 1: equal
+    head mass -> 0.5. Wrist and other tokens never count, whatever their mass."""
+    alpha = torch.tensor([[[0.1, 0.2, 0.05, 0.05, 0.3, 0.1, 0.1, 0.0, 0.1, 0.0], [0.01] * 4 + [0.16] * 6]])
+    box = torch.tensor([[False, True, True, False]])
+    share = pp.box_attention_share(alpha, box)  # (1, 2)
+    assert share[0].tolist() == pytest.approx([0.625, 0.5])
+    expected = -(math.log(0.625) + math.log(0.5)) / 2
+    no_box = torch.zeros(1, 4, dtype=torch.bool)  # a frame without any box is left out of the loss
+    both = pp.box_loss(torch.cat([alpha, alpha]), torch.cat([box, no_box]))
+    assert both.item() == pytest.approx(expected)
+    assert pp.box_loss(alpha, no_box).item() == 0.0
+
+
+def test_box_loss_pulls_attention_into_the_box():
+    scores = torch.zeros(1, 1, 10, requires_grad=True)  # uniform attention
+    box = torch.tensor([[True, False, False, False]])
+    before = pp.box_attention_share(scores.softmax(-1), box).item()
+    pp.box_loss(scores.softmax(-1), box).backward()
+    with torch.no_grad():
+        after = pp.box_attention_share((scores - scores.grad).softmax(-1), box).item()
+    assert before == pytest.approx(0.25) and after > before
+
+
+def test_planner_attention_is_a_distribution_over_the_unmasked_tokens_and_changes_nothing():
+    cfg = pp.make_config("tiny", method="phaseplan")
+    model = pp.PhasePlanModel(cfg).eval()
+    batch = pp.random_batch(cfg, batch_size=3, generator=torch.Generator().manual_seed(0))
+    X_t, X_mask = model.encoder(batch)
+    Q, logits, alpha = model.planner(X_t, X_mask, attention=True)
+    assert alpha.shape == (3, cfg.H, X_t.shape[1])
+    assert torch.allclose(alpha.sum(-1), torch.ones(3, cfg.H), atol=1e-5)
+    assert (alpha[~X_mask[:, None, :].expand_as(alpha)] == 0).all()
+    Q2, logits2 = model.planner(X_t, X_mask)
+    assert torch.equal(Q, Q2) and torch.equal(logits, logits2)
