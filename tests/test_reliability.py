@@ -92,6 +92,18 @@ def test_overwrite_with_a_bad_flag_keeps_the_finished_run(finished, dataset, tmp
     assert snapshot(folder) == before
 
 
+@pytest.mark.parametrize(
+    "bad", [["--box-weight", "nan"], ["--box-weight", "-1"], ["--box-weight", "1", "--inputs", "state_language"]]
+)
+def test_box_weight_that_cannot_work_is_refused_before_the_planner_is_touched(finished, dataset, tmp_path, bad):
+    runs = copy_runs(finished, tmp_path)
+    folder = runs / "tiny" / "planner"
+    before = snapshot(folder)
+    with pytest.raises(StageError, match="box-weight"):
+        train_planner.main(flags(runs, dataset, "--overwrite", "--name", "planner", *bad))
+    assert snapshot(folder) == before
+
+
 @pytest.mark.parametrize("steps", ["0", "-1", "100"])
 @pytest.mark.parametrize("mode", ["closed_loop", "replay"])
 def test_execute_steps_outside_1_to_H_is_refused(reproduced, tmp_path, steps, mode):
