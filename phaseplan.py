@@ -509,7 +509,8 @@ class OrderedPlanner(nn.Module):
         alphas = []
         for layer in self.layers:
             q, alpha = layer(q, X_t, X_mask)
-            alphas.append(alpha.mean(1))  # (B, H, N)
+            if attention:
+                alphas.append(alpha.mean(1))  # (B, H, N)
         Q = self.norm(q)  # (B, H, D) planning representations
         if attention:
             return Q, self.W_z(Q), torch.stack(alphas).mean(0)

@@ -110,7 +110,7 @@ def phase_accuracy(model, windows, device):
     box masks in the windows, also val_box_share: the mean attention share inside the boxes."""
     z, z_hat, valid, share = [], [], [], []
     for batch in windows.chunks(device):
-        Q, logits, alpha = model.planner(*prefix(model, batch), attention=True)  # Eq. (3)  (B, H, K)
+        _, logits, alpha = model.planner(*prefix(model, batch), attention=True)  # Eq. (3)  (B, H, K)
         z_hat.append(logits.argmax(-1).cpu())
         z.append(batch["phase"].cpu())
         valid.append(batch["valid"].bool().cpu())
