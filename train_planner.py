@@ -29,6 +29,7 @@ import metrics
 import phaseplan as pp
 import pretrain
 from trainer import (
+    PLACE_FIELDS,
     Run,
     StageConfig,
     StageError,
@@ -167,12 +168,7 @@ def main(argv=None):
                 pretrain.PretrainConfig,
                 pretrain.PRESETS,
                 cfg.preset,
-                runs=cfg.runs,
-                data=cfg.data,
-                base_data=cfg.base_data,
-                holdout=cfg.holdout,
-                device=cfg.device,
-                workers=cfg.workers,
+                **{f: getattr(cfg, f) for f in PLACE_FIELDS},
                 resume=True,
             )
         )

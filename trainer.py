@@ -121,6 +121,10 @@ class StageConfig(DataFlags):
     overwrite: bool = opt(False, "retrain even if the run folder holds a finished run")
 
 
+# Where a stage's data and runs are and how it runs: what a stage that starts another one (the
+# planner pretraining a missing base) passes on, so both read and write the same folders.
+PLACE_FIELDS = ("runs", "data", "base_data", "operator", "holdout", "device", "workers")
+
 # The dataset mapping: recorded once in split.json, compared there (as dataset.keys), not per script
 DATA_KEY_FIELDS = ("image_keys", "state_key", "action_key", "phase_key", "phase_names", "hand_dim", "image_size")
 

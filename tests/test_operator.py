@@ -109,3 +109,15 @@ def test_trajectory_spread_is_the_std_across_episodes_at_equal_phase_progress():
     assert spread["WAIT"] == pytest.approx(0.0, abs=1e-7)
     assert spread["ACT"] == pytest.approx(0.1, abs=1e-6)
     assert np.isnan(spread["RELEASE"])
+
+
+def test_a_planner_on_the_scripted_data_pretrains_its_base_on_the_scripted_mixture(tmp_path):
+    """train_planner.py --operator scripted with no base yet: the base it pretrains first belongs to
+    <runs>/tiny-scripted and learns from the scripted operator's mixture (found: that pretraining
+    forgot --operator and went to the human operator's folders)."""
+    import train_planner
+
+    train_planner.main(["--preset", "tiny", "--runs", str(tmp_path), "--device", "cpu", "--operator", "scripted"])
+    root = tmp_path / "tiny-scripted"
+    assert trainer.is_finished(root / "base") and trainer.is_finished(root / "planner")
+    assert data.dataset_operator(root / "mixture") == "scripted" and not (tmp_path / "tiny").exists()
