@@ -42,6 +42,9 @@ from conveyor import (
 )
 
 EXPERT = "expert"  # the --policy name of the teleoperator (--operator: human or scripted)
+EXECUTE_STEPS = 4  # closed loop: actions of each chunk executed before the policy is asked again (README
+#                    "success against the execution horizon": more replanning than the paper's whole chunk
+#                    helps; replay keeps the whole chunk, the paper's check)
 
 
 def check_chunk(chunk, frame: int):
@@ -58,7 +61,8 @@ def check_chunk(chunk, frame: int):
 def run_policy_episode(world: ConveyorWorld, policy, seed: int, execute_steps: int | None = None, frames=None) -> dict:
     """Closed loop (Sec. 4.2, beyond the paper's replay): the policy sees the rendered cameras
     and the simulated state, predicts a chunk of H actions, and the world executes the first
-    `execute_steps` of them (all H by default, as in the paper), then the policy is asked again.
+    `execute_steps` of them (None: all H, as in the paper; the command line's closed loop runs
+    EXECUTE_STEPS), then the policy is asked again.
 
     `policy.predict(obs) -> (chunk (H, 8) joint targets + hand, plan (H,) phase ids or None)`.
     The episode ends when the task is done (ConveyorWorld.task_done: the red package in the
@@ -146,6 +150,29 @@ def run_replay_episode(
     }
 
 
+SPEED_BINS = 3  # the belt-speed range is cut into this many equal parts for the breakdown
+
+
+def by_belt_speed(results: list[dict], speeds=WorldConfig.belt_speed) -> list[dict]:
+    """Success and the timing misses per equal part of the belt-speed range: a policy that times
+    its closing for one belt speed closes too early on slower belts and too late on faster ones
+    (the belt's speed is not in a single observation o_t)."""
+    edges = np.linspace(speeds[0], speeds[1], SPEED_BINS + 1)
+    rows = []
+    for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        inside = [r for r in results if lo <= r["belt_speed"] < hi or (i == SPEED_BINS - 1 and r["belt_speed"] == hi)]
+        rows.append(
+            {
+                "belt_speed_m_s": [round(float(lo), 4), round(float(hi), 4)],
+                "episodes": len(inside),
+                "successes": sum(bool(r["success"]) for r in inside),
+                "closed_too_early": sum(r.get("failure") == "missed: closed too early" for r in inside),
+                "closed_too_late": sum(r.get("failure") == "missed: closed too late" for r in inside),
+            }
+        )
+    return rows
+
+
 def summarize(results: list[dict]) -> dict:
     ok = [r for r in results if r["success"]]
     grasp = [r["time_to_first_grasp_s"] for r in results if r["time_to_first_grasp_s"] is not None]
@@ -157,6 +184,7 @@ def summarize(results: list[dict]) -> dict:
         "mean_cycle_time_s": float(np.mean([r["cycle_time_s"] for r in ok])) if ok else None,
         "mean_time_to_first_grasp_s": float(np.mean(grasp)) if grasp else None,
         "failures": {f: n for f in FAILURES[1:] if (n := sum(r.get("failure") == f for r in results))},
+        "by_belt_speed": by_belt_speed(results),
     }
 
 
@@ -247,6 +275,11 @@ def check_execute_steps(execute_steps, policies):
             )
 
 
+def closed_loop_horizon(execute_steps, policy) -> int:
+    """Actions executed per chunk in closed loop: --execute-steps, else EXECUTE_STEPS (at most H)."""
+    return execute_steps if execute_steps is not None else min(EXECUTE_STEPS, policy.H)
+
+
 def make_policy(name: str, args, cfg: WorldConfig):
     """--policy entry -> None (the teleoperator), a served policy (ws://host:port, serve.py) or a run."""
     if name == EXPERT:
@@ -275,6 +308,15 @@ def _print_table(summaries: dict):
         rows.append(("episodes ended by a policy error", lambda s: str(s.get("policy_errors", "-"))))
     seen = [f for f in FAILURES[1:] if any(f in s["failures"] for s in summaries.values())]  # the taxonomy
     rows += [(f"failure: {f}", lambda s, f=f: str(s["failures"].get(f, 0))) for f in seen]
+    for i, (lo, hi) in enumerate(s["belt_speed_m_s"] for s in next(iter(summaries.values()))["by_belt_speed"]):
+        rows.append(
+            (
+                f"belt {lo:.3f}-{hi:.3f} m/s: success / early / late",
+                lambda s, i=i: "{successes}/{episodes} / {closed_too_early} / {closed_too_late}".format(
+                    **s["by_belt_speed"][i]
+                ),
+            )
+        )
     width = max(len(r[0]) for r in rows)
     cols = [max(len(n), 8) for n in summaries]
     print("-" * (width + 2 + sum(c + 2 for c in cols)))
@@ -294,6 +336,7 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
     names = [n for n in args.policy.split(",") if n]
     policies = {n: make_policy(n, args, cfg) for n in names}
     check_execute_steps(args.execute_steps, [p for p in policies.values() if p is not None])
+    horizon = {n: closed_loop_horizon(args.execute_steps, p) for n, p in policies.items() if p is not None}
     video = args.video if args.video is not None else args.out / f"rollout_{Path(names[0]).name}.mp4"
     frames, results = [], {}
     for n, policy in policies.items():
@@ -305,7 +348,7 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
                 r = run_expert_episode(world, seed, frames=grab, operator=args.operator)
                 grab = [{"head": h, "wrist": w, "text": ph} for h, w, ph in (grab or [])]
             else:
-                r = run_policy_episode(world, policy, seed, args.execute_steps, frames=grab)
+                r = run_policy_episode(world, policy, seed, horizon[n], frames=grab)
                 grab = [
                     {"head": h, "wrist": w, "plan": plan, "h": k, "text": "" if plan is None else PHASES[int(plan[k])]}
                     for h, w, plan, k in (grab or [])
@@ -331,7 +374,7 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
     return {
         "mode": "closed_loop",
         "policies": names,
-        "execute_steps": args.execute_steps,
+        "execute_steps": horizon,  # per learned policy: actions executed per chunk
         "summary": summaries,
         "episodes": results,
     }
@@ -442,7 +485,7 @@ def main(argv=None):
         "--execute-steps",
         type=int,
         default=None,
-        help="actions executed per predicted chunk (default: all H, as in the paper)",
+        help=f"actions executed per predicted chunk (default: closed loop {EXECUTE_STEPS}, replay all H, the paper's)",
     )
     p.add_argument("--video", type=Path, default=None, help="MP4 of the first policy's episodes ('none': no video)")
     p.add_argument("--out", type=Path, default=None, help="folder for summary.json (default <runs>/<preset>/simulate)")

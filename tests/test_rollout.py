@@ -43,7 +43,8 @@ def test_tiny_policy_runs_closed_loop_side_by_side_with_a_video(reproduced, tmp_
         n = sum(1 for _ in c.decode(video=0))
     assert n == out["episodes"]["phaseplan"][0]["frames"]  # the first policy's frames
     saved = json.loads((tmp_path / "summary.json").read_text())
-    assert saved["policies"] == ["phaseplan", "original", "expert"] and saved["execute_steps"] == 8
+    assert saved["policies"] == ["phaseplan", "original", "expert"]
+    assert saved["execute_steps"] == {"phaseplan": 8, "original": 8}
 
 
 def test_replay_mode_on_the_tiny_dataset(reproduced, tmp_path):

@@ -162,6 +162,15 @@ def test_closed_loop_executes_chunks_and_nan_is_a_failure_not_a_crash(world):
     assert not bad["success"] and "frame 32" in bad["error"] and bad["frames"] == 32
 
 
+def test_closed_loop_replans_every_execute_steps_by_default():
+    """The command line's closed loop asks the policy again after EXECUTE_STEPS actions (the measured
+    default, README), a chunk shorter than that is executed whole, and --execute-steps wins."""
+    assert 1 <= sim.EXECUTE_STEPS < 16
+    assert sim.closed_loop_horizon(None, _ReplayPolicy(None, H=16)) == sim.EXECUTE_STEPS
+    assert sim.closed_loop_horizon(None, _ReplayPolicy(None, H=2)) == min(2, sim.EXECUTE_STEPS)
+    assert sim.closed_loop_horizon(16, _ReplayPolicy(None, H=16)) == 16
+
+
 def test_replay_mode_tracks_a_demonstration(world):
     r = conveyor.run_expert_episode(world, 7, record=True)
     rec = r["record"]
@@ -218,6 +227,23 @@ def test_failures_are_diagnosed(world):
     assert np.linalg.norm([dx, dy, dz]) > 0.1
     summary = sim.summarize([never, closed])
     assert summary["failures"] == {"never closed the hand": 1, closed["failure"]: 1} and summary["success_rate"] == 0
+
+
+def test_belt_speed_breakdown_counts_each_episode_in_its_part_of_the_range():
+    runs = [
+        {"belt_speed": 0.05, "success": False, "failure": "missed: closed too early"},  # the range's ends count
+        {"belt_speed": 0.062, "success": False, "failure": "missed: closed too early"},
+        {"belt_speed": 0.07, "success": True, "failure": "success"},
+        {"belt_speed": 0.071, "success": False, "failure": "wrong package"},
+        {"belt_speed": 0.09, "success": False, "failure": "missed: closed too late"},
+    ]
+    rows = sim.by_belt_speed(runs, speeds=(0.05, 0.09))
+    assert [r["belt_speed_m_s"][0] for r in rows] == [0.05, 0.0633, 0.0767] and rows[-1]["belt_speed_m_s"][1] == 0.09
+    assert [(r["episodes"], r["successes"], r["closed_too_early"], r["closed_too_late"]) for r in rows] == [
+        (2, 0, 2, 0),
+        (2, 1, 0, 0),
+        (1, 0, 0, 1),
+    ]
 
 
 def test_recovery_demonstrations_miss_on_purpose_and_grasp_again(world):
