@@ -4,7 +4,7 @@ The paper checks its trained policy in MuJoCo by replay: the recorded images of 
 demonstration with the simulated robot's state. This file does that, and also runs policies
 closed loop, where they see the rendered cameras of conveyor.py's world:
 
-  * ``run_policy_episode``   closed loop: chunk of H actions, execute, observe, repeat
+  * ``run_policy_episode``   closed loop: chunk of H actions, execute EXECUTE_STEPS of them, observe, repeat
   * ``run_replay_episode``   recorded images, simulated state; joint tracking error
   * ``TrainedPolicy``        a stage-2 run folder as a policy (images + state in, chunk out)
   * ``write_video``          head | wrist with the predicted phase plan as a strip
