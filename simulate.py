@@ -158,9 +158,10 @@ def by_belt_speed(results: list[dict], speeds=WorldConfig.belt_speed) -> list[di
     its closing for one belt speed closes too early on slower belts and too late on faster ones
     (the belt's speed is not in a single observation o_t)."""
     edges = np.linspace(speeds[0], speeds[1], SPEED_BINS + 1)
+    part = np.searchsorted(edges[1:-1], [r["belt_speed"] for r in results], side="right")  # the range's top: last
     rows = []
     for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
-        inside = [r for r in results if lo <= r["belt_speed"] < hi or (i == SPEED_BINS - 1 and r["belt_speed"] == hi)]
+        inside = [r for r, k in zip(results, part) if k == i]
         rows.append(
             {
                 "belt_speed_m_s": [round(float(lo), 4), round(float(hi), 4)],
