@@ -222,6 +222,10 @@ def reproduce(cfg: EvalConfig):
         (trainer.task_dataset(cfg) / "meta" / "info.json").is_file(),
     )
     # 2. base, planners, in dependency order; the base of the mixture regime is shared (trainer.base_folder)
+    #    and, where none is there, the released one (trainer.install_released_base)
+    stage, d = stage_config(cfg), trainer.setup_device(cfg.device)
+    mcfg = trainer.model_config(stage, trainer.prepare_data(stage, d), method="original")
+    trainer.install_released_base(stage, mcfg, d)
     run_jobs(root, [(name, main, flags + extra) for name, main, extra in jobs], timings)
     # 3. the knob sweep on held-out training episodes, then every method x seed
     chosen = {m: r["chosen"] for m, r in sweep_knobs(cfg)["methods"].items()}

@@ -12,9 +12,11 @@ Usage:
         [--steps N] [--no-cache] [--device auto|cpu|cuda] [--resume] [--overwrite]
     python train_planner.py --box-weight 0.1 --name planner_box   # box-level supervision (Sec. 4.3)
 
-Pretrains <runs>/<preset>/base first (pretrain.py) when it has no finished weights, unless
---base names one. Writes <runs>/<preset>/planner, or, for the ablations and histogram_film's
-stage-1 head, planner_interactive, planner_state_language, planner_histogram.
+When <runs>/<preset>/base has no finished weights (and --base names none) it starts from the
+released base, bases/<preset> (trainer.RELEASES: default preset, generalist regime, human
+operator), copied there; else it pretrains the base first (pretrain.py). Writes
+<runs>/<preset>/planner, or, for the ablations and histogram_film's stage-1 head,
+planner_interactive, planner_state_language, planner_histogram.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from trainer import (
     cli,
     command,
     config_record,
+    install_released_base,
     is_finished,
     load_base,
     make_config,
@@ -159,9 +162,10 @@ def main(argv=None):
     # 1. device, dataset, split, normalizer
     d = setup_device(cfg.device)
     D = prepare_data(cfg, d)
-    # 2. the shared base policy (pretrained first when there is none)
+    # 2. the shared base policy: when there is none, the released one (trainer.RELEASES), else pretrained first
+    mcfg = model_config(cfg, D, method=cfg.method, planner_queries=cfg.queries, planner_inputs=cfg.inputs)
     base = Path(cfg.base) if cfg.base else base_folder(cfg)
-    if not cfg.base and not is_finished(base):
+    if not cfg.base and not is_finished(base) and not install_released_base(cfg, mcfg, d):
         d.say(f"no finished base policy in {base}: pretraining it first ({command('pretrain.py', cfg)})")
         pretrain.run_pretraining(
             make_config(
@@ -172,7 +176,6 @@ def main(argv=None):
                 resume=True,
             )
         )
-    mcfg = model_config(cfg, D, method=cfg.method, planner_queries=cfg.queries, planner_inputs=cfg.inputs)
     base_weights = load_base(base, mcfg, D, command("pretrain.py", cfg))
     record = {**config_record("planner", cfg, mcfg, D), "base": str(base), "parents": {"base": parent(base)}}
     run = Run(planner_folder(cfg), record, d, cfg.resume, cfg.overwrite)

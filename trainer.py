@@ -349,6 +349,52 @@ def base_folder(cfg) -> Path:
     return run_root(cfg) / "base"
 
 
+# The released base policies: bases/<preset>/ holds what `python pretrain.py --preset <preset>`
+# wrote (the generalist regime, the human operator's mixture), the base behind the README's
+# results. Like pi0.5's published weights, the stages start from it instead of pretraining
+# again; `python pretrain.py` trains one anew into <runs>/<preset>/base, which then wins.
+RELEASES = Path(__file__).resolve().parent / "bases"
+RELEASED_BASE_DIGEST = {"default": "712dce8b55696314"}  # file_digest of bases/<preset>/weights.pt
+RELEASED_FILES = ("config.json", "weights.pt", "summary.json", "metrics.jsonl")
+
+
+def install_released_base(cfg, mcfg: pp.ModelConfig, d) -> bool:
+    """Copy bases/<preset> into base_folder(cfg) when that folder is absent or empty and the
+    release applies: the generalist regime (--base-data mixture), the human operator, a model
+    whose E and action expert have the release's shape (BASE_MODEL_FIELDS). Its weights are
+    checked against RELEASED_BASE_DIGEST first. True when the base folder now holds it."""
+    release, folder = RELEASES / cfg.preset, base_folder(cfg)
+    if cfg.preset not in RELEASED_BASE_DIGEST or getattr(cfg, "base_data", "mixture") != "mixture":
+        return False
+    if getattr(cfg, "operator", "human") != "human" or (folder.exists() and any(folder.iterdir())):
+        return False  # another operator's mixture; a base (or an interrupted pretraining) already there
+    if not all((release / name).is_file() for name in RELEASED_FILES):
+        raise StageError(f"{release}: the released base lacks one of {', '.join(RELEASED_FILES)}")
+    made, now = read_json(release / "config.json")["model"], json.loads(json.dumps(asdict(mcfg)))
+    shape = lambda model: {k: model.get(k) for k in BASE_MODEL_FIELDS}  # noqa: E731
+    if diff := first_difference(shape(made), shape(now)):
+        d.say(f"the released base {release} has {diff[0]} = {diff[1]!r}, this model {diff[2]!r}: pretraining instead")
+        return False
+    digest = file_digest(release / "weights.pt")
+    if digest != RELEASED_BASE_DIGEST[cfg.preset]:
+        raise StageError(
+            f"{release / 'weights.pt'}: sha256 {digest}, the release is {RELEASED_BASE_DIGEST[cfg.preset]} "
+            f"(a damaged copy or a Git LFS pointer): restore it, or pretrain: {command('pretrain.py', cfg)}"
+        )
+    if d.main:
+        tmp = folder.with_name(folder.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for name in RELEASED_FILES:
+            shutil.copy2(release / name, tmp / name)
+        if folder.exists():
+            folder.rmdir()  # empty (checked above)
+        os.replace(tmp, folder)
+    d.barrier()
+    d.say(f"base policy: the released one ({release}, made by python pretrain.py) copied to {folder}")
+    return True
+
+
 def task_dataset(cfg) -> Path:
     """The task's dataset: --data, else <preset_root>/dataset (shared by every run root of the preset)."""
     return Path(cfg.data) if cfg.data else preset_root(cfg) / "dataset"

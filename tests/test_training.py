@@ -1,6 +1,7 @@
 """Training stages (pretrain.py, train_planner.py, train_actions.py) on the tiny preset, CPU:
 smoke runs, frozen parts, Ours-P = Original, resume, bad input, two-process torchrun."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -12,6 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
+import conveyor
+import data
 import phaseplan as pp
 import pretrain
 import train_actions
@@ -280,3 +283,79 @@ def test_a_run_made_before_a_field_existed_is_reused_at_its_default(runs, datase
     assert train_actions.main(flags(runs, dataset, "--method", "original")) == first  # reused, not refused
     with pytest.raises(StageError, match="phase_weighting"):
         train_actions.main(flags(runs, dataset, "--method", "original", "--phase-weighting", "inverse_frequency"))
+
+
+def test_the_released_base_is_intact_and_fits_the_default_model():
+    """bases/default (what the stages start from when no base is there): its weights match the
+    digest the code pins, it is a pretrain run of the generalist regime on the human operator's
+    mixture, and its E + action expert load into the default preset's model."""
+    release = trainer.RELEASES / "default"
+    assert trainer.file_digest(release / "weights.pt") == trainer.RELEASED_BASE_DIGEST["default"]
+    record = json.loads((release / "config.json").read_text())
+    assert record["stage"] == "pretrain" and record["script"]["preset"] == "default"
+    assert record["script"]["base_data"] == "mixture" and record["script"]["operator"] == "human"
+    width = conveyor.ACTION_WIDTH
+    mcfg = pp.make_config(
+        "default", image_size=data.PRESETS["default"].image_size, d_s=width, d_a=width, n_phases=len(data.PHASES)
+    )
+    now = json.loads(json.dumps(dataclasses.asdict(mcfg)))
+    assert {k: record["model"][k] for k in trainer.BASE_MODEL_FIELDS} == {k: now[k] for k in trainer.BASE_MODEL_FIELDS}
+    pp.PhasePlanModel(mcfg).load_parts(weights(release))
+
+
+@pytest.fixture
+def tiny_release(runs, tmp_path, monkeypatch):
+    """A release of the tiny preset (the module's base), where trainer looks for releases."""
+    release = tmp_path / "bases" / "tiny"
+    release.mkdir(parents=True)
+    for name in trainer.RELEASED_FILES:
+        shutil.copy2(runs / "tiny" / "base" / name, release / name)
+    monkeypatch.setattr(trainer, "RELEASES", tmp_path / "bases")
+    monkeypatch.setattr(trainer, "RELEASED_BASE_DIGEST", {"tiny": trainer.file_digest(release / "weights.pt")})
+    return release
+
+
+def test_stage1_starts_from_the_released_base_instead_of_pretraining(tiny_release, dataset, tmp_path, monkeypatch):
+    monkeypatch.setattr(pretrain, "run_pretraining", lambda cfg: pytest.fail("pretrained although a release fits"))
+    train_planner.main(flags(tmp_path / "r", dataset))
+    base = tmp_path / "r" / "tiny" / "base"
+    for name in trainer.RELEASED_FILES:
+        assert (base / name).read_bytes() == (tiny_release / name).read_bytes(), name
+    record = json.loads((tmp_path / "r" / "tiny" / "planner" / "config.json").read_text())
+    assert record["parents"]["base"]["weights_sha256"] == trainer.RELEASED_BASE_DIGEST["tiny"]
+
+
+def test_a_damaged_release_is_refused_and_nothing_is_written(tiny_release, dataset, tmp_path):
+    with open(tiny_release / "weights.pt", "r+b") as f:
+        f.seek(100)
+        byte = f.read(1)
+        f.seek(100)
+        f.write(bytes([byte[0] ^ 1]))
+    with pytest.raises(StageError, match=r"weights.pt: sha256 [0-9a-f]{16}, the release is [0-9a-f]{16}"):
+        train_planner.main(flags(tmp_path / "r", dataset))
+    assert not (tmp_path / "r" / "tiny" / "base").exists()
+
+
+@pytest.mark.parametrize(
+    "change",
+    [dict(operator="scripted"), dict(base_data="task"), dict(preset="default")],
+    ids=["scripted operator", "task-fitted base", "no release of the preset"],
+)
+def test_the_release_applies_to_its_regime_alone(change, tiny_release, tmp_path):
+    cfg = trainer.StageConfig(**{"preset": "tiny", "runs": str(tmp_path / "r"), **change})
+    assert not trainer.install_released_base(cfg, release_model(tiny_release), trainer.setup_device("cpu"))
+    assert not (tmp_path / "r").exists()
+    cfg = trainer.StageConfig(preset="tiny", runs=str(tmp_path / "r"))  # the regime it applies to
+    assert trainer.install_released_base(cfg, release_model(tiny_release), trainer.setup_device("cpu"))
+
+
+def release_model(release, **change):
+    """The ModelConfig a release was made with, fields changed."""
+    model = json.loads((release / "config.json").read_text())["model"]
+    return pp.ModelConfig(**{**model, "vocab": tuple(model["vocab"]), **change})
+
+
+def test_a_release_of_another_model_shape_is_not_installed(tiny_release, tmp_path, capsys):
+    cfg = trainer.StageConfig(preset="tiny", runs=str(tmp_path / "r"))
+    assert not trainer.install_released_base(cfg, release_model(tiny_release, d_model=8), trainer.setup_device("cpu"))
+    assert "has d_model = " in capsys.readouterr().out and not (tmp_path / "r").exists()
