@@ -15,10 +15,11 @@ validation split of <runs>/<preset>/split.json (metrics in radians, normalizer.j
 unnormalize; --noise-draws fixed flow-noise tensors, seeds noise_seed, noise_seed + 1, ..., each
 shared by every method and seed). The second first
 trains what the tables need and is missing, by calling pretrain.py, train_planner.py and
-train_actions.py with --resume (finished runs are reused): the dataset, the base policy, the
-planner and its ablations (planner_interactive, planner_state_language, planner_histogram),
-the knob sweep (knobs.json), every method x seeds 0..seeds-1 (a method with an extra knob at
-the sweep's choice), then the adaptation-data study; each stage's wall time goes to timings.json.
+train_actions.py with --resume (finished runs are reused): the dataset, the base policy (the
+released one, bases/<preset>, where it applies: trainer.install_released_base), the planner
+and its ablations (planner_interactive, planner_state_language, planner_histogram), the knob
+sweep (knobs.json), every method x seeds 0..seeds-1 (a method with an extra knob at the sweep's
+choice), then the adaptation-data study; each stage's wall time goes to timings.json.
 
 Prints Table 1 (with the paper's numbers beside ours), the planner table (full inputs,
 state + language, shuffled RGB, interactive queries; accuracy per horizon h), the action

@@ -381,6 +381,7 @@ def install_released_base(cfg, mcfg: pp.ModelConfig, d) -> bool:
             f"{release / 'weights.pt'}: sha256 {digest}, the release is {RELEASED_BASE_DIGEST[cfg.preset]} "
             f"(a damaged copy or a Git LFS pointer): restore it, or pretrain: {command('pretrain.py', cfg)}"
         )
+    d.barrier()  # every rank has decided (on the same files) before rank 0 writes
     if d.main:
         tmp = folder.with_name(folder.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
