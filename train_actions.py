@@ -140,7 +140,9 @@ def main(argv=None):
         load_parent(planner_dir, "planner", make_planner, mcfg, PLANNER_MODEL_FIELDS, D)[1] if planner_dir else None
     )
     base = Path(cfg.base) if cfg.base else base_folder(cfg)
-    base_weights = load_base(base, mcfg, D, command("train_planner.py", cfg) + "   (it pretrains the base first)")
+    base_weights = load_base(
+        base, mcfg, D, command("train_planner.py", cfg) + " (it copies the released base or pretrains one)"
+    )
     parents = {"base": parent(base), **({"planner": parent(planner_dir)} if planner_dir else {})}
     record = {
         **config_record("actions", cfg, mcfg, D),
