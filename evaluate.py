@@ -215,18 +215,15 @@ def reproduce(cfg: EvalConfig):
         for folder, stage1 in runs
         if (folder, stage1) != default_stage1
     ]  # e.g. planner_histogram (histogram_film)
-    timings = Timings(root, str(trainer.setup_device(cfg.device).device))
+    stage, d = stage_config(cfg), trainer.setup_device(cfg.device)
+    timings = Timings(root, str(d.device))
     # 1. the dataset (generated when missing), split.json, normalizer.json
-    timings.run(
-        "dataset",
-        lambda: trainer.prepare_data(cfg, trainer.setup_device(cfg.device)),
-        (trainer.task_dataset(cfg) / "meta" / "info.json").is_file(),
+    D = timings.run(
+        "dataset", lambda: trainer.prepare_data(stage, d), (trainer.task_dataset(cfg) / "meta" / "info.json").is_file()
     )
     # 2. base, planners, in dependency order; the base of the mixture regime is shared (trainer.base_folder)
     #    and, where none is there, the released one (trainer.install_released_base)
-    stage, d = stage_config(cfg), trainer.setup_device(cfg.device)
-    mcfg = trainer.model_config(stage, trainer.prepare_data(stage, d), method="original")
-    trainer.install_released_base(stage, mcfg, d)
+    trainer.install_released_base(stage, trainer.model_config(stage, D, method="original"), d)
     run_jobs(root, [(name, main, flags + extra) for name, main, extra in jobs], timings)
     # 3. the knob sweep on held-out training episodes, then every method x seed
     chosen = {m: r["chosen"] for m, r in sweep_knobs(cfg)["methods"].items()}

@@ -370,10 +370,11 @@ def install_released_base(cfg, mcfg: pp.ModelConfig, d) -> bool:
         return False  # another operator's mixture; a base (or an interrupted pretraining) already there
     if not all((release / name).is_file() for name in RELEASED_FILES):
         raise StageError(f"{release}: the released base lacks one of {', '.join(RELEASED_FILES)}")
-    made, now = read_json(release / "config.json")["model"], json.loads(json.dumps(asdict(mcfg)))
-    shape = lambda model: {k: model.get(k) for k in BASE_MODEL_FIELDS}  # noqa: E731
-    if diff := first_difference(shape(made), shape(now)):
-        d.say(f"the released base {release} has {diff[0]} = {diff[1]!r}, this model {diff[2]!r}: pretraining instead")
+    try:  # the check load_base makes, here before anything is copied
+        made, now = read_json(release / "config.json")["model"], json.loads(json.dumps(asdict(mcfg)))
+        check_fields(made, now, BASE_MODEL_FIELDS, f"the released base {release}")
+    except StageError as err:
+        d.say(f"{err}: pretraining instead")
         return False
     digest = file_digest(release / "weights.pt")
     if digest != RELEASED_BASE_DIGEST[cfg.preset]:
