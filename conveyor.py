@@ -13,7 +13,9 @@ This file builds that world in code and a scripted teleoperator that solves it:
                                       cycle per episode; logs its own phase (for validating
                                       the label construction in data.py only); with
                                       fumble_rate, some episodes miss the first grasp on
-                                      purpose and recover (recovery demonstrations)
+                                      purpose and recover (recovery demonstrations); with
+                                      push_rate, some descents are pushed off course and the
+                                      recorded action leads back (DART-style disturbances)
   * ``run_expert_episode``            one teleoperated episode, optionally recorded
   * ``TASK``, ``MIXTURE``             the evaluated task, and the instruction-conditioned tasks
                                       of the base policy's pretraining mixture (other colours,
@@ -715,6 +717,9 @@ class TeleopConfig:
     settle_frames: int = 3  # rest at home before the episode ends
     fumble_rate: float = 0.0  # share of episodes whose first grasp closes early on purpose, upstream of the
     #                           package, misses, reopens and grasps again (recovery demonstrations; 0 = never)
+    push_rate: float = 0.0  # share of episodes whose descent to the package is pushed off course once, DART-style:
+    #                         the arm executes a displaced command for a few frames, the recorded action stays the
+    #                         operator's own, so the data shows how to correct back (0 = never)
 
 
 class Teleoperator:
@@ -745,6 +750,15 @@ class Teleoperator:
             fumble_rng = np.random.default_rng([seed, 11])
             if fumble_rng.random() < self.cfg.fumble_rate:
                 self.fumble = float(fumble_rng.uniform(0.06, 0.10))
+        # Disturbed demonstrations (DART, Laskey et al. 2017), again from a generator of their own.
+        self.push = None  # (first frame of the descent pushed, frames pushed, TCP offset (3,) in m) or None
+        self.descending = 0  # frames spent in the descent so far
+        if self.cfg.push_rate > 0:
+            push_rng = np.random.default_rng([seed, 19])
+            if push_rng.random() < self.cfg.push_rate:
+                along = push_rng.uniform(0.03, 0.07) * push_rng.choice([-1.0, 1.0])  # along the belt
+                offset = np.array([push_rng.uniform(-0.02, 0.02), along, 0.0])
+                self.push = (int(push_rng.integers(0, 4)), int(push_rng.integers(4, 11)), offset)
         # The pretraining tasks' own durations, also from a generator of their own (basket: nothing drawn).
         goal_rng = np.random.default_rng([seed, 13])
         self.hover_frames = int(goal_rng.integers(6, 16)) if goal == "hover" else 0  # follow above the package
@@ -771,6 +785,19 @@ class Teleoperator:
 
     def _ik(self, p):
         self.q_cmd = self.ik.solve(self.q_cmd, p, GRASP_ROT, rest=HOME_Q)
+
+    def executed(self, action: np.ndarray) -> np.ndarray:
+        """The command the arm executes for the operator's `action` (8,): the action itself, except
+        while a push (TeleopConfig.push_rate) displaces the TCP target of the descent; the dataset
+        records `action`, the operator's own command, so a pushed frame shows the correction back."""
+        if self.push is None or self.sub != "descend" or self.fumble is not None:
+            return action
+        start, frames, offset = self.push
+        self.descending += 1
+        if not start < self.descending <= start + frames:
+            return action
+        q = self.ik.solve(self.q_cmd, self.p_cmd + offset, GRASP_ROT, rest=HOME_Q)
+        return np.append(q, action[7]).astype(np.float32)
 
     def act(self) -> tuple[np.ndarray, str]:
         """The next action (8,) and the phase the operator is in while sending it."""
@@ -992,7 +1019,7 @@ def run_expert_episode(
             rec["red_in_basket"].append(any(world.in_basket(k) for k in reds))
         if frames is not None:
             frames.append((obs["head"], obs["wrist"], phase))
-        obs = world.step(action)
+        obs = world.step(op.executed(action))
     out = world.outcome()
     out["success"] = goal_done(world, goal)
     out["red_in_basket_at_end"] = any(world.in_basket(k) for k in reds)

@@ -14,6 +14,7 @@ Usage:
     python data.py --data PATH [--image-keys K1,K2 --state-key K --action-key K --phase-key K]
     python data.py --preset paper --check-labels   # labels vs the teleoperator's log
     python data.py --runs runs_recovery --recovery-rate 0.3   # 30% of episodes miss a grasp and recover
+    python data.py --runs runs_push --push-rate 0.5   # half the descents pushed off course (DART-style)
     python data.py --mixture                        # the base policy's pretraining mixture: tasks, episodes
     python data.py --operator scripted              # the scripted operator's data, in runs/<preset>-scripted
 """
@@ -67,6 +68,7 @@ class DataConfig:
     split_seed: int = 0  # fixes which episodes are validation
     workers: int = 2  # processes recording episodes in parallel
     recovery_rate: float = 0.0  # share of episodes with a deliberate missed grasp and its recovery (0 = none)
+    push_rate: float = 0.0  # share of episodes whose descent is pushed off course once (DART-style; 0 = none)
     mixture_episodes: int = 180  # episodes of the pretraining mixture (conveyor.MIXTURE), shared out by task.share
     operator: str = "human"  # who demonstrates (conveyor.OPERATORS): the human operator model, or "scripted"
 
@@ -110,10 +112,10 @@ def dataset_operator(root: str | Path) -> str | None:
 
 def _record(args) -> dict | None:
     """Worker: one teleoperated episode of `task` at world seed `seed` (None if the operator failed)."""
-    seed, image_size, recovery_rate, task, operator = args
+    seed, image_size, recovery_rate, push_rate, task, operator = args
     key = (image_size, task)
     world = _WORLDS.get(key) or _WORLDS.setdefault(key, ConveyorWorld(task.world_config(image_size)))
-    teleop = TeleopConfig(fumble_rate=recovery_rate)
+    teleop = TeleopConfig(fumble_rate=recovery_rate, push_rate=push_rate)
     r = run_expert_episode(world, seed, record=True, teleop=teleop, goal=task.goal, operator=operator)
     if not r["success"]:
         return None
@@ -170,7 +172,7 @@ def generate_dataset(
                 while kept < n and seed < seed0 + 10 * n + 10:  # rounds of the seeds still needed, in order
                     need = n - kept
                     jobs = range(seed, seed + need)
-                    args = [(s, cfg.image_size, cfg.recovery_rate, task, cfg.operator) for s in jobs]
+                    args = [(s, cfg.image_size, cfg.recovery_rate, cfg.push_rate, task, cfg.operator) for s in jobs]
                     seed += need
                     for ep in pool.imap(_record, args, chunksize=1):  # ordered: same dataset every run
                         if ep is None:
@@ -928,6 +930,12 @@ def main(argv=None):
         help="share of episodes in which the operator misses its first grasp on purpose and recovers",
     )
     p.add_argument(
+        "--push-rate",
+        type=float,
+        default=None,
+        help="share of episodes whose descent to the package is pushed off course once (DART-style)",
+    )
+    p.add_argument(
         "--mixture",
         action="store_true",
         help="build (if absent) and summarize the pretraining mixture <runs>/<preset>/mixture instead",
@@ -962,6 +970,8 @@ def main(argv=None):
             raise DatasetError(f"{flag} must be >= {least}, got {value}")
     if args.recovery_rate is not None and not 0 <= args.recovery_rate <= 1:
         raise DatasetError(f"--recovery-rate must be in [0, 1], got {args.recovery_rate}")
+    if args.push_rate is not None and not 0 <= args.push_rate <= 1:
+        raise DatasetError(f"--push-rate must be in [0, 1], got {args.push_rate}")
 
     cfg = dataclasses.replace(
         PRESETS[args.preset],
@@ -972,6 +982,7 @@ def main(argv=None):
                 ("seed", args.seed),
                 ("workers", args.workers),
                 ("recovery_rate", args.recovery_rate),
+                ("push_rate", args.push_rate),
                 ("operator", args.operator),
             )
             if v is not None

@@ -146,6 +146,13 @@ def test_data_zero_episodes_is_refused(tmp_path, episodes):
     assert not (tmp_path / "tiny" / "dataset").exists()
 
 
+@pytest.mark.parametrize("flag", ["--push-rate", "--recovery-rate"])
+def test_data_rate_outside_0_1_is_refused(tmp_path, flag):
+    result = run(["data.py", "--preset", "tiny", "--runs", str(tmp_path), flag, "1.5"], timeout=60)
+    one_line_error(result, flag, "1.5")
+    assert not (tmp_path / "tiny" / "dataset").exists()
+
+
 # ---- what a run folder was made from -------------------------------------------------------------
 
 

@@ -246,6 +246,30 @@ def test_belt_speed_breakdown_counts_each_episode_in_its_part_of_the_range():
     ]
 
 
+def _largest_command_gap(world, r):
+    """Largest TCP distance (m) between the arm's recorded state and the recorded action, hand open."""
+    ik = conveyor.IK(world.model)
+    rec = r["record"]
+    return max(
+        float(np.linalg.norm(ik.fk(s[:7])[0] - ik.fk(a[:7])[0]))
+        for s, a in zip(rec["state"][1:], rec["action"][:-1])
+        if a[7] < 0.5
+    )
+
+
+def test_pushed_demonstrations_record_the_operators_command_and_still_grasp(world):
+    """push_rate 1 (DART-style): during the descent the arm is pushed centimetres off the command the
+    dataset records, so the recorded action leads back; the operator closes only once aligned, once,
+    within the grasp tolerance, and completes the cycle. Rate 0 draws nothing."""
+    plain = conveyor.run_expert_episode(world, 4, record=True)
+    pushed = conveyor.run_expert_episode(world, 4, record=True, teleop=conveyor.TeleopConfig(push_rate=1.0))
+    assert pushed["success"] and len(pushed["closings"]) == 1 and max(pushed["closings"][0]["over_tolerance"]) < 1
+    assert _largest_command_gap(world, pushed) > 0.025 > 2 * _largest_command_gap(world, plain)
+    same = conveyor.run_expert_episode(world, 4, record=True, teleop=conveyor.TeleopConfig(push_rate=0.0))
+    assert np.array_equal(plain["record"]["action"], same["record"]["action"])
+    assert np.array_equal(plain["record"]["state"], same["record"]["state"])
+
+
 def test_recovery_demonstrations_miss_on_purpose_and_grasp_again(world):
     """fumble_rate 1: the first closing lands ahead of the package (outside the grasp tolerance along
     the belt), the operator reopens, grasps again and completes the cycle; rate 0 draws nothing."""
