@@ -112,10 +112,9 @@ def dataset_operator(root: str | Path) -> str | None:
 
 def _record(args) -> dict | None:
     """Worker: one teleoperated episode of `task` at world seed `seed` (None if the operator failed)."""
-    seed, image_size, recovery_rate, push_rate, task, operator = args
+    seed, image_size, teleop, task, operator = args
     key = (image_size, task)
     world = _WORLDS.get(key) or _WORLDS.setdefault(key, ConveyorWorld(task.world_config(image_size)))
-    teleop = TeleopConfig(fumble_rate=recovery_rate, push_rate=push_rate)
     r = run_expert_episode(world, seed, record=True, teleop=teleop, goal=task.goal, operator=operator)
     if not r["success"]:
         return None
@@ -166,13 +165,14 @@ def generate_dataset(
         # "spawn": a forked child would inherit the parent's OpenGL context and threads, and can hang.
         ctx = mp.get_context("spawn")
         bar = tqdm(total=total, desc="recording episodes", unit="ep", disable=not progress)
+        teleop = TeleopConfig(fumble_rate=cfg.recovery_rate, push_rate=cfg.push_rate)
         with ctx.Pool(max(1, cfg.workers)) as pool:
             for task, n, seed0 in plan:
                 kept, seed = 0, seed0
                 while kept < n and seed < seed0 + 10 * n + 10:  # rounds of the seeds still needed, in order
                     need = n - kept
                     jobs = range(seed, seed + need)
-                    args = [(s, cfg.image_size, cfg.recovery_rate, cfg.push_rate, task, cfg.operator) for s in jobs]
+                    args = [(s, cfg.image_size, teleop, task, cfg.operator) for s in jobs]
                     seed += need
                     for ep in pool.imap(_record, args, chunksize=1):  # ordered: same dataset every run
                         if ep is None:
@@ -968,10 +968,9 @@ def main(argv=None):
     ):
         if value is not None and value < least:
             raise DatasetError(f"{flag} must be >= {least}, got {value}")
-    if args.recovery_rate is not None and not 0 <= args.recovery_rate <= 1:
-        raise DatasetError(f"--recovery-rate must be in [0, 1], got {args.recovery_rate}")
-    if args.push_rate is not None and not 0 <= args.push_rate <= 1:
-        raise DatasetError(f"--push-rate must be in [0, 1], got {args.push_rate}")
+    for flag, rate in (("--recovery-rate", args.recovery_rate), ("--push-rate", args.push_rate)):
+        if rate is not None and not 0 <= rate <= 1:
+            raise DatasetError(f"{flag} must be in [0, 1], got {rate}")
 
     cfg = dataclasses.replace(
         PRESETS[args.preset],
