@@ -73,6 +73,7 @@ JOINT_LIMITS = np.array(
     ]
 )
 FINGER_OPEN = 0.04  # finger travel per side (m) when open
+FINGERTIP = 0.010  # m: the fingertips reach this far below the TCP (the finger geoms below)
 COLORS = {
     "red": "0.85 0.08 0.08 1",
     "white": "0.93 0.93 0.93 1",
@@ -720,6 +721,15 @@ class TeleopConfig:
     push_rate: float = 0.0  # share of episodes whose descent to the package is pushed off course once, DART-style:
     #                         the arm executes a displaced command for a few frames, the recorded action stays the
     #                         operator's own, so the data shows how to correct back (0 = never)
+    grasp: str = "track"  # GRASPS: "track" follows the package down, leading it by the belt speed; "wait" holds the
+    #                       open hand still just above the package's path, ahead of it, and drops onto it as it
+    #                       passes under (the hand never moves with the belt, so no step depends on its speed)
+    pick_y: float = -0.05  # "wait": the belt position (m) where the hand waits, unless the package is already near it
+    wait_clearance: float = 0.012  # "wait": fingertips this far above the package tops while waiting (m)
+    drop_lead: float = 0.04  # "wait": drop when the package centre is this close upstream of the hand (m)
+
+
+GRASPS = ("track", "wait")  # TeleopConfig.grasp: how the operator takes the package off the belt
 
 
 class Teleoperator:
@@ -729,6 +739,8 @@ class Teleoperator:
     def __init__(self, world: ConveyorWorld, seed: int, cfg: TeleopConfig | None = None, goal: str = "basket"):
         if goal not in GOALS:
             raise ValueError(f"goal must be one of {GOALS}, got {goal!r}")
+        if (cfg or TeleopConfig()).grasp not in GRASPS:
+            raise ValueError(f"grasp must be one of {GRASPS}, got {cfg.grasp!r}")
         self.w, self.cfg, self.goal = world, cfg or TeleopConfig(), goal
         self.rng = np.random.default_rng([seed, 7])
         self.ik = IK(world.model)
@@ -783,6 +795,11 @@ class Teleoperator:
         self.p_cmd = self.p_cmd + step
         return self.p_cmd
 
+    def _wait_height(self) -> float:
+        """TCP height over the package centre while waiting ("wait"): the fingertips (FINGERTIP below
+        the TCP) clear the package top by wait_clearance."""
+        return self.w.cfg.package_half[2] + self.cfg.wait_clearance + FINGERTIP
+
     def _ik(self, p):
         self.q_cmd = self.ik.solve(self.q_cmd, p, GRASP_ROT, rest=HOME_Q)
 
@@ -821,7 +838,20 @@ class Teleoperator:
                 self.p_cmd = self.ik.fk(q)[0]
             else:
                 return np.append(q, 0.0).astype(np.float32), "WAIT"
-        if self.sub == "approach":
+        if self.sub == "approach" and cfg.grasp == "wait" and self.goal != "hover":
+            # 2. ACT ("wait"): to a point on the package's path ahead of it, fingertips just above the package tops
+            y = max(cfg.pick_y, red[1] + 0.12)  # a package already near the spot: a spot further on
+            goal = np.array([red[0], y, red[2] + self._wait_height()])
+            self._ik(self._move_toward(goal))
+            err = np.abs(goal - self.p_cmd)
+            if max(err[0], err[2]) < 0.01 and err[1] < 0.02:
+                self.sub = "hold"
+        elif self.sub == "hold":
+            # hold still over the path; drop once the package is about to pass under the fingers
+            self._ik(self._move_toward(np.array([red[0], self.p_cmd[1], red[2] + self._wait_height()])))
+            if self.p_cmd[1] - red[1] < cfg.drop_lead:
+                self.sub = "descend"
+        elif self.sub == "approach":
             # 2. ACT: intercept above the moving package, leading it by the remaining travel time.
             dist = np.linalg.norm(red[:2] - self.p_cmd[:2])
             lead = np.array([0.0, v * (0.3 + dist / self.speed), 0.0])
@@ -852,13 +882,16 @@ class Teleoperator:
                 self.sub, self.fumble, hand = "approach", None, 0.0
         elif self.sub == "descend":
             goal = red + [0, v * 2 * dt, 0]
+            if cfg.grasp == "wait":  # straight down where the hand waited; follow only a package already past it
+                goal = np.array([red[0], max(self.p_cmd[1], red[1] + 0.01), red[2]])
             self._ik(self._move_toward(goal, speed=self.descend_speed))
             tcp = w.tcp()[0]
             if abs(tcp[2] - red[2]) < 0.012 and np.linalg.norm(tcp[:2] - red[:2]) < 0.015:
                 self.sub, self.counter = "grasp", 0
         elif self.sub == "grasp":
             hand = 1.0
-            self._ik(self._move_toward(red + [0, v * 2 * dt, 0], speed=self.descend_speed))
+            goal = red + [0, v * 2 * dt, 0] if cfg.grasp == "track" else self.p_cmd
+            self._ik(self._move_toward(goal, speed=self.descend_speed))
             self.counter += 1
             if w.held == 0 and self.counter >= self.grasp_frames:
                 self.sub = "lift"

@@ -15,6 +15,7 @@ Usage:
     python data.py --preset paper --check-labels   # labels vs the teleoperator's log
     python data.py --runs runs_recovery --recovery-rate 0.3   # 30% of episodes miss a grasp and recover
     python data.py --runs runs_push --push-rate 0.5   # half the descents pushed off course (DART-style)
+    python data.py --runs runs_wait --grasp wait      # the operator waits on the package's path instead of following it
     python data.py --mixture                        # the base policy's pretraining mixture: tasks, episodes
     python data.py --operator scripted              # the scripted operator's data, in runs/<preset>-scripted
 """
@@ -33,7 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
-from conveyor import MIXTURE, OPERATORS, PHASES, TASK, ConveyorWorld, Task, TeleopConfig, run_expert_episode
+from conveyor import GRASPS, MIXTURE, OPERATORS, PHASES, TASK, ConveyorWorld, Task, TeleopConfig, run_expert_episode
 from lerobot_io import DatasetError, LeRobotData, LeRobotEpisode, load_lerobot_dataset, write_lerobot_dataset
 from metrics import joint_dims
 
@@ -69,6 +70,7 @@ class DataConfig:
     workers: int = 2  # processes recording episodes in parallel
     recovery_rate: float = 0.0  # share of episodes with a deliberate missed grasp and its recovery (0 = none)
     push_rate: float = 0.0  # share of episodes whose descent is pushed off course once (DART-style; 0 = none)
+    grasp: str = "track"  # how the operator grasps (conveyor.GRASPS): follow the package down, or wait on its path
     mixture_episodes: int = 180  # episodes of the pretraining mixture (conveyor.MIXTURE), shared out by task.share
     operator: str = "human"  # who demonstrates (conveyor.OPERATORS): the human operator model, or "scripted"
 
@@ -157,6 +159,8 @@ def generate_dataset(
         raise DatasetError(f"refusing to overwrite {root}: it exists (pass --overwrite to replace it)")
     if cfg.operator not in OPERATORS:
         raise DatasetError(f"operator must be one of {OPERATORS}, got {cfg.operator!r}")
+    if cfg.grasp not in GRASPS:
+        raise DatasetError(f"grasp must be one of {GRASPS}, got {cfg.grasp!r}")
     plan = mixture_plan(cfg) if mixture else [(TASK, cfg.episodes, cfg.seed)]
     total = sum(n for _, n, _ in plan)
     boxes, phases, meta = [], [], []
@@ -165,7 +169,7 @@ def generate_dataset(
         # "spawn": a forked child would inherit the parent's OpenGL context and threads, and can hang.
         ctx = mp.get_context("spawn")
         bar = tqdm(total=total, desc="recording episodes", unit="ep", disable=not progress)
-        teleop = TeleopConfig(fumble_rate=cfg.recovery_rate, push_rate=cfg.push_rate)
+        teleop = TeleopConfig(fumble_rate=cfg.recovery_rate, push_rate=cfg.push_rate, grasp=cfg.grasp)
         with ctx.Pool(max(1, cfg.workers)) as pool:
             for task, n, seed0 in plan:
                 kept, seed = 0, seed0
@@ -936,6 +940,13 @@ def main(argv=None):
         help="share of episodes whose descent to the package is pushed off course once (DART-style)",
     )
     p.add_argument(
+        "--grasp",
+        choices=GRASPS,
+        default=None,
+        help="how the operator takes the package: track (default) follows it down, leading it by the belt speed; "
+        "wait holds the open hand on its path ahead of it and drops onto it as it passes under",
+    )
+    p.add_argument(
         "--mixture",
         action="store_true",
         help="build (if absent) and summarize the pretraining mixture <runs>/<preset>/mixture instead",
@@ -982,6 +993,7 @@ def main(argv=None):
                 ("workers", args.workers),
                 ("recovery_rate", args.recovery_rate),
                 ("push_rate", args.push_rate),
+                ("grasp", args.grasp),
                 ("operator", args.operator),
             )
             if v is not None

@@ -270,6 +270,32 @@ def test_pushed_demonstrations_record_the_operators_command_and_still_grasp(worl
     assert np.array_equal(plain["record"]["state"], same["record"]["state"])
 
 
+def test_waiting_operator_holds_the_open_hand_still_on_the_path_and_grasps(world):
+    """grasp "wait": the open hand stops on the package's path ahead of it with the fingertips above the
+    package tops and does not move along the belt while the package comes; it drops onto the package,
+    closes once, within the grasp tolerance, and completes the cycle (a slow and a fast belt)."""
+    cfg = conveyor.TeleopConfig(grasp="wait")
+    speeds = []
+    for seed in (3, 100010):
+        world.reset(seed)
+        op = conveyor.make_operator(world, seed, cfg)
+        held = []  # (commanded TCP y, package y, TCP height over the package centre) while the hand waits
+        while not op.done and world.frame < world.cfg.max_frames:
+            action, _ = op.act()
+            if op.sub == "hold":
+                held.append((op.p_cmd[1], world.package_pos(0)[1], world.tcp()[0][2] - world.package_pos(0)[2]))
+            world.step(op.executed(action))
+        out = world.outcome()
+        assert out["success"] and len(out["closings"]) == 1 and max(out["closings"][0]["over_tolerance"]) < 1
+        hand_y, package_y, height = np.array(held).T
+        assert np.ptp(package_y) > 0.02 and np.ptp(hand_y) < 1e-3 and (package_y < hand_y).all()
+        assert height.min() > world.cfg.package_half[2] + conveyor.FINGERTIP  # the fingertips clear the package
+        speeds.append(world.episode.belt_speed)
+    assert min(speeds) < 0.06 and max(speeds) > 0.085
+    with pytest.raises(ValueError, match="grasp must be one of"):
+        conveyor.Teleoperator(world, 0, conveyor.TeleopConfig(grasp="chase"))
+
+
 def test_recovery_demonstrations_miss_on_purpose_and_grasp_again(world):
     """fumble_rate 1: the first closing lands ahead of the package (outside the grasp tolerance along
     the belt), the operator reopens, grasps again and completes the cycle; rate 0 draws nothing."""
