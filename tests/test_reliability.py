@@ -3,6 +3,7 @@ preset: every flag and file is checked before anything is written or deleted, a 
 fingerprinted by what it was made from, one process per run folder, and every error a user can
 cause is one line naming the file and the field."""
 
+import dataclasses
 import fcntl
 import json
 import os
@@ -151,6 +152,13 @@ def test_data_rate_outside_0_1_is_refused(tmp_path, flag):
     result = run(["data.py", "--preset", "tiny", "--runs", str(tmp_path), flag, "1.5"], timeout=60)
     one_line_error(result, flag, "1.5")
     assert not (tmp_path / "tiny" / "dataset").exists()
+
+
+def test_data_unknown_grasp_is_refused_before_anything_is_written(tmp_path):
+    """A grasp that conveyor.GRASPS does not know stops before the first episode is recorded."""
+    with pytest.raises(data.DatasetError, match="grasp must be one of"):
+        data.generate_dataset(tmp_path / "dataset", dataclasses.replace(data.PRESETS["tiny"], grasp="chase"))
+    assert not (tmp_path / "dataset").exists()
 
 
 # ---- what a run folder was made from -------------------------------------------------------------
