@@ -739,9 +739,9 @@ class Teleoperator:
     def __init__(self, world: ConveyorWorld, seed: int, cfg: TeleopConfig | None = None, goal: str = "basket"):
         if goal not in GOALS:
             raise ValueError(f"goal must be one of {GOALS}, got {goal!r}")
-        if (cfg or TeleopConfig()).grasp not in GRASPS:
-            raise ValueError(f"grasp must be one of {GRASPS}, got {cfg.grasp!r}")
         self.w, self.cfg, self.goal = world, cfg or TeleopConfig(), goal
+        if self.cfg.grasp not in GRASPS:
+            raise ValueError(f"grasp must be one of {GRASPS}, got {self.cfg.grasp!r}")
         self.rng = np.random.default_rng([seed, 7])
         self.ik = IK(world.model)
         # A human is not a metronome: per-episode pace and pause lengths.
