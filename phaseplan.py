@@ -899,17 +899,20 @@ class PhasePlanModel(nn.Module):
         return self.expert(x_tau, tau, self.expert.prefix_kv(X_t), X_mask, gamma, beta)[0]
 
     @torch.no_grad()
-    def sample_actions(self, batch, noise=None, cached=True, generator=None, with_plan=False):
+    def sample_actions(self, batch, noise=None, cached=True, generator=None, with_plan=False, noise_scale=1.0):
         """Eq. (8): o_t -> (Q_{t,1:H}, p_{t,1:H}) -> A_t (B, H, d_a), by num_steps Euler steps
-        from eps ~ N(0, I) (or `noise`). cached: X_t, every cross-attention layer's prefix
-        keys/values and (gamma, beta) are computed once per chunk; else every step redoes all.
-        with_plan: also return the planner's p (B, H, K) from the same pass of E and the
-        planner (histogram_film: its histogram (B, 1, K); None without a planner)."""
+        from eps ~ N(0, I) (or `noise`) times noise_scale. noise_scale 1 samples the learned
+        distribution (the paper's sampler; every offline metric); below 1 the flow starts nearer
+        the noise's mean and ends nearer the distribution's typical chunk (the closed loop's
+        default, serve.NOISE_SCALE; 0 is deterministic). cached: X_t, every cross-attention
+        layer's prefix keys/values and (gamma, beta) are computed once per chunk; else every
+        step redoes all. with_plan: also return the planner's p (B, H, K) from the same pass of
+        E and the planner (histogram_film: its histogram (B, 1, K); None without a planner)."""
         s = batch["state"]
         shape = (s.shape[0], self.cfg.H, self.cfg.d_a)
         eps = (
             noise if noise is not None else torch.randn(shape, generator=generator, device=s.device, dtype=s.dtype)
-        )  # (B, H, d_a) eps ~ N(0, I)
+        ) * noise_scale  # (B, H, d_a) eps ~ N(0, noise_scale^2 I)
         p = None
         if cached or with_plan:
             X_t, X_mask = self.encoder(batch)  # once per chunk

@@ -18,7 +18,9 @@ Any client that speaks to openpi's servers (the unmodified `openpi-client` from 
   * GET /healthz   200 OK
   * noise          every connection has its own generator seeded by --seed: a fresh connection
                    replays the noise of simulate.TrainedPolicy(seed) after its reset(), so
-                   ``WebsocketPolicy`` (which reconnects on reset) gives the in-process outcomes
+                   ``WebsocketPolicy`` (which reconnects on reset) gives the in-process outcomes;
+                   the flow starts from that noise times --noise-scale (NOISE_SCALE, as
+                   simulate.py's closed loop; 1 samples the learned distribution, as the paper)
 
 Safe defaults: binds 127.0.0.1 (--host 0.0.0.0 to serve the lab network), messages over
 --max-message-mb get a text error (the websocket layer never reads one over twice that),
@@ -62,6 +64,9 @@ import trainer
 HEAD, WRIST, STATE, PROMPT = "observation/head_image", "observation/wrist_image", "observation/state", "prompt"
 OBSERVATION_KEYS = (HEAD, WRIST, STATE, PROMPT)
 DEFAULT_FPS = 10  # when the run's dataset (meta/info.json) is not on this machine
+# The flow's starting noise eps ~ N(0, I) is scaled by this when a policy drives a robot (README:
+# "success against the noise scale"): chosen on world seeds 200000-200049 of the closed loop.
+NOISE_SCALE = 0.5
 log = logging.getLogger("serve")
 
 
@@ -141,16 +146,24 @@ def run_folder(name: str, runs: Path, preset: str, seed: int) -> Path:
     return path if path.exists() or "/" in name else runs / preset / "actions" / name / f"seed{seed}"
 
 
+def check_noise_scale(noise_scale):
+    """--noise-scale must be a finite number >= 0."""
+    if not (isinstance(noise_scale, (int, float)) and math.isfinite(noise_scale) and noise_scale >= 0):
+        raise ServeError(f"--noise-scale must be a finite number >= 0, got {noise_scale!r}")
+
+
 class ServedPolicy:
     """A finished stage-2 run (trainer.load_run) answering openpi-style observation dicts:
     the observation is checked field by field, images are resized as in training
     (data.resize_with_pad to the run's image size), the state normalized, and one pass of E
     yields the chunk and the plan (PhasePlanModel.sample_actions with_plan)."""
 
-    def __init__(self, run: trainer.LoadedRun, seed: int = 0, device: str = "cpu"):
+    def __init__(self, run: trainer.LoadedRun, seed: int = 0, device: str = "cpu", noise_scale: float = NOISE_SCALE):
         if run.method.needs_ground_truth:
             raise ServeError(f"{run.folder}: {run.method.title} reads ground-truth future phases and cannot be served")
+        check_noise_scale(noise_scale)
         self.run, self.cfg, self.seed, self.device = run, run.model.cfg, seed, device
+        self.noise_scale = float(noise_scale)
         self.model, self.norm = run.model, run.normalizer
         if self.model.planner is not None:
             self.plan_keys = ["phase_plan", "phase_probs"]
@@ -161,9 +174,10 @@ class ServedPolicy:
         self.metadata = self._metadata()
 
     @classmethod
-    def load(cls, folder, seed: int = 0, device: str = "cpu") -> "ServedPolicy":
+    def load(cls, folder, seed: int = 0, device: str = "cpu", noise_scale: float = NOISE_SCALE) -> "ServedPolicy":
+        check_noise_scale(noise_scale)
         try:
-            return cls(trainer.load_run(folder, device), seed, device)
+            return cls(trainer.load_run(folder, device), seed, device, noise_scale)
         except trainer.StageError as err:
             raise ServeError(str(err)) from None
 
@@ -192,6 +206,7 @@ class ServedPolicy:
             },
             "reply_keys": ["actions", *self.plan_keys, "server_timing"],
             "noise_seed": self.seed,
+            "noise_scale": self.noise_scale,
         }
 
     def new_generator(self) -> torch.Generator:
@@ -240,7 +255,9 @@ class ServedPolicy:
         batch = {k: v.to(self.device) for k, v in batch.items()}
         noise = torch.randn((1, self.cfg.H, self.cfg.d_a), generator=generator)  # on the CPU: any device, same noise
         with torch.inference_mode():
-            A, p = self.model.sample_actions(batch, noise=noise.to(self.device), with_plan=True)  # (1, H, d_a), p
+            A, p = self.model.sample_actions(
+                batch, noise=noise.to(self.device), with_plan=True, noise_scale=self.noise_scale
+            )  # (1, H, d_a), p
         reply = {"actions": self.norm.unnormalize(A[0].cpu().numpy(), "action")}  # (H, d_a) float32
         if self.model.planner is not None:
             probs = p[0].float().cpu().numpy()  # (H, K)
@@ -441,6 +458,12 @@ def main(argv=None):
         default=0,
         help="noise seed of every connection (simulate.py's --policy-seed); with a method name also seed<k>",
     )
+    p.add_argument(
+        "--noise-scale",
+        type=float,
+        default=NOISE_SCALE,
+        help="the flow starts from N(0, I) noise times this (1: the paper's sampler; 0: deterministic)",
+    )
     p.add_argument("--host", default="127.0.0.1", help="address to bind: 127.0.0.1 = this machine only")
     p.add_argument("--port", type=int, default=8000, help="TCP port (0 = any free port, printed)")
     p.add_argument(
@@ -460,17 +483,19 @@ def main(argv=None):
         raise ServeError(f"--max-connections must be at least 1, got {args.max_connections}")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise ServeError("--device cuda: no CUDA device on this machine")
+    check_noise_scale(args.noise_scale)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     logging.getLogger("websockets").setLevel(logging.WARNING)
 
-    policy = ServedPolicy.load(run_folder(args.run, args.runs, args.preset, args.seed), args.seed, args.device)
+    folder = run_folder(args.run, args.runs, args.preset, args.seed)
+    policy = ServedPolicy.load(folder, args.seed, args.device, args.noise_scale)
     m = policy.metadata
 
     def ready(url):
         print(
             f"serving {m['title']} ({policy.run.folder}) on {url}: H={m['action_horizon']}, action width "
-            f"{m['action_dim']}, images {m['image_size']}x{m['image_size']}, noise seed {args.seed}; "
-            f"GET /healthz; Ctrl-C stops",
+            f"{m['action_dim']}, images {m['image_size']}x{m['image_size']}, noise seed {args.seed}, "
+            f"noise scale {args.noise_scale:g}; GET /healthz; Ctrl-C stops",
             flush=True,
         )
 

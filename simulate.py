@@ -5,6 +5,7 @@ demonstration with the simulated robot's state. This file does that, and also ru
 closed loop, where they see the rendered cameras of conveyor.py's world:
 
   * ``run_policy_episode``   closed loop: chunk of H actions, execute EXECUTE_STEPS of them, observe, repeat
+                             (each chunk sampled from noise times serve.NOISE_SCALE)
   * ``run_replay_episode``   recorded images, simulated state; joint tracking error
   * ``TrainedPolicy``        a stage-2 run folder as a policy (images + state in, chunk out)
   * ``write_video``          head | wrist with the predicted phase plan as a strip
@@ -233,7 +234,9 @@ class TrainedPolicy:
     The same code answers over the socket (serve.ServedPolicy), so in process and served the
     policy is one and the same."""
 
-    def __init__(self, folder: Path, world_cfg: WorldConfig, seed: int = 0, device: str = "cpu"):
+    def __init__(
+        self, folder: Path, world_cfg: WorldConfig, seed: int = 0, device: str = "cpu", noise_scale=serve.NOISE_SCALE
+    ):
         try:
             run = trainer.load_run(folder, device)
         except trainer.StageError as err:
@@ -253,7 +256,8 @@ class TrainedPolicy:
                     f"{folder} was trained for {name} {theirs}, this world has {name} {ours} "
                     f"(set --image-size {theirs} or use a run of this world)"
                 )
-        self.served = serve.ServedPolicy(run, seed, device)  # noise drawn on the CPU: any device, same stream
+        self.served = serve.ServedPolicy(run, seed, device, noise_scale)  # noise on the CPU: any device, same stream
+        self.noise_scale = self.served.noise_scale
         self.name, self.H = f"{self.cfg.method}/{Path(folder).name}", self.cfg.H
         self.reset()
 
@@ -281,18 +285,43 @@ def closed_loop_horizon(execute_steps, policy) -> int:
     return execute_steps if execute_steps is not None else min(EXECUTE_STEPS, policy.H)
 
 
+def noise_scale(args) -> float:
+    """--noise-scale, else the closed loop's serve.NOISE_SCALE and replay's 1 (the paper's sampler)."""
+    if args.noise_scale is not None:
+        return args.noise_scale
+    return 1.0 if args.mode == "replay" else serve.NOISE_SCALE
+
+
 def make_policy(name: str, args, cfg: WorldConfig):
     """--policy entry -> None (the teleoperator), a served policy (ws://host:port, serve.py) or a run."""
     if name == EXPERT:
         return None
     if name.startswith(("ws://", "wss://")):
         try:
-            return serve.WebsocketPolicy(name)
+            policy = serve.WebsocketPolicy(name)
         except serve.ServeError as err:
             raise SimulationError(str(err)) from None
+        theirs = policy.metadata.get("noise_scale")
+        if args.noise_scale is not None and theirs is not None and float(theirs) != args.noise_scale:
+            raise SimulationError(
+                f"--noise-scale {args.noise_scale:g}: the server at {name} samples with noise scale {theirs:g} "
+                f"(set it with serve.py --noise-scale)"
+            )
+        return policy
     return TrainedPolicy(
-        serve.run_folder(name, args.runs, args.folder, args.policy_seed), cfg, seed=args.policy_seed, device=args.device
+        serve.run_folder(name, args.runs, args.folder, args.policy_seed),
+        cfg,
+        seed=args.policy_seed,
+        device=args.device,
+        noise_scale=noise_scale(args),
     )
+
+
+def _noise_scale_of(policy):
+    """The noise scale a learned policy samples with (a served one: its server's, if it says)."""
+    if isinstance(policy, TrainedPolicy):
+        return policy.noise_scale
+    return getattr(policy, "metadata", {}).get("noise_scale")
 
 
 def _print_table(summaries: dict):
@@ -376,6 +405,7 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
         "mode": "closed_loop",
         "policies": names,
         "execute_steps": horizon,  # per learned policy: actions executed per chunk
+        "noise_scale": {n: _noise_scale_of(p) for n, p in policies.items() if p is not None},
         "summary": summaries,
         "episodes": results,
     }
@@ -387,7 +417,7 @@ def _replay(args, cfg: WorldConfig) -> dict:
     record = trainer.read_json(Path(folder) / "config.json") if (Path(folder) / "config.json").is_file() else {}
     # the policy sees the dataset's images (resized as in training), so the world renders at any size
     cfg = dataclasses.replace(cfg, image_size=record.get("model", {}).get("image_size", cfg.image_size))
-    policy = TrainedPolicy(folder, cfg, seed=args.policy_seed, device=args.device)
+    policy = TrainedPolicy(folder, cfg, seed=args.policy_seed, device=args.device, noise_scale=noise_scale(args))
     check_execute_steps(args.execute_steps, [policy])
     root = Path(args.data) if args.data else Path(policy.record["dataset"]["root"])
     split = trainer.read_json(trainer.run_root_of(folder) / "split.json")
@@ -438,6 +468,7 @@ def _replay(args, cfg: WorldConfig) -> dict:
     return {
         "mode": "replay",
         "run": str(folder),
+        "noise_scale": policy.noise_scale,
         "summary": summary,
         "episodes": [{k: v for k, v in r.items() if k != "sim_state"} for r in results],
     }
@@ -488,6 +519,13 @@ def main(argv=None):
         default=None,
         help=f"actions executed per predicted chunk (default: closed loop {EXECUTE_STEPS}, replay all H, the paper's)",
     )
+    p.add_argument(
+        "--noise-scale",
+        type=float,
+        default=None,
+        help=f"each chunk's flow starts from N(0, I) noise times this (default: closed loop {serve.NOISE_SCALE}, "
+        "replay 1, the paper's sampler; 0: deterministic; a served policy uses serve.py's)",
+    )
     p.add_argument("--video", type=Path, default=None, help="MP4 of the first policy's episodes ('none': no video)")
     p.add_argument("--out", type=Path, default=None, help="folder for summary.json (default <runs>/<preset>/simulate)")
     p.add_argument("--image-size", type=int, default=WorldConfig.image_size)
@@ -499,6 +537,11 @@ def main(argv=None):
         raise SimulationError(f"--episodes must be >= 1, got {args.episodes}")
     if args.image_size < 16 or args.image_size % 16:
         raise SimulationError(f"--image-size must be a multiple of 16, got {args.image_size}")
+    if args.noise_scale is not None:
+        try:
+            serve.check_noise_scale(args.noise_scale)
+        except serve.ServeError as err:
+            raise SimulationError(str(err)) from None
 
     cfg = WorldConfig(image_size=args.image_size)
     t0 = time.time()

@@ -244,6 +244,19 @@ def test_cached_sampler_equals_naive(method):
     assert torch.allclose(cached, naive, atol=1e-5)
 
 
+def test_noise_scale_scales_the_starting_noise_and_zero_is_the_flow_from_zeros():
+    model = build("phaseplan")
+    randomize_(model)
+    batch, eps = batch_for(model.cfg), noise_for(model.cfg)
+    assert torch.equal(model.sample_actions(batch, eps, noise_scale=1.0), model.sample_actions(batch, eps))
+    half = model.sample_actions(batch, eps, noise_scale=0.5)
+    assert torch.equal(half, model.sample_actions(batch, 0.5 * eps))
+    assert not torch.allclose(half, model.sample_actions(batch, eps), atol=1e-3)
+    zero = model.sample_actions(batch, eps, noise_scale=0.0)
+    assert torch.equal(zero, model.sample_actions(batch, torch.zeros_like(eps)))  # whatever the noise
+    assert torch.equal(zero, model.sample_actions(batch, 1 - 3 * eps, noise_scale=0.0))
+
+
 # 8 ------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("method", ["phaseplan", "unfrozen", "histogram", "histogram_film"])
 def test_stage_parameter_selection(method):

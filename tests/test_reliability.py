@@ -140,6 +140,17 @@ def test_simulate_zero_episodes_is_refused_and_the_summary_kept(tmp_path, episod
     assert json.loads((tmp_path / "summary.json").read_text()) == {"kept": True}
 
 
+@pytest.mark.parametrize("scale", ["-1", "nan", "inf"])
+def test_simulate_bad_noise_scale_is_refused_and_the_summary_kept(tmp_path, scale):
+    (tmp_path / "summary.json").write_text('{"kept": true}')
+    result = run(
+        ["simulate.py", "--policy", "expert", "--noise-scale", scale, "--episodes", "1", "--out", str(tmp_path)],
+        timeout=60,
+    )
+    one_line_error(result, "--noise-scale", "finite number >= 0")
+    assert json.loads((tmp_path / "summary.json").read_text()) == {"kept": True}
+
+
 @pytest.mark.parametrize("episodes", ["0", "-2"])
 def test_data_zero_episodes_is_refused(tmp_path, episodes):
     result = run(["data.py", "--preset", "tiny", "--runs", str(tmp_path), "--episodes", episodes], timeout=60)

@@ -128,6 +128,7 @@ def test_healthz_metadata_and_replies_match_the_in_process_policy(server, local)
     assert meta["phases"] == ["WAIT", "ACT", "RELEASE", "RETURN_HOME"] and meta["fps"] == 10
     assert meta["observation_keys"] == list(serve.OBSERVATION_KEYS)
     assert meta["reply_keys"] == ["actions", "phase_plan", "phase_probs", "server_timing"]
+    assert meta["noise_scale"] == local.noise_scale == serve.NOISE_SCALE
     # images of another size are resized as in training; two requests follow one noise stream
     obs = [observation(1, (120, 160)), observation(2)]
     with ws:
@@ -369,3 +370,40 @@ def test_simulate_cli_runs_closed_loop_through_the_server(server, runs, tmp_path
     )
     assert result.returncode == 1 and "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines()[-1].startswith("error: cannot connect to ws://127.0.0.1:9")
+
+
+def test_noise_scale_reaches_the_sampler_and_bad_scales_are_refused(runs, server, tmp_path):
+    folder = runs / "phaseplan" / "seed0"
+    obs = observation(3)
+    answer = lambda policy, seed: policy.infer(obs, torch.Generator().manual_seed(seed))["actions"]  # noqa: E731
+    still = serve.ServedPolicy.load(folder, noise_scale=0.0)
+    np.testing.assert_array_equal(answer(still, 0), answer(still, 1))  # no noise: one answer
+    paper = serve.ServedPolicy.load(folder, noise_scale=1.0)
+    assert not np.allclose(answer(paper, 0), answer(paper, 1))
+    default = serve.ServedPolicy.load(folder)
+    for other in (paper, still):
+        assert not np.allclose(answer(default, 0), answer(other, 0))
+    for bad in (-0.5, float("nan"), float("inf"), "1"):
+        with pytest.raises(serve.ServeError, match="--noise-scale"):
+            serve.ServedPolicy.load(folder, noise_scale=bad)
+    out = subprocess.run(
+        [sys.executable, "serve.py", "--run", str(folder), "--port", "0", "--noise-scale", "-1"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
+    assert out.returncode == 1 and out.stderr.strip() == "error: --noise-scale must be a finite number >= 0, got -1.0"
+    # simulate.py asked for another scale than the server samples with: refused, nothing written
+    result = subprocess.run(
+        [sys.executable, "simulate.py", "--policy", server, "--noise-scale", "1", "--episodes", "1"]
+        + ["--video", "none", "--out", str(tmp_path / "x")],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    line = result.stderr.strip().splitlines()[-1]
+    assert line.startswith("error: --noise-scale 1:") and f"noise scale {serve.NOISE_SCALE:g}" in line, line
+    assert not (tmp_path / "x").exists()
