@@ -65,7 +65,7 @@ HEAD, WRIST, STATE, PROMPT = "observation/head_image", "observation/wrist_image"
 OBSERVATION_KEYS = (HEAD, WRIST, STATE, PROMPT)
 DEFAULT_FPS = 10  # when the run's dataset (meta/info.json) is not on this machine
 # The flow's starting noise eps ~ N(0, I) is scaled by this when a policy drives a robot (README:
-# "success against the noise scale"): chosen on world seeds 200000-200049 of the closed loop.
+# "Sampling nearer the typical chunk"): chosen on world seeds 200000-200049 of the closed loop.
 NOISE_SCALE = 0.5
 log = logging.getLogger("serve")
 
@@ -175,7 +175,6 @@ class ServedPolicy:
 
     @classmethod
     def load(cls, folder, seed: int = 0, device: str = "cpu", noise_scale: float = NOISE_SCALE) -> "ServedPolicy":
-        check_noise_scale(noise_scale)
         try:
             return cls(trainer.load_run(folder, device), seed, device, noise_scale)
         except trainer.StageError as err:

@@ -257,7 +257,7 @@ class TrainedPolicy:
                     f"(set --image-size {theirs} or use a run of this world)"
                 )
         self.served = serve.ServedPolicy(run, seed, device, noise_scale)  # noise on the CPU: any device, same stream
-        self.noise_scale = self.served.noise_scale
+        self.metadata = self.served.metadata  # as a served policy's: noise_scale, noise_seed, ...
         self.name, self.H = f"{self.cfg.method}/{Path(folder).name}", self.cfg.H
         self.reset()
 
@@ -315,13 +315,6 @@ def make_policy(name: str, args, cfg: WorldConfig):
         device=args.device,
         noise_scale=noise_scale(args),
     )
-
-
-def _noise_scale_of(policy):
-    """The noise scale a learned policy samples with (a served one: its server's, if it says)."""
-    if isinstance(policy, TrainedPolicy):
-        return policy.noise_scale
-    return getattr(policy, "metadata", {}).get("noise_scale")
 
 
 def _print_table(summaries: dict):
@@ -405,7 +398,7 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
         "mode": "closed_loop",
         "policies": names,
         "execute_steps": horizon,  # per learned policy: actions executed per chunk
-        "noise_scale": {n: _noise_scale_of(p) for n, p in policies.items() if p is not None},
+        "noise_scale": {n: p.metadata.get("noise_scale") for n, p in policies.items() if p is not None},
         "summary": summaries,
         "episodes": results,
     }
@@ -468,7 +461,7 @@ def _replay(args, cfg: WorldConfig) -> dict:
     return {
         "mode": "replay",
         "run": str(folder),
-        "noise_scale": policy.noise_scale,
+        "noise_scale": policy.metadata["noise_scale"],
         "summary": summary,
         "episodes": [{k: v for k, v in r.items() if k != "sim_state"} for r in results],
     }
