@@ -361,6 +361,7 @@ class ConveyorWorld:
         self.hand_command = 0.0
         self.held = -1  # index of the welded package, -1 for none
         self.events = {"grasps": [], "wrong_picks": 0, "drops": 0, "first_grasp_frame": None, "closings": []}
+        self.events |= {"cue_frame": None, "start_frame": None}  # the red package actionable; the arm off home
         self._ever_held: set = set()
         mujoco.mj_forward(m, d)
         return self.observe()
@@ -402,6 +403,11 @@ class ConveyorWorld:
             self._drive_belt()
             mujoco.mj_step(m, d)
         self.frame += 1
+        ev = self.events
+        if ev["cue_frame"] is None and self.package_pos(0)[1] >= self.cfg.actionable_y:
+            ev["cue_frame"] = self.frame  # the operator's cue to start (Teleoperator's WAIT ends after it)
+        if ev["start_frame"] is None and not self.arm_home():
+            ev["start_frame"] = self.frame
         return self.observe()
 
     def _drive_belt(self):
@@ -555,7 +561,16 @@ class ConveyorWorld:
             "frames": int(self.frame),
             "cycle_time_s": self.frame / fps,
             "time_to_first_grasp_s": None if g is None else g / fps,
+            "cue_frame": self.events["cue_frame"],
+            "start_frame": self.events["start_frame"],
+            "start_delay_s": self.start_delay(),
         }
+
+    def start_delay(self) -> float | None:
+        """Seconds from the red package becoming actionable to the arm first leaving home (negative:
+        it left before; the operator's reaction is 0-1.2 s); None before the cue or while still home."""
+        cue, start = self.events["cue_frame"], self.events["start_frame"]
+        return None if cue is None or start is None else (start - cue) / self.cfg.control_hz
 
     # -- 2D boxes in the head image ------------------------------------------------------
     def boxes(self, camera: str = "head") -> list[dict]:
@@ -802,6 +817,24 @@ class Teleoperator:
 
     def _ik(self, p):
         self.q_cmd = self.ik.solve(self.q_cmd, p, GRASP_ROT, rest=HOME_Q)
+
+    def take_over(self) -> bool:
+        """Continue the episode from wherever another controller (a trained policy) left the arm
+        and hand: DAgger's expert (Ross et al. 2011; dagger.py). The commands restart from the
+        arm's actual joints; holding the red package, the operator lifts and carries it on;
+        otherwise it opens the hand (letting go of a wrong package) and approaches the red one
+        again. False, with nothing changed, where no demonstration can start: the red package
+        is not actionable yet, or no longer on the belt and not in the hand."""
+        w = self.w
+        red = w.package_pos(0)
+        on_belt = abs(red[0] - w.cfg.belt_x) < w.cfg.belt_half_width and red[2] > w.cfg.belt_top and red[1] < 1.0
+        if w.held != 0 and not (on_belt and red[1] >= w.cfg.actionable_y):
+            return False
+        self.q_cmd = w.data.qpos[w.arm_qpos].astype(np.float64).copy()
+        self.p_cmd = self.ik.fk(self.q_cmd)[0]
+        self.moving, self.counter, self.fumble, self.push = 0, 0, None, None
+        self.phase, self.sub = "ACT", "lift" if w.held == 0 else "approach"
+        return True
 
     def executed(self, action: np.ndarray) -> np.ndarray:
         """The command the arm executes for the operator's `action` (8,): the action itself, except

@@ -4,6 +4,7 @@ windows (paper Sec. 2.1, 3.1).
   * generate_dataset        the teleoperator's episodes (conveyor.py; human model or scripted) as a
                             LeRobot v3.0 dataset (lerobot_io.py), with object boxes and the
                             operator's phase log (validation only) as sidecar files
+  * write_dataset           recorded episodes and their sidecars as a dataset (generate_dataset, dagger.py)
   * construct_phase_labels  the four phases from boxes + hand state + joint state + rules
   * preprocess_actions      WAIT jitter removal and the WAIT -> ACT re-anchoring
   * load_demonstrations     any LeRobot dataset, labelled and preprocessed
@@ -126,11 +127,17 @@ def _record(args) -> dict | None:
     extra = {"operator": operator, **({"style": r["style"]} if "style" in r else {})}
     if task != TASK:
         extra |= {"task": task.name, "red_in_basket_frames": int(rec["red_in_basket"].sum())}
+    return recorded_episode(rec, seed, r["belt_speed"], extra, task.instruction)
+
+
+def recorded_episode(rec: dict, seed: int, belt_speed: float, meta: dict, instruction: str) -> dict:
+    """An episode's record (run_expert_episode's "record": state, action, head, wrist, boxes, phase)
+    as the dict that sidecars() splits into LeRobot columns and sidecar entries."""
     return {
         "seed": seed,
-        "belt_speed": r["belt_speed"],
-        "meta": extra,
-        "task": task.instruction,
+        "belt_speed": belt_speed,
+        "meta": meta,
+        "task": instruction,
         "observation.state": rec["state"],
         "action": rec["action"],
         "observation.images.head": rec["head"],
@@ -181,30 +188,35 @@ def generate_dataset(
                     for ep in pool.imap(_record, args, chunksize=1):  # ordered: same dataset every run
                         if ep is None:
                             continue
-                        e, kept = len(meta), kept + 1
-                        meta.append(
-                            {
-                                "episode_index": e,
-                                "seed": ep.pop("seed"),
-                                "belt_speed": ep.pop("belt_speed"),
-                                **ep.pop("meta"),
-                            }
-                        )
-                        boxes.extend(
-                            {"episode_index": e, "frame_index": t, "objects": objs}
-                            for t, objs in enumerate(ep.pop("boxes"))
-                        )
-                        phases.append(ep.pop("teleop_phase"))
+                        kept += 1
                         bar.update()
-                        yield ep
+                        yield sidecars(ep, boxes, phases, meta)
                 if kept < n:
                     raise DatasetError(f"the teleoperator succeeded on only {kept} of {n} episodes of {task.name}")
         bar.close()
 
+    return write_dataset(root, episodes(), cfg.image_storage, boxes, phases, meta)
+
+
+def sidecars(ep: dict, boxes: list, phases: list, meta: list) -> dict:
+    """A recorded episode (as _record returns it) -> its LeRobot columns; its seed, belt speed and
+    meta, boxes and operator phase log go to the sidecar lists of write_dataset."""
+    e = len(meta)
+    meta.append({"episode_index": e, "seed": ep.pop("seed"), "belt_speed": ep.pop("belt_speed"), **ep.pop("meta")})
+    boxes.extend({"episode_index": e, "frame_index": t, "objects": objs} for t, objs in enumerate(ep.pop("boxes")))
+    phases.append(ep.pop("teleop_phase"))
+    return ep
+
+
+def write_dataset(root: Path, episodes, image_storage: str, boxes: list, phases: list, meta: list) -> Path:
+    """Write `episodes` (the LeRobot columns of each, streamed) as a LeRobot v3.0 dataset at `root`
+    with its sidecars: `boxes` (per-frame records), `phases` (per episode the operator's log, -1
+    where no operator acted) and `meta` (per episode), which the stream fills as it goes. Built in a
+    staging folder and renamed into place only when complete, replacing `root`."""
     staging = root.with_name(f".{root.name}.staging")
     shutil.rmtree(staging, ignore_errors=True)
     try:
-        write_lerobot_dataset(staging, episodes(), fps=10, image_storage=cfg.image_storage)
+        write_lerobot_dataset(staging, episodes, fps=10, image_storage=image_storage)
     except DatasetError:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -554,6 +566,8 @@ class Demonstrations:
     label_status: list[str]  # per episode: "ok", a rule's note, or the phase column used
     image_keys: tuple
     keys: DataKeys = DataKeys()
+    train_from: list[int] | None = None  # per episode the first frame a window may start at (None: 0 for all):
+    #                                      a takeover episode (dagger.py) trains only on the operator's frames
 
     @property
     def episodes(self) -> list[LeRobotEpisode]:
@@ -625,7 +639,27 @@ def load_demonstrations(
             status.append(st)
     blend = max(1, round(0.5 * data.fps))  # 5 frames at 10 Hz
     actions = [preprocess_actions(ep.action, lab, blend, keys.hand_dim) for ep, lab in zip(data.episodes, labels)]
-    return Demonstrations(data, labels, actions, status, tuple(keys.image_keys), keys)
+    meta = read_episode_meta(root)
+    train_from = [int(meta.get(ep.episode_index, {}).get("takeover_frame", 0)) for ep in data.episodes]
+    return Demonstrations(data, labels, actions, status, tuple(keys.image_keys), keys, train_from)
+
+
+def read_episode_meta(root: str | Path) -> dict[int, dict]:
+    """episode_index -> the episode's record in EPISODES_FILE (seed, belt speed, operator, and for a
+    takeover episode of dagger.py its takeover_frame); empty for a dataset without the file."""
+    path = Path(root) / EPISODES_FILE
+    if not path.is_file():
+        return {}
+    out = {}
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            rec = json.loads(line)
+            out[int(rec["episode_index"])] = rec
+            if int(rec.get("takeover_frame", 0)) < 0:
+                raise ValueError(f"takeover_frame {rec['takeover_frame']} < 0")
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+            raise DatasetError(f"{path}, line {n}: malformed episode record ({err})") from None
+    return out
 
 
 def load_unlabelled(root: str | Path, keys: DataKeys = DataKeys()) -> Demonstrations:
@@ -645,10 +679,11 @@ def load_unlabelled(root: str | Path, keys: DataKeys = DataKeys()) -> Demonstrat
 
 def phase_position_counts(demos: Demonstrations, episodes: list[int], H: int, K: int) -> np.ndarray:
     """(K,) how many valid positions of the training windows carry each phase label: frame j of an
-    episode is position h of the windows t = j - h + 1 >= 0, so it counts min(j, H - 1) + 1 times."""
+    episode is position h of the windows t = j - h + 1 >= 0 (>= train_from), so it counts min(j, H - 1) + 1 times."""
     counts = np.zeros(K, np.int64)
     for i in episodes:
-        lab = demos.labels[i]
+        t0 = demos.train_from[i] if demos.train_from else 0  # windows start at t0 or later (window_index)
+        lab = demos.labels[i][t0:]
         np.add.at(counts, lab, np.minimum(np.arange(len(lab)), H - 1) + 1)
     return counts
 
@@ -701,12 +736,13 @@ class QuantileNormalizer:
 
 
 def window_index(demos: Demonstrations, episodes: list[int], H: int) -> np.ndarray:
-    """(N, 4) int64 rows (episode position, t, full, cross) for every frame t of `episodes`."""
+    """(N, 4) int64 rows (episode position, t, full, cross) for every frame t of `episodes` from
+    the episode's `demos.train_from` on (a takeover episode: the operator's frames only)."""
     rows = []
     for i in episodes:
         lab = demos.labels[i]
         T = len(lab)
-        for t in range(T):
+        for t in range(demos.train_from[i] if demos.train_from else 0, T):
             z = lab[t : t + H]  # valid positions' labels
             rows.append((i, t, int(t + H <= T), int(len(np.unique(z)) > 1)))
     return np.asarray(rows, np.int64).reshape(-1, 4)

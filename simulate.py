@@ -43,6 +43,12 @@ from conveyor import (
 )
 
 EXPERT = "expert"  # the --policy name of the teleoperator (--operator: human or scripted)
+ENSEMBLES = (
+    "none",
+    "arm",
+    "all",
+    "home",
+)  # --ensemble: what of the earlier chunks' predictions each executed frame averages
 EXECUTE_STEPS = 4  # closed loop: actions of each chunk executed before the policy is asked again (README
 #                    "success against the execution horizon": more replanning than the paper's whole chunk
 #                    helps; replay keeps the whole chunk, the paper's check)
@@ -59,11 +65,29 @@ def check_chunk(chunk, frame: int):
     return chunk, None
 
 
-def run_policy_episode(world: ConveyorWorld, policy, seed: int, execute_steps: int | None = None, frames=None) -> dict:
+def run_policy_episode(
+    world: ConveyorWorld,
+    policy,
+    seed: int,
+    execute_steps: int | None = None,
+    frames=None,
+    ensemble: str = "none",
+    ensemble_tau: float | None = None,
+) -> dict:
     """Closed loop (Sec. 4.2, beyond the paper's replay): the policy sees the rendered cameras
     and the simulated state, predicts a chunk of H actions, and the world executes the first
     `execute_steps` of them (None: all H, as in the paper; the command line's closed loop runs
     EXECUTE_STEPS), then the policy is asked again.
+
+    `ensemble` (ENSEMBLES; temporal ensembling, Zhao et al. 2023, ACT): "all" executes each frame
+    as the mean of what every chunk predicted so far for that frame (with 4 of H = 16 executed, up
+    to 4 chunks), so a new chunk no longer replaces the commitments of the earlier ones and a start
+    that one chunk put a few frames ahead is not put off again by the next; "arm" averages the
+    joint targets only and takes the hand command from the newest chunk; "none" executes the
+    newest chunk as it is; "home" averages everything while the arm is at home (its joint state
+    within HOME_TOL of the home pose: where a start is put off) and executes the newest chunk
+    once it has left. `ensemble_tau` (frames) weights each chunk's prediction by
+    exp(-age / tau), its age the frames since the chunk's observation (None: the plain mean).
 
     `policy.predict(obs) -> (chunk (H, 8) joint targets + hand, plan (H,) phase ids or None)`.
     The episode ends when the task is done (ConveyorWorld.task_done: the red package in the
@@ -72,20 +96,32 @@ def run_policy_episode(world: ConveyorWorld, policy, seed: int, execute_steps: i
     failure with a message, not an exception)."""
     if execute_steps is not None and execute_steps < 1:
         raise SimulationError(f"execute_steps must be >= 1, got {execute_steps}")
+    if ensemble not in ENSEMBLES:
+        raise SimulationError(f"ensemble must be one of {ENSEMBLES}, got {ensemble!r}")
     obs = world.reset(seed)
     if hasattr(policy, "reset"):
         policy.reset()
     error = None
+    chunks = []  # (first frame, chunk) of the chunks that still predict a frame to come (ensemble)
     while world.frame < world.cfg.max_frames:
         chunk, plan = policy.predict(obs)
         chunk, error = check_chunk(chunk, world.frame)
         if error:
             break
+        t = world.frame
+        chunks = [(s, c) for s, c in chunks if s + len(c) > t] + [(t, chunk)]
         k = len(chunk) if execute_steps is None else min(execute_steps, len(chunk))
         for h in range(k):
             if frames is not None:
                 frames.append((obs["head"], obs["wrist"], plan, h))
-            obs = world.step(chunk[h])
+            f = t + h
+            action = chunk[h]
+            if ensemble != "none" and (ensemble != "home" or world.arm_home()):
+                live = [(f - s, c[f - s]) for s, c in chunks if f - s < len(c)]  # (age, prediction for f)
+                w = np.array([1.0 if ensemble_tau is None else np.exp(-age / ensemble_tau) for age, _ in live])
+                mean = (w[:, None] * np.stack([a for _, a in live])).sum(0) / w.sum()  # (d_a,)
+                action = np.append(mean[:-1], chunk[h, -1]) if ensemble == "arm" else mean
+            obs = world.step(action)
             if world.frame >= world.cfg.max_frames:
                 break
         red = world.package_pos(0)
@@ -151,6 +187,7 @@ def run_replay_episode(
     }
 
 
+LATE_START_S = 2.0  # s: leaving home later than this after the red package's cue (or never) is a late start
 SPEED_BINS = 3  # the belt-speed range is cut into this many equal parts for the breakdown
 
 
@@ -178,6 +215,9 @@ def by_belt_speed(results: list[dict], speeds=WorldConfig.belt_speed) -> list[di
 def summarize(results: list[dict]) -> dict:
     ok = [r for r in results if r["success"]]
     grasp = [r["time_to_first_grasp_s"] for r in results if r["time_to_first_grasp_s"] is not None]
+    # from the red package's cue to the arm leaving home (the operator: 0-1.2 s); later, or never, is a late start
+    delays = [r["start_delay_s"] for r in results if r.get("start_delay_s") is not None]
+    never = sum(r.get("cue_frame") is not None and r.get("start_frame") is None for r in results)
     return {
         "episodes": len(results),
         "success_rate": len(ok) / max(len(results), 1),
@@ -186,6 +226,8 @@ def summarize(results: list[dict]) -> dict:
         "mean_cycle_time_s": float(np.mean([r["cycle_time_s"] for r in ok])) if ok else None,
         "mean_time_to_first_grasp_s": float(np.mean(grasp)) if grasp else None,
         "failures": {f: n for f in FAILURES[1:] if (n := sum(r.get("failure") == f for r in results))},
+        "median_start_delay_s": float(np.median(delays)) if delays else None,
+        "late_starts": sum(d > LATE_START_S for d in delays) + never,
         "by_belt_speed": by_belt_speed(results),
     }
 
@@ -326,6 +368,8 @@ def _print_table(summaries: dict):
         ("drops", lambda s: str(s["drops"])),
         ("mean cycle time (s)", lambda s: _fmt(s["mean_cycle_time_s"])),
         ("mean time to first grasp (s)", lambda s: _fmt(s["mean_time_to_first_grasp_s"])),
+        ("median start after the red package's cue (s)", lambda s: _fmt(s.get("median_start_delay_s"))),
+        (f"late starts (> {LATE_START_S:g} s after the cue, or never)", lambda s: str(s.get("late_starts", "-"))),
     ]
     if any("policy_errors" in s for s in summaries.values()):
         rows.append(("episodes ended by a policy error", lambda s: str(s.get("policy_errors", "-"))))
@@ -371,7 +415,9 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
                 r = run_expert_episode(world, seed, frames=grab, operator=args.operator)
                 grab = [{"head": h, "wrist": w, "text": ph} for h, w, ph in (grab or [])]
             else:
-                r = run_policy_episode(world, policy, seed, horizon[n], frames=grab)
+                r = run_policy_episode(
+                    world, policy, seed, horizon[n], frames=grab, ensemble=args.ensemble, ensemble_tau=args.ensemble_tau
+                )
                 grab = [
                     {"head": h, "wrist": w, "plan": plan, "h": k, "text": "" if plan is None else PHASES[int(plan[k])]}
                     for h, w, plan, k in (grab or [])
@@ -398,6 +444,8 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
         "mode": "closed_loop",
         "policies": names,
         "execute_steps": horizon,  # per learned policy: actions executed per chunk
+        "ensemble": args.ensemble,
+        "ensemble_tau": args.ensemble_tau,
         "noise_scale": {n: p.metadata.get("noise_scale") for n, p in policies.items() if p is not None},
         "summary": summaries,
         "episodes": results,
@@ -513,6 +561,20 @@ def main(argv=None):
         help=f"actions executed per predicted chunk (default: closed loop {EXECUTE_STEPS}, replay all H, the paper's)",
     )
     p.add_argument(
+        "--ensemble",
+        choices=ENSEMBLES,
+        default="none",
+        help="closed loop, temporal ensembling: each frame executes the mean of every chunk's prediction for it "
+        "(all), of the joint targets only, the hand from the newest chunk (arm), the mean while the arm is at home "
+        "and the newest chunk after (home), or the newest chunk (none)",
+    )
+    p.add_argument(
+        "--ensemble-tau",
+        type=float,
+        default=None,
+        help="temporal ensembling: weight each chunk's prediction by exp(-age / tau), age in frames (default: equal)",
+    )
+    p.add_argument(
         "--noise-scale",
         type=float,
         default=None,
@@ -530,6 +592,10 @@ def main(argv=None):
         raise SimulationError(f"--episodes must be >= 1, got {args.episodes}")
     if args.image_size < 16 or args.image_size % 16:
         raise SimulationError(f"--image-size must be a multiple of 16, got {args.image_size}")
+    if args.ensemble_tau is not None and not (np.isfinite(args.ensemble_tau) and args.ensemble_tau > 0):
+        raise SimulationError(f"--ensemble-tau must be a finite number of frames > 0, got {args.ensemble_tau}")
+    if args.ensemble != "none" and args.mode == "replay":
+        raise SimulationError("--ensemble is for the closed loop; replay executes the paper's whole chunks")
     if args.noise_scale is not None:
         try:
             serve.check_noise_scale(args.noise_scale)

@@ -121,7 +121,7 @@ def test_windows_follow_the_index_convention(tiny):
 def test_window_index_on_hand_made_labels():
     """(episode, t, full, cross) of every frame, worked by hand for H = 3: cross-phase comes from
     the ground-truth labels of the valid positions only."""
-    demos = SimpleNamespace(labels=[np.array([0, 0, 0, 1, 1, 2]), np.array([3, 3])])
+    demos = SimpleNamespace(labels=[np.array([0, 0, 0, 1, 1, 2]), np.array([3, 3])], train_from=None)
     rows = data.window_index(demos, [0, 1], H=3).tolist()
     assert rows == [
         [0, 0, 1, 0],

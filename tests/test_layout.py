@@ -27,6 +27,7 @@ PIPELINE = [
     "evaluate",
     "serve",
     "simulate",
+    "dagger",
 ]  # the order a reader walks: world -> ... -> execution
 
 

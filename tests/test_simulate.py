@@ -305,3 +305,72 @@ def test_recovery_demonstrations_miss_on_purpose_and_grasp_again(world):
     plain = conveyor.run_expert_episode(world, 4, record=True)
     same = conveyor.run_expert_episode(world, 4, record=True, teleop=conveyor.TeleopConfig(fumble_rate=0.0))
     assert np.array_equal(plain["record"]["action"], same["record"]["action"]) and len(plain["closings"]) == 1
+
+
+def test_start_delay_counts_from_the_red_packages_cue_to_the_arm_leaving_home(world):
+    ep = world.sample_episode(3)
+    cue = int(np.ceil((world.cfg.actionable_y - ep.package_start[0, 1]) * world.cfg.control_hz / ep.belt_speed))
+
+    class Home:  # never leaves home
+        def predict(self, obs):
+            return np.tile(np.append(conveyor.HOME_Q, 0.0), (16, 1)), None
+
+    still = sim.run_policy_episode(world, Home(), 3, execute_steps=4)
+    assert abs(still["cue_frame"] - cue) <= 1 and still["start_frame"] is None and still["start_delay_s"] is None
+    experts = [conveyor.run_expert_episode(world, s) for s in range(3, 7)]
+    assert all(0 <= r["start_delay_s"] <= sim.LATE_START_S for r in experts)  # the operator reacts within 1.2 s
+    r = experts[0]
+    assert r["start_delay_s"] == (r["start_frame"] - r["cue_frame"]) / world.cfg.control_hz
+    assert abs(r["cue_frame"] - cue) <= 1
+    s = sim.summarize([still, *experts])
+    assert s["late_starts"] == 1 and s["median_start_delay_s"] == np.median([e["start_delay_s"] for e in experts])
+
+
+class Stamped:
+    """Chunk j (the j-th call) offsets joint 1 from home by `unit` j and sets the (open) hand
+    command to 0.001 j, on every row."""
+
+    def __init__(self, unit=0.001):
+        self.calls, self.unit = 0, unit
+
+    def predict(self, obs):
+        chunk = np.tile(np.append(conveyor.HOME_Q, 0.0), (16, 1))
+        chunk[:, 0] += self.unit * self.calls
+        chunk[:, 7] = 0.001 * self.calls
+        self.calls += 1
+        return chunk, None
+
+
+@pytest.mark.parametrize("ensemble, tau", [(e, None) for e in sim.ENSEMBLES] + [("all", 2.0)])
+def test_temporal_ensembling_executes_the_mean_of_every_chunks_prediction_for_the_frame(world, ensemble, tau):
+    unit = 0.05 if ensemble == "home" else 0.001  # "home": the arm leaves home after a few chunks
+    sent, home, step = [], [], world.step
+    world.step = lambda a: (sent.append(np.array(a)), home.append(world.arm_home()), step(a))[2]
+    try:
+        world.cfg.max_frames, saved = 30, world.cfg.max_frames
+        sim.run_policy_episode(world, Stamped(unit), seed=1, execute_steps=4, ensemble=ensemble, ensemble_tau=tau)
+    finally:
+        world.cfg.max_frames = saved
+        del world.step
+    got = np.array([a[0] - conveyor.HOME_Q[0] for a in sent]) / unit
+    hand = np.array([a[7] for a in sent]) / 0.001
+    for f, (g, c) in enumerate(zip(got, hand)):
+        covering = [j for j in range(f // 4 + 1) if 4 * j <= f < 4 * j + 16]  # chunk j is predicted at frame 4 j
+        w = [1.0 if tau is None else np.exp(-(f - 4 * j) / tau) for j in covering]  # older chunks weigh less
+        mean = np.average(covering, weights=w)
+        averaged = ensemble in ("arm", "all") or (ensemble == "home" and home[f])
+        assert g == pytest.approx(mean if averaged else f // 4), f
+        assert c == pytest.approx(mean if averaged and ensemble != "arm" else f // 4), f
+    if ensemble == "home":
+        assert home[0] and not home[-1]  # both regimes were exercised
+    with pytest.raises(conveyor.SimulationError, match="ensemble must be one of"):
+        sim.run_policy_episode(world, Stamped(), seed=1, ensemble="mean")
+
+
+def test_ensemble_is_refused_in_replay_and_a_bad_tau_before_anything_runs(tmp_path):
+    with pytest.raises(conveyor.SimulationError, match="closed loop"):
+        sim.main(["--mode", "replay", "--ensemble", "arm", "--out", str(tmp_path)])
+    for tau in ("0", "-1", "nan", "inf"):
+        with pytest.raises(conveyor.SimulationError, match="--ensemble-tau must be"):
+            sim.main(["--ensemble", "arm", "--ensemble-tau", tau, "--out", str(tmp_path)])
+    assert not any(tmp_path.iterdir())
