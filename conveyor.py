@@ -521,6 +521,11 @@ class ConveyorWorld:
         """The gripper is back at the home pose (within HOME_TOL)."""
         return bool(np.linalg.norm(self.tcp()[0] - HOME_TCP) < HOME_TOL)
 
+    def red_lost(self) -> bool:
+        """The red package is out of every controller's reach: off the belt's end or on the floor, unheld."""
+        x, y, z = self.package_pos(0)
+        return self.held != 0 and (y > 1.05 or z < 0.0)
+
     def task_done(self) -> bool:
         """The task's one success rule: the red package rests in the basket and the arm is home."""
         return bool(self.in_basket(0) and self.arm_home())

@@ -98,8 +98,7 @@ def run_takeover_episode(
             obs = step(chunk[h], -1)
             if world.frame >= world.cfg.max_frames:
                 break
-        red = world.package_pos(0)
-        if world.task_done() or (world.held != 0 and (red[1] > 1.05 or red[2] < 0.0)):
+        if world.task_done() or world.red_lost():
             break  # done by the policy, or the red package lost: nothing left to demonstrate
     while took_over is not None and not op.done and world.frame < world.cfg.max_frames:
         action, phase = op.act()
@@ -119,18 +118,11 @@ def _source_episodes(src: Path, boxes: list, phases: list, meta: list):
     for ep in raw.episodes:
         i = ep.episode_index
         m = {k: v for k, v in src_meta[i].items() if k not in ("episode_index", "seed", "belt_speed")}
-        rec = {
-            "seed": src_meta[i]["seed"],
-            "belt_speed": src_meta[i]["belt_speed"],
-            "meta": m,
-            "task": ep.task,
-            "observation.state": ep.state,
-            "action": ep.action,
-            **{k: ep.images[k] for k in data.IMAGE_KEYS},
-            "boxes": [src_boxes[(i, t)] for t in range(len(ep))],
-            "teleop_phase": src_log[i],
-        }
-        yield data.sidecars(rec, boxes, phases, meta)
+        head, wrist = (ep.images[k] for k in data.IMAGE_KEYS)
+        rec = {"state": ep.state, "action": ep.action, "head": head, "wrist": wrist, "phase": src_log[i]}
+        rec["boxes"] = [src_boxes[(i, t)] for t in range(len(ep))]
+        out = data.recorded_episode(rec, src_meta[i]["seed"], src_meta[i]["belt_speed"], m, ep.task)
+        yield data.sidecars(out, boxes, phases, meta)
 
 
 def main(argv=None):

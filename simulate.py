@@ -43,12 +43,8 @@ from conveyor import (
 )
 
 EXPERT = "expert"  # the --policy name of the teleoperator (--operator: human or scripted)
-ENSEMBLES = (
-    "none",
-    "arm",
-    "all",
-    "home",
-)  # --ensemble: what of the earlier chunks' predictions each executed frame averages
+# --ensemble: what of the earlier chunks' predictions each executed frame averages (run_policy_episode)
+ENSEMBLES = ("none", "arm", "all", "home")
 EXECUTE_STEPS = 4  # closed loop: actions of each chunk executed before the policy is asked again (README
 #                    "success against the execution horizon": more replanning than the paper's whole chunk
 #                    helps; replay keeps the whole chunk, the paper's check)
@@ -109,7 +105,8 @@ def run_policy_episode(
         if error:
             break
         t = world.frame
-        chunks = [(s, c) for s, c in chunks if s + len(c) > t] + [(t, chunk)]
+        if ensemble != "none":
+            chunks = [(s, c) for s, c in chunks if s + len(c) > t] + [(t, chunk)]
         k = len(chunk) if execute_steps is None else min(execute_steps, len(chunk))
         for h in range(k):
             if frames is not None:
@@ -118,16 +115,13 @@ def run_policy_episode(
             action = chunk[h]
             if ensemble != "none" and (ensemble != "home" or world.arm_home()):
                 live = [(f - s, c[f - s]) for s, c in chunks if f - s < len(c)]  # (age, prediction for f)
-                w = np.array([1.0 if ensemble_tau is None else np.exp(-age / ensemble_tau) for age, _ in live])
-                mean = (w[:, None] * np.stack([a for _, a in live])).sum(0) / w.sum()  # (d_a,)
+                w = [1.0 if ensemble_tau is None else np.exp(-age / ensemble_tau) for age, _ in live]
+                mean = np.average([a for _, a in live], axis=0, weights=w)  # (d_a,)
                 action = np.append(mean[:-1], chunk[h, -1]) if ensemble == "arm" else mean
             obs = world.step(action)
             if world.frame >= world.cfg.max_frames:
                 break
-        red = world.package_pos(0)
-        if world.task_done():
-            break
-        if world.held != 0 and (red[1] > 1.05 or red[2] < 0.0):
+        if world.task_done() or world.red_lost():
             break
     out = world.outcome()
     out.update(seed=seed, belt_speed=world.episode.belt_speed, error=error)
@@ -465,11 +459,7 @@ def _replay(args, cfg: WorldConfig) -> dict:
     saved = policy.record["dataset"].get("keys")  # the run's dataset mapping
     keys = data.DataKeys.from_json(saved) if saved else data.DataKeys()
     demos = data.load_demonstrations(root, keys=keys)
-    seeds = {}  # world seed per episode, where recorded
-    if (root / data.EPISODES_FILE).is_file():
-        seeds = {
-            m["episode_index"]: m["seed"] for m in map(json.loads, (root / data.EPISODES_FILE).read_text().splitlines())
-        }
+    seeds = {i: m["seed"] for i, m in data.read_episode_meta(root).items()}  # world seed per episode, where recorded
     world, results = ConveyorWorld(cfg), []
     for i in split["val"][: args.episodes]:
         ep = demos.episodes[i]
