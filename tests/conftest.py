@@ -10,6 +10,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
 
 import pytest  # noqa: E402
@@ -41,6 +42,23 @@ def dataset(tmp_path_factory):
     code = f"import data; data.generate_dataset({str(root)!r}, data.PRESETS['tiny'], progress=False)"
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=300)
     return root
+
+
+@pytest.fixture(scope="session")
+def mixture(tmp_path_factory):
+    """The tiny pretraining mixture, recorded once per session in a fresh process. A test that
+    pretrains a base in a run root of its own copies it in with `with_mixture` rather than
+    recording the same ten episodes again (pretrain.py records one only where none is)."""
+    root = tmp_path_factory.mktemp("tiny_mixture") / "mixture"
+    code = f"import data; data.generate_dataset({str(root)!r}, data.PRESETS['tiny'], progress=False, mixture=True)"
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=300)
+    return root
+
+
+def with_mixture(runs, mixture, preset="tiny"):
+    """`runs`, with the session's tiny mixture at <runs>/<preset>/mixture, where pretrain.py looks."""
+    shutil.copytree(mixture, Path(runs) / preset / "mixture")
+    return Path(runs)
 
 
 @pytest.fixture

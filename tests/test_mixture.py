@@ -14,6 +14,7 @@ import pretrain
 import train_actions
 import train_planner
 import trainer
+from conftest import with_mixture
 from trainer import StageError
 
 
@@ -51,13 +52,6 @@ def test_the_evaluated_task_is_the_default_world_and_instruction():
     assert conveyor.performs_the_task(conveyor.Task("red_stopped", "red", "basket", belt_speed=(0.0, 0.0)))
 
 
-@pytest.fixture(scope="module")
-def mixture(tmp_path_factory):
-    root = tmp_path_factory.mktemp("mix") / "mixture"
-    data.generate_dataset(root, data.PRESETS["tiny"], progress=False, mixture=True)
-    return root
-
-
 def test_mixture_dataset_lists_its_tasks_and_never_the_evaluated_instruction(mixture):
     names = set(pq.read_table(mixture / "meta" / "tasks.parquet").column("__index_level_0__").to_pylist())
     assert names == {t.instruction for t in conveyor.MIXTURE} and conveyor.INSTRUCTION not in names
@@ -81,9 +75,8 @@ def flags(runs, *extra):
     return ["--preset", "tiny", "--runs", str(runs), "--device", "cpu", *extra]
 
 
-def test_base_regimes(tmp_path, dataset):
-    runs = tmp_path
-    (runs / "tiny").mkdir()
+def test_base_regimes(tmp_path, dataset, mixture):
+    runs = with_mixture(tmp_path, mixture)
     (runs / "tiny" / "dataset").symlink_to(dataset)
     mixture = pretrain.main(flags(runs))  # the default: the mixture
     config = json.loads((runs / "tiny" / "base" / "config.json").read_text())

@@ -14,6 +14,7 @@ import simulate
 import train_actions
 import train_planner
 import trainer
+from conftest import with_mixture
 from lerobot_io import DatasetError, write_lerobot_dataset
 from trainer import StageError
 
@@ -65,8 +66,9 @@ def flags(runs, root, *extra):
     return ["--preset", "tiny", "--runs", str(runs), "--data", str(root), "--device", "cpu", *extra]
 
 
-def test_stages_and_evaluation_run_on_another_robots_dataset(own, tmp_path):
+def test_stages_and_evaluation_run_on_another_robots_dataset(own, mixture, tmp_path):
     root, demos = own
+    with_mixture(tmp_path, mixture)
     info = json.loads((root / "meta" / "info.json").read_text())
     assert info["fps"] == 15 and info["features"][HEAD]["shape"] == [48, 64, 3]
     train_planner.main(flags(tmp_path, root, *MAPPING))  # pretrains the base first

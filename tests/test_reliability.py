@@ -21,9 +21,12 @@ import torch
 import data
 import lerobot_io
 import pretrain
+import simulate
 import train_actions
 import train_planner
 import trainer
+from conftest import with_mixture
+from conveyor import SimulationError
 from trainer import StageError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -62,10 +65,21 @@ def one_line_error(result, *words):
     return line
 
 
+def refused(main, argv, *words):
+    """A script's main(argv) refuses with an error whose text holds every word on one line: the
+    line its command line prints as `error: ...` before exiting 1 (one_line_error runs the
+    command line itself, as a subprocess, for --episodes)."""
+    with pytest.raises((StageError, SimulationError, lerobot_io.DatasetError)) as err:
+        main(argv)
+    line = str(err.value)
+    assert "\n" not in line and all(w in line for w in words), line
+    return line
+
+
 @pytest.fixture(scope="module")
-def finished(tmp_path_factory, dataset):
+def finished(tmp_path_factory, dataset, mixture):
     """A finished base, planner and Original stage-2 run in their own folder."""
-    runs = tmp_path_factory.mktemp("runs")
+    runs = with_mixture(tmp_path_factory.mktemp("runs"), mixture)
     train_planner.main(flags(runs, dataset))
     train_actions.main(flags(runs, dataset, "--method", "original"))
     return runs
@@ -109,26 +123,8 @@ def test_box_weight_that_cannot_work_is_refused_before_the_planner_is_touched(fi
 @pytest.mark.parametrize("mode", ["closed_loop", "replay"])
 def test_execute_steps_outside_1_to_H_is_refused(reproduced, tmp_path, steps, mode):
     extra = ["--policy", "original"] if mode == "closed_loop" else ["--run", "original"]
-    result = run(
-        [
-            "simulate.py",
-            "--preset",
-            "tiny",
-            "--runs",
-            str(reproduced[0].parent),
-            "--mode",
-            mode,
-            *extra,
-            "--episodes",
-            "1",
-            "--execute-steps",
-            steps,
-            "--out",
-            str(tmp_path),
-        ],
-        timeout=60,
-    )
-    one_line_error(result, "--execute-steps", steps, "16")
+    argv = ["--preset", "tiny", "--runs", str(reproduced[0].parent), "--mode", mode, *extra, "--episodes", "1"]
+    refused(simulate.main, [*argv, "--execute-steps", steps, "--out", str(tmp_path)], "--execute-steps", steps, "16")
     assert not (tmp_path / "summary.json").exists() and not (tmp_path / "replay.json").exists()
 
 
@@ -143,11 +139,8 @@ def test_simulate_zero_episodes_is_refused_and_the_summary_kept(tmp_path, episod
 @pytest.mark.parametrize("scale", ["-1", "nan", "inf"])
 def test_simulate_bad_noise_scale_is_refused_and_the_summary_kept(tmp_path, scale):
     (tmp_path / "summary.json").write_text('{"kept": true}')
-    result = run(
-        ["simulate.py", "--policy", "expert", "--noise-scale", scale, "--episodes", "1", "--out", str(tmp_path)],
-        timeout=60,
-    )
-    one_line_error(result, "--noise-scale", "finite number >= 0")
+    argv = ["--policy", "expert", "--noise-scale", scale, "--episodes", "1", "--out", str(tmp_path)]
+    refused(simulate.main, argv, "--noise-scale", "finite number >= 0")
     assert json.loads((tmp_path / "summary.json").read_text()) == {"kept": True}
 
 
@@ -243,26 +236,12 @@ def test_unreadable_run_files_name_the_file(finished, tmp_path, name, garbage):
     (folder / name).write_bytes(garbage)
     with pytest.raises(StageError, match=rf"{folder / name}"):
         trainer.load_run(folder)
-    result = run(
-        [
-            "simulate.py",
-            "--preset",
-            "tiny",
-            "--runs",
-            str(runs),
-            "--policy",
-            "original",
-            "--episodes",
-            "1",
-            "--out",
-            str(tmp_path / "sim"),
-        ],
-        timeout=60,
-    )
-    one_line_error(result, str(folder / name))
+    argv = ["--preset", "tiny", "--runs", str(runs), "--policy", "original", "--episodes", "1"]
+    refused(simulate.main, [*argv, "--out", str(tmp_path / "sim")], str(folder / name))
 
 
-def test_truncated_checkpoint_names_the_file(dataset, tmp_path):
+def test_truncated_checkpoint_names_the_file(dataset, mixture, tmp_path):
+    with_mixture(tmp_path, mixture)
     with pytest.raises(StageError):  # stopped after a checkpoint
         pretrain.main(flags(tmp_path, dataset, "--ckpt-every", "2", "--lr", "1e30"))
     ckpt = tmp_path / "tiny" / "base" / "checkpoint.pt"
@@ -317,8 +296,9 @@ def test_a_killed_process_leaves_no_stuck_lock(tmp_path):
     lock.release()
 
 
-def test_after_a_nan_loss_resume_with_a_lower_lr(dataset, tmp_path, monkeypatch, nan_at_step_6):
+def test_after_a_nan_loss_resume_with_a_lower_lr(dataset, mixture, tmp_path, monkeypatch, nan_at_step_6):
     real_forward = nan_at_step_6
+    with_mixture(tmp_path, mixture)
     with pytest.raises(StageError, match=r"loss is nan at step 6") as err:
         pretrain.main(flags(tmp_path, dataset, "--ckpt-every", "2"))
     ckpt = tmp_path / "tiny" / "base" / "checkpoint.pt"
@@ -330,7 +310,8 @@ def test_after_a_nan_loss_resume_with_a_lower_lr(dataset, tmp_path, monkeypatch,
     assert config["script"]["lr"] == 1e-4 and config["resumed"][0]["step"] == 4
 
 
-def test_a_nan_loss_before_any_checkpoint_says_so(dataset, tmp_path, monkeypatch):
+def test_a_nan_loss_before_any_checkpoint_says_so(dataset, mixture, tmp_path, monkeypatch):
+    with_mixture(tmp_path, mixture)
     real_forward = trainer.StageLoss.forward
     monkeypatch.setattr(
         trainer.StageLoss,
@@ -342,11 +323,12 @@ def test_a_nan_loss_before_any_checkpoint_says_so(dataset, tmp_path, monkeypatch
     assert "checkpoint.pt is kept" not in str(err.value)
 
 
-def test_stale_tmp_files_are_removed_by_the_next_run(dataset, tmp_path):
+def test_stale_tmp_files_are_removed_by_the_next_run(dataset, mixture, tmp_path):
     """A write killed between the temporary file and the rename leaves *.tmp; the stage's next run
     (here one that reuses the finished run and writes nothing) removes them. The task-fitted base
     also owns its run root's normalizer.json."""
     task = ["--base-data", "task"]
+    with_mixture(tmp_path, mixture)
     pretrain.main(flags(tmp_path, dataset))
     pretrain.main(flags(tmp_path, dataset, *task))
     (tmp_path / "tiny" / "base" / "weights.pt.tmp").write_bytes(b"half a file")

@@ -20,6 +20,7 @@ import pretrain
 import train_actions
 import train_planner
 import trainer
+from conftest import with_mixture
 from trainer import StageError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -49,9 +50,9 @@ def flags(runs, dataset, *extra):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory, dataset):
+def runs(tmp_path_factory, dataset, mixture):
     """Base policy and planner, made once by train_planner (which pretrains the base first)."""
-    runs = tmp_path_factory.mktemp("runs")
+    runs = with_mixture(tmp_path_factory.mktemp("runs"), mixture)
     train_planner.main(flags(runs, dataset))
     return runs
 
@@ -131,8 +132,10 @@ def test_cached_features_give_the_naive_loss(dataset, tmp_path):
 
 
 @pytest.mark.parametrize("script", ["pretrain", "train_actions"])
-def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, tmp_path, monkeypatch):
+def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, mixture, tmp_path, monkeypatch):
     module = {"pretrain": pretrain, "train_actions": train_actions}[script]
+    for r in ("a", "b"):
+        with_mixture(tmp_path / r, mixture)
     extra = ("--method", "original", "--base", str(runs / "tiny" / "base")) if script == "train_actions" else ()
     argv = lambda r: flags(r, dataset, "--steps", "8", "--ckpt-every", "4", *extra)  # noqa: E731
     folder = lambda r: r / "tiny" / ("base" if script == "pretrain" else "actions/original/seed0")  # noqa: E731
@@ -193,7 +196,8 @@ def test_split_from_another_dataset_is_refused(runs, dataset):
         split_file.write_text(saved)
 
 
-def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(dataset, tmp_path, nan_at_step_6):
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(dataset, mixture, tmp_path, nan_at_step_6):
+    with_mixture(tmp_path, mixture)
     with pytest.raises(StageError, match="loss is nan at step 6"):
         pretrain.main(flags(tmp_path, dataset, "--ckpt-every", "2"))
     folder = tmp_path / "tiny" / "base"
@@ -219,7 +223,8 @@ def test_missing_base_or_planner_names_the_command(dataset, tmp_path):
         train_actions.main(flags(tmp_path, dataset, "--method", "original"))
 
 
-def test_torchrun_two_processes(dataset, tmp_path):
+def test_torchrun_two_processes(dataset, mixture, tmp_path):
+    with_mixture(tmp_path, mixture)
     for script in ("train_planner.py", "train_actions.py"):  # stages 0 + 1, then stage 2
         cmd = [
             sys.executable,
