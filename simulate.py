@@ -34,6 +34,9 @@ import trainer
 from conveyor import (
     ACTION_WIDTH,
     FAILURES,
+    HOME_TCP,
+    HOME_TOL,
+    IK,
     OPERATORS,
     PHASES,
     ConveyorWorld,
@@ -45,6 +48,7 @@ from conveyor import (
 EXPERT = "expert"  # the --policy name of the teleoperator (--operator: human or scripted)
 # --ensemble: what of the earlier chunks' predictions each executed frame averages (run_policy_episode)
 ENSEMBLES = ("none", "arm", "all", "home")
+STARTS = ("replan", "commit")  # --start: how the closed loop executes a chunk that leaves home (run_policy_episode)
 EXECUTE_STEPS = 4  # closed loop: actions of each chunk executed before the policy is asked again (README
 #                    "success against the execution horizon": more replanning than the paper's whole chunk
 #                    helps; replay keeps the whole chunk, the paper's check)
@@ -61,6 +65,15 @@ def check_chunk(chunk, frame: int):
     return chunk, None
 
 
+def leaves_home(ik: IK, chunk: np.ndarray) -> int | None:
+    """The first frame of `chunk` (H, d_a) whose joint targets put the gripper out of home
+    (farther than HOME_TOL from HOME_TCP), or None: the chunk stays home."""
+    for h, q in enumerate(chunk[:, :7]):
+        if np.linalg.norm(ik.fk(q)[0] - HOME_TCP) > HOME_TOL:
+            return h
+    return None
+
+
 def run_policy_episode(
     world: ConveyorWorld,
     policy,
@@ -69,6 +82,7 @@ def run_policy_episode(
     frames=None,
     ensemble: str = "none",
     ensemble_tau: float | None = None,
+    start: str = "replan",
 ) -> dict:
     """Closed loop (Sec. 4.2, beyond the paper's replay): the policy sees the rendered cameras
     and the simulated state, predicts a chunk of H actions, and the world executes the first
@@ -85,6 +99,11 @@ def run_policy_episode(
     once it has left. `ensemble_tau` (frames) weights each chunk's prediction by
     exp(-age / tau), its age the frames since the chunk's observation (None: the plain mean).
 
+    `start` (STARTS): "replan" asks again after `execute_steps` at home as everywhere; "commit"
+    executes a chunk sampled at home that leaves home (leaves_home: frame s) through frame
+    s + execute_steps - 1 before asking again, so a start one chunk plans a few frames ahead is
+    carried out rather than re-sampled (README "committing to the start").
+
     `policy.predict(obs) -> (chunk (H, 8) joint targets + hand, plan (H,) phase ids or None)`.
     The episode ends when the task is done (ConveyorWorld.task_done: the red package in the
     basket and the arm home, the one success rule), when the red package is lost (off the belt's end or on the floor),
@@ -99,6 +118,7 @@ def run_policy_episode(
         policy.reset()
     error = None
     chunks = []  # (first frame, chunk) of the chunks that still predict a frame to come (ensemble)
+    ik = IK(world.model) if start == "commit" else None
     while world.frame < world.cfg.max_frames:
         chunk, plan = policy.predict(obs)
         chunk, error = check_chunk(chunk, world.frame)
@@ -108,6 +128,10 @@ def run_policy_episode(
         if ensemble != "none":
             chunks = [(s, c) for s, c in chunks if s + len(c) > t] + [(t, chunk)]
         k = len(chunk) if execute_steps is None else min(execute_steps, len(chunk))
+        if ik is not None and world.arm_home():
+            leave = leaves_home(ik, chunk)
+            if leave is not None:  # a start this chunk plans is executed, not re-sampled away
+                k = max(k, min(len(chunk), leave + k))
         for h in range(k):
             if frames is not None:
                 frames.append((obs["head"], obs["wrist"], plan, h))
@@ -201,9 +225,37 @@ def by_belt_speed(results: list[dict], speeds=WorldConfig.belt_speed) -> list[di
                 "successes": sum(bool(r["success"]) for r in inside),
                 "closed_too_early": sum(r.get("failure") == "missed: closed too early" for r in inside),
                 "closed_too_late": sum(r.get("failure") == "missed: closed too late" for r in inside),
+                "mean_offset_along_m": _mean([along for r in inside if (along := offset_along(r)) is not None]),
             }
         )
     return rows
+
+
+NEAR_M = 0.10  # m: a first closing this close to the red package along the belt was an attempt at it
+
+
+def offset_along(result: dict) -> float | None:
+    """Where the red package was along the belt at the episode's first closing, in the hand frame
+    (m, + downstream: the hand closed behind it), if that closing was an attempt at it (within
+    NEAR_M; not a late chase, not a wrong package); else None."""
+    if not result.get("closings"):
+        return None
+    along = float(result["closings"][0]["hand_offset_m"][0])
+    return along if abs(along) <= NEAR_M else None
+
+
+def along_per_speed(results: list[dict]) -> float | None:
+    """The least-squares slope (s) of offset_along against the episode's belt speed: how far a
+    hand that moves as for one belt speed ends up from the package per m/s of speed it does not
+    know (the operator, who reads the speed: about 0.1 s)."""
+    pairs = [(r["belt_speed"], a) for r in results if (a := offset_along(r)) is not None]
+    if len(pairs) < 3 or np.ptp([v for v, _ in pairs]) == 0:
+        return None
+    return float(np.polyfit(*np.array(pairs).T, 1)[0])
+
+
+def _mean(values: list) -> float | None:
+    return float(np.mean(values)) if values else None
 
 
 def summarize(results: list[dict]) -> dict:
@@ -223,6 +275,7 @@ def summarize(results: list[dict]) -> dict:
         "median_start_delay_s": float(np.median(delays)) if delays else None,
         "late_starts": sum(d > LATE_START_S for d in delays) + never,
         "by_belt_speed": by_belt_speed(results),
+        "offset_along_per_speed_s": along_per_speed(results),
     }
 
 
@@ -378,6 +431,12 @@ def _print_table(summaries: dict):
                 ),
             )
         )
+    rows.append(
+        (
+            "first closing: package along the hand per belt speed (s)",
+            lambda s: _fmt(s.get("offset_along_per_speed_s")),
+        )
+    )
     width = max(len(r[0]) for r in rows)
     cols = [max(len(n), 8) for n in summaries]
     print("-" * (width + 2 + sum(c + 2 for c in cols)))
@@ -410,7 +469,14 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
                 grab = [{"head": h, "wrist": w, "text": ph} for h, w, ph in (grab or [])]
             else:
                 r = run_policy_episode(
-                    world, policy, seed, horizon[n], frames=grab, ensemble=args.ensemble, ensemble_tau=args.ensemble_tau
+                    world,
+                    policy,
+                    seed,
+                    horizon[n],
+                    frames=grab,
+                    ensemble=args.ensemble,
+                    ensemble_tau=args.ensemble_tau,
+                    start=args.start,
                 )
                 grab = [
                     {"head": h, "wrist": w, "plan": plan, "h": k, "text": "" if plan is None else PHASES[int(plan[k])]}
@@ -439,6 +505,7 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
         "policies": names,
         "execute_steps": horizon,  # per learned policy: actions executed per chunk
         "ensemble": args.ensemble,
+        "start": args.start,
         "ensemble_tau": args.ensemble_tau,
         "noise_scale": {n: p.metadata.get("noise_scale") for n, p in policies.items() if p is not None},
         "summary": summaries,
@@ -559,6 +626,13 @@ def main(argv=None):
         "and the newest chunk after (home), or the newest chunk (none)",
     )
     p.add_argument(
+        "--start",
+        choices=STARTS,
+        default="replan",
+        help="closed loop, at home: replan every chunk as elsewhere (replan), or execute a chunk that leaves home "
+        "until it has left (commit)",
+    )
+    p.add_argument(
         "--ensemble-tau",
         type=float,
         default=None,
@@ -586,6 +660,8 @@ def main(argv=None):
         raise SimulationError(f"--ensemble-tau must be a finite number of frames > 0, got {args.ensemble_tau}")
     if args.ensemble != "none" and args.mode == "replay":
         raise SimulationError("--ensemble is for the closed loop; replay executes the paper's whole chunks")
+    if args.start != "replan" and args.mode == "replay":
+        raise SimulationError("--start is for the closed loop; replay executes the paper's whole chunks")
     if args.noise_scale is not None:
         try:
             serve.check_noise_scale(args.noise_scale)

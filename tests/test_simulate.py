@@ -246,6 +246,21 @@ def test_belt_speed_breakdown_counts_each_episode_in_its_part_of_the_range():
     ]
 
 
+def test_offset_along_the_belt_per_belt_speed_is_the_slope_of_the_attempts_at_the_red_package():
+    def closed(v, along):  # a first closing with the red package `along` m downstream of the hand
+        return {"belt_speed": v, "success": False, "closings": [{"hand_offset_m": [along, 0.01, 0.0]}]}
+
+    speeds = np.linspace(0.05, 0.09, 9)
+    runs = [closed(v, 0.005 + 1.5 * (v - 0.07)) for v in speeds]  # a hand that moves as for 0.07 m/s
+    never = {"belt_speed": 0.06, "success": False, "closings": []}
+    runs += [closed(0.09, 0.3), closed(0.05, -0.2), never]  # two chases far from the package, a hand never closed
+    assert sim.along_per_speed(runs) == pytest.approx(1.5)
+    assert [sim.offset_along(r) for r in runs[-3:]] == [None, None, None]
+    rows = sim.by_belt_speed(runs, speeds=(0.05, 0.09))
+    assert rows[0]["mean_offset_along_m"] == pytest.approx(0.005 + 1.5 * (np.mean(speeds[:3]) - 0.07))
+    assert sim.along_per_speed(runs[:2]) is None  # too few to fit
+
+
 def _largest_command_gap(world, r):
     """Largest TCP distance (m) between the arm's recorded state and the recorded action, hand open."""
     ik = conveyor.IK(world.model)
@@ -367,10 +382,48 @@ def test_temporal_ensembling_executes_the_mean_of_every_chunks_prediction_for_th
         sim.run_policy_episode(world, Stamped(), seed=1, ensemble="mean")
 
 
-def test_ensemble_is_refused_in_replay_and_a_bad_tau_before_anything_runs(tmp_path):
+def test_ensemble_and_start_are_refused_in_replay_and_a_bad_tau_before_anything_runs(tmp_path):
     with pytest.raises(conveyor.SimulationError, match="closed loop"):
         sim.main(["--mode", "replay", "--ensemble", "arm", "--out", str(tmp_path)])
+    with pytest.raises(conveyor.SimulationError, match="closed loop"):
+        sim.main(["--mode", "replay", "--start", "commit", "--out", str(tmp_path)])
     for tau in ("0", "-1", "nan", "inf"):
         with pytest.raises(conveyor.SimulationError, match="--ensemble-tau must be"):
             sim.main(["--ensemble", "arm", "--ensemble-tau", tau, "--out", str(tmp_path)])
     assert not any(tmp_path.iterdir())
+
+
+class PutsOff:
+    """At home, every chunk holds home for `wait` frames and then jumps 20 cm toward the belt: a
+    start that each new chunk puts `wait` frames ahead again; away from home, it stays away."""
+
+    def __init__(self, world, wait=6):
+        away = conveyor.IK(world.model).solve(
+            conveyor.HOME_Q, conveyor.HOME_TCP + [0.2, 0, 0], conveyor.GRASP_ROT, rest=conveyor.HOME_Q
+        )
+        self.chunk = np.array([np.append(conveyor.HOME_Q if h < wait else away, 0.0) for h in range(16)])
+        self.calls = []
+
+    def predict(self, obs):
+        left = np.linalg.norm(obs["state"][:7] - conveyor.HOME_Q) > 0.1
+        self.calls.append(left)
+        return np.tile(self.chunk[-1], (16, 1)) if left else self.chunk, None
+
+
+@pytest.mark.parametrize("start", sim.STARTS)
+def test_commit_start_executes_a_chunk_that_leaves_home_until_it_has_left(world, start):
+    assert sim.leaves_home(conveyor.IK(world.model), PutsOff(world).chunk) == 6
+    sent, step = [], world.step
+    world.step = lambda a: (sent.append(world.frame), step(a))[1]
+    policy = PutsOff(world)
+    try:
+        world.cfg.max_frames, saved = 24, world.cfg.max_frames
+        sim.run_policy_episode(world, policy, seed=1, execute_steps=4, start=start)
+    finally:
+        world.cfg.max_frames = saved
+        del world.step
+    if start == "replan":  # every chunk is cut before its start: the arm never leaves
+        assert policy.calls == [False] * 6 and world.arm_home()
+    else:  # the first chunk runs through its start and 4 frames on; then every 4 frames, away from home
+        assert policy.calls == [False] + [True] * 4 and not world.arm_home()
+    assert sent == list(range(24))
