@@ -424,6 +424,6 @@ def test_commit_start_executes_a_chunk_that_leaves_home_until_it_has_left(world,
         del world.step
     if start == "replan":  # every chunk is cut before its start: the arm never leaves
         assert policy.calls == [False] * 6 and world.arm_home()
-    else:  # the first chunk runs through its start and 4 frames on; then every 4 frames, away from home
+    else:  # the first chunk runs 4 frames from its start on (10 in all); then every 4 frames, away from home
         assert policy.calls == [False] + [True] * 4 and not world.arm_home()
     assert sent == list(range(24))
