@@ -113,6 +113,8 @@ def run_policy_episode(
         raise SimulationError(f"execute_steps must be >= 1, got {execute_steps}")
     if ensemble not in ENSEMBLES:
         raise SimulationError(f"ensemble must be one of {ENSEMBLES}, got {ensemble!r}")
+    if start not in STARTS:
+        raise SimulationError(f"start must be one of {STARTS}, got {start!r}")
     obs = world.reset(seed)
     if hasattr(policy, "reset"):
         policy.reset()
@@ -505,8 +507,8 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
         "policies": names,
         "execute_steps": horizon,  # per learned policy: actions executed per chunk
         "ensemble": args.ensemble,
-        "start": args.start,
         "ensemble_tau": args.ensemble_tau,
+        "start": args.start,
         "noise_scale": {n: p.metadata.get("noise_scale") for n, p in policies.items() if p is not None},
         "summary": summaries,
         "episodes": results,
@@ -626,17 +628,17 @@ def main(argv=None):
         "and the newest chunk after (home), or the newest chunk (none)",
     )
     p.add_argument(
-        "--start",
-        choices=STARTS,
-        default="replan",
-        help="closed loop, at home: replan every chunk as elsewhere (replan), or execute a chunk that leaves home "
-        "until it has left (commit)",
-    )
-    p.add_argument(
         "--ensemble-tau",
         type=float,
         default=None,
         help="temporal ensembling: weight each chunk's prediction by exp(-age / tau), age in frames (default: equal)",
+    )
+    p.add_argument(
+        "--start",
+        choices=STARTS,
+        default="replan",
+        help="closed loop, at home: replan after --execute-steps as elsewhere (replan), or execute a chunk that "
+        "leaves home through its start and --execute-steps - 1 frames more (commit)",
     )
     p.add_argument(
         "--noise-scale",

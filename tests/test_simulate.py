@@ -427,3 +427,5 @@ def test_commit_start_executes_a_chunk_that_leaves_home_until_it_has_left(world,
     else:  # the first chunk runs 4 frames from its start on (10 in all); then every 4 frames, away from home
         assert policy.calls == [False] + [True] * 4 and not world.arm_home()
     assert sent == list(range(24))
+    with pytest.raises(conveyor.SimulationError, match="start must be one of"):
+        sim.run_policy_episode(world, policy, seed=1, start="wait")

@@ -134,7 +134,7 @@ def test_cached_features_give_the_naive_loss(dataset, tmp_path):
 @pytest.mark.parametrize("script", ["pretrain", "train_actions"])
 def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, mixture, tmp_path, monkeypatch):
     module = {"pretrain": pretrain, "train_actions": train_actions}[script]
-    for r in ("a", "b"):
+    for r in ("a", "b") if script == "pretrain" else ():  # train_actions starts from the module's base
         with_mixture(tmp_path / r, mixture)
     extra = ("--method", "original", "--base", str(runs / "tiny" / "base")) if script == "train_actions" else ()
     argv = lambda r: flags(r, dataset, "--steps", "8", "--ckpt-every", "4", *extra)  # noqa: E731
