@@ -498,6 +498,17 @@ class ConveyorWorld:
             obs["wrist"] = self.render("wrist")
         return obs
 
+    def observe_moved(self, k: int, offset) -> dict:
+        """The observation with package k moved by `offset` (3,) m; the world is left as it was (a
+        probe of what a policy reads from the images: simulate.follow_gain)."""
+        a, q = self.pkg_qpos[k], self.data.qpos.copy()
+        self.data.qpos[a : a + 3] += offset
+        mujoco.mj_forward(self.model, self.data)
+        obs = self.observe()
+        self.data.qpos[:] = q
+        mujoco.mj_forward(self.model, self.data)
+        return obs
+
     def tcp(self) -> tuple[np.ndarray, np.ndarray]:
         """World position (3,) and rotation (3, 3) of the point between the fingertips."""
         return self.data.site_xpos[self.tcp_site].copy(), self.data.site_xmat[self.tcp_site].reshape(3, 3).copy()
@@ -743,13 +754,17 @@ class TeleopConfig:
     #                         operator's own, so the data shows how to correct back (0 = never)
     grasp: str = "track"  # GRASPS: "track" follows the package down, leading it by the belt speed; "wait" holds the
     #                       open hand still just above the package's path, ahead of it, and drops onto it as it
-    #                       passes under (the hand never moves with the belt, so no step depends on its speed)
+    #                       passes under (the hand never moves with the belt, so no step depends on its speed);
+    #                       "pursue" follows it down aiming pursue_lead ahead of where it is now, whatever the speed
+    #                       (every step depends only on where hand and package are, as one frame shows them)
     pick_y: float = -0.05  # "wait": the belt position (m) where the hand waits, unless the package is already near it
     wait_clearance: float = 0.012  # "wait": fingertips this far above the package tops while waiting (m)
     drop_lead: float = 0.04  # "wait": drop when the package centre is this close upstream of the hand (m)
+    pursue_lead: float = 0.02  # "pursue": aim this far downstream of the package (m); the hand trails its aim by
+    #                            about v / (gain x control_hz), 1.4-2.6 cm at 0.05-0.09 m/s, so this centres it
 
 
-GRASPS = ("track", "wait")  # TeleopConfig.grasp: how the operator takes the package off the belt
+GRASPS = ("track", "wait", "pursue")  # TeleopConfig.grasp: how the operator takes the package off the belt
 
 
 class Teleoperator:
@@ -861,6 +876,8 @@ class Teleoperator:
         red = w.package_pos(0)
         hand = 0.0
         dt = 1.0 / w.cfg.control_hz
+        pursue = cfg.grasp == "pursue"  # no step reads the belt speed v
+        follow = cfg.pursue_lead if pursue else v * 2 * dt  # the descending hand aims this far downstream (m)
         if self.sub == "wait":
             # 1. WAIT: hold home with tremor until the red package is actionable.
             self.jitter = 0.85 * self.jitter + self.rng.normal(0, cfg.jitter * np.sqrt(1 - 0.85**2), 7)
@@ -890,12 +907,13 @@ class Teleoperator:
             if self.p_cmd[1] - red[1] < cfg.drop_lead:
                 self.sub = "descend"
         elif self.sub == "approach":
-            # 2. ACT: intercept above the moving package, leading it by the remaining travel time.
+            # 2. ACT: intercept above the moving package, leading it by the remaining travel time ("track"), or
+            # chase the point just ahead of where it is now ("pursue": the hand catches up, no speed needed).
             dist = np.linalg.norm(red[:2] - self.p_cmd[:2])
-            lead = np.array([0.0, v * (0.3 + dist / self.speed), 0.0])
-            goal = red + lead + [0, 0, self.hover]
-            self._ik(self._move_toward(goal))
-            if np.linalg.norm(red + [0, v * 0.3, self.hover] - self.p_cmd) < 0.02:
+            lead = cfg.pursue_lead if pursue else v * (0.3 + dist / self.speed)  # along the belt (m)
+            self._ik(self._move_toward(red + [0, lead, self.hover]))
+            aligned = red + [0, cfg.pursue_lead if pursue else v * 0.3, self.hover]
+            if np.linalg.norm(aligned - self.p_cmd) < 0.02:  # above the package: descend
                 self.sub, self.counter = ("hover", 0) if self.goal == "hover" else ("descend", self.counter)
         elif self.sub == "hover":
             # "move the gripper above the package": follow it at the approach height, then go home
@@ -919,7 +937,7 @@ class Teleoperator:
             elif self.counter >= 4:
                 self.sub, self.fumble, hand = "approach", None, 0.0
         elif self.sub == "descend":
-            goal = red + [0, v * 2 * dt, 0]
+            goal = red + [0, follow, 0]
             if cfg.grasp == "wait":  # straight down where the hand waited; follow only a package already past it
                 goal = np.array([red[0], max(self.p_cmd[1], red[1] + 0.01), red[2]])
             self._ik(self._move_toward(goal, speed=self.descend_speed))
@@ -928,7 +946,7 @@ class Teleoperator:
                 self.sub, self.counter = "grasp", 0
         elif self.sub == "grasp":
             hand = 1.0
-            goal = red + [0, v * 2 * dt, 0] if cfg.grasp == "track" else self.p_cmd
+            goal = self.p_cmd if cfg.grasp == "wait" else red + [0, follow, 0]
             self._ik(self._move_toward(goal, speed=self.descend_speed))
             self.counter += 1
             if w.held == 0 and self.counter >= self.grasp_frames:

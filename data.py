@@ -980,7 +980,8 @@ def main(argv=None):
         choices=GRASPS,
         default=None,
         help="how the operator takes the package: track (default) follows it down, leading it by the belt speed; "
-        "wait holds the open hand on its path ahead of it and drops onto it as it passes under",
+        "wait holds the open hand on its path ahead of it and drops onto it as it passes under; pursue follows it "
+        "down aiming a fixed 2 cm ahead of where it is now, so that no step needs the belt speed",
     )
     p.add_argument(
         "--mixture",

@@ -733,7 +733,7 @@ def check_runs(cfg, D, mcfg):
         have = {
             "script.preset": r["script"].get("preset"),
             "dataset.fingerprint": D.fingerprint if mixture else r["dataset"]["fingerprint"],
-            **{f"model.{k}": r["model"].get(k) for k in trainer.BASE_MODEL_FIELDS},
+            **{f"model.{k}": trainer.saved_model(r).get(k) for k in trainer.BASE_MODEL_FIELDS},
         }
         for key, value in want.items():
             if have[key] != value:

@@ -277,6 +277,9 @@ def tokenize(text, vocab=VOCAB, max_len=16):
     return ids, ids != index[PAD]
 
 
+PROPRIO = ("joints+hand", "hand")  # ModelConfig.proprio: the state E reads (the state's last entry is the hand)
+
+
 @dataclass
 class ModelConfig:
     """Model hyper-parameters; make_config(preset, **overrides) builds one from a preset."""
@@ -294,6 +297,8 @@ class ModelConfig:
     cnn_channels: int = 32  # channels of the image CNN's hidden convolutions
     cnn_downsample: int = 4  # stride-2 convs; tokens per view = (S / 2**cnn_downsample)**2
     enc_layers: int = 2  # transformer layers of E over [image, state, word] tokens
+    proprio: str = "joints+hand"  # PROPRIO: what of the state (d_s,) E reads; "hand": the hand closure alone (the
+    #                               joint positions zeroed), so the arm's place comes from the images
     planner_layers: int = 2  # planner layers (cross-attention to X_t + MLP)
     expert_layers: int = 3  # action-expert blocks (self-attn, cross-attn to X_t, MLP)
     planner_queries: str = "independent"  # "independent" (no query-query attention) | "interactive"
@@ -309,6 +314,7 @@ class ModelConfig:
         assert self.method in METHODS, f"unknown method {self.method!r}"
         assert self.planner_queries in ("independent", "interactive"), self.planner_queries
         assert self.planner_inputs in ("full", "state_language"), self.planner_inputs
+        assert self.proprio in PROPRIO, self.proprio
         assert self.image_size % 2**self.cnn_downsample == 0 and self.d_model % (2 * self.n_heads) == 0
 
 
@@ -433,6 +439,8 @@ class ObservationEncoder(nn.Module):
         self.image_pos = nn.Parameter(0.02 * torch.randn(self.n_image_tokens // 2, D))
         self.view_emb = nn.Parameter(0.02 * torch.randn(2, D))  # 0 = head, 1 = wrist
         self.state_proj = nn.Linear(cfg.d_s, D)
+        seen = torch.ones(cfg.d_s) if cfg.proprio == "joints+hand" else torch.eye(cfg.d_s)[-1]  # (d_s,)
+        self.register_buffer("state_seen", seen, persistent=False)
         self.word_emb = nn.Embedding(len(cfg.vocab), D)
         self.word_pos = nn.Parameter(0.02 * torch.randn(cfg.max_tokens, D))
         self.blocks = nn.ModuleList(EncoderBlock(cfg) for _ in range(cfg.enc_layers))
@@ -448,7 +456,7 @@ class ObservationEncoder(nn.Module):
     def forward(self, batch):
         head = self.image_tokens(batch["head"], 0)  # (B, N_v, D)
         wrist = self.image_tokens(batch["wrist"], 1)  # (B, N_v, D)
-        state = self.state_proj(batch["state"])[:, None]  # (B, 1, D)
+        state = self.state_proj(batch["state"] * self.state_seen)[:, None]  # (B, 1, D); unseen entries 0
         tokens = batch["tokens"]
         words = self.word_emb(tokens) + self.word_pos[: tokens.shape[1]]  # (B, L, D)
         X_t = torch.cat([head, wrist, state, words], 1)  # (B, N, D)

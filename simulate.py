@@ -8,6 +8,7 @@ closed loop, where they see the rendered cameras of conveyor.py's world:
                              (each chunk sampled from noise times serve.NOISE_SCALE)
   * ``run_replay_episode``   recorded images, simulated state; joint tracking error
   * ``TrainedPolicy``        a stage-2 run folder as a policy (images + state in, chunk out)
+  * ``follow_gain``          how far the policy's hand goes with the red package when it is moved
   * ``write_video``          head | wrist with the predicted phase plan as a strip
   * ``main``                 the command line: every policy of --policy on the same seeds
 
@@ -15,6 +16,7 @@ Usage:
     python simulate.py                                   # the PhasePlan policy, 5 episodes, a video
     python simulate.py --policy expert,original,phaseplan --episodes 50
     python simulate.py --mode replay --run phaseplan --episodes 10
+    python simulate.py --mode follow --policy phaseplan,original --episodes 10   # does the hand follow the package?
 """
 
 from __future__ import annotations
@@ -360,6 +362,46 @@ class TrainedPolicy:
         return reply["actions"], reply.get("phase_plan")  # (H, d_a) unnormalized, (H,) or None
 
 
+FOLLOW_SHIFT = 0.03  # --mode follow: how far (m) the red package is moved, each way, along and across the belt
+
+
+def follow_gain(world: ConveyorWorld, policy, seed: int, execute_steps: int = EXECUTE_STEPS) -> list[dict]:
+    """How far a policy's hand goes with the red package: closed loop on episode `seed` up to the first
+    hand closing; every chunk sampled with the arm off home, the hand open and the red package past its
+    cue is sampled again, from the same noise, with the package moved FOLLOW_SHIFT each way along and
+    across the belt, and the commanded gripper position at the chunk's last executed frame (forward
+    kinematics of its joint targets) compared: d(hand) / d(package) per axis. A hand that servos to the
+    package reads about 1 (the operators track it); one that ignores where the package is reads 0.
+    Returns one {"frame", "along", "across"} per probe. `policy` is a TrainedPolicy (its noise stream
+    is rewound for each of the three samples)."""
+    ik, obs = IK(world.model), world.reset(seed)
+    policy.reset()
+    probes = []
+    while world.frame < world.cfg.max_frames and not world.events["closings"] and not world.red_lost():
+        g = policy.generator
+        noise = g.get_state()
+        red = world.package_pos(0)
+        if not world.arm_home() and world.held < 0 and red[1] >= world.cfg.actionable_y:
+            gain = {}
+            for name, axis in (("across", 0), ("along", 1)):  # world x: across the belt; y: along it
+                hands = []
+                for sign in (-1.0, 1.0):
+                    g.set_state(noise)
+                    chunk, _ = policy.predict(world.observe_moved(0, sign * FOLLOW_SHIFT * np.eye(3)[axis]))
+                    hands.append(ik.fk(np.asarray(chunk, np.float64)[execute_steps - 1, :7])[0][axis])
+                gain[name] = float((hands[1] - hands[0]) / (2 * FOLLOW_SHIFT))
+            probes.append({"frame": world.frame, **gain})
+            g.set_state(noise)
+        chunk, error = check_chunk(policy.predict(obs)[0], world.frame)
+        if error:
+            break
+        for action in chunk[:execute_steps]:
+            obs = world.step(action)
+            if world.events["closings"]:
+                break
+    return probes
+
+
 def check_execute_steps(execute_steps, policies):
     """--execute-steps must lie in 1..H of every policy (None: all H)."""
     for policy in policies:
@@ -574,15 +616,36 @@ def _replay(args, cfg: WorldConfig) -> dict:
     }
 
 
+def _follow(args, cfg: WorldConfig) -> dict:
+    """--mode follow: follow_gain for every policy of --policy on the same seeds; one line each."""
+    world = ConveyorWorld(cfg)
+    out = {}
+    for name in [n for n in args.policy.split(",") if n]:
+        policy = make_policy(name, args, cfg)
+        if not isinstance(policy, TrainedPolicy):
+            raise SimulationError(f"--mode follow probes a run's policy (it rewinds the noise), not {name}")
+        check_execute_steps(args.execute_steps, [policy])
+        k = closed_loop_horizon(args.execute_steps, policy)
+        probes = [p for i in range(args.episodes) for p in follow_gain(world, policy, args.seed + i, k)]
+        mean = {axis: _mean([p[axis] for p in probes]) for axis in ("along", "across")}
+        out[name] = {"execute_steps": k, "probes": len(probes), **{f"mean_{a}": m for a, m in mean.items()}}
+        print(
+            f"{name}: the hand {k} frames on per metre the red package is moved: along the belt "
+            f"{_fmt(mean['along'])}, across it {_fmt(mean['across'])} ({len(probes)} chunks, {args.episodes} episodes)"
+        )
+    return {"mode": "follow", "shift_m": FOLLOW_SHIFT, "noise_scale": noise_scale(args), "summary": out}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument(
         "--mode",
-        choices=["closed_loop", "replay"],
+        choices=["closed_loop", "replay", "follow"],
         default="closed_loop",
-        help="closed_loop: the policy sees the rendered cameras; replay: recorded validation images",
+        help="closed_loop: the policy sees the rendered cameras; replay: recorded validation images; follow: "
+        "closed loop to the first closing, each chunk sampled again with the red package moved (follow_gain)",
     )
     p.add_argument(
         "--policy",
@@ -660,10 +723,10 @@ def main(argv=None):
         raise SimulationError(f"--image-size must be a multiple of 16, got {args.image_size}")
     if args.ensemble_tau is not None and not (np.isfinite(args.ensemble_tau) and args.ensemble_tau > 0):
         raise SimulationError(f"--ensemble-tau must be a finite number of frames > 0, got {args.ensemble_tau}")
-    if args.ensemble != "none" and args.mode == "replay":
-        raise SimulationError("--ensemble is for the closed loop; replay executes the paper's whole chunks")
-    if args.start != "replan" and args.mode == "replay":
-        raise SimulationError("--start is for the closed loop; replay executes the paper's whole chunks")
+    if args.ensemble != "none" and args.mode != "closed_loop":
+        raise SimulationError(f"--ensemble is for the closed loop, not --mode {args.mode}")
+    if args.start != "replan" and args.mode != "closed_loop":
+        raise SimulationError(f"--start is for the closed loop, not --mode {args.mode}")
     if args.noise_scale is not None:
         try:
             serve.check_noise_scale(args.noise_scale)
@@ -672,10 +735,10 @@ def main(argv=None):
 
     cfg = WorldConfig(image_size=args.image_size)
     t0 = time.time()
-    payload = _replay(args, cfg) if args.mode == "replay" else _closed_loop(args, cfg)
+    payload = {"replay": _replay, "follow": _follow, "closed_loop": _closed_loop}[args.mode](args, cfg)
     payload.update(world=dataclasses.asdict(cfg), seed=args.seed, wall_time_s=time.time() - t0)
     args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / ("replay.json" if args.mode == "replay" else "summary.json")
+    out = args.out / {"replay": "replay.json", "follow": "follow.json", "closed_loop": "summary.json"}[args.mode]
     out.write_text(json.dumps(payload, indent=2, default=float))
     print(f"wrote {out}")
     return payload

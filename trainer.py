@@ -371,7 +371,7 @@ def install_released_base(cfg, mcfg: pp.ModelConfig, d) -> bool:
     if not all((release / name).is_file() for name in RELEASED_FILES):
         raise StageError(f"{release}: the released base lacks one of {', '.join(RELEASED_FILES)}")
     try:  # the check load_base makes, here before anything is copied
-        made, now = read_json(release / "config.json")["model"], json.loads(json.dumps(asdict(mcfg)))
+        made, now = saved_model(read_json(release / "config.json")), json.loads(json.dumps(asdict(mcfg)))
         check_fields(made, now, BASE_MODEL_FIELDS, f"the released base {release}")
     except StageError as err:
         d.say(f"{err}: pretraining instead")
@@ -604,6 +604,12 @@ def mismatch_message(folder, diff):
     )
 
 
+def saved_model(record: dict) -> dict:
+    """A config.json's ModelConfig fields as JSON values; a field the record lacks (the run was made before
+    the field existed) reads as its default, which is what such a run was made with."""
+    return {**json.loads(json.dumps(asdict(pp.ModelConfig()))), **record["model"]}
+
+
 def check_fields(saved, current, names, source):
     """Refuse a run made with other values of the fields `names`, naming the first."""
     if diff := first_difference({k: saved.get(k) for k in names}, {k: current.get(k) for k in names}):
@@ -617,7 +623,7 @@ def load_parent(folder, what, make_it, mcfg, model_fields, D, same_data=True):
     if not is_finished(folder):
         raise StageError(f"no finished {what} in {folder}: run: {make_it}")
     record = read_json(folder / "config.json")
-    check_fields(record["model"], json.loads(json.dumps(asdict(mcfg))), model_fields, f"{what} {folder}")
+    check_fields(saved_model(record), json.loads(json.dumps(asdict(mcfg))), model_fields, f"{what} {folder}")
     if not same_data:
         return record, read_weights(folder / "weights.pt")
     made = {"dataset.fingerprint": record["dataset"]["fingerprint"], "normalizer": record.get("normalizer")}

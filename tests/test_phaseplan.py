@@ -104,6 +104,21 @@ def test_planner_state_language_ignores_images():
     assert not torch.allclose(full.planner(*full.encoder(batch))[0], full.planner(*full.encoder(other))[0])
 
 
+def test_hand_proprio_reads_the_hand_closure_alone():
+    """proprio "hand": E's output does not change with the joint entries of the state, and does with
+    the hand closure (its last entry); the default reads the joints too."""
+    batch = batch_for(tiny())
+    joints = dict(batch, state=torch.cat([-batch["state"][:, :-1], batch["state"][:, -1:]], 1))
+    hand = dict(batch, state=torch.cat([batch["state"][:, :-1], -batch["state"][:, -1:]], 1))
+    model = build(proprio="hand")
+    torch.testing.assert_close(model.encoder(batch)[0], model.encoder(joints)[0], rtol=0, atol=0)
+    assert not torch.allclose(model.encoder(batch)[0], model.encoder(hand)[0])
+    full = build()
+    assert not torch.allclose(full.encoder(batch)[0], full.encoder(joints)[0])
+    with pytest.raises(AssertionError):
+        tiny(proprio="joints")
+
+
 # 3 ------------------------------------------------------------------------------------------
 def test_per_position_locality():
     cfg = tiny()

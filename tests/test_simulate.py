@@ -1,5 +1,6 @@
 """The conveyor world and the scripted teleoperator (simulate.py)."""
 
+import dataclasses
 import json
 
 import mujoco
@@ -311,6 +312,48 @@ def test_waiting_operator_holds_the_open_hand_still_on_the_path_and_grasps(world
         conveyor.Teleoperator(world, 0, conveyor.TeleopConfig(grasp="chase"))
 
 
+class _Misread:
+    """The world as an operator that misjudges the belt speed sees it: every fact true but the speed."""
+
+    def __init__(self, world, belt_speed):
+        self._world, self.episode = world, dataclasses.replace(world.episode, belt_speed=belt_speed)
+
+    def __getattr__(self, name):
+        return getattr(self._world, name)
+
+
+def _actions(world, seed, cfg, misread=None) -> tuple[np.ndarray, dict]:
+    """The operator's actions over episode `seed`, and its outcome; with `misread`, the operator reads that
+    belt speed while the belt runs at its own."""
+    world.reset(seed)
+    op = conveyor.make_operator(world, seed, cfg)
+    if misread is not None:
+        op.w = _Misread(world, misread)
+    actions = []
+    while not op.done and world.frame < world.cfg.max_frames:
+        action, _ = op.act()
+        actions.append(action)
+        world.step(op.executed(action))
+    return np.array(actions), world.outcome()
+
+
+def test_pursuing_operator_needs_no_belt_speed_and_grasps(world):
+    """grasp "pursue": no action depends on the belt speed the operator reads (told a wrong one, it sends
+    the same actions; "track", told the same, does not), and it grasps within the tolerance, once, on a
+    slow and a fast belt."""
+    pursue, speeds = conveyor.TeleopConfig(grasp="pursue"), []
+    for seed in (3, 100010):
+        actions, out = _actions(world, seed, pursue)
+        assert out["success"] and len(out["closings"]) == 1 and max(out["closings"][0]["over_tolerance"]) < 0.5
+        misread, _ = _actions(world, seed, pursue, misread=0.02)
+        assert np.array_equal(actions, misread)
+        speeds.append(world.episode.belt_speed)
+    assert min(speeds) < 0.06 and max(speeds) > 0.085
+    track, _ = _actions(world, 3, conveyor.TeleopConfig())
+    track_misread, _ = _actions(world, 3, conveyor.TeleopConfig(), misread=0.02)
+    assert len(track) != len(track_misread) or not np.array_equal(track, track_misread)
+
+
 def test_recovery_demonstrations_miss_on_purpose_and_grasp_again(world):
     """fumble_rate 1: the first closing lands ahead of the package (outside the grasp tolerance along
     the belt), the operator reopens, grasps again and completes the cycle; rate 0 draws nothing."""
@@ -429,3 +472,54 @@ def test_commit_start_executes_a_chunk_that_leaves_home_until_it_has_left(world,
     assert sent == list(range(24))
     with pytest.raises(conveyor.SimulationError, match="start must be one of"):
         sim.run_policy_episode(world, policy, seed=1, start="wait")
+
+
+def test_observe_moved_shows_the_package_elsewhere_and_leaves_the_world_as_it_was(world):
+    obs = world.reset(5)
+    q = world.data.qpos.copy()
+    moved = world.observe_moved(0, [0.0, 0.03, 0.0])
+    assert not np.array_equal(moved["head"], obs["head"]) and np.array_equal(moved["state"], obs["state"])
+    assert np.array_equal(world.data.qpos, q) and np.array_equal(world.observe()["head"], obs["head"])
+
+
+class Reaches:
+    """Leaves home toward the belt with a random wobble from its noise stream; with `reads`, its first
+    joint also turns with the red pixels' mean column in the head image (it sees where the package is)."""
+
+    H = 16
+
+    def __init__(self, world, reads: bool):
+        import torch
+
+        self.away = conveyor.IK(world.model).solve(
+            conveyor.HOME_Q, conveyor.HOME_TCP + [0.2, 0, -0.1], conveyor.GRASP_ROT, rest=conveyor.HOME_Q
+        )
+        self.reads, self.generator = reads, torch.Generator()
+        self.reset()
+
+    def reset(self):
+        self.generator.manual_seed(0)
+
+    def predict(self, obs):
+        import torch
+
+        q = self.away + 0.05 * torch.randn(7, generator=self.generator).numpy()
+        if self.reads:
+            img = obs["head"].astype(int)
+            red = (img[..., 0] > 150) & (img[..., 1] < 80)
+            q[0] += 0.02 * (np.nonzero(red)[1].mean() - 32) if red.any() else 0.0
+        return np.tile(np.append(q, 0.0), (self.H, 1)), None
+
+
+def test_follow_gain_is_zero_for_a_hand_that_ignores_the_package_and_not_for_one_that_sees_it(world):
+    """The three samples of a probe share their noise (a policy that ignores the images but not its noise
+    reads exactly 0); a policy that turns with the package's image reads a gain; probes stop at the
+    cap of frames when the hand never closes."""
+    try:
+        world.cfg.max_frames, saved = 90, world.cfg.max_frames
+        blind = sim.follow_gain(world, Reaches(world, reads=False), seed=3)
+        seeing = sim.follow_gain(world, Reaches(world, reads=True), seed=3)
+    finally:
+        world.cfg.max_frames = saved
+    assert blind and all(p["along"] == 0 and p["across"] == 0 for p in blind)
+    assert len(seeing) == len(blind) and np.mean([abs(p["along"]) + abs(p["across"]) for p in seeing]) > 0.05

@@ -304,7 +304,9 @@ def test_the_released_base_is_intact_and_fits_the_default_model():
         "default", image_size=data.PRESETS["default"].image_size, d_s=width, d_a=width, n_phases=len(data.PHASES)
     )
     now = json.loads(json.dumps(dataclasses.asdict(mcfg)))
-    assert {k: record["model"][k] for k in trainer.BASE_MODEL_FIELDS} == {k: now[k] for k in trainer.BASE_MODEL_FIELDS}
+    assert {k: trainer.saved_model(record)[k] for k in trainer.BASE_MODEL_FIELDS} == {
+        k: now[k] for k in trainer.BASE_MODEL_FIELDS
+    }
     pp.PhasePlanModel(mcfg).load_parts(weights(release))
 
 
@@ -364,3 +366,19 @@ def test_a_release_of_another_model_shape_is_not_installed(tiny_release, tmp_pat
     cfg = trainer.StageConfig(preset="tiny", runs=str(tmp_path / "r"))
     assert not trainer.install_released_base(cfg, release_model(tiny_release, d_model=8), trainer.setup_device("cpu"))
     assert "has d_model = " in capsys.readouterr().out and not (tmp_path / "r").exists()
+
+
+def test_a_release_made_before_a_model_field_existed_reads_as_its_default(tiny_release, tmp_path, capsys):
+    """A config.json without a ModelConfig field added since (here proprio) was made with the field's
+    default: installed for a model with the default, refused for one with another value."""
+    record = json.loads((tiny_release / "config.json").read_text())
+    model = release_model(tiny_release)
+    del record["model"]["proprio"]
+    (tiny_release / "config.json").write_text(json.dumps(record))
+    cfg = trainer.StageConfig(preset="tiny", runs=str(tmp_path / "hand"))
+    assert not trainer.install_released_base(
+        cfg, dataclasses.replace(model, proprio="hand"), trainer.setup_device("cpu")
+    )
+    assert "was made with proprio = 'joints+hand', this run has proprio = 'hand'" in capsys.readouterr().out
+    cfg = trainer.StageConfig(preset="tiny", runs=str(tmp_path / "r"))
+    assert trainer.install_released_base(cfg, model, trainer.setup_device("cpu"))
