@@ -365,41 +365,45 @@ class TrainedPolicy:
 FOLLOW_SHIFT = 0.03  # --mode follow: how far (m) the red package is moved, each way, along and across the belt
 
 
-def follow_gain(world: ConveyorWorld, policy, seed: int, execute_steps: int = EXECUTE_STEPS) -> list[dict]:
-    """How far a policy's hand goes with the red package: closed loop on episode `seed` up to the first
-    hand closing; every chunk sampled with the arm off home, the hand open and the red package past its
-    cue is sampled again, from the same noise, with the package moved FOLLOW_SHIFT each way along and
-    across the belt, and the commanded gripper position at the chunk's last executed frame (forward
-    kinematics of its joint targets) compared: d(hand) / d(package) per axis. A hand that servos to the
-    package reads about 1 (the operators track it); one that ignores where the package is reads 0.
-    Returns one {"frame", "along", "across"} per probe. `policy` is a TrainedPolicy (its noise stream
-    is rewound for each of the three samples)."""
-    ik, obs = IK(world.model), world.reset(seed)
-    policy.reset()
-    probes = []
-    while world.frame < world.cfg.max_frames and not world.events["closings"] and not world.red_lost():
-        g = policy.generator
+class _Probed:
+    """`policy` as run_policy_episode drives it, with follow_gain's probe before every chunk it samples
+    on the way to the first closing (the arm off home, the hand open, the red package past its cue)."""
+
+    def __init__(self, world: ConveyorWorld, policy, execute_steps: int):
+        self.world, self.policy, self.k, self.ik, self.probes = world, policy, execute_steps, IK(world.model), []
+
+    def reset(self):
+        self.policy.reset()
+
+    def predict(self, obs):
+        w, g = self.world, self.policy.generator
         noise = g.get_state()
-        red = world.package_pos(0)
-        if not world.arm_home() and world.held < 0 and red[1] >= world.cfg.actionable_y:
+        if not w.events["closings"] and not w.arm_home() and w.held < 0 and w.package_pos(0)[1] >= w.cfg.actionable_y:
             gain = {}
             for name, axis in (("across", 0), ("along", 1)):  # world x: across the belt; y: along it
                 hands = []
                 for sign in (-1.0, 1.0):
                     g.set_state(noise)
-                    chunk, _ = policy.predict(world.observe_moved(0, sign * FOLLOW_SHIFT * np.eye(3)[axis]))
-                    hands.append(ik.fk(np.asarray(chunk, np.float64)[execute_steps - 1, :7])[0][axis])
+                    chunk, _ = self.policy.predict(w.observe_moved(0, sign * FOLLOW_SHIFT * np.eye(3)[axis]))
+                    hands.append(self.ik.fk(np.asarray(chunk, np.float64)[self.k - 1, :7])[0][axis])
                 gain[name] = float((hands[1] - hands[0]) / (2 * FOLLOW_SHIFT))
-            probes.append({"frame": world.frame, **gain})
+            self.probes.append({"frame": w.frame, **gain})
             g.set_state(noise)
-        chunk, error = check_chunk(policy.predict(obs)[0], world.frame)
-        if error:
-            break
-        for action in chunk[:execute_steps]:
-            obs = world.step(action)
-            if world.events["closings"]:
-                break
-    return probes
+        return self.policy.predict(obs)
+
+
+def follow_gain(world: ConveyorWorld, policy, seed: int, execute_steps: int = EXECUTE_STEPS) -> list[dict]:
+    """How far a policy's hand goes with the red package: closed loop on episode `seed`
+    (run_policy_episode); every chunk sampled before the first hand closing with the arm off home, the
+    hand open and the red package past its cue is sampled again, from the same noise, with the package
+    moved FOLLOW_SHIFT each way along and across the belt, and the commanded gripper position at the
+    chunk's last executed frame (forward kinematics of its joint targets) compared: d(hand) / d(package)
+    per axis. A hand that servos to the package reads about 1 (the operators track it); one that ignores
+    where the package is reads 0. Returns one {"frame", "along", "across"} per probe. `policy` is a
+    TrainedPolicy (its noise stream is rewound for each of the three samples)."""
+    probed = _Probed(world, policy, execute_steps)
+    run_policy_episode(world, probed, seed, execute_steps)
+    return probed.probes
 
 
 def check_execute_steps(execute_steps, policies):
@@ -636,13 +640,20 @@ def _follow(args, cfg: WorldConfig) -> dict:
     return {"mode": "follow", "shift_m": FOLLOW_SHIFT, "noise_scale": noise_scale(args), "summary": out}
 
 
+MODES = {  # --mode: what runs, and the file it writes under --out
+    "closed_loop": (_closed_loop, "summary.json"),
+    "replay": (_replay, "replay.json"),
+    "follow": (_follow, "follow.json"),
+}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument(
         "--mode",
-        choices=["closed_loop", "replay", "follow"],
+        choices=list(MODES),
         default="closed_loop",
         help="closed_loop: the policy sees the rendered cameras; replay: recorded validation images; follow: "
         "closed loop to the first closing, each chunk sampled again with the red package moved (follow_gain)",
@@ -735,10 +746,11 @@ def main(argv=None):
 
     cfg = WorldConfig(image_size=args.image_size)
     t0 = time.time()
-    payload = {"replay": _replay, "follow": _follow, "closed_loop": _closed_loop}[args.mode](args, cfg)
+    run, name = MODES[args.mode]
+    payload = run(args, cfg)
     payload.update(world=dataclasses.asdict(cfg), seed=args.seed, wall_time_s=time.time() - t0)
     args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / {"replay": "replay.json", "follow": "follow.json", "closed_loop": "summary.json"}[args.mode]
+    out = args.out / name
     out.write_text(json.dumps(payload, indent=2, default=float))
     print(f"wrote {out}")
     return payload
