@@ -157,8 +157,8 @@ def bench_train(steps: int) -> dict:
 
 
 def bench_control(run: str, episodes: int) -> dict:
-    """Closed-loop control steps per second: policy inference (once per chunk) + physics + both
-    renders, over whole episodes."""
+    """Closed-loop control steps per second as simulate.py runs it: policy inference (once per
+    EXECUTE_STEPS frames), temporal ensembling, physics + both renders, over whole episodes."""
     import torch
 
     import conveyor
@@ -169,7 +169,10 @@ def bench_control(run: str, episodes: int) -> dict:
     policy = sim.TrainedPolicy(Path(run), world.cfg)
     n, t0 = 0, time.perf_counter()
     for seed in range(episodes):
-        n += sim.run_policy_episode(world, policy, 200_000 + seed)["frames"]
+        r = sim.run_policy_episode(
+            world, policy, 200_000 + seed, sim.EXECUTE_STEPS, ensemble=sim.ENSEMBLE, ensemble_tau=sim.ENSEMBLE_TAU
+        )
+        n += r["frames"]
     fps = n / (time.perf_counter() - t0)
     return {"run": run, "frames": n, "control_steps_per_s": fps, "real_time_factor": fps / world.cfg.control_hz}
 

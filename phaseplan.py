@@ -332,8 +332,10 @@ PRESETS = {
         planner_layers=1,
         expert_layers=2,
     ),
-    # the main job: trains in minutes on a 2-core CPU (64x64 images, 16 tokens per view)
-    "default": dict(),
+    # the main job: trains in minutes on a 2-core CPU (64x64 images, 16 tokens per view). E reads the hand
+    # closure alone of the state: with the joints it keyed the grasp on the arm's place, not on the package
+    # in the wrist view (README "Hidden joints and temporal ensembling together")
+    "default": dict(proprio="hand"),
     # paper scale (GPU): larger images and widths
     "paper": dict(
         image_size=224,

@@ -51,6 +51,8 @@ EXPERT = "expert"  # the --policy name of the teleoperator (--operator: human or
 # --ensemble: what of the earlier chunks' predictions each executed frame averages (run_policy_episode)
 ENSEMBLES = ("none", "arm", "all", "home")
 STARTS = ("replan", "commit")  # --start: how the closed loop executes a chunk that leaves home (run_policy_episode)
+ENSEMBLE, ENSEMBLE_TAU = "arm", 4.0  # closed loop: temporal ensembling of the joint targets, weights exp(-age / 4)
+#                                    (README "Hidden joints and temporal ensembling together")
 EXECUTE_STEPS = 4  # closed loop: actions of each chunk executed before the policy is asked again (README
 #                    "success against the execution horizon": more replanning than the paper's whole chunk
 #                    helps; replay keeps the whole chunk, the paper's check)
@@ -696,16 +698,17 @@ def main(argv=None):
     p.add_argument(
         "--ensemble",
         choices=ENSEMBLES,
-        default="none",
+        default=None,
         help="closed loop, temporal ensembling: each frame executes the mean of every chunk's prediction for it "
         "(all), of the joint targets only, the hand from the newest chunk (arm), the mean while the arm is at home "
-        "and the newest chunk after (home), or the newest chunk (none)",
+        f"and the newest chunk after (home), or the newest chunk (none); default {ENSEMBLE} (replay: none)",
     )
     p.add_argument(
         "--ensemble-tau",
         type=float,
-        default=None,
-        help="temporal ensembling: weight each chunk's prediction by exp(-age / tau), age in frames (default: equal)",
+        default=ENSEMBLE_TAU,
+        help="temporal ensembling: weight each chunk's prediction by exp(-age / tau), age in frames "
+        f"(default {ENSEMBLE_TAU:g}; inf: equal weights)",
     )
     p.add_argument(
         "--start",
@@ -732,10 +735,15 @@ def main(argv=None):
         raise SimulationError(f"--episodes must be >= 1, got {args.episodes}")
     if args.image_size < 16 or args.image_size % 16:
         raise SimulationError(f"--image-size must be a multiple of 16, got {args.image_size}")
-    if args.ensemble_tau is not None and not (np.isfinite(args.ensemble_tau) and args.ensemble_tau > 0):
-        raise SimulationError(f"--ensemble-tau must be a finite number of frames > 0, got {args.ensemble_tau}")
-    if args.ensemble != "none" and args.mode != "closed_loop":
+    if not args.ensemble_tau > 0:  # nan fails too
+        raise SimulationError(
+            f"--ensemble-tau must be a number of frames > 0 (inf: equal weights), got {args.ensemble_tau}"
+        )
+    if args.ensemble not in (None, "none") and args.mode != "closed_loop":
         raise SimulationError(f"--ensemble is for the closed loop, not --mode {args.mode}")
+    if args.ensemble is None:
+        args.ensemble = ENSEMBLE if args.mode == "closed_loop" else "none"
+    args.ensemble_tau = None if np.isinf(args.ensemble_tau) else args.ensemble_tau  # None: the plain mean
     if args.start != "replan" and args.mode != "closed_loop":
         raise SimulationError(f"--start is for the closed loop, not --mode {args.mode}")
     if args.noise_scale is not None:

@@ -430,10 +430,21 @@ def test_ensemble_and_start_are_refused_in_replay_and_a_bad_tau_before_anything_
         sim.main(["--mode", "replay", "--ensemble", "arm", "--out", str(tmp_path)])
     with pytest.raises(conveyor.SimulationError, match="closed loop"):
         sim.main(["--mode", "replay", "--start", "commit", "--out", str(tmp_path)])
-    for tau in ("0", "-1", "nan", "inf"):
+    for tau in ("0", "-1", "nan"):
         with pytest.raises(conveyor.SimulationError, match="--ensemble-tau must be"):
             sim.main(["--ensemble", "arm", "--ensemble-tau", tau, "--out", str(tmp_path)])
     assert not any(tmp_path.iterdir())
+
+
+def test_the_closed_loop_ensembles_the_joint_targets_by_default_and_inf_means_equal_weights(tmp_path):
+    """The command line's closed loop runs ENSEMBLE / ENSEMBLE_TAU unless told otherwise; --ensemble-tau
+    inf is the plain mean (run_policy_episode's None)."""
+    flags = ["--policy", "expert", "--episodes", "1", "--video", "none"]
+    out = sim.main(flags + ["--out", str(tmp_path / "a")])
+    assert (out["ensemble"], out["ensemble_tau"]) == ("arm", 4.0) == (sim.ENSEMBLE, sim.ENSEMBLE_TAU)
+    out = sim.main(flags + ["--ensemble-tau", "inf", "--out", str(tmp_path / "b")])
+    assert (out["ensemble"], out["ensemble_tau"]) == ("arm", None)
+    assert sim.main(flags + ["--ensemble", "none", "--out", str(tmp_path / "c")])["ensemble"] == "none"
 
 
 class PutsOff:
