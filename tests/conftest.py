@@ -12,6 +12,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import shutil  # noqa: E402
 import subprocess  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
 
 import pytest  # noqa: E402
 
@@ -20,18 +22,60 @@ import tiny_checksums  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 
 
+class Reproduction:
+    """The tiny reproduction (tests/tiny_checksums.py's command) in a process of its own, started as
+    soon as collection shows a test that needs it: the tests run on one thread, so it runs on the
+    machine's other core meanwhile, and the tests that wait for it run last."""
+
+    proc, root, started = None, None, 0.0
+    TIMEOUT_S = 600
+
+    @classmethod
+    def start(cls):
+        cls.root = Path(tempfile.mkdtemp(prefix="phaseplan_tiny_reproduction_"))
+        cmd = [sys.executable, *tiny_checksums.COMMAND, "--runs", str(cls.root / "runs")]
+        with open(cls.root / "stdout", "w") as out, open(cls.root / "stderr", "w") as err:
+            env = {**os.environ, "OMP_NUM_THREADS": "1"}
+            cls.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=err, text=True)
+        cls.started = time.monotonic()
+
+    @classmethod
+    def stop(cls):
+        if cls.proc is not None and cls.proc.poll() is None:
+            cls.proc.kill()
+            cls.proc.wait()
+        if cls.root is not None:
+            shutil.rmtree(cls.root, ignore_errors=True)
+
+
+@pytest.hookimpl(trylast=True)  # after -k / -m have deselected what will not run
+def pytest_collection_modifyitems(session, config, items):
+    waiting = [it for it in items if "reproduced" in getattr(it, "fixturenames", ())]
+    if not waiting or config.option.collectonly:
+        return
+    ids = {id(it) for it in waiting}
+    items[:] = [it for it in items if id(it) not in ids] + waiting
+    Reproduction.start()
+
+
+def pytest_unconfigure(config):
+    Reproduction.stop()
+
+
 @pytest.fixture(scope="session")
-def reproduced(tmp_path_factory):
+def reproduced():
     """One reproduction on the tiny preset in a fresh process (dataset, base, every planner, every
     method x seed 0: tests/tiny_checksums.py's command), shared by the evaluation, rollout and
-    layout tests. Returns (<runs>/tiny, the command's stdout)."""
-    runs = tmp_path_factory.mktemp("eval_runs")
-    cmd = [sys.executable, *tiny_checksums.COMMAND, "--runs", str(runs)]
-    out = subprocess.run(
-        cmd, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True, timeout=600
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    return runs / "tiny", out.stdout
+    layout tests; started at collection (Reproduction). Returns (<runs>/tiny, the command's stdout)."""
+    R = Reproduction
+    assert R.proc is not None, "the reproduction starts at collection (pytest_collection_modifyitems)"
+    try:
+        R.proc.wait(timeout=max(1.0, R.TIMEOUT_S - (time.monotonic() - R.started)))
+    except subprocess.TimeoutExpired:
+        R.proc.kill()
+        pytest.fail(f"the tiny reproduction took over {R.TIMEOUT_S} s")
+    assert R.proc.returncode == 0, (R.root / "stderr").read_text()[-3000:]
+    return R.root / "runs" / "tiny", (R.root / "stdout").read_text()
 
 
 @pytest.fixture(scope="session")
