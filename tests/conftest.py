@@ -1,4 +1,5 @@
-"""Shared test setup: offscreen rendering and the repository root on sys.path."""
+"""Shared test setup: offscreen rendering, the repository root on sys.path, and the tiny runs several
+test files share (the reproduction, the dataset, the pretraining mixture)."""
 
 import os
 import sys
@@ -36,7 +37,7 @@ class Reproduction:
         cmd = [sys.executable, *tiny_checksums.COMMAND, "--runs", str(cls.root / "runs")]
         with open(cls.root / "stdout", "w") as out, open(cls.root / "stderr", "w") as err:
             env = {**os.environ, "OMP_NUM_THREADS": "1"}
-            cls.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=err, text=True)
+            cls.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=err)
         cls.started = time.monotonic()
 
     @classmethod
