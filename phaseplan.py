@@ -912,9 +912,9 @@ class PhasePlanModel(nn.Module):
     def sample_actions(self, batch, noise=None, cached=True, generator=None, with_plan=False, noise_scale=1.0):
         """Eq. (8): o_t -> (Q_{t,1:H}, p_{t,1:H}) -> A_t (B, H, d_a), by num_steps Euler steps
         from eps ~ N(0, I) (or `noise`) times noise_scale. noise_scale 1 samples the learned
-        distribution (the paper's sampler; every offline metric); below 1 the flow starts nearer
-        the noise's mean and ends nearer the distribution's typical chunk (the closed loop's
-        default, serve.NOISE_SCALE; 0 is deterministic). cached: X_t, every cross-attention
+        distribution (the paper's sampler; every offline metric; the closed loop's default,
+        serve.NOISE_SCALE); below 1 the flow starts nearer the noise's mean and ends nearer the
+        distribution's typical chunk (0 is deterministic). cached: X_t, every cross-attention
         layer's prefix keys/values and (gamma, beta) are computed once per chunk; else every
         step redoes all. with_plan: also return the planner's p (B, H, K) from the same pass of
         E and the planner (histogram_film: its histogram (B, 1, K); None without a planner)."""

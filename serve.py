@@ -64,9 +64,10 @@ import trainer
 HEAD, WRIST, STATE, PROMPT = "observation/head_image", "observation/wrist_image", "observation/state", "prompt"
 OBSERVATION_KEYS = (HEAD, WRIST, STATE, PROMPT)
 DEFAULT_FPS = 10  # when the run's dataset (meta/info.json) is not on this machine
-# The flow's starting noise eps ~ N(0, I) is scaled by this when a policy drives a robot (README:
-# "Sampling nearer the typical chunk"): chosen on world seeds 200000-200049 of the closed loop.
-NOISE_SCALE = 0.5
+# The flow's starting noise eps ~ N(0, I) is scaled by this when a policy drives a robot, chosen on
+# world seeds 200000-200049 of the closed loop (README: "Sampling nearer the typical chunk"): 0.5 while
+# each chunk ran as sampled; with temporal ensembling (simulate.ENSEMBLE) 1, the paper's sampler, again.
+NOISE_SCALE = 1.0
 log = logging.getLogger("serve")
 
 

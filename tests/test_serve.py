@@ -380,9 +380,13 @@ def test_noise_scale_reaches_the_sampler_and_bad_scales_are_refused(runs, server
     np.testing.assert_array_equal(answer(still, 0), answer(still, 1))  # no noise: one answer
     paper = serve.ServedPolicy.load(folder, noise_scale=1.0)
     assert not np.allclose(answer(paper, 0), answer(paper, 1))
-    default = serve.ServedPolicy.load(folder)
-    for other in (paper, still):
-        assert not np.allclose(answer(default, 0), answer(other, 0))
+    half = serve.ServedPolicy.load(folder, noise_scale=0.5)
+    for one, other in ((paper, still), (paper, half), (half, still)):
+        assert not np.allclose(answer(one, 0), answer(other, 0))
+    default = serve.ServedPolicy.load(folder)  # serve.NOISE_SCALE
+    np.testing.assert_array_equal(
+        answer(default, 0), answer(serve.ServedPolicy.load(folder, noise_scale=serve.NOISE_SCALE), 0)
+    )
     for bad in (-0.5, float("nan"), float("inf"), "1"):
         with pytest.raises(serve.ServeError, match="--noise-scale"):
             serve.ServedPolicy.load(folder, noise_scale=bad)
@@ -396,7 +400,7 @@ def test_noise_scale_reaches_the_sampler_and_bad_scales_are_refused(runs, server
     assert out.returncode == 1 and out.stderr.strip() == "error: --noise-scale must be a finite number >= 0, got -1.0"
     # simulate.py asked for another scale than the server samples with: refused, nothing written
     result = subprocess.run(
-        [sys.executable, "simulate.py", "--policy", server, "--noise-scale", "1", "--episodes", "1"]
+        [sys.executable, "simulate.py", "--policy", server, "--noise-scale", "0.25", "--episodes", "1"]
         + ["--video", "none", "--out", str(tmp_path / "x")],
         cwd=REPO,
         capture_output=True,
@@ -405,5 +409,5 @@ def test_noise_scale_reaches_the_sampler_and_bad_scales_are_refused(runs, server
     )
     assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-2000:]
     line = result.stderr.strip().splitlines()[-1]
-    assert line.startswith("error: --noise-scale 1:") and f"noise scale {serve.NOISE_SCALE:g}" in line, line
+    assert line.startswith("error: --noise-scale 0.25:") and f"noise scale {serve.NOISE_SCALE:g}" in line, line
     assert not (tmp_path / "x").exists()
