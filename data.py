@@ -961,6 +961,12 @@ def main(argv=None):
     )
     p.add_argument("--runs", type=Path, default=Path("runs"), help="the dataset goes to <runs>/<preset>/dataset")
     p.add_argument("--episodes", type=int, default=None, help="override the preset's episode count")
+    p.add_argument(
+        "--mixture-episodes",
+        type=int,
+        default=None,
+        help="override the preset's pretraining-mixture episode count (with --mixture; shared out by task.share)",
+    )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=int, default=None)
     p.add_argument(
@@ -1011,6 +1017,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     for flag, value, least in (
         ("--episodes", args.episodes, 1),
+        ("--mixture-episodes", args.mixture_episodes, 1),
         ("--seed", args.seed, 0),
         ("--workers", args.workers, 1),
     ):
@@ -1026,6 +1033,7 @@ def main(argv=None):
             k: v
             for k, v in (
                 ("episodes", args.episodes),
+                ("mixture_episodes", args.mixture_episodes),
                 ("seed", args.seed),
                 ("workers", args.workers),
                 ("recovery_rate", args.recovery_rate),

@@ -144,11 +144,12 @@ def test_simulate_bad_noise_scale_is_refused_and_the_summary_kept(tmp_path, scal
     assert json.loads((tmp_path / "summary.json").read_text()) == {"kept": True}
 
 
-@pytest.mark.parametrize("episodes", ["0", "-2"])
-def test_data_zero_episodes_is_refused(tmp_path, episodes):
-    result = run(["data.py", "--preset", "tiny", "--runs", str(tmp_path), "--episodes", episodes], timeout=60)
-    one_line_error(result, "--episodes", episodes)
-    assert not (tmp_path / "tiny" / "dataset").exists()
+@pytest.mark.parametrize("flag,episodes", [("--episodes", "0"), ("--episodes", "-2"), ("--mixture-episodes", "0")])
+def test_data_zero_episodes_is_refused(tmp_path, flag, episodes):
+    mixture = ["--mixture"] if flag == "--mixture-episodes" else []
+    result = run(["data.py", "--preset", "tiny", "--runs", str(tmp_path), flag, episodes, *mixture], timeout=60)
+    one_line_error(result, flag, episodes)
+    assert not (tmp_path / "tiny" / "dataset").exists() and not (tmp_path / "tiny" / "mixture").exists()
 
 
 @pytest.mark.parametrize("flag", ["--push-rate", "--recovery-rate"])
