@@ -2,7 +2,6 @@
 names what exists, and the refactored stages still produce the recorded tiny-preset outputs."""
 
 import ast
-import json
 import re
 from pathlib import Path
 
@@ -98,11 +97,12 @@ def test_readme_lists_the_methods_from_the_table_and_names_every_file():
 
 def test_tiny_outputs_match_the_recorded_checksums(reproduced):
     """Weights of every stage and evaluate.py's numbers, bit for bit, as recorded before the layout
-    change (tests/tiny_checksums.py). Float results are only bit-identical on the same CPU model and
-    torch build, so elsewhere this compares nothing and says so."""
-    record = json.loads(tiny_checksums.RECORD.read_text())
-    if record["machine"] != tiny_checksums.machine():
-        pytest.skip(f"recorded on {record['machine']}, this is {tiny_checksums.machine()}")
+    change (tests/tiny_checksums.py), per machine kind. Float results are only bit-identical on the
+    same CPU model and torch build, so on a kind the record lacks this compares nothing and says so."""
+    here = tiny_checksums.machine()
+    record = next((r for r in tiny_checksums.recorded() if r["machine"] == here), None)
+    if record is None:
+        pytest.skip(f"recorded on {[r['machine'] for r in tiny_checksums.recorded()]}, this is {here}")
     now = tiny_checksums.summarize(reproduced[0])
     assert now["weights"] == record["weights"]
     # every number recorded then is the same now (numbers added since are not compared)

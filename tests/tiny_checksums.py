@@ -1,13 +1,15 @@
 """Checksums of every stage's tiny-preset outputs: the weights of every run and the numbers
 of evaluate.py's metrics.json, for one full reproduction (all methods, seed 0, the planner
-ablations). Refactoring must leave them bit-identical on the same machine.
+ablations). Refactoring must leave them bit-identical on the same machine; the record holds one
+entry per machine kind it was made on.
 
 Usage:
     python tests/tiny_checksums.py RUNS_DIR            # reproduce into RUNS_DIR, print the checksums as JSON
     python tests/tiny_checksums.py RUNS_DIR --write    # ... and record them in tests/tiny_checksums.json
+                                                       #     (replacing this machine kind's entry)
 
-test_refactor.py compares a fresh reproduction with the recorded file when it runs on the
-machine kind and torch build the file was recorded with.
+tests/test_layout.py compares a fresh reproduction with the entry of the machine kind and torch
+build it runs on, when the record has one.
 """
 
 from __future__ import annotations
@@ -73,6 +75,12 @@ def reproduce(runs: Path) -> Path:
     return runs / "tiny"
 
 
+def recorded() -> list[dict]:
+    """The record's entries, one per machine kind (a lone entry, the older form, is one of them)."""
+    data = json.loads(RECORD.read_text()) if RECORD.is_file() else []
+    return data if isinstance(data, list) else [data]
+
+
 def summarize(root: Path) -> dict:
     """Checksums of the weights of every run under root and of metrics.json's numbers."""
     weights = {}
@@ -97,4 +105,5 @@ if __name__ == "__main__":
     result = summarize(reproduce(Path(sys.argv[1])))
     print(json.dumps({k: v for k, v in result.items() if k != "metrics"}, indent=1))
     if "--write" in sys.argv:
-        RECORD.write_text(json.dumps(result, indent=1) + "\n")
+        others = [r for r in recorded() if r["machine"] != result["machine"]]
+        RECORD.write_text(json.dumps([*others, result], indent=1) + "\n")
