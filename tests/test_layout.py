@@ -99,10 +99,10 @@ def test_tiny_outputs_match_the_recorded_checksums(reproduced):
     """Weights of every stage and evaluate.py's numbers, bit for bit, as recorded before the layout
     change (tests/tiny_checksums.py), per machine kind. Float results are only bit-identical on the
     same CPU model and torch build, so on a kind the record lacks this compares nothing and says so."""
-    here = tiny_checksums.machine()
-    record = next((r for r in tiny_checksums.recorded() if r["machine"] == here), None)
+    here, entries = tiny_checksums.machine(), tiny_checksums.recorded()
+    record = next((e for e in entries if here in e["machines"]), None)
     if record is None:
-        pytest.skip(f"recorded on {[r['machine'] for r in tiny_checksums.recorded()]}, this is {here}")
+        pytest.skip(f"recorded on {[m for e in entries for m in e['machines']]}, this is {here}")
     now = tiny_checksums.summarize(reproduced[0])
     assert now["weights"] == record["weights"]
     # every number recorded then is the same now (numbers added since are not compared)

@@ -1,15 +1,15 @@
 """Checksums of every stage's tiny-preset outputs: the weights of every run and the numbers
 of evaluate.py's metrics.json, for one full reproduction (all methods, seed 0, the planner
-ablations). Refactoring must leave them bit-identical on the same machine; the record holds one
-entry per machine kind it was made on.
+ablations). Refactoring must leave them bit-identical on the same machine; each entry of the
+record lists the machine kinds that produced its checksums.
 
 Usage:
     python tests/tiny_checksums.py RUNS_DIR            # reproduce into RUNS_DIR, print the checksums as JSON
     python tests/tiny_checksums.py RUNS_DIR --write    # ... and record them in tests/tiny_checksums.json
-                                                       #     (replacing this machine kind's entry)
+                                                       #     (under this machine kind, replacing what it had)
 
-tests/test_layout.py compares a fresh reproduction with the entry of the machine kind and torch
-build it runs on, when the record has one.
+tests/test_layout.py compares a fresh reproduction with the entry that lists the machine kind and
+torch build it runs on, when the record has one.
 """
 
 from __future__ import annotations
@@ -76,9 +76,20 @@ def reproduce(runs: Path) -> Path:
 
 
 def recorded() -> list[dict]:
-    """The record's entries, one per machine kind (a lone entry, the older form, is one of them)."""
-    data = json.loads(RECORD.read_text()) if RECORD.is_file() else []
-    return data if isinstance(data, list) else [data]
+    """The record's entries: {"machines": [machine(), ...], "weights": ..., "metrics": ...}."""
+    return json.loads(RECORD.read_text()) if RECORD.is_file() else []
+
+
+def record(result: dict) -> list[dict]:
+    """The record with summarize()'s result filed under its machine: added to the entry with the
+    same checksums, or a new entry; the machine leaves any other entry (emptied ones are dropped)."""
+    here, sums = result["machine"], {k: v for k, v in result.items() if k != "machine"}
+    entries = [dict(e, machines=[m for m in e["machines"] if m != here]) for e in recorded()]
+    same = next((e for e in entries if {k: v for k, v in e.items() if k != "machines"} == sums), None)
+    if same is None:
+        entries.append(same := {"machines": [], **sums})
+    same["machines"].append(here)
+    return [e for e in entries if e["machines"]]
 
 
 def summarize(root: Path) -> dict:
@@ -105,5 +116,4 @@ if __name__ == "__main__":
     result = summarize(reproduce(Path(sys.argv[1])))
     print(json.dumps({k: v for k, v in result.items() if k != "metrics"}, indent=1))
     if "--write" in sys.argv:
-        others = [r for r in recorded() if r["machine"] != result["machine"]]
-        RECORD.write_text(json.dumps([*others, result], indent=1) + "\n")
+        RECORD.write_text(json.dumps(record(result), indent=1) + "\n")
