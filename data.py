@@ -699,21 +699,34 @@ def split_episodes(n_episodes: int, val_fraction: float = 0.1, seed: int = 0) ->
 # ---- Windows, normalization and the torch Dataset (Sec. 2.1) --------------------------------
 
 
+def relative_pairs(action: np.ndarray, state: np.ndarray, dims, H: int) -> np.ndarray:
+    """a_{t+h}[dims] - s_t[dims] for every frame t and step h < H with t + h in the episode:
+    what a chunk of delta actions holds (ModelConfig.actions "delta"). (N, len(dims))."""
+    dims = list(dims)
+    return np.concatenate([action[h:, dims] - state[: len(state) - h, dims] for h in range(min(H, len(action)))])
+
+
 @dataclass
 class QuantileNormalizer:
-    """pi0.5's quantile normalization: x -> (x - q01) / (q99 - q01 + 1e-6) * 2 - 1."""
+    """pi0.5's quantile normalization: x -> (x - q01) / (q99 - q01 + 1e-6) * 2 - 1. With `delta`,
+    those action dimensions are relative to the state's same dimension at t (openpi's DeltaActions:
+    a_{t+h} - s_t, the hand command absolute), and their quantiles are the relative values'."""
 
     q01: dict[str, np.ndarray]
     q99: dict[str, np.ndarray]
+    delta: tuple = ()  # action dimensions predicted relative to the state (ModelConfig.actions "delta")
 
     @classmethod
-    def fit(cls, demos: Demonstrations, episodes: list[int]) -> "QuantileNormalizer":
+    def fit(cls, demos: Demonstrations, episodes: list[int], delta=(), H: int = 16) -> "QuantileNormalizer":
         state = np.concatenate([demos.episodes[i].state for i in episodes])  # (N, d_s)
         action = np.concatenate([demos.actions[i] for i in episodes])  # (N, d_a)
-        return cls(
-            {"state": np.quantile(state, 0.01, 0), "action": np.quantile(action, 0.01, 0)},
-            {"state": np.quantile(state, 0.99, 0), "action": np.quantile(action, 0.99, 0)},
-        )
+        q01 = {"state": np.quantile(state, 0.01, 0), "action": np.quantile(action, 0.01, 0)}
+        q99 = {"state": np.quantile(state, 0.99, 0), "action": np.quantile(action, 0.99, 0)}
+        if delta:  # every (t, h) pair of a chunk: a_{t+h} - s_t
+            pairs = [relative_pairs(demos.actions[i], demos.episodes[i].state, delta, H) for i in episodes]
+            rel, dims = np.concatenate(pairs), list(delta)  # (N', len(delta))
+            q01["action"][dims], q99["action"][dims] = np.quantile(rel, 0.01, 0), np.quantile(rel, 0.99, 0)
+        return cls(q01, q99, tuple(int(j) for j in delta))
 
     def normalize(self, x, key: str):
         return (x - self.q01[key]) / (self.q99[key] - self.q01[key] + 1e-6) * 2 - 1
@@ -721,10 +734,25 @@ class QuantileNormalizer:
     def unnormalize(self, x, key: str):
         return (x + 1) / 2 * (self.q99[key] - self.q01[key] + 1e-6) + self.q01[key]
 
+    def relative(self, actions: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """Recorded actions (..., H, d_a) as the model predicts them, given the state s_t (..., d_s)."""
+        out = np.array(actions)  # a copy, the same dtype
+        for j in self.delta:
+            out[..., j] -= state[..., None, j]
+        return out
+
+    def absolute(self, actions: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """The model's (unnormalized) actions (..., H, d_a) as joint targets, given s_t (..., d_s)."""
+        out = np.array(actions)  # a copy, the same dtype
+        for j in self.delta:
+            out[..., j] += state[..., None, j]
+        return out
+
     def to_json(self) -> dict:
         return {
             "q01": {k: v.tolist() for k, v in self.q01.items()},
             "q99": {k: v.tolist() for k, v in self.q99.items()},
+            **({"delta": list(self.delta)} if self.delta else {}),  # absent: absolute actions, as before
         }
 
     @classmethod
@@ -732,6 +760,7 @@ class QuantileNormalizer:
         return cls(
             {k: np.asarray(v, np.float32) for k, v in d["q01"].items()},
             {k: np.asarray(v, np.float32) for k, v in d["q99"].items()},
+            tuple(int(j) for j in d.get("delta", ())),
         )
 
 
@@ -754,7 +783,8 @@ class WindowDataset:
     head, wrist   (3, S, S) float32 in [-1, 1]
     state         (d_s,) normalized
     actions       (H, d_a) normalized processed actions a_{t+1..t+H} (rows t..t+H-1)
-    actions_raw   (H, d_a) the same, unnormalized (radians; for metrics)
+    actions_raw   (H, d_a) the same, unnormalized (radians; for metrics); with normalizer.delta
+                  those dimensions relative to s_t, a_{t+h} - s_t (a joint error is the same either way)
     phase         (H,) int64 labels z_{t+h}; valid (H,) bool; full, cross () bool
     episode, frame, task_index
     tokens, token_mask   when a `tokenize(text) -> (ids, mask)` function is given
@@ -790,7 +820,7 @@ class WindowDataset:
         T = len(ep)
         rows = np.minimum(np.arange(t, t + H), T - 1)  # (H,) frames t .. t+H-1, padded
         valid = np.arange(t, t + H) < T  # (H,)
-        raw = self.demos.actions[i][rows]  # (H, d_a)
+        raw = self.norm.relative(self.demos.actions[i][rows], ep.state[t])  # (H, d_a); as recorded unless delta
         item = {
             "state": torch.from_numpy(self.norm.normalize(ep.state[t], "state").astype(np.float32)),
             "actions": torch.from_numpy(self.norm.normalize(raw, "action").astype(np.float32)),

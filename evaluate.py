@@ -35,7 +35,9 @@ noise draw d) result x_{s,d} (metrics.json: actions.<method>.mean_spread_seeds_d
 per_draw.<s>.<noise seed>); the planner metrics (no noise) over the seeds (mean_spread, which
 with per_seed also keeps the first draw's action metrics over the seeds).
 
-predictions.npz (N full validation windows, D noise draws; all actions unnormalized, radians):
+predictions.npz (N full validation windows, D noise draws; all actions unnormalized, radians; a run with
+ModelConfig.actions "delta" keeps the arm's dimensions of target and actions relative to s_t, which
+leaves every error metric as it is):
     episode, episode_index, frame (N,)  the window: position in the dataset's episode list (as
                                         data.WindowDataset's "episode"), LeRobot episode_index, t
     phase, valid (N, H); full (N,)      ground-truth labels z, valid positions, full windows

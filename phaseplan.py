@@ -277,6 +277,7 @@ def tokenize(text, vocab=VOCAB, max_len=16):
     return ids, ids != index[PAD]
 
 
+ACTIONS = ("absolute", "delta")  # ModelConfig.actions: what a chunk's arm dimensions hold
 PROPRIO = ("joints+hand", "hand")  # ModelConfig.proprio: the state E reads (the state's last entry is the hand)
 
 
@@ -299,6 +300,9 @@ class ModelConfig:
     enc_layers: int = 2  # transformer layers of E over [image, state, word] tokens
     proprio: str = "joints+hand"  # PROPRIO: what of the state (d_s,) E reads; "hand": the hand closure alone (the
     #                               joint positions zeroed), so the arm's place comes from the images
+    actions: str = "absolute"  # ACTIONS: the arm's dimensions as recorded (joint targets), or "delta": relative
+    #                            to the state at t, a_{t+h} - s_t (openpi's DeltaActions; the hand stays absolute;
+    #                            data.QuantileNormalizer.delta names the dimensions, execution adds s_t back)
     planner_layers: int = 2  # planner layers (cross-attention to X_t + MLP)
     expert_layers: int = 3  # action-expert blocks (self-attn, cross-attn to X_t, MLP)
     planner_queries: str = "independent"  # "independent" (no query-query attention) | "interactive"
@@ -315,6 +319,7 @@ class ModelConfig:
         assert self.planner_queries in ("independent", "interactive"), self.planner_queries
         assert self.planner_inputs in ("full", "state_language"), self.planner_inputs
         assert self.proprio in PROPRIO, self.proprio
+        assert self.actions in ACTIONS, self.actions
         assert self.image_size % 2**self.cnn_downsample == 0 and self.d_model % (2 * self.n_heads) == 0
 
 

@@ -36,6 +36,7 @@ import os
 import re
 import shutil
 import time
+from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -111,6 +112,11 @@ class StageConfig(DataFlags):
     warmup: int = opt(100, "linear warm-up steps, then cosine decay to lr / 10")
     weight_decay: float = opt(1e-4, "AdamW weight decay")
     grad_clip: float = opt(1.0, "gradient-norm clipping")
+    ema: float = opt(
+        0.0,
+        "decay of an exponential moving average of the trained weights, validated and saved as weights.pt "
+        "(0 = off, the last step's weights; openpi trains pi0 with 0.99)",
+    )
     seed: int = opt(0, "seed of the initialisation, the data order and the flow noise")
     log_every: int = opt(50, "steps between metrics.jsonl lines")
     eval_every: int = opt(500, "steps between validation passes")
@@ -177,6 +183,7 @@ FLAG_RULES = {  # field -> (test, what it must be); checked before anything is r
     "lr": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
     "weight_decay": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
     "grad_clip": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
+    "ema": (lambda v: 0 <= v < 1, "a number in [0, 1)"),
     "workers": (lambda v: v >= 0, ">= 0"),
     "seed": (lambda v: v >= 0, ">= 0"),
     "train_episodes": (lambda v: v >= 0, ">= 0"),
@@ -534,11 +541,12 @@ class Run:
             with open(self.metrics, "a") as f:
                 f.write(json.dumps(line) + "\n")
 
-    def save_checkpoint(self, step, model, optimizer):
+    def save_checkpoint(self, step, model, optimizer, ema=None):
         if self.d.main:
-            atomic_write({"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict()}, self.ckpt)
+            state = {"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict()}
+            atomic_write({**state, **({"ema": ema.shadow} if ema is not None else {})}, self.ckpt)
 
-    def restore(self, model, optimizer):
+    def restore(self, model, optimizer, ema=None):
         """Load the last checkpoint, if any; drop metrics logged after it. Returns its step.
         A resume with another learning rate is noted in config.json's "resumed" list."""
         step = 0
@@ -548,6 +556,8 @@ class Run:
                 model.load_state_dict(ckpt["model"])
                 optimizer.load_state_dict(ckpt["optimizer"])
                 step = int(ckpt["step"])
+                if ema is not None:
+                    ema.load(ckpt["ema"])
             except (KeyError, RuntimeError, ValueError, TypeError) as err:
                 raise StageError(
                     f"{self.ckpt}: not a checkpoint of this run ({str(err).splitlines()[0]}); "
@@ -577,7 +587,7 @@ class Run:
 
 # Script fields added after runs were made, with the value that makes what such a run made: a saved
 # run without the field is the same run as one with it at this value.
-ADDED_FIELDS = {"phase_weighting": "none", "box_weight": 0.0, "name": ""}
+ADDED_FIELDS = {"phase_weighting": "none", "box_weight": 0.0, "name": "", "ema": 0.0}
 
 
 def diff_of(saved, current, ignore=()):
@@ -744,7 +754,8 @@ def prepare_data(cfg, d: Dist) -> Data:
             f"{fingerprint}): use another --runs folder"
         )
     norm_file = run_root(cfg) / "normalizer.json"
-    fitted = json.loads(json.dumps(data.QuantileNormalizer.fit(demos, split["train"]).to_json()))
+    delta = delta_dims(cfg, demos)
+    fitted = json.loads(json.dumps(data.QuantileNormalizer.fit(demos, split["train"], delta).to_json()))
     norm = shared_json(norm_file, lambda: fitted, d)
     if diff := first_difference(norm, fitted):  # edited, or made from other data
         raise StageError(
@@ -760,6 +771,15 @@ def prepare_data(cfg, d: Dist) -> Data:
         fingerprint,
         file_digest(norm_file),
     )
+
+
+def delta_dims(cfg, demos: data.Demonstrations) -> tuple:
+    """The action dimensions the preset's model predicts relative to the state (ModelConfig.actions
+    "delta"): every one but the hand command's that the state has too (the same index); () for absolute."""
+    if pp.make_config(cfg.preset).actions != "delta":
+        return ()
+    d_a, d_s, hand = demos.actions[0].shape[1], demos.episodes[0].state.shape[1], demos.keys.hand_dim
+    return tuple(j for j in range(min(d_a, d_s)) if hand is None or j != hand % d_a)
 
 
 def split_of(n, dcfg, holdout=False, train_episodes=0) -> dict:
@@ -796,7 +816,7 @@ def prepare_mixture(cfg, d: Dist) -> Data:
         _DEMOS[key] = data.load_unlabelled(root, keys), dataset_fingerprint(root)
     demos, fingerprint = _DEMOS[key]
     split = data.split_episodes(len(demos.episodes), dcfg.val_fraction, dcfg.split_seed)
-    norm = data.QuantileNormalizer.fit(demos, split["train"])
+    norm = data.QuantileNormalizer.fit(demos, split["train"], delta_dims(cfg, demos))
     digest = hashlib.sha256(json.dumps(norm.to_json(), sort_keys=True).encode()).hexdigest()
     return Data(root, demos, split, norm, dcfg, fingerprint, digest)
 
@@ -945,6 +965,50 @@ def lr_at(step, cfg):
     return cfg.lr * (0.1 + 0.45 * (1 + math.cos(math.pi * progress)))
 
 
+class WeightEMA:
+    """An exponential moving average of the trained parameters: after update n,
+    theta_ema <- d theta_ema + (1 - d) theta with d = min(decay, (1 + n) / (10 + n)), so the first
+    steps' weights fade fast (the warm-up of timm's and diffusers' EMA). Validation and weights.pt
+    use theta_ema; the optimizer keeps stepping the trained weights."""
+
+    def __init__(self, params, decay):
+        self.params, self.decay = list(params), decay
+        self.shadow = {"updates": 0, "params": [p.detach().clone() for p in self.params]}
+
+    @torch.no_grad()
+    def update(self):
+        n = self.shadow["updates"]
+        d = min(self.decay, (1 + n) / (10 + n))
+        for avg, p in zip(self.shadow["params"], self.params):
+            avg.lerp_(p, 1 - d)  # avg + (1 - d) (p - avg)
+        self.shadow["updates"] = n + 1
+
+    def load(self, shadow):
+        """A checkpoint's shadow (checked against the stage's parameters)."""
+        saved = shadow["params"]
+        if len(saved) != len(self.params) or any(a.shape != p.shape for a, p in zip(saved, self.params)):
+            raise ValueError("its EMA does not fit the parameters this stage trains")
+        on_device = [a.to(p.device) for a, p in zip(saved, self.params)]
+        self.shadow = {"updates": int(shadow["updates"]), "params": on_device}
+
+    @contextmanager
+    def applied(self):
+        """theta_ema in the model for the block (validation), the trained weights back after it."""
+        trained = [p.detach().clone() for p in self.params]
+        self.copy_to_model()
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for p, w in zip(self.params, trained):
+                    p.copy_(w)
+
+    @torch.no_grad()
+    def copy_to_model(self):
+        for p, avg in zip(self.params, self.shadow["params"]):
+            p.copy_(avg)
+
+
 class StepBatches(torch.utils.data.Dataset):
     """Item s = this process's share of step s's batch. The data order is one permutation per
     epoch from a generator seeded by (seed, epoch): it depends on the seed alone, so every
@@ -999,7 +1063,8 @@ def train(run, model, stage, windows, cfg, d: Dist, evaluate=None, desc=""):
 def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
     run.begin()  # every input checked: the first write (--overwrite empties the folder here)
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay, fused=True)
-    start = run.restore(model, optimizer)
+    ema = WeightEMA(params, cfg.ema) if cfg.ema > 0 else None
+    start = run.restore(model, optimizer, ema)
     net = StageLoss(model, stage)
     if d.world > 1:
         net = DistributedDataParallel(net, device_ids=[d.device.index] if d.device.type == "cuda" else None)
@@ -1040,6 +1105,8 @@ def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
         if not torch.isfinite(grad_norm):
             raise StageError(f"gradient norm is {grad_norm.item()} at step {step + 1}: stopped; {kept(run)}")
         optimizer.step()
+        if ema is not None:
+            ema.update()
         bar.update()
         # 5. log the interval's mean losses; evaluate
         sums, n_sum, done, line = {k: sums.get(k, 0.0) + v for k, v in values.items()}, n_sum + 1, step + 1, {}
@@ -1054,7 +1121,8 @@ def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
             bar.set_postfix(loss=f"{logged['loss']:.4f}")
         if evaluate is not None and d.main and (done % cfg.eval_every == 0 or done == cfg.steps):
             t_eval = time.perf_counter()
-            val = evaluate(model)
+            with ema.applied() if ema is not None else nullcontext():
+                val = evaluate(model)
             eval_s += time.perf_counter() - t_eval
             line = {"step": done, **line, **val}
             d.say(f"step {done}: {show(val)}")
@@ -1062,8 +1130,10 @@ def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
             run.log(line)
         # 6. checkpoint (model, optimizer, step: the data order and noise follow from the step)
         if done % cfg.ckpt_every == 0 and done < cfg.steps:
-            run.save_checkpoint(done, model, optimizer)
+            run.save_checkpoint(done, model, optimizer, ema)
     bar.close()
+    if ema is not None:
+        ema.copy_to_model()  # what the stage saves and every later stage loads
     train_s = time.perf_counter() - t0 - eval_s
     if evaluate is not None and d.main and not val:  # resumed with no step left
         val = evaluate(model)

@@ -118,6 +118,36 @@ def test_windows_follow_the_index_convention(tiny):
     np.testing.assert_allclose(back, item["actions_raw"].numpy(), atol=1e-5)
 
 
+def test_delta_windows_and_their_quantiles(tiny):
+    """ModelConfig.actions "delta": the arm's dimensions of a window are a_{t+h} - s_t, the hand's
+    as recorded; their quantiles are those of every (t, h) pair, counted here one by one."""
+    demos, eps, arm = data.load_demonstrations(tiny), [0, 1, 2], tuple(range(7))
+    norm = data.QuantileNormalizer.fit(demos, eps, delta=arm)
+    ds = data.WindowDataset(demos, eps, norm, H=16)
+    item, s5 = ds[5], demos.episodes[0].state[5]  # episode 0, frame 5
+    rel = item["actions_raw"].numpy()
+    np.testing.assert_allclose(rel[:, :7] + s5[:7], demos.actions[0][5:21, :7], atol=1e-6)
+    np.testing.assert_array_equal(rel[:, 7], demos.actions[0][5:21, 7])  # the hand command absolute
+    np.testing.assert_allclose(norm.absolute(rel, s5), demos.actions[0][5:21], atol=1e-6)
+    pairs = [
+        demos.actions[i][t + h, j] - demos.episodes[i].state[t, j]
+        for i in eps
+        for t in range(len(demos.actions[i]))
+        for h in range(16)
+        if t + h < len(demos.actions[i])
+        for j in [3]
+    ]
+    assert np.isclose(norm.q01["action"][3], np.quantile(pairs, 0.01)) and np.isclose(
+        norm.q99["action"][3], np.quantile(pairs, 0.99)
+    )
+    plain = data.QuantileNormalizer.fit(demos, eps)
+    np.testing.assert_array_equal(norm.q01["action"][7], plain.q01["action"][7])
+    assert not np.isclose(norm.q01["action"][3], plain.q01["action"][3])
+    back = data.QuantileNormalizer.from_json(json.loads(json.dumps(norm.to_json())))
+    assert back.delta == arm and "delta" not in plain.to_json()  # an absolute normalizer.json is as before
+    assert data.QuantileNormalizer.from_json(plain.to_json()).delta == ()
+
+
 def test_window_index_on_hand_made_labels():
     """(episode, t, full, cross) of every frame, worked by hand for H = 3: cross-phase comes from
     the ground-truth labels of the valid positions only."""

@@ -97,7 +97,17 @@ def copy_runs(finished, tmp_path):
 # ---- flags checked before anything is deleted -------------------------------------------------
 
 
-@pytest.mark.parametrize("bad", [["--batch-size", "100000"], ["--lr", "nan"], ["--lr", "-1"], ["--warmup", "-5"]])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        ["--batch-size", "100000"],
+        ["--lr", "nan"],
+        ["--lr", "-1"],
+        ["--warmup", "-5"],
+        ["--ema", "1"],
+        ["--ema", "-0.1"],
+    ],
+)
 def test_overwrite_with_a_bad_flag_keeps_the_finished_run(finished, dataset, tmp_path, bad):
     runs = copy_runs(finished, tmp_path)
     folder = runs / "tiny" / "actions" / "original" / "seed0"

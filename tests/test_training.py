@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -131,12 +132,14 @@ def test_cached_features_give_the_naive_loss(dataset, tmp_path):
         assert torch.allclose(naive_loss, cached_loss, rtol=1e-5), method
 
 
-@pytest.mark.parametrize("script", ["pretrain", "train_actions"])
+@pytest.mark.parametrize("script", ["pretrain", "train_actions", "train_actions --ema 0.9"])
 def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, mixture, tmp_path, monkeypatch):
+    script, *ema = script.split()  # with --ema the checkpoint carries the average too
     module = {"pretrain": pretrain, "train_actions": train_actions}[script]
     for r in ("a", "b") if script == "pretrain" else ():  # train_actions starts from the module's base
         with_mixture(tmp_path / r, mixture)
     extra = ("--method", "original", "--base", str(runs / "tiny" / "base")) if script == "train_actions" else ()
+    extra = (*extra, *ema)
     argv = lambda r: flags(r, dataset, "--steps", "8", "--ckpt-every", "4", *extra)  # noqa: E731
     folder = lambda r: r / "tiny" / ("base" if script == "pretrain" else "actions/original/seed0")  # noqa: E731
     module.main(argv(tmp_path / "a"))
@@ -159,6 +162,77 @@ def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, mixture,
     assert identical(weights(folder(tmp_path / "a")), weights(b))
     steps = [json.loads(ln)["step"] for ln in (b / "metrics.jsonl").read_text().splitlines()]
     assert steps == [2, 4, 6, 8]  # step 6 redone, logged once
+
+
+def test_weight_ema_follows_its_recursion():
+    """theta_ema after n updates, against the recursion written out for one scalar parameter."""
+    p = torch.nn.Parameter(torch.tensor([2.0]))
+    ema, expected, values = trainer.WeightEMA([p], 0.9), 2.0, [3.0, -1.0, 0.5, 4.0, 4.0, 7.0]
+    for n, v in enumerate(values):
+        p.data.fill_(v)
+        ema.update()
+        d = min(0.9, (1 + n) / (10 + n))  # 0.1, 0.18, 0.25, ... then 0.9 from n = 71 on
+        expected = d * expected + (1 - d) * v
+    assert ema.shadow["updates"] == len(values) and abs(ema.shadow["params"][0].item() - expected) < 1e-6
+    with ema.applied():
+        assert abs(p.item() - expected) < 1e-6
+    assert p.item() == 7.0  # the trained value back
+    ema.copy_to_model()
+    assert abs(p.item() - expected) < 1e-6
+
+
+def test_ema_run_saves_the_average(runs, dataset, monkeypatch):
+    made = []
+
+    class Recorded(trainer.WeightEMA):
+        def __init__(self, *args):
+            super().__init__(*args)
+            made.append(self)
+
+    monkeypatch.setattr(trainer, "WeightEMA", Recorded)
+    plain = train_actions.main(flags(runs, dataset, "--method", "original", "--name", "original-plain"))
+    averaged = train_actions.main(
+        flags(runs, dataset, "--method", "original", "--name", "original-ema", "--ema", "0.5")
+    )
+    assert len(made) == 1 and made[0].shadow["updates"] == 8
+    saved = weights(runs / "tiny" / "actions" / "original-ema" / "seed0")
+    assert all(any(torch.equal(avg, v) for v in saved.values()) for avg in made[0].shadow["params"])
+    other = weights(runs / "tiny" / "actions" / "original-plain" / "seed0")
+    assert not identical(part(saved, "expert"), part(other, "expert"))
+    assert averaged["val"] != plain["val"]  # validated on the average too
+
+
+def test_delta_actions_train_and_execute_as_joint_targets(runs, dataset, mixture, tmp_path, monkeypatch):
+    """ModelConfig.actions "delta" end to end: its own base (the absolute one is refused), its
+    normalizer's arm dimensions relative to s_t, and served chunks back as joint targets."""
+    import serve
+
+    monkeypatch.setitem(pp.PRESETS, "tiny", {**pp.PRESETS["tiny"], "actions": "delta"})
+    with pytest.raises(StageError, match="actions = 'absolute', this run has actions = 'delta'"):
+        train_actions.main(
+            flags(tmp_path / "other", dataset, "--method", "original", "--base", str(runs / "tiny" / "base"))
+        )
+    delta_runs = with_mixture(tmp_path / "delta", mixture)
+    train_planner.main(flags(delta_runs, dataset))  # pretrains a delta base on the mixture first
+    train_actions.main(flags(delta_runs, dataset, "--method", "phaseplan"))
+    run = trainer.load_run(delta_runs / "tiny" / "actions" / "phaseplan" / "seed0")
+    assert run.model.cfg.actions == "delta" and run.normalizer.delta == tuple(range(7))
+    base = json.loads((delta_runs / "tiny" / "base" / "config.json").read_text())
+    assert trainer.saved_model(base)["actions"] == "delta"
+    policy = serve.ServedPolicy(run)
+    A = torch.rand(1, 16, 8) * 2 - 1  # what the model samples, normalized
+    monkeypatch.setattr(run.model, "sample_actions", lambda *a, **k: (A, torch.full((1, 16, 4), 0.25)))
+    state = np.linspace(-1, 1, 8).astype(np.float32)
+    obs = {
+        "observation/head_image": np.zeros((64, 64, 3), np.uint8),
+        "observation/wrist_image": np.zeros((64, 64, 3), np.uint8),
+        "observation/state": state,
+        "prompt": "pick",
+    }
+    got = policy.infer(obs, torch.Generator())["actions"]
+    rel = run.normalizer.unnormalize(A[0].numpy(), "action")
+    np.testing.assert_allclose(got[:, :7], rel[:, :7] + state[:7], atol=1e-6)
+    np.testing.assert_allclose(got[:, 7], rel[:, 7], atol=1e-6)
 
 
 @pytest.mark.parametrize("field,value", [("H", 8), ("n_phases", 5), ("d_a", 7)])
