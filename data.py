@@ -736,16 +736,18 @@ class QuantileNormalizer:
 
     def relative(self, actions: np.ndarray, state: np.ndarray) -> np.ndarray:
         """Recorded actions (..., H, d_a) as the model predicts them, given the state s_t (..., d_s)."""
-        out = np.array(actions)  # a copy, the same dtype
-        for j in self.delta:
-            out[..., j] -= state[..., None, j]
-        return out
+        return self._offset(actions, state, -1)
 
     def absolute(self, actions: np.ndarray, state: np.ndarray) -> np.ndarray:
         """The model's (unnormalized) actions (..., H, d_a) as joint targets, given s_t (..., d_s)."""
-        out = np.array(actions)  # a copy, the same dtype
-        for j in self.delta:
-            out[..., j] += state[..., None, j]
+        return self._offset(actions, state, +1)
+
+    def _offset(self, actions, state, sign):
+        """actions with sign * s_t added on the delta dimensions (a copy); as they are without any."""
+        if not self.delta:
+            return actions
+        dims, out = list(self.delta), np.array(actions)  # a copy, the same dtype
+        out[..., dims] += sign * state[..., None, dims]
         return out
 
     def to_json(self) -> dict:

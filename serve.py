@@ -259,7 +259,7 @@ class ServedPolicy:
                 batch, noise=noise.to(self.device), with_plan=True, noise_scale=self.noise_scale
             )  # (1, H, d_a), p
         A = self.norm.unnormalize(A[0].cpu().numpy(), "action")  # (H, d_a) float32
-        reply = {"actions": self.norm.absolute(A, state.astype(np.float32))}  # + s_t on the delta dimensions
+        reply = {"actions": self.norm.absolute(A, state)}  # + s_t on the delta dimensions
         if self.model.planner is not None:
             probs = p[0].float().cpu().numpy()  # (H, K)
             reply.update(phase_plan=probs.argmax(-1).astype(np.int64), phase_probs=probs)

@@ -544,7 +544,9 @@ class Run:
     def save_checkpoint(self, step, model, optimizer, ema=None):
         if self.d.main:
             state = {"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict()}
-            atomic_write({**state, **({"ema": ema.shadow} if ema is not None else {})}, self.ckpt)
+            if ema is not None:
+                state["ema"] = ema.shadow
+            atomic_write(state, self.ckpt)
 
     def restore(self, model, optimizer, ema=None):
         """Load the last checkpoint, if any; drop metrics logged after it. Returns its step.
