@@ -46,7 +46,8 @@ import numpy as np  # noqa: E402
 
 PHASES = ("WAIT", "ACT", "RELEASE", "RETURN_HOME")  # the task's phase vocabulary Z, index = label z (Eq. 9)
 N_JOINTS = 7  # arm joints: action = 7 joint targets + hand command, state = 7 joints + hand
-ACTION_WIDTH = N_JOINTS + 1  # width of an action and of a state; the hand is the last dimension
+ACTION_WIDTH = N_JOINTS + 1  # width of an action: 7 joint targets + the hand command, the last dimension
+STATE_WIDTH = N_JOINTS + 1  # width of the robot state (ConveyorWorld.state): 7 joint positions + the hand closure
 INSTRUCTION = "pick up the red package from the conveyor and put it in the blue basket"
 
 # Franka-Panda-like kinematics: modified DH parameters (a_{i-1}, d_i, alpha_{i-1}) and joint

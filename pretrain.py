@@ -15,6 +15,7 @@ teleoperator into <runs>/<preset>/mixture (LeRobot v3.0, generated when missing)
 
 Usage:
     python pretrain.py [--preset tiny|default|paper] [--base-data mixture|task] [--steps N] [--resume]
+    python pretrain.py --runs runs_aug --augment openpi             # openpi's image augmentation every step
     torchrun --nproc_per_node=2 pretrain.py --preset tiny          # the same, DistributedDataParallel
 
 Writes <runs>/<preset>/base/ (config.json, weights.pt = E + action expert, metrics.jsonl,

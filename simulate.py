@@ -41,6 +41,7 @@ from conveyor import (
     IK,
     OPERATORS,
     PHASES,
+    STATE_WIDTH,
     ConveyorWorld,
     SimulationError,
     WorldConfig,
@@ -341,15 +342,15 @@ class TrainedPolicy:
             raise SimulationError(
                 f"{folder}: {self.method.title} reads ground-truth future phases and cannot drive the robot"
             )
-        for name, ours, theirs in (
-            ("camera size", world_cfg.image_size, self.cfg.image_size),
-            ("action width", ACTION_WIDTH, self.cfg.d_a),
-            ("state width", ACTION_WIDTH, self.cfg.d_s),
+        for name, ours, theirs, fix in (
+            ("camera size", world_cfg.image_size, self.cfg.image_size, f"set --image-size {self.cfg.image_size} or "),
+            ("action width", ACTION_WIDTH, self.cfg.d_a, ""),
+            ("state width", STATE_WIDTH, self.cfg.d_s, ""),
         ):
             if ours != theirs:
                 raise SimulationError(
                     f"{folder} was trained for {name} {theirs}, this world has {name} {ours} "
-                    f"(set --image-size {theirs} or use a run of this world)"
+                    f"({fix}use a run of this world)"
                 )
         self.served = serve.ServedPolicy(run, seed, device, noise_scale)  # noise on the CPU: any device, same stream
         self.metadata = self.served.metadata  # as a served policy's: noise_scale, noise_seed, ...

@@ -16,6 +16,7 @@ runs with load_run.
     Run, load_parent, load_base              run folders, checkpoints, configuration checks
     Windows, make_windows                    batches of windows; E's outputs precomputed once
     train, flow_loss_on                      the step loop; validation flow loss
+    augment_views, WeightEMA                 its options: image augmentation (--augment), averaged weights (--ema)
     load_run                                 a finished run: config, model, normalizer
     cli                                      a stage's main with one-line errors
 
@@ -77,6 +78,7 @@ class DataFlags:
     )
 
 
+AUGMENTS = ("none", "openpi")  # --augment: none, or openpi's training augmentation (augment_views)
 BASE_DATA = ("mixture", "task")  # what the base policy is pretrained on (--base-data)
 OPERATORS = data.OPERATORS  # who demonstrated the generated data (--operator)
 
@@ -112,6 +114,14 @@ class StageConfig(DataFlags):
     warmup: int = opt(100, "linear warm-up steps, then cosine decay to lr / 10")
     weight_decay: float = opt(1e-4, "AdamW weight decay")
     grad_clip: float = opt(1.0, "gradient-norm clipping")
+    augment: str = opt(
+        "none",
+        "image augmentation of every training batch (fresh draws each step): openpi's pi0 recipe -- the head "
+        "view cropped to 95% at a random place, resized back and rotated by up to 5 degrees, both views "
+        "colour-jittered (brightness 0.3, contrast 0.4, saturation 0.5); needs E run every step (pretraining, "
+        "or --no-cache)",
+        AUGMENTS,
+    )
     ema: float = opt(
         0.0,
         "decay of an exponential moving average of the trained weights, validated and saved as weights.pt "
@@ -198,6 +208,13 @@ def check_flags(cfg):
     for name, (ok, rule) in FLAG_RULES.items():
         if hasattr(cfg, name) and not ok(getattr(cfg, name)):
             raise StageError(f"--{name.replace('_', '-')} must be {rule}, got {getattr(cfg, name)}")
+    augment = getattr(cfg, "augment", "none")  # the stages' field; evaluate.py's config has none
+    if augment != "none" and getattr(cfg, "cache", False):
+        raise StageError(
+            f"--augment {augment} needs the images at every step, but E's features are cached: add --no-cache"
+        )
+    if augment != "none" and getattr(cfg, "box_weight", 0) > 0:
+        raise StageError(f"--augment {augment} moves the head image off its boxes: it cannot go with --box-weight")
 
 
 # ----------------------------------------------------------------------------- devices, processes
@@ -589,7 +606,7 @@ class Run:
 
 # Script fields added after runs were made, with the value that makes what such a run made: a saved
 # run without the field is the same run as one with it at this value.
-ADDED_FIELDS = {"phase_weighting": "none", "box_weight": 0.0, "name": "", "ema": 0.0}
+ADDED_FIELDS = {"phase_weighting": "none", "box_weight": 0.0, "name": "", "ema": 0.0, "augment": "none"}
 
 
 def diff_of(saved, current, ignore=()):
@@ -967,6 +984,39 @@ def lr_at(step, cfg):
     return cfg.lr * (0.1 + 0.45 * (1 + math.cos(math.pi * progress)))
 
 
+def augment_views(batch, generator):
+    """openpi's training augmentation of the two views, one fresh draw per window; batch["head"],
+    batch["wrist"] (B, 3, S, S) in [-1, 1] -> augmented copies, the other entries as they are.
+    Head: a 95% crop at a random place resized back to S x S, rotated by U(-5, 5) degrees (one
+    affine resampling; the corners a rotation leaves empty are black). Both views: brightness
+    x U(0.7, 1.3), contrast about the image's mean grey x U(0.6, 1.4), saturation about each pixel's
+    grey x U(0.5, 1.5), clipped to [0, 1]. The wrist view keeps its geometry: where the package
+    sits between the fingers is what the grasp reads."""
+    out = dict(batch)
+    B, dev = batch["head"].shape[0], batch["head"].device
+
+    def u(lo, hi):  # (B,) uniform draws from the step's generator
+        return lo + (hi - lo) * torch.rand(B, generator=generator, device=generator.device).to(dev)
+
+    grey = torch.tensor([0.299, 0.587, 0.114], device=dev).view(1, 3, 1, 1)  # ITU-R 601 luma
+    for view in ("head", "wrist"):
+        x = (batch[view] + 1) / 2  # (B, 3, S, S) in [0, 1]
+        if view == "head":
+            scale, angle = 0.95, torch.deg2rad(u(-5.0, 5.0))  # crop side / S; rotation
+            shift = torch.stack([u(-1 + scale, 1 - scale), u(-1 + scale, 1 - scale)], 1)  # (B, 2) crop centre
+            cos, sin = scale * torch.cos(angle), scale * torch.sin(angle)
+            theta = torch.stack([torch.stack([cos, -sin, shift[:, 0]], 1), torch.stack([sin, cos, shift[:, 1]], 1)], 1)
+            grid = torch.nn.functional.affine_grid(theta, list(x.shape), align_corners=False)  # (B, S, S, 2)
+            x = torch.nn.functional.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        x = x * u(0.7, 1.3).view(B, 1, 1, 1)  # brightness
+        mean = (x * grey).sum(1, keepdim=True).mean((2, 3), keepdim=True)  # (B, 1, 1, 1)
+        x = (mean + u(0.6, 1.4).view(B, 1, 1, 1) * (x - mean)).clamp(0, 1)  # contrast
+        g = (x * grey).sum(1, keepdim=True)  # (B, 1, S, S)
+        x = (g + u(0.5, 1.5).view(B, 1, 1, 1) * (x - g)).clamp(0, 1)  # saturation
+        out[view] = x * 2 - 1
+    return out
+
+
 class WeightEMA:
     """An exponential moving average of the trained parameters: after update n,
     theta_ema <- d theta_ema + (1 - d) theta with d = min(decay, (1 + n) / (10 + n)), so the first
@@ -1085,6 +1135,7 @@ def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
         else (batches[s] for s in range(start, cfg.steps))
     )
     noise = torch.Generator(d.device)
+    augment = torch.Generator(d.device) if cfg.augment != "none" else None  # check_flags: no feature cache
     sums, n_sum, logged, val, eval_s = {}, 0, {}, {}, 0.0
     bar = tqdm(total=cfg.steps, initial=start, desc=desc, unit="step", disable=not d.main, dynamic_ncols=True)
     t0 = time.perf_counter()
@@ -1095,6 +1146,8 @@ def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
             group["lr"] = lr_at(step, cfg)
         # 2. the stage's loss; tau and eps drawn from a generator seeded by (seed, step, rank)
         noise.manual_seed(mix_seed(cfg.seed, step, d.rank))
+        if augment is not None:  # its own generator, so tau and eps are the same draws with or without it
+            batch = augment_views(batch, augment.manual_seed(mix_seed(cfg.seed, step, d.rank, 1)))
         losses = net(batch, noise)
         # 3. stop on a non-finite loss before it reaches the weights; the last checkpoint stays
         values = mean_over_ranks(losses, d)

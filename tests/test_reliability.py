@@ -106,6 +106,7 @@ def copy_runs(finished, tmp_path):
         ["--warmup", "-5"],
         ["--ema", "1"],
         ["--ema", "-0.1"],
+        ["--augment", "openpi"],  # stage 2 reads E's cached features: nothing to augment
     ],
 )
 def test_overwrite_with_a_bad_flag_keeps_the_finished_run(finished, dataset, tmp_path, bad):
@@ -118,7 +119,13 @@ def test_overwrite_with_a_bad_flag_keeps_the_finished_run(finished, dataset, tmp
 
 
 @pytest.mark.parametrize(
-    "bad", [["--box-weight", "nan"], ["--box-weight", "-1"], ["--box-weight", "1", "--inputs", "state_language"]]
+    "bad",
+    [
+        ["--box-weight", "nan"],
+        ["--box-weight", "-1"],
+        ["--box-weight", "1", "--inputs", "state_language"],
+        ["--box-weight", "1", "--augment", "openpi", "--no-cache"],  # the crop moves the head image off its boxes
+    ],
 )
 def test_box_weight_that_cannot_work_is_refused_before_the_planner_is_touched(finished, dataset, tmp_path, bad):
     runs = copy_runs(finished, tmp_path)

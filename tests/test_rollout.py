@@ -63,6 +63,14 @@ def test_run_of_another_world_configuration_is_refused(reproduced, tmp_path):
         sim.main(_args(reproduced[0], "--image-size", "32", "--episodes", "1", "--out", str(tmp_path)))
 
 
+def test_run_of_another_state_width_is_refused_without_the_camera_hint(reproduced, tmp_path, monkeypatch):
+    """The state width cannot be set by a flag: the error names it and does not offer --image-size."""
+    monkeypatch.setattr(sim, "STATE_WIDTH", 9)
+    with pytest.raises(conveyor.SimulationError, match="state width 8, this world has state width 9") as err:
+        sim.main(_args(reproduced[0], "--episodes", "1", "--out", str(tmp_path)))
+    assert "--image-size" not in str(err.value) and not (tmp_path / "summary.json").exists()
+
+
 def test_policy_returning_nan_ends_the_episode_not_the_evaluation(reproduced):
     folder = reproduced[0] / "actions" / "phaseplan" / "seed0"
     world = conveyor.ConveyorWorld()

@@ -132,14 +132,16 @@ def test_cached_features_give_the_naive_loss(dataset, tmp_path):
         assert torch.allclose(naive_loss, cached_loss, rtol=1e-5), method
 
 
-@pytest.mark.parametrize("script", ["pretrain", "train_actions", "train_actions --ema 0.9"])
+@pytest.mark.parametrize(
+    "script", ["pretrain", "pretrain --augment openpi", "train_actions", "train_actions --ema 0.9"]
+)
 def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, mixture, tmp_path, monkeypatch):
-    script, *ema = script.split()  # with --ema the checkpoint carries the average too
+    script, *more = script.split()  # with --ema the checkpoint carries the average too; augmentation draws by step
     module = {"pretrain": pretrain, "train_actions": train_actions}[script]
     for r in ("a", "b") if script == "pretrain" else ():  # train_actions starts from the module's base
         with_mixture(tmp_path / r, mixture)
     extra = ("--method", "original", "--base", str(runs / "tiny" / "base")) if script == "train_actions" else ()
-    extra = (*extra, *ema)
+    extra = (*extra, *more)
     argv = lambda r: flags(r, dataset, "--steps", "8", "--ckpt-every", "4", *extra)  # noqa: E731
     folder = lambda r: r / "tiny" / ("base" if script == "pretrain" else "actions/original/seed0")  # noqa: E731
     module.main(argv(tmp_path / "a"))
@@ -162,6 +164,81 @@ def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, mixture,
     assert identical(weights(folder(tmp_path / "a")), weights(b))
     steps = [json.loads(ln)["step"] for ln in (b / "metrics.jsonl").read_text().splitlines()]
     assert steps == [2, 4, 6, 8]  # step 6 redone, logged once
+
+
+def augment_of(images, seed):
+    """trainer.augment_views on one view's (B, 3, S, S) images in [-1, 1], both views the same."""
+    out = trainer.augment_views({"head": images, "wrist": images.clone()}, torch.Generator().manual_seed(seed))
+    return out["head"], out["wrist"]
+
+
+def test_augmentation_colour_draws_stay_in_their_ranges():
+    """A uniform grey image: contrast and saturation leave it as it is, so the wrist view comes out at
+    grey x brightness, brightness in [0.7, 1.3]; the head view's crop and rotation move nothing inside
+    it (its corners may turn black), so its inside stays uniform. Fresh draws per image and seed."""
+    grey = torch.zeros(64, 3, 32, 32)  # 0.5 in [0, 1]
+    head, wrist = augment_of(grey, 0)
+    b = ((wrist + 1) / 2).flatten(1) / 0.5  # (B, 3 S S)
+    assert torch.allclose(b, b[:, :1].expand_as(b), atol=1e-5)
+    assert b.min() >= 0.7 - 1e-5 and b.max() <= 1.3 + 1e-5 and b.max() - b.min() > 0.3  # drawn, not fixed
+    inner = head[:, :, 8:24, 8:24].flatten(1)  # away from the corners a rotation leaves black
+    assert torch.allclose(inner, inner[:, :1].expand_as(inner), atol=1e-5)
+    assert torch.equal(head, augment_of(grey, 0)[0]) and not torch.equal(head, augment_of(grey, 1)[0])
+
+
+def test_augmentation_moves_the_head_view_a_little_and_never_the_wrist_view():
+    """The wrist view's augmentation is a colour map of each pixel (and of the image's mean): it commutes
+    with any shuffle of the pixels. The head view's is a crop and rotation: a bright dot at the centre
+    moves by the crop's shift alone, at most 2.5% of the side on each axis (0.8 px here, 0.8 sqrt 2 / 0.95
+    ~ 1.2 px after the resize), and one 12 px from it by at most 12 (1 / 0.95 - 1) + 2 x 12 sin 2.5 deg
+    / 0.95 + 1.2 ~ 2.9 px; both do move."""
+    g = torch.Generator().manual_seed(3)
+    images = torch.rand(16, 3, 32, 32, generator=g) * 2 - 1
+    shuffle = torch.randperm(32 * 32, generator=g)
+    shuffled = images.flatten(2)[:, :, shuffle].view_as(images)
+    _, wrist = augment_of(images, 5)
+    _, wrist_of_shuffled = augment_of(shuffled, 5)
+    assert torch.allclose(wrist.flatten(2)[:, :, shuffle].view_as(wrist), wrist_of_shuffled, atol=1e-5)
+    head_shuffled, _ = augment_of(shuffled, 5)
+    assert not torch.allclose(augment_of(images, 5)[0].flatten(2)[:, :, shuffle].view_as(wrist), head_shuffled)
+    ys, xs = torch.meshgrid(torch.arange(32.0), torch.arange(32.0), indexing="ij")
+    for row, col, most in ((15.5, 15.5, 1.2), (15.5, 27.5, 2.95)):
+        dot = -torch.ones(64, 3, 32, 32)
+        dot[:, :, int(row) : int(row) + 2, int(col) : int(col) + 2] = 1.0  # a 2 x 2 white dot centred at (row, col)
+        head, _ = augment_of(dot, 7)
+        w = ((head + 1) / 2).mean(1)  # (B, S, S); the background (and the black corners) one level
+        w = w - w.amin((1, 2), keepdim=True)
+        w = w / w.sum((1, 2), keepdim=True)
+        moved = torch.hypot((w * ys).sum((1, 2)) - row, (w * xs).sum((1, 2)) - col)  # (B,)
+        assert moved.max() <= most, (row, col, moved.max())
+        assert moved.max() > 0.2  # the geometry is applied
+
+
+def test_augmented_pretraining_augments_every_step(dataset, mixture, tmp_path, monkeypatch):
+    """--augment openpi: every step's loss reads augment_views' images, drawn from a generator of its
+    own (the flow noise is untouched), and the run records the field."""
+    seen, real = [], trainer.augment_views
+
+    def spy(batch, generator):
+        out = real(batch, generator)
+        seen.append((generator.initial_seed(), out["head"]))
+        return out
+
+    monkeypatch.setattr(trainer, "augment_views", spy)
+    losses = []
+    real_loss = pp.PhasePlanModel.compute_loss
+
+    def loss_of(model, batch, stage, generator=None):
+        losses.append(batch["head"])
+        return real_loss(model, batch, stage, generator)
+
+    monkeypatch.setattr(pp.PhasePlanModel, "compute_loss", loss_of)
+    runs = with_mixture(tmp_path / "r", mixture)
+    pretrain.main(flags(runs, dataset, "--steps", "4", "--augment", "openpi"))
+    assert len(seen) == 4 and len({s for s, _ in seen}) == 4  # one fresh draw per step
+    assert all(any(x is h for x in losses) for _, h in seen)  # the loss read the augmented images
+    record = json.loads((runs / "tiny" / "base" / "config.json").read_text())
+    assert record["script"]["augment"] == "openpi"
 
 
 def test_weight_ema_follows_its_recursion():
