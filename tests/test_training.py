@@ -225,18 +225,24 @@ def test_augmented_pretraining_augments_every_step(dataset, mixture, tmp_path, m
         return out
 
     monkeypatch.setattr(trainer, "augment_views", spy)
-    losses = []
+    losses, noise = [], {"plain": [], "openpi": []}
     real_loss = pp.PhasePlanModel.compute_loss
 
     def loss_of(model, batch, stage, generator=None):
         losses.append(batch["head"])
+        run_noise.append(None if generator is None else generator.get_state().clone())  # tau, eps come from it
         return real_loss(model, batch, stage, generator)
 
     monkeypatch.setattr(pp.PhasePlanModel, "compute_loss", loss_of)
-    runs = with_mixture(tmp_path / "r", mixture)
-    pretrain.main(flags(runs, dataset, "--steps", "4", "--augment", "openpi"))
+    for augment in ("plain", "openpi"):
+        run_noise = noise[augment]
+        runs = with_mixture(tmp_path / augment, mixture)
+        pretrain.main(flags(runs, dataset, "--steps", "4", *(("--augment", augment) if augment != "plain" else ())))
     assert len(seen) == 4 and len({s for s, _ in seen}) == 4  # one fresh draw per step
     assert all(any(x is h for x in losses) for _, h in seen)  # the loss read the augmented images
+    assert len(noise["plain"]) == len(noise["openpi"]) and all(  # the flow noise as without augmentation
+        (a is None and b is None) or torch.equal(a, b) for a, b in zip(noise["plain"], noise["openpi"])
+    )
     record = json.loads((runs / "tiny" / "base" / "config.json").read_text())
     assert record["script"]["augment"] == "openpi"
 
