@@ -208,13 +208,14 @@ def check_flags(cfg):
     for name, (ok, rule) in FLAG_RULES.items():
         if hasattr(cfg, name) and not ok(getattr(cfg, name)):
             raise StageError(f"--{name.replace('_', '-')} must be {rule}, got {getattr(cfg, name)}")
-    augment = getattr(cfg, "augment", "none")  # the stages' field; evaluate.py's config has none
-    if augment != "none" and getattr(cfg, "cache", False):
-        raise StageError(
-            f"--augment {augment} needs the images at every step, but E's features are cached: add --no-cache"
-        )
-    if augment != "none" and getattr(cfg, "box_weight", 0) > 0:
-        raise StageError(f"--augment {augment} moves the head image off its boxes: it cannot go with --box-weight")
+    augment = getattr(cfg, "augment", "none")  # like FLAG_RULES, only where the config has the field
+    if augment != "none":
+        if getattr(cfg, "cache", False):
+            raise StageError(
+                f"--augment {augment} needs the images at every step, but E's features are cached: add --no-cache"
+            )
+        if getattr(cfg, "box_weight", 0) > 0:
+            raise StageError(f"--augment {augment} moves the head image off its boxes: it cannot go with --box-weight")
 
 
 # ----------------------------------------------------------------------------- devices, processes
@@ -998,7 +999,11 @@ def augment_views(batch, generator):
     def u(lo, hi):  # (B,) uniform draws from the step's generator
         return lo + (hi - lo) * torch.rand(B, generator=generator, device=generator.device).to(dev)
 
-    grey = torch.tensor([0.299, 0.587, 0.114], device=dev).view(1, 3, 1, 1)  # ITU-R 601 luma
+    rgb_to_grey = torch.tensor([0.299, 0.587, 0.114], device=dev).view(1, 3, 1, 1)  # ITU-R 601 luma
+
+    def grey(x):  # (B, 3, S, S) -> (B, 1, S, S)
+        return (x * rgb_to_grey).sum(1, keepdim=True)
+
     for view in ("head", "wrist"):
         x = (batch[view] + 1) / 2  # (B, 3, S, S) in [0, 1]
         if view == "head":
@@ -1009,9 +1014,9 @@ def augment_views(batch, generator):
             grid = torch.nn.functional.affine_grid(theta, list(x.shape), align_corners=False)  # (B, S, S, 2)
             x = torch.nn.functional.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         x = x * u(0.7, 1.3).view(B, 1, 1, 1)  # brightness
-        mean = (x * grey).sum(1, keepdim=True).mean((2, 3), keepdim=True)  # (B, 1, 1, 1)
+        mean = grey(x).mean((2, 3), keepdim=True)  # (B, 1, 1, 1)
         x = (mean + u(0.6, 1.4).view(B, 1, 1, 1) * (x - mean)).clamp(0, 1)  # contrast
-        g = (x * grey).sum(1, keepdim=True)  # (B, 1, S, S)
+        g = grey(x)
         x = (g + u(0.5, 1.5).view(B, 1, 1, 1) * (x - g)).clamp(0, 1)  # saturation
         out[view] = x * 2 - 1
     return out
