@@ -298,6 +298,8 @@ class ModelConfig:
     cnn_channels: int = 32  # channels of the image CNN's hidden convolutions
     cnn_downsample: int = 4  # stride-2 convs; tokens per view = (S / 2**cnn_downsample)**2
     enc_layers: int = 2  # transformer layers of E over [image, state, word] tokens
+    keypoints: int = 0  # K > 0: one more token per view from K spatial-softmax keypoints (Levine et al. 2016) of
+    #                     the CNN's feature maps at 1/4 resolution, their expected (x, y) places; 0: the grid alone
     proprio: str = "joints+hand"  # PROPRIO: what of the state (d_s,) E reads; "hand": the hand closure alone (the
     #                               joint positions zeroed), so the arm's place comes from the images
     actions: str = "absolute"  # ACTIONS: the arm's dimensions as recorded (joint targets), or "delta": relative
@@ -321,6 +323,7 @@ class ModelConfig:
         assert self.proprio in PROPRIO, self.proprio
         assert self.actions in ACTIONS, self.actions
         assert self.image_size % 2**self.cnn_downsample == 0 and self.d_model % (2 * self.n_heads) == 0
+        assert self.keypoints >= 0 and (self.keypoints == 0 or self.cnn_downsample >= 3), "keypoints need 3+ convs"
 
 
 PRESETS = {
@@ -362,8 +365,18 @@ def make_config(preset="default", **overrides) -> ModelConfig:
 
 
 def n_image_tokens(cfg) -> int:
-    """Image tokens in X_t: head + wrist views."""
-    return 2 * (cfg.image_size // 2**cfg.cnn_downsample) ** 2
+    """Image tokens in X_t: head + wrist views, each its grid (head grid first) and, with keypoints, one more."""
+    return 2 * ((cfg.image_size // 2**cfg.cnn_downsample) ** 2 + (cfg.keypoints > 0))
+
+
+def spatial_softmax(f):
+    """Spatial softmax (Levine et al. 2016): f (B, K, h, w) feature maps -> (B, K, 2) expected (x, y) of each
+    map's softmax over its h * w places, in [-1, 1] (pixel centres)."""
+    B, K, h, w = f.shape
+    p = f.flatten(2).softmax(-1).view(B, K, h, w)  # (B, K, h, w)
+    y = torch.linspace(-1 + 1 / h, 1 - 1 / h, h, device=f.device, dtype=f.dtype)  # (h,)
+    x = torch.linspace(-1 + 1 / w, 1 - 1 / w, w, device=f.device, dtype=f.dtype)  # (w,)
+    return torch.stack([(p.sum(2) * x).sum(-1), (p.sum(3) * y).sum(-1)], -1)  # (B, K, 2)
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -430,7 +443,8 @@ class EncoderBlock(nn.Module):
 
 class ObservationEncoder(nn.Module):
     """E(o_t) -> X_t (Eq. 1, Sec. 2.2): image tokens of the head and wrist views (a small
-    CNN shared by both views + 2-D position and learned view embeddings), one state token,
+    CNN shared by both views + 2-D position and learned view embeddings; with `keypoints`, each
+    view's grid followed by one token of K spatial-softmax places), one state token,
     instruction word tokens, then enc_layers transformer layers.
     Returns X_t (B, N, D) and its key mask (B, N); N = n_image_tokens + 1 + L."""
 
@@ -443,7 +457,10 @@ class ObservationEncoder(nn.Module):
             layers += [nn.Conv2d(chans[i], chans[i + 1], 3, stride=2, padding=1), nn.GELU()]
         self.cnn = nn.Sequential(*layers[:-1])  # last conv is the linear token projection
         self.n_image_tokens = n_image_tokens(cfg)
-        self.image_pos = nn.Parameter(0.02 * torch.randn(self.n_image_tokens // 2, D))
+        self.image_pos = nn.Parameter(0.02 * torch.randn((cfg.image_size // 2**n) ** 2, D))
+        if cfg.keypoints:  # 1x1 conv on the map after the second stride-2 conv (layer 3), its K places -> 1 token
+            self.kp_maps = nn.Conv2d(c, cfg.keypoints, 1)
+            self.kp_proj = nn.Linear(2 * cfg.keypoints, D)
         self.view_emb = nn.Parameter(0.02 * torch.randn(2, D))  # 0 = head, 1 = wrist
         self.state_proj = nn.Linear(cfg.d_s, D)
         seen = torch.ones(cfg.d_s) if cfg.proprio == "joints+hand" else torch.eye(cfg.d_s)[-1]  # (d_s,)
@@ -457,8 +474,15 @@ class ObservationEncoder(nn.Module):
         self.images_visible = cfg.planner_inputs != "state_language"
 
     def image_tokens(self, image, view):
-        f = self.cnn(image)  # (B, D, S', S')
-        return f.flatten(2).transpose(1, 2) + self.image_pos + self.view_emb[view]  # (B, S'^2, D)
+        f = image
+        for i, layer in enumerate(self.cnn):
+            f = layer(f)
+            if i == 3 and hasattr(self, "kp_maps"):
+                places = spatial_softmax(self.kp_maps(f))  # (B, K, 2) on the (S/4, S/4) map
+        tokens = f.flatten(2).transpose(1, 2) + self.image_pos  # (B, S'^2, D)
+        if hasattr(self, "kp_maps"):
+            tokens = torch.cat([tokens, self.kp_proj(places.flatten(1))[:, None]], 1)  # (B, S'^2 + 1, D)
+        return tokens + self.view_emb[view]
 
     def forward(self, batch):
         head = self.image_tokens(batch["head"], 0)  # (B, N_v, D)

@@ -104,6 +104,49 @@ def test_planner_state_language_ignores_images():
     assert not torch.allclose(full.planner(*full.encoder(batch))[0], full.planner(*full.encoder(other))[0])
 
 
+def test_planner_state_language_ignores_images_with_keypoints():
+    """The keypoint tokens come from the images: the "state_language" planner must not read them either."""
+    cfg = tiny(planner_inputs="state_language", keypoints=4)
+    model = build("phaseplan", planner_inputs="state_language", keypoints=4)
+    batch = batch_for(cfg)
+    other = dict(batch, head=-batch["head"], wrist=batch["wrist"].flip(0))
+    torch.testing.assert_close(model.planner(*model.encoder(batch))[0], model.planner(*model.encoder(other))[0])
+
+
+def test_spatial_softmax_is_the_place_of_a_peak_and_the_centre_of_a_flat_map():
+    h, w = 4, 8
+    f = torch.zeros(2, 3, h, w)
+    places = [(0, 0), (1, 6), (3, 7)]  # (row, column)
+    for k, (r, c) in enumerate(places):
+        f[0, k, r, c] = 50.0  # a peak: softmax ~ one-hot
+    xy = pp.spatial_softmax(f)  # (2, 3, 2)
+    for k, (r, c) in enumerate(places):  # pixel centres: x = (2c + 1) / w - 1, y = (2r + 1) / h - 1
+        torch.testing.assert_close(xy[0, k], torch.tensor([(2 * c + 1) / w - 1, (2 * r + 1) / h - 1]))
+    torch.testing.assert_close(xy[1], torch.zeros(3, 2), rtol=0, atol=1e-6)  # flat maps: the image centre
+
+
+def test_keypoint_tokens_follow_each_view_grid_and_move_with_the_image():
+    """keypoints K: one token per view after its grid (head grid first, as box supervision reads it); the
+    keypoint token reads the K places (B, 2K) of each view, and follows a shifted image."""
+    cfg = tiny(keypoints=4)
+    model = build(keypoints=4)
+    n_grid = (cfg.image_size // 2**cfg.cnn_downsample) ** 2
+    assert pp.n_image_tokens(cfg) == 2 * (n_grid + 1) == pp.n_image_tokens(tiny()) + 2
+    batch = batch_for(cfg)
+    seen = []
+    model.encoder.kp_proj.register_forward_hook(lambda m, i, o: seen.append(i[0]))
+    model.encoder(batch)
+    assert len(seen) == 2 and seen[0].shape == (3, 2 * 4)  # head, then wrist: (B, 2K) places in [-1, 1]
+    assert seen[0].abs().max() <= 1 and not torch.equal(seen[0], seen[1])
+    head = model.encoder.image_tokens(batch["head"], 0)  # (B, n_grid + 1, D)
+    assert head.shape[1] == n_grid + 1
+    shifted = model.encoder.image_tokens(batch["head"].roll(8, -1), 0)
+    assert not torch.allclose(head[:, -1], shifted[:, -1])
+    assert pp.ModelConfig().keypoints == 0 and not hasattr(build().encoder, "kp_maps")
+    with pytest.raises(AssertionError):
+        tiny(keypoints=4, cnn_downsample=2, image_size=64)
+
+
 def test_hand_proprio_reads_the_hand_closure_alone():
     """proprio "hand": E's output does not change with the joint entries of the state, and does with
     the hand closure (its last entry); the default reads the joints too."""
