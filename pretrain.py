@@ -54,11 +54,11 @@ class PretrainConfig(StageConfig):
     """Base-policy pretraining (stage 0): E + action expert, L_flow, on the mixture or the task's training split."""
 
 
-# default: 8,000 steps, the released base's (bases/default); 4,000 until its validation L_flow was
-# seen still falling fast at the end and twice the schedule lifted the closed loop (README, Results).
+# default: 16,000 steps on the 360-episode mixture (data.py's default), the released base's (bases/default);
+# before it 8,000 on 180 episodes, and 4,000 before that: each step up lifted the closed loop (README, Results).
 PRESETS = {
     "tiny": dict(steps=8, batch_size=8, warmup=2, log_every=2, eval_every=4, ckpt_every=4),
-    "default": dict(steps=8000, batch_size=32, lr=1e-3, warmup=100, eval_every=1000, ckpt_every=500),
+    "default": dict(steps=16000, batch_size=32, lr=1e-3, warmup=100, eval_every=1000, ckpt_every=500),
     "paper": dict(steps=30000, batch_size=64, lr=3e-4, warmup=1000, log_every=100, eval_every=2000, ckpt_every=2000),
 }
 

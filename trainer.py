@@ -379,7 +379,7 @@ def base_folder(cfg) -> Path:
 # results. Like pi0.5's published weights, the stages start from it instead of pretraining
 # again; `python pretrain.py` trains one anew into <runs>/<preset>/base, which then wins.
 RELEASES = Path(__file__).resolve().parent / "bases"
-RELEASED_BASE_DIGEST = {"default": "d767408292b52955"}  # file_digest of bases/<preset>/weights.pt
+RELEASED_BASE_DIGEST = {"default": "6eaa183a60af57bd"}  # file_digest of bases/<preset>/weights.pt
 RELEASED_FILES = ("config.json", "weights.pt", "summary.json", "metrics.jsonl")
 
 
