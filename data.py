@@ -78,7 +78,7 @@ class DataConfig:
 
 PRESETS = {
     "tiny": DataConfig(episodes=6, mixture_episodes=10),  # tests: seconds (one episode per mixture task)
-    "default": DataConfig(episodes=100, mixture_episodes=360),  # the main job on a 2-core CPU; the released base's mixture
+    "default": DataConfig(episodes=100, mixture_episodes=360),  # the main job; the released base was pretrained on 360
     "paper": DataConfig(episodes=325, mixture_episodes=1000),  # the paper's scale: 325 episodes, ~40k frames
 }
 MIXTURE_SEED = (
