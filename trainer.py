@@ -472,7 +472,7 @@ def comparable(record):
         return {
             "stage": record["stage"],
             "script": script,
-            "model": record["model"],
+            "model": saved_model(record),  # a field added since the run was made reads as its default
             "dataset": {"fingerprint": record["dataset"]["fingerprint"], "keys": record["dataset"].get("keys")},
             "normalizer": record.get("normalizer"),
             "parents": {k: v.get("weights_sha256") for k, v in record.get("parents", {}).items()},

@@ -441,6 +441,7 @@ def test_a_run_made_before_a_field_existed_is_reused_at_its_default(runs, datase
     config = runs / "tiny" / "actions" / "original" / "seed0" / "config.json"
     record = json.loads(config.read_text())
     del record["script"]["phase_weighting"]  # as a run made before --phase-weighting existed
+    del record["model"]["keypoints"]  # and before ModelConfig.keypoints existed
     config.write_text(json.dumps(record))
     assert train_actions.main(flags(runs, dataset, "--method", "original")) == first  # reused, not refused
     with pytest.raises(StageError, match="phase_weighting"):
