@@ -458,9 +458,9 @@ class ObservationEncoder(nn.Module):
         self.cnn = nn.Sequential(*layers[:-1])  # last conv is the linear token projection
         self.n_image_tokens = n_image_tokens(cfg)
         self.image_pos = nn.Parameter(0.02 * torch.randn((cfg.image_size // 2**n) ** 2, D))
-        if cfg.keypoints:  # 1x1 conv on the map after the second stride-2 conv (layer 3), its K places -> 1 token
-            self.kp_maps = nn.Conv2d(c, cfg.keypoints, 1)
-            self.kp_proj = nn.Linear(2 * cfg.keypoints, D)
+        # keypoints: a 1x1 conv on the map after the second stride-2 conv (layer 3); its K places -> one token
+        self.kp_maps = nn.Conv2d(c, cfg.keypoints, 1) if cfg.keypoints else None
+        self.kp_proj = nn.Linear(2 * cfg.keypoints, D) if cfg.keypoints else None
         self.view_emb = nn.Parameter(0.02 * torch.randn(2, D))  # 0 = head, 1 = wrist
         self.state_proj = nn.Linear(cfg.d_s, D)
         seen = torch.ones(cfg.d_s) if cfg.proprio == "joints+hand" else torch.eye(cfg.d_s)[-1]  # (d_s,)
@@ -477,10 +477,10 @@ class ObservationEncoder(nn.Module):
         f = image
         for i, layer in enumerate(self.cnn):
             f = layer(f)
-            if i == 3 and hasattr(self, "kp_maps"):
+            if i == 3 and self.kp_maps is not None:
                 places = spatial_softmax(self.kp_maps(f))  # (B, K, 2) on the (S/4, S/4) map
         tokens = f.flatten(2).transpose(1, 2) + self.image_pos  # (B, S'^2, D)
-        if hasattr(self, "kp_maps"):
+        if self.kp_maps is not None:
             tokens = torch.cat([tokens, self.kp_proj(places.flatten(1))[:, None]], 1)  # (B, S'^2 + 1, D)
         return tokens + self.view_emb[view]
 

@@ -142,7 +142,7 @@ def test_keypoint_tokens_follow_each_view_grid_and_move_with_the_image():
     assert head.shape[1] == n_grid + 1
     shifted = model.encoder.image_tokens(batch["head"].roll(8, -1), 0)
     assert not torch.allclose(head[:, -1], shifted[:, -1])
-    assert pp.ModelConfig().keypoints == 0 and not hasattr(build().encoder, "kp_maps")
+    assert pp.ModelConfig().keypoints == 0 and build().encoder.kp_maps is None
     with pytest.raises(AssertionError):
         tiny(keypoints=4, cnn_downsample=2, image_size=64)
 
