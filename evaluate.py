@@ -589,7 +589,7 @@ def box_attention(cfg, D, planners, device, root) -> dict:
     """Attention share inside the boxes, accuracy and macro-F1 of each planner on the full
     validation windows; mean ± sample std over seeds per variant; the maps' picture."""
     mcfg = trainer.model_config(cfg, D)
-    grid = mcfg.image_size // 2**mcfg.cnn_downsample
+    grid = pp.grid_side(mcfg)
     ds = replace(D, box_masks=data.box_token_masks(D.root, D.demos, grid)).windows("val", mcfg, full_only=True)
     W = window_arrays(cfg, D, ds, mcfg)
     per, maps = {}, {}

@@ -364,9 +364,14 @@ def make_config(preset="default", **overrides) -> ModelConfig:
     return replace(ModelConfig(**PRESETS[preset]), **overrides)
 
 
+def grid_side(cfg) -> int:
+    """Side of each view's token grid: S / 2**cnn_downsample (4 for the default's 64 x 64 images)."""
+    return cfg.image_size // 2**cfg.cnn_downsample
+
+
 def n_image_tokens(cfg) -> int:
     """Image tokens in X_t: head + wrist views, each its grid (head grid first) and, with keypoints, one more."""
-    return 2 * ((cfg.image_size // 2**cfg.cnn_downsample) ** 2 + (cfg.keypoints > 0))
+    return 2 * (grid_side(cfg) ** 2 + (cfg.keypoints > 0))
 
 
 def spatial_softmax(f):
@@ -448,6 +453,8 @@ class ObservationEncoder(nn.Module):
     instruction word tokens, then enc_layers transformer layers.
     Returns X_t (B, N, D) and its key mask (B, N); N = n_image_tokens + 1 + L."""
 
+    KEYPOINT_LAYER = 3  # index in self.cnn of the GELU after the second stride-2 conv: the (S/4, S/4) map
+
     def __init__(self, cfg):
         super().__init__()
         D, c, n = cfg.d_model, cfg.cnn_channels, cfg.cnn_downsample
@@ -457,8 +464,8 @@ class ObservationEncoder(nn.Module):
             layers += [nn.Conv2d(chans[i], chans[i + 1], 3, stride=2, padding=1), nn.GELU()]
         self.cnn = nn.Sequential(*layers[:-1])  # last conv is the linear token projection
         self.n_image_tokens = n_image_tokens(cfg)
-        self.image_pos = nn.Parameter(0.02 * torch.randn((cfg.image_size // 2**n) ** 2, D))
-        # keypoints: a 1x1 conv on the map after the second stride-2 conv (layer 3); its K places -> one token
+        self.image_pos = nn.Parameter(0.02 * torch.randn(grid_side(cfg) ** 2, D))
+        # keypoints: a 1x1 conv on the map after the second stride-2 conv (KEYPOINT_LAYER); its K places -> one token
         self.kp_maps = nn.Conv2d(c, cfg.keypoints, 1) if cfg.keypoints else None
         self.kp_proj = nn.Linear(2 * cfg.keypoints, D) if cfg.keypoints else None
         self.view_emb = nn.Parameter(0.02 * torch.randn(2, D))  # 0 = head, 1 = wrist
@@ -477,7 +484,7 @@ class ObservationEncoder(nn.Module):
         f = image
         for i, layer in enumerate(self.cnn):
             f = layer(f)
-            if i == 3 and self.kp_maps is not None:
+            if i == self.KEYPOINT_LAYER and self.kp_maps is not None:
                 places = spatial_softmax(self.kp_maps(f))  # (B, K, 2) on the (S/4, S/4) map
         tokens = f.flatten(2).transpose(1, 2) + self.image_pos  # (B, S'^2, D)
         if self.kp_maps is not None:

@@ -194,7 +194,7 @@ def main(argv=None):
     # 4. X_t = E(o_t) of every window, once: E is frozen in stage 1 (with --box-weight, each
     #    window also carries its frame's box mask over the head image's token grid)
     if cfg.box_weight:
-        grid = mcfg.image_size // 2**mcfg.cnn_downsample
+        grid = pp.grid_side(mcfg)
         D = replace(D, box_masks=data.box_token_masks(D.root, D.demos, grid))
         model.box_weight = cfg.box_weight
     train_w = make_windows(model, D, mcfg, 1, d, cfg.cache)

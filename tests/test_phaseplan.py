@@ -90,9 +90,12 @@ def test_planner_query_independence(mode):
         assert not torch.allclose(Q0[:, others], Q1[:, others])
 
 
-def test_planner_state_language_ignores_images():
-    cfg = tiny(planner_inputs="state_language")
-    model = build("phaseplan", planner_inputs="state_language")
+@pytest.mark.parametrize("keypoints", [0, 4])
+def test_planner_state_language_ignores_images(keypoints):
+    """The "state_language" planner reads no image: neither the grid tokens nor the keypoint tokens,
+    which come from the images as well."""
+    cfg = tiny(planner_inputs="state_language", keypoints=keypoints)
+    model = build("phaseplan", planner_inputs="state_language", keypoints=keypoints)
     batch = batch_for(cfg)
     other = dict(batch, head=-batch["head"], wrist=batch["wrist"].flip(0))
     # other images through the whole encoder: E itself must not leak them into the state and
@@ -100,17 +103,8 @@ def test_planner_state_language_ignores_images():
     Q_a = model.planner(*model.encoder(batch))[0]
     Q_b = model.planner(*model.encoder(other))[0]
     torch.testing.assert_close(Q_a, Q_b, rtol=0, atol=1e-6)
-    full = build("phaseplan")
+    full = build("phaseplan", keypoints=keypoints)
     assert not torch.allclose(full.planner(*full.encoder(batch))[0], full.planner(*full.encoder(other))[0])
-
-
-def test_planner_state_language_ignores_images_with_keypoints():
-    """The keypoint tokens come from the images: the "state_language" planner must not read them either."""
-    cfg = tiny(planner_inputs="state_language", keypoints=4)
-    model = build("phaseplan", planner_inputs="state_language", keypoints=4)
-    batch = batch_for(cfg)
-    other = dict(batch, head=-batch["head"], wrist=batch["wrist"].flip(0))
-    torch.testing.assert_close(model.planner(*model.encoder(batch))[0], model.planner(*model.encoder(other))[0])
 
 
 def test_spatial_softmax_is_the_place_of_a_peak_and_the_centre_of_a_flat_map():
