@@ -69,7 +69,8 @@ import pretrain
 import train_actions
 import train_planner
 import trainer
-from trainer import OPERATORS, StageError, command, is_finished, opt, run_root
+from flags import opt
+from trainer import OPERATORS, StageError, command, is_finished, run_root
 
 # ---- Configuration ----------------------------------------------------------------------------
 

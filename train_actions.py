@@ -31,6 +31,7 @@ import torch
 
 import data
 import phaseplan as pp
+from flags import make_config, opt
 from trainer import (
     Run,
     StageConfig,
@@ -43,10 +44,8 @@ from trainer import (
     is_finished,
     load_base,
     load_parent,
-    make_config,
     make_windows,
     model_config,
-    opt,
     parent,
     parse_config,
     prepare_data,

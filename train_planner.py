@@ -30,6 +30,7 @@ import data
 import metrics
 import phaseplan as pp
 import pretrain
+from flags import make_config, opt
 from trainer import (
     PLACE_FIELDS,
     Run,
@@ -42,10 +43,8 @@ from trainer import (
     install_released_base,
     is_finished,
     load_base,
-    make_config,
     make_windows,
     model_config,
-    opt,
     parent,
     parse_config,
     prepare_data,

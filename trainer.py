@@ -28,7 +28,6 @@ Usage:
 
 from __future__ import annotations
 
-import argparse
 import fcntl
 import hashlib
 import json
@@ -38,7 +37,7 @@ import re
 import shutil
 import time
 from contextlib import contextmanager, nullcontext
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -48,16 +47,13 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 import data
+import flags
 import phaseplan as pp
+from flags import FlagError, opt
 
 
 class StageError(RuntimeError):
     """A run cannot start or go on (bad input, a missing or mismatching run, a non-finite loss)."""
-
-
-def opt(default, help, choices=None):
-    """A documented config field: its help text and choices also make its command-line flag."""
-    return field(default=default, metadata={"help": help, "choices": choices})
 
 
 # ----------------------------------------------------------------------------- configuration
@@ -160,25 +156,9 @@ RUNTIME_FIELDS = (
 )
 
 
-def make_config(cls, presets, preset="default", **overrides):
-    """A stage config from a named preset with fields overridden."""
-    return cls(preset=preset, **{**presets[preset], **overrides})
-
-
 def parse_config(cls, presets, argv, description):
-    """--preset picks the preset; every other field has a flag (--batch-size, --no-cache, ...)."""
-    first = argparse.ArgumentParser(add_help=False)
-    first.add_argument("--preset", default="default", choices=tuple(presets))
-    base = make_config(cls, presets, first.parse_known_args(argv)[0].preset)
-    p = argparse.ArgumentParser(description=description)
-    for f in fields(cls):
-        default, flag = getattr(base, f.name), "--" + f.name.replace("_", "-")
-        kw = dict(default=default, help=f"{f.metadata['help']} (default: {default})")
-        if isinstance(default, bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
-        else:
-            p.add_argument(flag, type=type(default), choices=f.metadata["choices"], **kw)
-    cfg = cls(**vars(p.parse_args(argv)))
+    """A stage's flags (flags.parse_config), checked before anything is read, written or deleted."""
+    cfg = flags.parse_config(cls, presets, argv, description)
     check_flags(cfg)
     return cfg
 
@@ -205,9 +185,7 @@ FLAG_RULES = {  # field -> (test, what it must be); checked before anything is r
 
 def check_flags(cfg):
     """Refuse a flag value that cannot work, naming the flag (every stage, before it touches a file)."""
-    for name, (ok, rule) in FLAG_RULES.items():
-        if hasattr(cfg, name) and not ok(getattr(cfg, name)):
-            raise StageError(f"--{name.replace('_', '-')} must be {rule}, got {getattr(cfg, name)}")
+    flags.check(cfg, FLAG_RULES)
     augment = getattr(cfg, "augment", "none")  # like FLAG_RULES, only where the config has the field
     if augment != "none":
         if getattr(cfg, "cache", False):
@@ -1273,7 +1251,7 @@ def cli(main):
     """Run a stage's main: errors as one line, Ctrl-C with the way to continue."""
     try:
         main()
-    except (StageError, data.DatasetError) as err:
+    except (StageError, FlagError, data.DatasetError) as err:
         raise SystemExit(f"error: {err}") from None
     except KeyboardInterrupt:
         raise SystemExit(

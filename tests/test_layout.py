@@ -14,6 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 TOP = sorted(p for p in REPO.glob("*.py"))
 OWN = {p.stem for p in TOP}
 PIPELINE = [
+    "flags",
     "conveyor",
     "lerobot_io",
     "metrics",

@@ -15,6 +15,7 @@ import train_actions
 import train_planner
 import trainer
 from conftest import with_mixture
+from flags import FlagError
 from trainer import StageError
 
 
@@ -105,6 +106,6 @@ def test_aux_weight_is_the_methods_knob(tmp_path):
     with pytest.raises(StageError, match="has no auxiliary loss"):
         train_actions.main(flags(tmp_path, "--method", "original", "--aux-weight", "0.3"))
     for bad in (("--aux-weight", "-1"), ("--aux-weight", "nan"), ("--name", "../x"), ("--name", "..")):
-        with pytest.raises(StageError, match=bad[0]):
+        with pytest.raises(FlagError, match=bad[0]):
             train_actions.main(flags(tmp_path, "--method", "histogram", *bad))
     assert not any(tmp_path.iterdir())  # refused before anything was written

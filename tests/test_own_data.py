@@ -15,6 +15,7 @@ import train_actions
 import train_planner
 import trainer
 from conftest import with_mixture
+from flags import make_config
 from lerobot_io import DatasetError, write_lerobot_dataset
 from trainer import StageError
 
@@ -88,7 +89,7 @@ def test_stages_and_evaluation_run_on_another_robots_dataset(own, mixture, tmp_p
     assert (np.isnan(steps) and np.isnan(seconds)) or seconds == pytest.approx(steps / 15)
     # the labels are the recorded column, mapped: the same phases the box rules gave the original
     loaded = trainer.prepare_data(
-        trainer.make_config(trainer.StageConfig, {"tiny": {}}, "tiny", runs=str(tmp_path), data=str(root)),
+        make_config(trainer.StageConfig, {"tiny": {}}, "tiny", runs=str(tmp_path), data=str(root)),
         trainer.setup_device("cpu"),
     )
     assert all(np.array_equal(a, b) for a, b in zip(loaded.demos.labels, demos.labels))

@@ -22,6 +22,7 @@ import train_actions
 import train_planner
 import trainer
 from conftest import with_mixture
+from flags import make_config
 from trainer import StageError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -115,9 +116,7 @@ def test_ours_p_is_bit_identical_to_original(runs, dataset):
 
 
 def test_cached_features_give_the_naive_loss(dataset, tmp_path):
-    cfg = trainer.make_config(
-        train_actions.ActionsConfig, train_actions.PRESETS, "tiny", runs=str(tmp_path), data=str(dataset)
-    )
+    cfg = make_config(train_actions.ActionsConfig, train_actions.PRESETS, "tiny", runs=str(tmp_path), data=str(dataset))
     d = trainer.setup_device("cpu")
     D = trainer.prepare_data(cfg, d)
     for method in ("phaseplan", "histogram_film", "oracle"):
