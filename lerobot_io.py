@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import re
 import shutil
 import string
@@ -572,6 +573,9 @@ def _read_info(root: Path) -> dict:
     for key in ("codebase_version", "fps", "features", "data_path"):
         if not isinstance(info, dict) or key not in info:
             raise DatasetError(f"{path} has no {key!r} entry")
+    fps = info["fps"]  # every time in seconds derives from it: a JSON number > 0, not a bool or a string
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0 or not math.isfinite(fps):
+        raise DatasetError(f"{path}: fps must be a number > 0, got {json.dumps(fps)}")
     if info["codebase_version"] not in ("v3.0", "v2.1", "v2.0"):
         raise DatasetError(
             f"{path}: unsupported codebase_version {info['codebase_version']!r} (readable: v3.0, v2.1, v2.0)"

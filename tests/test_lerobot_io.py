@@ -261,6 +261,15 @@ def test_unsupported_version(image_dataset, tmp_path):
         load_lerobot_dataset(root)
 
 
+@pytest.mark.parametrize("fps", [0, -10, None, "10", float("nan"), True])
+def test_fps_must_be_a_positive_number(image_dataset, tmp_path, fps):
+    # fps sets every time in seconds (timestamps, the re-anchoring ramp, timing errors)
+    root = copy_of(image_dataset, tmp_path)
+    edit_info(root, lambda info: info.update(fps=fps))
+    with pytest.raises(DatasetError, match=r"meta/info.json: fps must be a number > 0, got "):
+        load_lerobot_dataset(root)
+
+
 def test_missing_feature_and_column(image_dataset, tmp_path):
     root = copy_of(image_dataset, tmp_path)
     with pytest.raises(DatasetError, match="no feature 'observation.images.top'.*observation.images.head"):
