@@ -90,55 +90,18 @@ def test_planner_query_independence(mode):
         assert not torch.allclose(Q0[:, others], Q1[:, others])
 
 
-@pytest.mark.parametrize("keypoints", [0, 4])
-def test_planner_state_language_ignores_images(keypoints):
-    """The "state_language" planner reads no image: neither the grid tokens nor the keypoint tokens,
-    which come from the images as well."""
-    cfg = tiny(planner_inputs="state_language", keypoints=keypoints)
-    model = build("phaseplan", planner_inputs="state_language", keypoints=keypoints)
+def test_planner_state_language_ignores_images():
+    """The "state_language" planner reads no image: E itself must not leak them into the state and
+    language tokens the planner reads."""
+    cfg = tiny(planner_inputs="state_language")
+    model = build("phaseplan", planner_inputs="state_language")
     batch = batch_for(cfg)
     other = dict(batch, head=-batch["head"], wrist=batch["wrist"].flip(0))
-    # other images through the whole encoder: E itself must not leak them into the state and
-    # language tokens the planner reads
-    Q_a = model.planner(*model.encoder(batch))[0]
+    Q_a = model.planner(*model.encoder(batch))[0]  # other images through the whole encoder
     Q_b = model.planner(*model.encoder(other))[0]
     torch.testing.assert_close(Q_a, Q_b, rtol=0, atol=1e-6)
-    full = build("phaseplan", keypoints=keypoints)
+    full = build("phaseplan")
     assert not torch.allclose(full.planner(*full.encoder(batch))[0], full.planner(*full.encoder(other))[0])
-
-
-def test_spatial_softmax_is_the_place_of_a_peak_and_the_centre_of_a_flat_map():
-    h, w = 4, 8
-    f = torch.zeros(2, 3, h, w)
-    places = [(0, 0), (1, 6), (3, 7)]  # (row, column)
-    for k, (r, c) in enumerate(places):
-        f[0, k, r, c] = 50.0  # a peak: softmax ~ one-hot
-    xy = pp.spatial_softmax(f)  # (2, 3, 2)
-    for k, (r, c) in enumerate(places):  # pixel centres: x = (2c + 1) / w - 1, y = (2r + 1) / h - 1
-        torch.testing.assert_close(xy[0, k], torch.tensor([(2 * c + 1) / w - 1, (2 * r + 1) / h - 1]))
-    torch.testing.assert_close(xy[1], torch.zeros(3, 2), rtol=0, atol=1e-6)  # flat maps: the image centre
-
-
-def test_keypoint_tokens_follow_each_view_grid_and_move_with_the_image():
-    """keypoints K: one token per view after its grid (head grid first, as box supervision reads it); the
-    keypoint token reads the K places (B, 2K) of each view, and follows a shifted image."""
-    cfg = tiny(keypoints=4)
-    model = build(keypoints=4)
-    n_grid = (cfg.image_size // 2**cfg.cnn_downsample) ** 2
-    assert pp.n_image_tokens(cfg) == 2 * (n_grid + 1) == pp.n_image_tokens(tiny()) + 2
-    batch = batch_for(cfg)
-    seen = []
-    model.encoder.kp_proj.register_forward_hook(lambda m, i, o: seen.append(i[0]))
-    model.encoder(batch)
-    assert len(seen) == 2 and seen[0].shape == (3, 2 * 4)  # head, then wrist: (B, 2K) places in [-1, 1]
-    assert seen[0].abs().max() <= 1 and not torch.equal(seen[0], seen[1])
-    head = model.encoder.image_tokens(batch["head"], 0)  # (B, n_grid + 1, D)
-    assert head.shape[1] == n_grid + 1
-    shifted = model.encoder.image_tokens(batch["head"].roll(8, -1), 0)
-    assert not torch.allclose(head[:, -1], shifted[:, -1])
-    assert pp.ModelConfig().keypoints == 0 and build().encoder.kp_maps is None
-    with pytest.raises(AssertionError):
-        tiny(keypoints=4, cnn_downsample=2, image_size=64)
 
 
 def test_hand_proprio_reads_the_hand_closure_alone():
@@ -399,6 +362,26 @@ def test_tokenize():
     assert mask.sum(1).tolist() == [5, 1]
     one, _ = pp.tokenize("pick", max_len=4)
     assert one.shape == (1, 4)
+
+
+def test_compute_loss_is_the_stage_loss():
+    """compute_loss(batch, stage) is pretrain_loss / stage1_loss / stage2_loss, the same draws from the
+    same generator; there is no other stage."""
+    batch = batch_for(tiny())
+    for method in ("phaseplan", "histogram", "histogram_film"):
+        model = build(method)
+        randomize_(model)
+        stages = {0: model.pretrain_loss, 1: model.stage1_loss, 2: model.stage2_loss}
+        for stage, loss_of in stages.items():
+            if stage == 1 and not model.trainable_parts(1):
+                with pytest.raises(ValueError):
+                    model.stage1_loss(batch)
+                continue
+            a = model.compute_loss(batch, stage, torch.Generator().manual_seed(4))
+            b = loss_of(batch, torch.Generator().manual_seed(4))
+            assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), (method, stage)
+        with pytest.raises(KeyError):
+            model.compute_loss(batch, 3)
 
 
 def test_load_parts_requires_every_base_key():
