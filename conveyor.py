@@ -1,28 +1,23 @@
-"""The MuJoCo conveyor world and the scripted teleoperator (paper Sec. 3.1).
+"""The MuJoCo conveyor world and its teleoperators (paper Sec. 3.1).
 
 The paper's demonstrations come from a teleoperated real robot: red packages (targets) and
 white packages (distractors) ride a conveyor past a 7-DoF arm, which waits, grasps a red
 package, puts it into a blue basket and returns home (WAIT -> ACT -> RELEASE -> RETURN_HOME).
-This file builds that world in code and a scripted teleoperator that solves it:
+This file builds that world in code and the operators that solve it:
 
   * ``WorldConfig`` / ``build_mjcf``  the scene as an MJCF string (primitive geoms only)
   * ``ConveyorWorld``                 reset(seed) / step(action) at 10 Hz, two cameras,
                                       per-frame 2D object boxes, task events
-  * ``Teleoperator``                  inverse kinematics (damped least squares on MuJoCo's
-                                      Jacobians), one WAIT -> ACT -> RELEASE -> RETURN_HOME
-                                      cycle per episode; logs its own phase (for validating
-                                      the label construction in data.py only); with
-                                      fumble_rate, some episodes miss the first grasp on
-                                      purpose and recover (recovery demonstrations); with
-                                      push_rate, some descents are pushed off course and the
-                                      recorded action leads back (DART-style disturbances)
+  * ``Teleoperator``                  the scripted operator: IK (damped least squares), one cycle
+                                      per episode, its own phase logged (to validate data.py's labels)
+  * ``HumanTeleoperator``             the default operator: the scripted one with a human's
+                                      per-episode style, pace, pauses and curved paths
   * ``run_expert_episode``            one teleoperated episode, optionally recorded
-  * ``TASK``, ``MIXTURE``             the evaluated task, and the instruction-conditioned tasks
-                                      of the base policy's pretraining mixture (other colours,
-                                      places, belts; never the red package into the basket)
+  * ``TASK``, ``MIXTURE``             the evaluated task, and the tasks of the base policy's
+                                      pretraining mixture (never the red package into the basket)
 
-The first file of the pipeline: data.py records its episodes, simulate.py runs trained
-policies in it. It imports nothing of the project.
+The first file of the pipeline (it imports nothing of the project): data.py records its
+episodes, simulate.py runs trained policies in it.
 
 Usage:
     world = ConveyorWorld(WorldConfig(image_size=64))
@@ -52,35 +47,17 @@ INSTRUCTION = "pick up the red package from the conveyor and put it in the blue 
 
 # Franka-Panda-like kinematics: modified DH parameters (a_{i-1}, d_i, alpha_{i-1}) and joint
 # limits from the public Panda specification. The flange sits d = 0.107 past joint 7.
-PANDA_DH = (
-    (0.0, 0.333, 0.0),
-    (0.0, 0.0, -np.pi / 2),
-    (0.0, 0.316, np.pi / 2),
-    (0.0825, 0.0, np.pi / 2),
-    (-0.0825, 0.384, -np.pi / 2),
-    (0.0, 0.0, np.pi / 2),
-    (0.088, 0.0, np.pi / 2),
+PANDA_DH = (  # joints 1-4, then 5-7
+    *((0.0, 0.333, 0.0), (0.0, 0.0, -np.pi / 2), (0.0, 0.316, np.pi / 2), (0.0825, 0.0, np.pi / 2)),
+    *((-0.0825, 0.384, -np.pi / 2), (0.0, 0.0, np.pi / 2), (0.088, 0.0, np.pi / 2)),
 )
 PANDA_FLANGE = 0.107
-JOINT_LIMITS = np.array(
-    [
-        (-2.8973, 2.8973),
-        (-1.7628, 1.7628),
-        (-2.8973, 2.8973),
-        (-3.0718, -0.0698),
-        (-2.8973, 2.8973),
-        (-0.0175, 3.7525),
-        (-2.8973, 2.8973),
-    ]
+JOINT_LIMITS = np.array(  # (7, 2) lower and upper limit of each joint (rad): joints 1-4, then 5-7
+    [(-2.8973, 2.8973), (-1.7628, 1.7628), (-2.8973, 2.8973), (-3.0718, -0.0698)]
+    + [(-2.8973, 2.8973), (-0.0175, 3.7525), (-2.8973, 2.8973)]
 )
 FINGER_OPEN = 0.04  # finger travel per side (m) when open
-FINGERTIP = 0.010  # m: the fingertips reach this far below the TCP (the finger geoms below)
-COLORS = {
-    "red": "0.85 0.08 0.08 1",
-    "white": "0.93 0.93 0.93 1",
-    "green": "0.1 0.62 0.2 1",
-    "yellow": "0.95 0.78 0.1 1",
-}
+COLORS = dict(red="0.85 0.08 0.08 1", white="0.93 0.93 0.93 1", green="0.1 0.62 0.2 1", yellow="0.95 0.78 0.1 1")
 
 
 class SimulationError(RuntimeError):
@@ -115,9 +92,7 @@ class WorldConfig:
         return int(round(1.0 / (self.control_hz * self.physics_dt)))
 
 
-# ----------------------------------------------------------------------------------------------
-# The scene, written as MJCF
-# ----------------------------------------------------------------------------------------------
+# ---- The scene, written as MJCF -------------------------------------------------------------------
 
 
 def _xyaxes(forward, up) -> str:
@@ -185,9 +160,7 @@ def build_mjcf(cfg: WorldConfig, n_packages: int) -> str:
     red, the rest white). Each package has an (inactive) weld to the hand that the world switches
     on when it is grasped."""
     hx, hy, hz = cfg.package_half
-    bx, by = cfg.basket_pos
-    b = cfg.basket_half
-    wall = 0.008
+    (bx, by), b, wall = cfg.basket_pos, cfg.basket_half, 0.008
     packages, welds = [], []
     for k in range(n_packages):
         rgba = COLORS[cfg.colors[k]]
@@ -198,8 +171,7 @@ def build_mjcf(cfg: WorldConfig, n_packages: int) -> str:
             f'friction="1.0 0.01 0.001"/></body>'
         )
         welds.append(f'<weld name="grasp{k}" body1="hand" body2="package{k}" active="false"/>')
-    belt_len = 1.8
-    belt_cy = -0.5
+    belt_len, belt_cy = 1.8, -0.5  # half length and centre (y) of the belt (m)
     walls = "".join(
         f'<geom class="basket" type="box" size="{sx} {sy} 0.05" pos="{px} {py} 0.05"/>'
         for sx, sy, px, py in (
@@ -210,6 +182,10 @@ def build_mjcf(cfg: WorldConfig, n_packages: int) -> str:
         )
     )
     size = max(cfg.image_size, 64)
+    arm = "".join(
+        f'<position name="act{i + 1}" joint="joint{i + 1}" ctrlrange="{lo} {hi}"/>'
+        for i, (lo, hi) in enumerate(JOINT_LIMITS)
+    )
     return f"""
 <mujoco model="conveyor">
   <compiler angle="radian" autolimits="true"/>
@@ -250,20 +226,13 @@ def build_mjcf(cfg: WorldConfig, n_packages: int) -> str:
     {"".join(welds)}
   </equality>
   <actuator>
-    {
-        "".join(
-            f'<position name="act{i + 1}" joint="joint{i + 1}" ctrlrange="{lo} {hi}"/>'
-            for i, (lo, hi) in enumerate(JOINT_LIMITS)
-        )
-    }
+    {arm}
     <position name="hand" joint="finger_left" ctrlrange="0 {FINGER_OPEN}" kp="300" kv="20"/>
   </actuator>
 </mujoco>"""
 
 
-# ----------------------------------------------------------------------------------------------
-# The world
-# ----------------------------------------------------------------------------------------------
+# ---- The world ------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -304,31 +273,21 @@ class ConveyorWorld:
     # -- geometry groups for the box annotations -------------------------------------------
     def _group_geoms(self) -> dict:
         m = self.model
-        arm_bodies = {
-            m.body(n).id for n in ["hand", "finger_left", "finger_right"] + [f"link{i + 1}" for i in range(7)]
+        hand = {m.body(n).id for n in ("hand", "finger_left", "finger_right")}
+        bodies = {  # the geoms of these bodies make each group's box
+            "basket": {m.body("basket").id},
+            "arm": hand | {m.body(f"link{i + 1}").id for i in range(7)},
+            "gripper": hand,
         }
-        hand_bodies = {m.body(n).id for n in ("hand", "finger_left", "finger_right")}
-        groups = {"basket": [], "arm": [], "gripper": []}
-        for g in range(m.ngeom):
-            body = m.geom_bodyid[g]
-            if body == m.body("basket").id:
-                groups["basket"].append(g)
-            if body in arm_bodies:
-                groups["arm"].append(g)
-            if body in hand_bodies:
-                groups["gripper"].append(g)
-        for k in range(self.MAX_PACKAGES):
-            groups[f"package{k}"] = [m.geom(f"package{k}").id]
-        return groups
+        groups = {name: [g for g in range(m.ngeom) if m.geom_bodyid[g] in ids] for name, ids in bodies.items()}
+        return groups | {f"package{k}": [m.geom(f"package{k}").id] for k in range(self.MAX_PACKAGES)}
 
     # -- episode sampling ----------------------------------------------------------------
     def sample_episode(self, seed: int) -> Episode:
         """Belt speed, red package timing and distractors, drawn from `seed` alone."""
         cfg, rng = self.cfg, np.random.default_rng(seed)
         v = rng.uniform(*cfg.belt_speed)
-        # The red package reaches the actionable line after `red_wait` seconds.
-        y_red = cfg.actionable_y - v * rng.uniform(*cfg.red_wait)
-        ys = [y_red]
+        ys = [cfg.actionable_y - v * rng.uniform(*cfg.red_wait)]  # the red one reaches the line in red_wait s
         n_white = rng.integers(cfg.n_distractors[0], cfg.n_distractors[1] + 1)
         tries = 0
         while len(ys) < 1 + n_white and tries < 200:  # white packages, spaced from all others
@@ -358,10 +317,8 @@ class ConveyorWorld:
                 d.qpos[a : a + 3] = (-2.0 - 0.2 * k, 0.0, -0.72)
             d.qpos[a + 3 : a + 7] = (1, 0, 0, 0)
         self.n_packages = len(ep.package_start)
-        self.frame = 0
-        self.hand_command = 0.0
-        self.held = -1  # index of the welded package, -1 for none
-        self.events = {"grasps": [], "wrong_picks": 0, "drops": 0, "first_grasp_frame": None, "closings": []}
+        self.frame, self.hand_command, self.held = 0, 0.0, -1  # held: the welded package's index, -1 for none
+        self.events = {"grasps": [], "wrong_picks": 0, "first_grasp_frame": None, "closings": []}
         self.events |= {"cue_frame": None, "start_frame": None}  # the red package actionable; the arm off home
         self._ever_held: set = set()
         mujoco.mj_forward(m, d)
@@ -373,31 +330,15 @@ class ConveyorWorld:
         command (> 0.5 closes). Returns the next observation."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_WIDTH,):
-            raise SimulationError(
-                f"action must have shape ({ACTION_WIDTH},) = {N_JOINTS} joint targets + hand "
-                f"command, got {action.shape}"
-            )
+            raise SimulationError(f"action must be {ACTION_WIDTH} numbers (joint targets, hand), got {action.shape}")
         if not np.all(np.isfinite(action)):
             raise SimulationError(f"action has non-finite values at frame {self.frame}: {action.tolist()}")
         if self.episode is None:
             raise SimulationError("call reset(seed) before step()")
         m, d = self.model, self.data
         d.ctrl[:7] = np.clip(action[:7], JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
-        closing = action[7] > 0.5 and self.hand_command <= 0.5
-        if closing:  # where the red package is when the hand starts to close (failure diagnosis)
-            p_tcp, R = self.tcp()
-            rel = R.T @ (self.package_pos(0) - p_tcp)  # (3,) in the hand frame, as the grasp rule reads it
-            axes = [int(np.argmax(np.abs(R[i]))) for i in range(3)]  # hand axis nearest world x, y, z
-            self.events["closings"].append(
-                {
-                    "frame": self.frame,
-                    "offset_m": [round(float(v), 4) for v in self.package_pos(0) - p_tcp],  # world x, y, z
-                    "hand_offset_m": [round(float(v), 4) for v in rel],
-                    "over_tolerance": [
-                        round(float(abs(rel[a]) / GRASP_TOL[a]), 2) for a in axes
-                    ],  # across, along, height
-                }
-            )
+        if action[7] > 0.5 and self.hand_command <= 0.5:  # the hand starts to close
+            self.events["closings"].append(self._closing())
         self.hand_command = float(action[7] > 0.5)
         for _ in range(self.cfg.substeps):
             self._update_grasp()
@@ -411,6 +352,19 @@ class ConveyorWorld:
             ev["start_frame"] = self.frame
         return self.observe()
 
+    def _closing(self) -> dict:
+        """Where the red package is as the hand starts to close (failure diagnosis): its offset from the TCP
+        in world x, y, z and in the hand frame, and per axis (across, along, height) over the grasp tolerance."""
+        p_tcp, R = self.tcp()
+        rel = R.T @ (self.package_pos(0) - p_tcp)  # (3,) in the hand frame, as the grasp rule reads it
+        axes = [int(np.argmax(np.abs(R[i]))) for i in range(3)]  # hand axis nearest world x, y, z
+        return {
+            "frame": self.frame,
+            "offset_m": [round(float(v), 4) for v in self.package_pos(0) - p_tcp],
+            "hand_offset_m": [round(float(v), 4) for v in rel],
+            "over_tolerance": [round(float(abs(rel[a]) / GRASP_TOL[a]), 2) for a in axes],
+        }
+
     def _drive_belt(self):
         """The belt: every unheld package resting on it moves with the belt speed."""
         cfg, d = self.cfg, self.data
@@ -419,8 +373,7 @@ class ConveyorWorld:
             if k == self.held:
                 continue
             x, y, z = d.qpos[self.pkg_qpos[k] : self.pkg_qpos[k] + 3]
-            on_belt = abs(x - cfg.belt_x) < cfg.belt_half_width and -2.3 < y < 1.3 and z < top + 0.01
-            if on_belt:
+            if abs(x - cfg.belt_x) < cfg.belt_half_width and -2.3 < y < 1.3 and z < top + 0.01:  # on the belt
                 v = self.pkg_dof[k]
                 d.qvel[v : v + 2] = (0.0, self.episode.belt_speed)
                 d.qvel[v + 3 : v + 6] = 0.0
@@ -433,9 +386,8 @@ class ConveyorWorld:
         best, best_dist = -1, np.inf
         for k in range(self.n_packages):
             rel = R.T @ (d.xpos[self.pkg_body[k]] - p_tcp)  # package centre in the hand frame
-            if np.all(np.abs(rel) < GRASP_TOL):
-                if np.linalg.norm(rel) < best_dist:
-                    best, best_dist = k, np.linalg.norm(rel)
+            if np.all(np.abs(rel) < GRASP_TOL) and np.linalg.norm(rel) < best_dist:
+                best, best_dist = k, np.linalg.norm(rel)
         return best
 
     def _update_grasp(self):
@@ -443,9 +395,8 @@ class ConveyorWorld:
         welds it to the hand (fingers stop at its faces); opening releases it."""
         d = self.data
         half_width = self.cfg.package_half[0]  # the fingers close along world x
-        finger = d.qpos[self.finger_qpos]
         if self.hand_command > 0.5:
-            if self.held < 0 and finger < half_width + 0.004:
+            if self.held < 0 and d.qpos[self.finger_qpos] < half_width + 0.004:
                 k = self._package_in_hand()
                 if k >= 0:
                     self._weld(k)
@@ -466,10 +417,7 @@ class ConveyorWorld:
         rel_quat = np.zeros(4)
         mujoco.mju_mulQuat(rel_quat, q1_inv, d.xquat[self.pkg_body[k]])
         eq = self.weld_ids[k]
-        m.eq_data[eq, 0:3] = 0.0
-        m.eq_data[eq, 3:6] = rel_pos
-        m.eq_data[eq, 6:10] = rel_quat
-        m.eq_data[eq, 10] = 1.0
+        m.eq_data[eq, :11] = np.r_[0.0, 0.0, 0.0, rel_pos, rel_quat, 1.0]  # anchor, relative pose, torque scale
         d.eq_active[eq] = 1
         self.held = k
         self._ever_held.add(k)
@@ -495,19 +443,7 @@ class ConveyorWorld:
     def observe(self) -> dict:
         obs = {"state": self.state(), "instruction": self.cfg.instruction}
         if self.renderer is not None:
-            obs["head"] = self.render("head")
-            obs["wrist"] = self.render("wrist")
-        return obs
-
-    def observe_moved(self, k: int, offset) -> dict:
-        """The observation with package k moved by `offset` (3,) m; the world is left as it was (a
-        probe of what a policy reads from the images: simulate.follow_gain)."""
-        a, q = self.pkg_qpos[k], self.data.qpos.copy()
-        self.data.qpos[a : a + 3] += offset
-        mujoco.mj_forward(self.model, self.data)
-        obs = self.observe()
-        self.data.qpos[:] = q
-        mujoco.mj_forward(self.model, self.data)
+            obs["head"], obs["wrist"] = self.render("head"), self.render("wrist")
         return obs
 
     def tcp(self) -> tuple[np.ndarray, np.ndarray]:
@@ -520,8 +456,7 @@ class ConveyorWorld:
     def in_basket(self, k: int) -> bool:
         """Package k rests inside the basket walls and is not held."""
         x, y, z = self.package_pos(k)
-        bx, by = self.cfg.basket_pos
-        b = self.cfg.basket_half
+        (bx, by), b = self.cfg.basket_pos, self.cfg.basket_half
         return k != self.held and abs(x - bx) < b and abs(y - by) < b and z < 0.1
 
     def on_table_spot(self, k: int) -> bool:
@@ -546,12 +481,11 @@ class ConveyorWorld:
         """Why the episode has not succeeded (so far): the first that applies of FAILURES."""
         if self.task_done():
             return "success"
-        red_held = 0 in self._ever_held
         if self.in_basket(0):
             return "in basket, arm not home"
         if self.held == 0:
             return "still holding it"
-        if red_held:
+        if 0 in self._ever_held:
             return "dropped"
         if self.events["wrong_picks"]:
             return "wrong package"
@@ -595,15 +529,9 @@ class ConveyorWorld:
         ``{"label", "id", "bbox": [x1, y1, x2, y2] (pixels, clipped), "visible"}``. Boxes are the
         projection of each object's geometry; `visible` is False when nothing of it falls in
         the image (its bbox is then null)."""
-        objects = [
-            ("basket", "basket", self._annotation_geoms["basket"]),
-            ("arm", "arm", self._annotation_geoms["arm"]),
-            ("gripper", "gripper", self._annotation_geoms["gripper"]),
-        ]
-        for k in range(self.n_packages):
-            label = "target_package" if k == 0 else "package"
-            objects.append((label, f"package{k}", self._annotation_geoms[f"package{k}"]))
-        return [self._project_box(label, oid, geoms, camera) for label, oid, geoms in objects]
+        objects = [(name, name) for name in ("basket", "arm", "gripper")]  # (label, id)
+        objects += [("target_package" if k == 0 else "package", f"package{k}") for k in range(self.n_packages)]
+        return [self._project_box(label, oid, self._annotation_geoms[oid], camera) for label, oid in objects]
 
     def _project_box(self, label, oid, geoms, camera) -> dict:
         m, d, S = self.model, self.data, self.cfg.image_size
@@ -649,33 +577,22 @@ def _make_renderer(model, size: int):
     except Exception as err:  # no usable OpenGL context
         raise SimulationError(
             f"MuJoCo cannot render offscreen (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {err}\n"
-            "Install an OpenGL stack: on Debian/Ubuntu `apt-get install libegl1 libgl1-mesa-dri` "
-            "(EGL, the default here) or `apt-get install libosmesa6` and set MUJOCO_GL=osmesa. "
-            "MUJOCO_GL is read when mujoco is first imported: set it in the environment if your "
-            "program imports mujoco before simulate.py."
+            "Install an OpenGL stack: on Debian/Ubuntu `apt-get install libegl1 libgl1-mesa-dri` (EGL, the default "
+            "here) or `apt-get install libosmesa6` and set MUJOCO_GL=osmesa. MUJOCO_GL is read when mujoco is first "
+            "imported: set it in the environment if your program imports mujoco before simulate.py."
         ) from err
 
 
-# ----------------------------------------------------------------------------------------------
-# Inverse kinematics and the scripted teleoperator
-# ----------------------------------------------------------------------------------------------
+# ---- Inverse kinematics and the scripted teleoperator ---------------------------------------------
 
 # The hand points down with the fingers closing across the belt (world x).
 GRASP_ROT = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 HOME_TCP = np.array([0.32, 0.0, 0.42])
 HOME_TOL = 0.06  # m: the arm is home when the gripper is this close to HOME_TCP
 GRASP_TOL = np.array([0.025, 0.03, 0.03])  # m: a closing hand welds a package whose centre is this close (hand frame)
-FAILURES = (
-    "success",
-    "in basket, arm not home",
-    "still holding it",
-    "dropped",
-    "wrong package",
-    "never closed the hand",
-    "missed: off across the belt",
-    "missed: closed too early",
-    "missed: closed too late",
-    "missed: off in height",
+FAILURES = (  # ConveyorWorld.failure's answers in the order it tries them; "policy error": the policy raised
+    *("success", "in basket, arm not home", "still holding it", "dropped", "wrong package", "never closed the hand"),
+    *("missed: off across the belt", "missed: closed too early", "missed: closed too late", "missed: off in height"),
     "policy error",
 )
 GOALS = ("basket", "table", "hover", "home")  # what an episode's operator does: the task's, then the mixture's
@@ -705,9 +622,8 @@ class IK:
             p = d.site_xpos[self.site]
             R = d.site_xmat[self.site].reshape(3, 3)
             e_pos = p_des - p
-            e_rot = 0.5 * (
-                np.cross(R[:, 0], R_des[:, 0]) + np.cross(R[:, 1], R_des[:, 1]) + np.cross(R[:, 2], R_des[:, 2])
-            )
+            c = np.cross(R.T, R_des.T)  # (3, 3): row i is column i of R crossed with column i of R_des
+            e_rot = 0.5 * (c[0] + c[1] + c[2])
             err = np.concatenate([e_pos, e_rot])  # (6,)
             if np.linalg.norm(e_pos) < 1e-4 and np.linalg.norm(e_rot) < 1e-3:
                 break
@@ -748,24 +664,6 @@ class TeleopConfig:
     release_frames: int = 8  # hold the open hand over the basket this long
     return_frames: int = 22  # joint-space return to home takes this many frames
     settle_frames: int = 3  # rest at home before the episode ends
-    fumble_rate: float = 0.0  # share of episodes whose first grasp closes early on purpose, upstream of the
-    #                           package, misses, reopens and grasps again (recovery demonstrations; 0 = never)
-    push_rate: float = 0.0  # share of episodes whose descent to the package is pushed off course once, DART-style:
-    #                         the arm executes a displaced command for a few frames, the recorded action stays the
-    #                         operator's own, so the data shows how to correct back (0 = never)
-    grasp: str = "track"  # GRASPS: "track" follows the package down, leading it by the belt speed; "wait" holds the
-    #                       open hand still just above the package's path, ahead of it, and drops onto it as it
-    #                       passes under (the hand never moves with the belt, so no step depends on its speed);
-    #                       "pursue" follows it down aiming pursue_lead ahead of where it is now, whatever the speed
-    #                       (every step depends only on where hand and package are, as one frame shows them)
-    pick_y: float = -0.05  # "wait": the belt position (m) where the hand waits, unless the package is already near it
-    wait_clearance: float = 0.012  # "wait": fingertips this far above the package tops while waiting (m)
-    drop_lead: float = 0.04  # "wait": drop when the package centre is this close upstream of the hand (m)
-    pursue_lead: float = 0.02  # "pursue": aim this far downstream of the package (m); the hand trails its aim by
-    #                            about v / (gain x control_hz), 1.4-2.6 cm at 0.05-0.09 m/s, so this centres it
-
-
-GRASPS = ("track", "wait", "pursue")  # TeleopConfig.grasp: how the operator takes the package off the belt
 
 
 class Teleoperator:
@@ -776,38 +674,16 @@ class Teleoperator:
         if goal not in GOALS:
             raise ValueError(f"goal must be one of {GOALS}, got {goal!r}")
         self.w, self.cfg, self.goal = world, cfg or TeleopConfig(), goal
-        if self.cfg.grasp not in GRASPS:
-            raise ValueError(f"grasp must be one of {GRASPS}, got {self.cfg.grasp!r}")
         self.rng = np.random.default_rng([seed, 7])
         self.ik = IK(world.model)
         # A human is not a metronome: per-episode pace and pause lengths.
         self.speed = self.cfg.speed * self.rng.uniform(0.85, 1.15)
         self.release_frames = self.cfg.release_frames + int(self.rng.integers(-1, 3))
         self.return_frames = self.cfg.return_frames + int(self.rng.integers(-3, 4))
-        self.q_cmd = HOME_Q.copy()
-        self.jitter = np.zeros(7)
+        self.q_cmd, self.p_cmd, self.jitter = HOME_Q.copy(), HOME_TCP.copy(), np.zeros(7)  # joints, TCP, tremor
         self.phase, self.sub = "WAIT", "wait"
-        self.p_cmd = HOME_TCP.copy()
-        self.counter = 0
-        self.moving = 0  # frames since the hand started moving (for the speed ramp)
-        self.done = False
-        # Recovery demonstrations draw from a generator of their own: with fumble_rate 0 nothing is drawn
-        # and every episode is the same as without the option.
-        self.fumble = None  # upstream offset (m) of the deliberate early closing, or None
-        if self.cfg.fumble_rate > 0:
-            fumble_rng = np.random.default_rng([seed, 11])
-            if fumble_rng.random() < self.cfg.fumble_rate:
-                self.fumble = float(fumble_rng.uniform(0.06, 0.10))
-        # Disturbed demonstrations (DART, Laskey et al. 2017), again from a generator of their own.
-        self.push = None  # (first frame of the descent pushed, frames pushed, TCP offset (3,) in m) or None
-        self.descending = 0  # frames spent in the descent so far
-        if self.cfg.push_rate > 0:
-            push_rng = np.random.default_rng([seed, 19])
-            if push_rng.random() < self.cfg.push_rate:
-                along = push_rng.uniform(0.03, 0.07) * push_rng.choice([-1.0, 1.0])  # along the belt
-                offset = np.array([push_rng.uniform(-0.02, 0.02), along, 0.0])
-                self.push = (int(push_rng.integers(0, 4)), int(push_rng.integers(4, 11)), offset)
-        # The pretraining tasks' own durations, also from a generator of their own (basket: nothing drawn).
+        self.counter, self.moving, self.done = 0, 0, False  # moving: frames since the hand started (speed ramp)
+        # The pretraining tasks' own durations, from a generator of their own (basket: nothing drawn).
         goal_rng = np.random.default_rng([seed, 13])
         self.hover_frames = int(goal_rng.integers(6, 16)) if goal == "hover" else 0  # follow above the package
         self.hold_frames = int(goal_rng.integers(25, 46)) if goal == "home" else 0  # hold home this long
@@ -816,8 +692,7 @@ class Teleoperator:
         self.descend_speed, self.grasp_frames = 0.3, 2  # m/s; frames closed before lifting
         self.release_xy = np.zeros(2)  # release point relative to the basket centre (m)
         self.home_q, self.settle_frames = HOME_Q, self.cfg.settle_frames  # where and how long the return ends
-        self.reaction = 0  # frames between the package becoming actionable and the first motion
-        self.seen = 0  # frames since the package became actionable
+        self.reaction, self.seen = 0, 0  # frames from the package becoming actionable to the first motion; so far
 
     def _move_toward(self, goal, speed=None) -> np.ndarray:
         """One frame of smooth Cartesian motion: a fraction of the remaining distance, capped."""
@@ -831,89 +706,59 @@ class Teleoperator:
         self.p_cmd = self.p_cmd + step
         return self.p_cmd
 
-    def _wait_height(self) -> float:
-        """TCP height over the package centre while waiting ("wait"): the fingertips (FINGERTIP below
-        the TCP) clear the package top by wait_clearance."""
-        return self.w.cfg.package_half[2] + self.cfg.wait_clearance + FINGERTIP
-
     def _ik(self, p):
         self.q_cmd = self.ik.solve(self.q_cmd, p, GRASP_ROT, rest=HOME_Q)
 
-    def take_over(self) -> bool:
-        """Continue the episode from wherever another controller (a trained policy) left the arm
-        and hand: DAgger's expert (Ross et al. 2011; dagger.py). The commands restart from the
-        arm's actual joints; holding the red package, the operator lifts and carries it on;
-        otherwise it opens the hand (letting go of a wrong package) and approaches the red one
-        again. False, with nothing changed, where no demonstration can start: the red package
-        is not actionable yet, or no longer on the belt and not in the hand."""
-        w = self.w
-        red = w.package_pos(0)
-        on_belt = abs(red[0] - w.cfg.belt_x) < w.cfg.belt_half_width and red[2] > w.cfg.belt_top and red[1] < 1.0
-        if w.held != 0 and not (on_belt and red[1] >= w.cfg.actionable_y):
-            return False
-        self.q_cmd = w.data.qpos[w.arm_qpos].astype(np.float64).copy()
-        self.p_cmd = self.ik.fk(self.q_cmd)[0]
-        self.moving, self.counter, self.fumble, self.push = 0, 0, None, None
-        self.phase, self.sub = "ACT", "lift" if w.held == 0 else "approach"
-        return True
-
-    def executed(self, action: np.ndarray) -> np.ndarray:
-        """The command the arm executes for the operator's `action` (8,): the action itself, except
-        while a push (TeleopConfig.push_rate) displaces the TCP target of the descent; the dataset
-        records `action`, the operator's own command, so a pushed frame shows the correction back."""
-        if self.push is None or self.sub != "descend" or self.fumble is not None:
-            return action
-        start, frames, offset = self.push
-        self.descending += 1
-        if not start < self.descending <= start + frames:
-            return action
-        q = self.ik.solve(self.q_cmd, self.p_cmd + offset, GRASP_ROT, rest=HOME_Q)
-        return np.append(q, action[7]).astype(np.float32)
-
     def act(self) -> tuple[np.ndarray, str]:
         """The next action (8,) and the phase the operator is in while sending it."""
-        w, cfg = self.w, self.cfg
+        if self.sub == "wait":
+            q = self._wait()
+            if q is not None:
+                return np.append(q, 0.0).astype(np.float32), "WAIT"
+        hand = self._reach_and_carry()
+        if self.sub == "return":
+            # 4. RETURN_HOME: minimum-jerk joint interpolation back to the home pose.
+            self.counter += 1
+            s = min(self.counter / self.return_frames, 1.0)
+            s = 10 * s**3 - 15 * s**4 + 6 * s**5
+            self.q_cmd = self.q_start + s * (self.home_q - self.q_start)
+            if self.counter >= self.return_frames + self.settle_frames:
+                self.done = True
+        return np.append(self.q_cmd, hand).astype(np.float32), self.phase
+
+    def _wait(self) -> np.ndarray | None:
+        """1. WAIT: hold home with tremor until the red package is actionable. Returns the joints held
+        this frame, or None once the operator starts to move (ACT from this frame on)."""
+        w = self.w
+        self.jitter = 0.85 * self.jitter + self.rng.normal(0, self.cfg.jitter * np.sqrt(1 - 0.85**2), 7)
+        q = HOME_Q + self.jitter
+        if self.goal == "home":  # "stay at the home position": hold it, then the episode ends
+            self.counter += 1
+            self.done = self.counter >= self.hold_frames
+            return q
+        self.seen += w.package_pos(0)[1] >= w.cfg.actionable_y
+        if self.seen <= self.reaction:
+            return q
+        self.phase, self.sub = "ACT", "approach"
+        self.q_cmd = q.copy()
+        self.p_cmd = self.ik.fk(q)[0]
+        return None
+
+    def _reach_and_carry(self) -> float:
+        """2. ACT and 3. RELEASE, one frame of the sub-step `self.sub` (approach, hover, descend,
+        grasp, lift, transport, release): moves the commanded joints on; returns the hand command."""
+        w = self.w
         v = w.episode.belt_speed
         red = w.package_pos(0)
         hand = 0.0
         dt = 1.0 / w.cfg.control_hz
-        pursue = cfg.grasp == "pursue"  # no step reads the belt speed v
-        follow = cfg.pursue_lead if pursue else v * 2 * dt  # the descending hand aims this far downstream (m)
-        if self.sub == "wait":
-            # 1. WAIT: hold home with tremor until the red package is actionable.
-            self.jitter = 0.85 * self.jitter + self.rng.normal(0, cfg.jitter * np.sqrt(1 - 0.85**2), 7)
-            q = HOME_Q + self.jitter
-            if self.goal == "home":  # "stay at the home position": hold it, then the episode ends
-                self.counter += 1
-                self.done = self.counter >= self.hold_frames
-                return np.append(q, 0.0).astype(np.float32), "WAIT"
-            self.seen += red[1] >= w.cfg.actionable_y
-            if self.seen > self.reaction:
-                self.phase, self.sub = "ACT", "approach"
-                self.q_cmd = q.copy()
-                self.p_cmd = self.ik.fk(q)[0]
-            else:
-                return np.append(q, 0.0).astype(np.float32), "WAIT"
-        if self.sub == "approach" and cfg.grasp == "wait" and self.goal != "hover":
-            # 2. ACT ("wait"): to a point on the package's path ahead of it, fingertips just above the package tops
-            y = max(cfg.pick_y, red[1] + 0.12)  # a package already near the spot: a spot further on
-            goal = np.array([red[0], y, red[2] + self._wait_height()])
-            self._ik(self._move_toward(goal))
-            err = np.abs(goal - self.p_cmd)
-            if max(err[0], err[2]) < 0.01 and err[1] < 0.02:
-                self.sub = "hold"
-        elif self.sub == "hold":
-            # hold still over the path; drop once the package is about to pass under the fingers
-            self._ik(self._move_toward(np.array([red[0], self.p_cmd[1], red[2] + self._wait_height()])))
-            if self.p_cmd[1] - red[1] < cfg.drop_lead:
-                self.sub = "descend"
-        elif self.sub == "approach":
-            # 2. ACT: intercept above the moving package, leading it by the remaining travel time ("track"), or
-            # chase the point just ahead of where it is now ("pursue": the hand catches up, no speed needed).
+        follow = v * 2 * dt  # the descending hand aims this far downstream (m)
+        if self.sub == "approach":
+            # intercept above the moving package, leading it by the remaining travel time
             dist = np.linalg.norm(red[:2] - self.p_cmd[:2])
-            lead = cfg.pursue_lead if pursue else v * (0.3 + dist / self.speed)  # along the belt (m)
+            lead = v * (0.3 + dist / self.speed)  # along the belt (m)
             self._ik(self._move_toward(red + [0, lead, self.hover]))
-            aligned = red + [0, cfg.pursue_lead if pursue else v * 0.3, self.hover]
+            aligned = red + [0, v * 0.3, self.hover]
             if np.linalg.norm(aligned - self.p_cmd) < 0.02:  # above the package: descend
                 self.sub, self.counter = ("hover", 0) if self.goal == "hover" else ("descend", self.counter)
         elif self.sub == "hover":
@@ -923,32 +768,14 @@ class Teleoperator:
             if self.counter >= self.hover_frames:
                 self.phase, self.sub, self.counter = "RETURN_HOME", "return", 0
                 self.q_start = self.q_cmd.copy()
-        elif self.sub == "descend" and self.fumble is not None:
-            # a deliberate miss: close ahead of the package, where it has not arrived yet
-            goal = red + [0, self.fumble, 0]
-            self._ik(self._move_toward(goal, speed=0.3))
-            if abs(w.tcp()[0][2] - red[2]) < 0.012:
-                self.sub, self.counter = "fumble", 0
-        elif self.sub == "fumble":
-            hand = 1.0  # closed on nothing; lift clear of the package, then open and approach again
-            self._ik(self._move_toward(self.p_cmd + [0, 0, 0.08]))
-            self.counter += 1
-            if w.held == 0:
-                self.sub, self.fumble = "lift", None
-            elif self.counter >= 4:
-                self.sub, self.fumble, hand = "approach", None, 0.0
         elif self.sub == "descend":
-            goal = red + [0, follow, 0]
-            if cfg.grasp == "wait":  # straight down where the hand waited; follow only a package already past it
-                goal = np.array([red[0], max(self.p_cmd[1], red[1] + 0.01), red[2]])
-            self._ik(self._move_toward(goal, speed=self.descend_speed))
+            self._ik(self._move_toward(red + [0, follow, 0], speed=self.descend_speed))
             tcp = w.tcp()[0]
             if abs(tcp[2] - red[2]) < 0.012 and np.linalg.norm(tcp[:2] - red[:2]) < 0.015:
                 self.sub, self.counter = "grasp", 0
         elif self.sub == "grasp":
             hand = 1.0
-            goal = self.p_cmd if cfg.grasp == "wait" else red + [0, follow, 0]
-            self._ik(self._move_toward(goal, speed=self.descend_speed))
+            self._ik(self._move_toward(red + [0, follow, 0], speed=self.descend_speed))
             self.counter += 1
             if w.held == 0 and self.counter >= self.grasp_frames:
                 self.sub = "lift"
@@ -977,15 +804,7 @@ class Teleoperator:
             if self.counter > self.release_frames:
                 self.phase, self.sub, self.counter = "RETURN_HOME", "return", 0
                 self.q_start = self.q_cmd.copy()
-        if self.sub == "return":
-            # 4. RETURN_HOME: minimum-jerk joint interpolation back to the home pose.
-            self.counter += 1
-            s = min(self.counter / self.return_frames, 1.0)
-            s = 10 * s**3 - 15 * s**4 + 6 * s**5
-            self.q_cmd = self.q_start + s * (self.home_q - self.q_start)
-            if self.counter >= self.return_frames + self.settle_frames:
-                self.done = True
-        return np.append(self.q_cmd, hand).astype(np.float32), self.phase
+        return hand
 
 
 @dataclass(frozen=True)
@@ -1012,12 +831,11 @@ PAUSABLE = ("approach", "lift", "transport", "return")  # where a human stops mi
 
 
 class HumanTeleoperator(Teleoperator):
-    """An operator model of human teleoperation (README "The operator"): one of STYLES per episode,
-    and per episode its own pace, approach height, grasp and lift timing, carrying height, release
-    point, return time and home pose (within HOME_TOL); within the episode the pace drifts
-    (hesitations), the hand stops at random points mid-motion and paths bow sideways. It reads the
-    same true state and keeps the same phase log as Teleoperator, and draws all of this from a
-    generator of its own, [seed, 17]."""
+    """An operator model of human teleoperation: one of STYLES per episode, and per episode its own
+    pace, approach height, grasp and lift timing, carrying height, release point, return time and
+    home pose (within HOME_TOL); within the episode the pace drifts (hesitations), the hand stops
+    at random points mid-motion and paths bow sideways. It reads the same true state and keeps the
+    same phase log as Teleoperator, and draws all of this from a generator of its own, [seed, 17]."""
 
     def __init__(self, world: ConveyorWorld, seed: int, cfg: TeleopConfig | None = None, goal: str = "basket"):
         super().__init__(world, seed, cfg, goal)
@@ -1032,8 +850,7 @@ class HumanTeleoperator(Teleoperator):
         self.lift_z = rng.uniform(0.27, 0.36)  # carrying height (the basket rim is far below)
         self.carry_drop = rng.uniform(0.02, 0.08)  # how far the hand sinks over the basket before opening
         self.release_xy = rng.uniform(-0.035, 0.035, 2)  # anywhere well inside the basket
-        self.release_frames = int(rng.integers(6, 15))
-        self.return_frames = int(rng.integers(16, 33))
+        self.release_frames, self.return_frames = int(rng.integers(6, 15)), int(rng.integers(16, 33))
         self.settle_frames = int(rng.integers(3, 10))
         off = rng.normal(size=3)
         off *= rng.uniform(0.0, 0.03) / np.linalg.norm(off)  # home held within 3 cm (HOME_TOL 6 cm)
@@ -1067,54 +884,39 @@ class HumanTeleoperator(Teleoperator):
         return action, phase
 
 
-def make_operator(
-    world: ConveyorWorld, seed: int, cfg: TeleopConfig | None = None, goal: str = "basket", operator: str = "human"
-) -> Teleoperator:
+def make_operator(world: ConveyorWorld, seed: int, goal: str = "basket", operator: str = "human") -> Teleoperator:
     """The demonstrations' operator of OPERATORS."""
     if operator not in OPERATORS:
         raise ValueError(f"operator must be one of {OPERATORS}, got {operator!r}")
-    return (HumanTeleoperator if operator == "human" else Teleoperator)(world, seed, cfg, goal)
+    return (HumanTeleoperator if operator == "human" else Teleoperator)(world, seed, goal=goal)
 
 
-# ----------------------------------------------------------------------------------------------
-# A teleoperated episode
-# ----------------------------------------------------------------------------------------------
+# ---- A teleoperated episode -----------------------------------------------------------------------
 
 
 def run_expert_episode(
-    world: ConveyorWorld,
-    seed: int,
-    record: bool = False,
-    frames=None,
-    teleop: TeleopConfig | None = None,
-    goal: str = "basket",
-    operator: str = "human",
+    world: ConveyorWorld, seed: int, record: bool = False, frames=None, goal: str = "basket", operator: str = "human"
 ) -> dict:
     """One teleoperated episode toward `goal` (GOALS; the evaluated task: "basket"). With
     `record`, returns the per-frame observations, actions, teleoperator phases and head-camera
     boxes as well, and per frame whether a red package rests in the basket."""
     obs = world.reset(seed)
-    op = make_operator(world, seed, teleop, goal, operator)
+    op = make_operator(world, seed, goal, operator)
     reds = [k for k in range(world.n_packages) if world.cfg.colors[k] == "red"]
-    rec = {"state": [], "action": [], "head": [], "wrist": [], "phase": [], "boxes": [], "red_in_basket": []}
+    rec = {k: [] for k in ("state", "action", "head", "wrist", "phase", "boxes", "red_in_basket")}
     while not op.done and world.frame < world.cfg.max_frames:
         action, phase = op.act()
         if record:
-            rec["state"].append(obs["state"])
-            rec["action"].append(action)
-            rec["head"].append(obs["head"])
-            rec["wrist"].append(obs["wrist"])
-            rec["phase"].append(PHASES.index(phase))
-            rec["boxes"].append(world.boxes())
-            rec["red_in_basket"].append(any(world.in_basket(k) for k in reds))
+            red_in_basket = any(world.in_basket(k) for k in reds)
+            row = (obs["state"], action, obs["head"], obs["wrist"], PHASES.index(phase), world.boxes(), red_in_basket)
+            for column, value in zip(rec.values(), row):
+                column.append(value)
         if frames is not None:
             frames.append((obs["head"], obs["wrist"], phase))
-        obs = world.step(op.executed(action))
+        obs = world.step(action)
     out = world.outcome()
-    out["success"] = goal_done(world, goal)
-    out["red_in_basket_at_end"] = any(world.in_basket(k) for k in reds)
-    out["seed"] = seed
-    out["belt_speed"] = world.episode.belt_speed
+    out |= {"success": goal_done(world, goal), "red_in_basket_at_end": any(world.in_basket(k) for k in reds)}
+    out |= {"seed": seed, "belt_speed": world.episode.belt_speed}
     if isinstance(op, HumanTeleoperator):
         out["style"] = op.style.name
     if record:
@@ -1133,9 +935,7 @@ def goal_done(world: ConveyorWorld, goal: str) -> bool:
     return bool(world.arm_home() and not world.events["grasps"])
 
 
-# ----------------------------------------------------------------------------------------------
-# The pretraining mixture: instruction-conditioned tasks in this world that are not the task
-# ----------------------------------------------------------------------------------------------
+# ---- The pretraining mixture: instruction-conditioned tasks in this world that are not the task ----
 
 
 @dataclass(frozen=True)
@@ -1166,14 +966,8 @@ class Task:
         """The world of this task: the task's scene with this task's colours, belt and basket."""
         others = [c for c in self.others if c != self.target]
         colors = (self.target, *others, "white", "white", "white")[: ConveyorWorld.MAX_PACKAGES]
-        return WorldConfig(
-            image_size=image_size,
-            belt_speed=self.belt_speed,
-            n_distractors=self.n_distractors,
-            basket_pos=self.basket_pos,
-            colors=colors,
-            instruction=self.instruction,
-        )
+        task = dict(belt_speed=self.belt_speed, n_distractors=self.n_distractors, basket_pos=self.basket_pos)
+        return WorldConfig(image_size=image_size, colors=colors, instruction=self.instruction, **task)
 
 
 # The evaluated task: the red package from the moving belt into the basket, after waiting for it.

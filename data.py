@@ -4,19 +4,17 @@ windows (paper Sec. 2.1, 3.1).
   * generate_dataset        the teleoperator's episodes (conveyor.py; human model or scripted) as a
                             LeRobot v3.0 dataset (lerobot_io.py), with object boxes and the
                             operator's phase log (validation only) as sidecar files
-  * write_dataset           recorded episodes and their sidecars as a dataset (generate_dataset, dagger.py)
+  * write_dataset           recorded episodes and their sidecars as a dataset
   * construct_phase_labels  the four phases from boxes + hand state + joint state + rules
   * preprocess_actions      WAIT jitter removal and the WAIT -> ACT re-anchoring
   * load_demonstrations     any LeRobot dataset, labelled and preprocessed
   * split_episodes, QuantileNormalizer, WindowDataset   the position-aligned training windows
+  * DataFlags               the dataset-key flags every script that reads a dataset shares
 
 Usage:
     python data.py [--preset tiny|default|paper]   # build runs/<preset>/dataset if absent; summary
     python data.py --data PATH [--image-keys K1,K2 --state-key K --action-key K --phase-key K]
     python data.py --preset paper --check-labels   # labels vs the teleoperator's log
-    python data.py --runs runs_recovery --recovery-rate 0.3   # 30% of episodes miss a grasp and recover
-    python data.py --runs runs_push --push-rate 0.5   # half the descents pushed off course (DART-style)
-    python data.py --runs runs_wait --grasp wait      # the operator waits on the package's path instead of following it
     python data.py --mixture                        # the base policy's pretraining mixture: tasks, episodes
     python data.py --operator scripted              # the scripted operator's data, in runs/<preset>-scripted
 """
@@ -35,7 +33,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
-from conveyor import GRASPS, MIXTURE, OPERATORS, PHASES, TASK, ConveyorWorld, Task, TeleopConfig, run_expert_episode
+from conveyor import MIXTURE, OPERATORS, PHASES, TASK, ConveyorWorld, Task, run_expert_episode
+from flags import FlagError, check, opt, parse_config
 from lerobot_io import DatasetError, LeRobotData, LeRobotEpisode, load_lerobot_dataset, write_lerobot_dataset
 from metrics import joint_dims
 
@@ -69,21 +68,16 @@ class DataConfig:
     val_fraction: float = 0.1  # episode-level validation split
     split_seed: int = 0  # fixes which episodes are validation
     workers: int = 2  # processes recording episodes in parallel
-    recovery_rate: float = 0.0  # share of episodes with a deliberate missed grasp and its recovery (0 = none)
-    push_rate: float = 0.0  # share of episodes whose descent is pushed off course once (DART-style; 0 = none)
-    grasp: str = "track"  # how the operator grasps (conveyor.GRASPS): follow the package down, or wait on its path
-    mixture_episodes: int = 180  # episodes of the pretraining mixture (conveyor.MIXTURE), shared out by task.share
+    mixture_episodes: int = 360  # episodes of the pretraining mixture (conveyor.MIXTURE), shared out by task.share
     operator: str = "human"  # who demonstrates (conveyor.OPERATORS): the human operator model, or "scripted"
 
 
 PRESETS = {
     "tiny": DataConfig(episodes=6, mixture_episodes=10),  # tests: seconds (one episode per mixture task)
-    "default": DataConfig(episodes=100, mixture_episodes=360),  # the main job; the released base was pretrained on 360
+    "default": DataConfig(),  # the main job
     "paper": DataConfig(episodes=325, mixture_episodes=1000),  # the paper's scale: 325 episodes, ~40k frames
 }
-MIXTURE_SEED = (
-    1_000_000  # mixture task k records from world seeds MIXTURE_SEED + 10,000 k + i (disjoint from all others)
-)
+MIXTURE_SEED = 1_000_000  # mixture task k records from world seeds MIXTURE_SEED + 10,000 k + i (disjoint from all)
 
 
 def mixture_plan(cfg: DataConfig) -> list[tuple[Task, int, int]]:
@@ -100,14 +94,13 @@ def preset_folder(runs: str | Path, preset: str, operator: str = "human") -> Pat
 
 
 def dataset_operator(root: str | Path) -> str | None:
-    """The operator that recorded a dataset made by data.py (annotations/episodes.jsonl), else None;
-    a dataset recorded before the operator was written down is the scripted operator's."""
+    """The operator that recorded a dataset made by data.py (annotations/episodes.jsonl), else None."""
     file = Path(root) / EPISODES_FILE
     if not file.is_file():
         return None
     with open(file) as f:
         first = f.readline()
-    return json.loads(first).get("operator", "scripted") if first.strip() else None
+    return json.loads(first).get("operator") if first.strip() else None
 
 
 # ---- Generation: the teleoperator's episodes as a LeRobot dataset ---------------------------
@@ -115,29 +108,23 @@ def dataset_operator(root: str | Path) -> str | None:
 
 def _record(args) -> dict | None:
     """Worker: one teleoperated episode of `task` at world seed `seed` (None if the operator failed)."""
-    seed, image_size, teleop, task, operator = args
+    seed, image_size, task, operator = args
     key = (image_size, task)
     world = _WORLDS.get(key) or _WORLDS.setdefault(key, ConveyorWorld(task.world_config(image_size)))
-    r = run_expert_episode(world, seed, record=True, teleop=teleop, goal=task.goal, operator=operator)
+    r = run_expert_episode(world, seed, record=True, goal=task.goal, operator=operator)
     if not r["success"]:
         return None
     rec = r["record"]
     # who demonstrated (and in which style); the mixture's episodes also say which task they are and
     # whether a red package was ever in the basket
-    extra = {"operator": operator, **({"style": r["style"]} if "style" in r else {})}
+    meta = {"operator": operator, **({"style": r["style"]} if "style" in r else {})}
     if task != TASK:
-        extra |= {"task": task.name, "red_in_basket_frames": int(rec["red_in_basket"].sum())}
-    return recorded_episode(rec, seed, r["belt_speed"], extra, task.instruction)
-
-
-def recorded_episode(rec: dict, seed: int, belt_speed: float, meta: dict, instruction: str) -> dict:
-    """An episode's record (run_expert_episode's "record": state, action, head, wrist, boxes, phase)
-    as the dict that sidecars() splits into LeRobot columns and sidecar entries."""
-    return {
+        meta |= {"task": task.name, "red_in_basket_frames": int(rec["red_in_basket"].sum())}
+    return {  # the LeRobot columns, and what sidecars() takes out for the sidecar files
         "seed": seed,
-        "belt_speed": belt_speed,
+        "belt_speed": r["belt_speed"],
         "meta": meta,
-        "task": instruction,
+        "task": task.instruction,
         "observation.state": rec["state"],
         "action": rec["action"],
         "observation.images.head": rec["head"],
@@ -166,8 +153,6 @@ def generate_dataset(
         raise DatasetError(f"refusing to overwrite {root}: it exists (pass --overwrite to replace it)")
     if cfg.operator not in OPERATORS:
         raise DatasetError(f"operator must be one of {OPERATORS}, got {cfg.operator!r}")
-    if cfg.grasp not in GRASPS:
-        raise DatasetError(f"grasp must be one of {GRASPS}, got {cfg.grasp!r}")
     plan = mixture_plan(cfg) if mixture else [(TASK, cfg.episodes, cfg.seed)]
     total = sum(n for _, n, _ in plan)
     boxes, phases, meta = [], [], []
@@ -176,14 +161,13 @@ def generate_dataset(
         # "spawn": a forked child would inherit the parent's OpenGL context and threads, and can hang.
         ctx = mp.get_context("spawn")
         bar = tqdm(total=total, desc="recording episodes", unit="ep", disable=not progress)
-        teleop = TeleopConfig(fumble_rate=cfg.recovery_rate, push_rate=cfg.push_rate, grasp=cfg.grasp)
         with ctx.Pool(max(1, cfg.workers)) as pool:
             for task, n, seed0 in plan:
                 kept, seed = 0, seed0
                 while kept < n and seed < seed0 + 10 * n + 10:  # rounds of the seeds still needed, in order
                     need = n - kept
                     jobs = range(seed, seed + need)
-                    args = [(s, cfg.image_size, teleop, task, cfg.operator) for s in jobs]
+                    args = [(s, cfg.image_size, task, cfg.operator) for s in jobs]
                     seed += need
                     for ep in pool.imap(_record, args, chunksize=1):  # ordered: same dataset every run
                         if ep is None:
@@ -210,9 +194,9 @@ def sidecars(ep: dict, boxes: list, phases: list, meta: list) -> dict:
 
 def write_dataset(root: Path, episodes, image_storage: str, boxes: list, phases: list, meta: list) -> Path:
     """Write `episodes` (the LeRobot columns of each, streamed) as a LeRobot v3.0 dataset at `root`
-    with its sidecars: `boxes` (per-frame records), `phases` (per episode the operator's log, -1
-    where no operator acted) and `meta` (per episode), which the stream fills as it goes. Built in a
-    staging folder and renamed into place only when complete, replacing `root`."""
+    with its sidecars: `boxes` (per-frame records), `phases` (per episode the operator's log) and
+    `meta` (per episode), which the stream fills as it goes. Built in a staging folder and renamed
+    into place only when complete, replacing `root`."""
     staging = root.with_name(f".{root.name}.staging")
     shutil.rmtree(staging, ignore_errors=True)
     try:
@@ -220,20 +204,13 @@ def write_dataset(root: Path, episodes, image_storage: str, boxes: list, phases:
     except DatasetError:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    ann = staging / "annotations"
-    ann.mkdir()
-    with open(staging / BOXES_FILE, "w") as f:
-        for rec in boxes:
-            f.write(json.dumps(rec) + "\n")
+    (staging / "annotations").mkdir()
+    (staging / BOXES_FILE).write_text("".join(json.dumps(rec) + "\n" for rec in boxes))
     (staging / EPISODES_FILE).write_text("".join(json.dumps(m) + "\n" for m in meta))
     ep_col = np.concatenate([np.full(len(p), i) for i, p in enumerate(phases)])
     fr_col = np.concatenate([np.arange(len(p)) for p in phases])
-    pq.write_table(
-        pa.table(
-            {"episode_index": ep_col, "frame_index": fr_col, "teleop_phase": np.concatenate(phases).astype(np.int64)}
-        ),
-        staging / PHASE_LOG_FILE,
-    )
+    log = {"episode_index": ep_col, "frame_index": fr_col, "teleop_phase": np.concatenate(phases).astype(np.int64)}
+    pq.write_table(pa.table(log), staging / PHASE_LOG_FILE)
     if root.exists():
         shutil.rmtree(root)
     staging.rename(root)
@@ -244,18 +221,26 @@ def read_boxes(root: str | Path) -> dict[tuple[int, int], list[dict]]:
     """The box sidecar: (episode_index, frame_index) -> objects [{label, id, bbox, visible}]."""
     path = Path(root) / BOXES_FILE
     if not path.is_file():
-        raise DatasetError(
-            f"{path} not found: phase labels need per-frame object boxes there "
-            f"(or pass --phase-key with a per-frame phase column)"
-        )
+        raise DatasetError(f"{path} not found: phase labels need per-frame object boxes there (or --phase-key)")
+    return _read_records(path, "box", lambda r: ((int(r["episode_index"]), int(r["frame_index"])), r["objects"]))
+
+
+def read_episode_meta(root: str | Path) -> dict[int, dict]:
+    """episode_index -> the episode's record in EPISODES_FILE (seed, belt speed, operator, ...);
+    empty for a dataset without the file."""
+    path = Path(root) / EPISODES_FILE
+    return _read_records(path, "episode", lambda r: (int(r["episode_index"]), r)) if path.is_file() else {}
+
+
+def _read_records(path: Path, what: str, entry) -> dict:
+    """A JSON-lines sidecar as a dict of `entry(record) -> (key, value)`; a malformed line is named."""
     out = {}
-    with open(path) as f:
-        for n, line in enumerate(f, 1):
-            try:
-                rec = json.loads(line)
-                out[(int(rec["episode_index"]), int(rec["frame_index"]))] = rec["objects"]
-            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
-                raise DatasetError(f"{path}, line {n}: malformed box record ({err})") from None
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            key, value = entry(json.loads(line))
+            out[key] = value
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+            raise DatasetError(f"{path}, line {n}: malformed {what} record ({err})") from None
     return out
 
 
@@ -269,6 +254,14 @@ def read_phase_log(root: str | Path) -> dict[int, np.ndarray]:
     for e, f, p in zip(t["episode_index"], t["frame_index"], t["teleop_phase"]):
         out.setdefault(e, []).append((f, p))
     return {e: np.array([p for _, p in sorted(v)], np.int64) for e, v in out.items()}
+
+
+def episode_boxes(boxes: dict, root: str | Path, ep: LeRobotEpisode) -> list[list[dict]]:
+    """The objects of every frame of `ep` in the box sidecar `boxes` (read_boxes); a missing frame is named."""
+    missing = [t for t in range(len(ep)) if (ep.episode_index, t) not in boxes]
+    if missing:
+        raise DatasetError(f"{Path(root) / BOXES_FILE}: no boxes for episode {ep.episode_index}, frame {missing[0]}")
+    return [boxes[(ep.episode_index, t)] for t in range(len(ep))]
 
 
 # ---- Phase labels (Sec. 3.1): boxes + hand state + joint state + temporal rules -------------
@@ -289,10 +282,8 @@ class LabelRules:
 
 
 def _visible_box(objects: list[dict], label: str):
-    for o in objects:
-        if o.get("label") == label and o.get("visible") and o.get("bbox") is not None:
-            return o["bbox"]
-    return None
+    found = (o["bbox"] for o in objects if o.get("label") == label and o.get("visible") and o.get("bbox") is not None)
+    return next(found, None)
 
 
 def _overlap(a, b) -> bool:
@@ -410,10 +401,7 @@ def box_token_masks(root: str | Path, demos: Demonstrations, grid: int, labels=B
     out = []
     for ep in demos.episodes:
         masks = np.zeros((len(ep), grid, grid), bool)
-        for t in range(len(ep)):
-            objects = boxes.get((ep.episode_index, t))
-            if objects is None:
-                raise DatasetError(f"{Path(root) / BOXES_FILE}: no boxes for episode {ep.episode_index}, frame {t}")
+        for t, objects in enumerate(episode_boxes(boxes, root, ep)):
             for o in objects:
                 if o.get("label") in labels and o.get("visible") and o.get("bbox") is not None:
                     x1, y1, x2, y2 = (np.asarray(o["bbox"], float) * scale) + [left, top, left, top]
@@ -507,6 +495,32 @@ class DataKeys:
         return cls(**{**d, "image_keys": tuple(d["image_keys"])})
 
 
+@dataclass
+class DataFlags:
+    """The dataset-key flags of every script that reads a dataset: which features it reads, and how.
+    '' (0) = the default, DataKeys'; a stage takes what its split.json recorded before the default."""
+
+    image_keys: str = opt("", "head,wrist camera features (default observation.images.head,observation.images.wrist)")
+    state_key: str = opt("", "robot-state feature (default observation.state)")
+    action_key: str = opt("", "action feature (default action)")
+    phase_key: str = opt("", "a per-frame phase column (default: labels constructed from annotations/boxes.jsonl)")
+    phase_names: str = opt("", "value:PHASE pairs mapping the phase column's values, e.g. reach:ACT,drop:RELEASE")
+    hand_dim: str = opt("", "action dimension of the binary hand command: last (default), none, or an index")
+    image_size: int = opt(0, "model input side, images resized with padding (0 = as stored if square, else preset's)")
+
+
+def given_keys(cfg) -> dict:
+    """The DataFlags fields that `cfg` sets (not '' or 0), as DataKeys values: the image keys split at
+    the commas, the hand dimension parsed (parse_hand_dim)."""
+    given = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(DataFlags)}
+    given = {f: v for f, v in given.items() if v}
+    if "image_keys" in given:
+        given["image_keys"] = tuple(given["image_keys"].split(","))
+    if "hand_dim" in given:
+        given["hand_dim"] = parse_hand_dim(given["hand_dim"])
+    return given
+
+
 def parse_hand_dim(text: str) -> int | None:
     """--hand-dim: 'last' (the default), 'none', or an action dimension (negative counts from the end)."""
     if text in ("last", ""):
@@ -566,8 +580,6 @@ class Demonstrations:
     label_status: list[str]  # per episode: "ok", a rule's note, or the phase column used
     image_keys: tuple
     keys: DataKeys = DataKeys()
-    train_from: list[int] | None = None  # per episode the first frame a window may start at (None: 0 for all):
-    #                                      a takeover episode (dagger.py) trains only on the operator's frames
 
     @property
     def episodes(self) -> list[LeRobotEpisode]:
@@ -578,27 +590,24 @@ class Demonstrations:
         return self.data.fps
 
 
-NO_LABELS = (
-    "phase labels need a per-frame phase column (--phase-key) or per-frame object boxes in "
-    f"{BOXES_FILE} (its format: README, 'Train PhasePlan on your robot's data')"
-)
+NO_LABELS = f"phase labels need a per-frame phase column (--phase-key) or boxes in {BOXES_FILE} (docs/own_data.md)"
+
+
+def resize_cameras(data: LeRobotData, size: int) -> LeRobotData:
+    """Every camera of every episode resized with padding to size x size (resize_with_pad); 0: as stored."""
+    for ep in data.episodes if size else []:
+        for k in ep.images:
+            ep.images[k] = resize_with_pad(ep.images[k], size)  # (T, S, S, 3)
+    return data
 
 
 def load_demonstrations(
-    root: str | Path,
-    image_keys=IMAGE_KEYS,
-    state_key="observation.state",
-    action_key="action",
-    phase_key: str | None = None,
-    rules: LabelRules = LabelRules(),
-    n_phases: int = len(PHASES),
-    keys: DataKeys | None = None,
+    root: str | Path, keys: DataKeys = DataKeys(), rules: LabelRules = LabelRules(), n_phases: int = len(PHASES)
 ) -> Demonstrations:
     """Load any LeRobot dataset and attach phase labels and processed actions. Labels come from
-    the `phase_key` column when given (mapped by `keys.phase_names`), otherwise from the box
+    the `keys.phase_key` column when given (mapped by `keys.phase_names`), otherwise from the box
     sidecar (construct_phase_labels). With `keys.image_size`, every camera is resized with
     padding to that square side. The re-anchoring blend lasts 0.5 s at the dataset's fps."""
-    keys = keys or DataKeys(tuple(image_keys), state_key, action_key, phase_key or "")
     data = load_lerobot_dataset(root, tuple(keys.image_keys), keys.state_key, keys.action_key, keys.phase_key or None)
     d_a = {ep.action.shape[1] for ep in data.episodes}
     if keys.hand_dim is not None and d_a and not -min(d_a) <= keys.hand_dim < min(d_a):
@@ -609,9 +618,7 @@ def load_demonstrations(
                 f"{root}: episode {ep.episode_index}: {keys.state_key} has width {ep.state.shape[1]}; "
                 f"label construction needs 7 joints + hand state (or pass --phase-key)"
             )
-        if keys.image_size:
-            for k in ep.images:
-                ep.images[k] = resize_with_pad(ep.images[k], keys.image_size)  # (T, S, S, 3)
+    resize_cameras(data, keys.image_size)
     labels, status = [], []
     if keys.phase_key:
         mapping = phase_index_map(data.episodes[0].phase if data.episodes else [], keys.phase_names)
@@ -629,37 +636,12 @@ def load_demonstrations(
             raise DatasetError(f"{root}: {NO_LABELS}")
         boxes = read_boxes(root)
         for ep in data.episodes:
-            frames = []
-            for t in range(len(ep)):
-                if (ep.episode_index, t) not in boxes:
-                    raise DatasetError(f"{Path(root) / BOXES_FILE}: no boxes for episode {ep.episode_index}, frame {t}")
-                frames.append(boxes[(ep.episode_index, t)])
-            lab, st = construct_phase_labels(ep.state, frames, rules)
+            lab, st = construct_phase_labels(ep.state, episode_boxes(boxes, root, ep), rules)
             labels.append(lab)
             status.append(st)
     blend = max(1, round(0.5 * data.fps))  # 5 frames at 10 Hz
     actions = [preprocess_actions(ep.action, lab, blend, keys.hand_dim) for ep, lab in zip(data.episodes, labels)]
-    meta = read_episode_meta(root)
-    train_from = [int(meta.get(ep.episode_index, {}).get("takeover_frame", 0)) for ep in data.episodes]
-    return Demonstrations(data, labels, actions, status, tuple(keys.image_keys), keys, train_from)
-
-
-def read_episode_meta(root: str | Path) -> dict[int, dict]:
-    """episode_index -> the episode's record in EPISODES_FILE (seed, belt speed, operator, and for a
-    takeover episode of dagger.py its takeover_frame); empty for a dataset without the file."""
-    path = Path(root) / EPISODES_FILE
-    if not path.is_file():
-        return {}
-    out = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        try:
-            rec = json.loads(line)
-            out[int(rec["episode_index"])] = rec
-            if int(rec.get("takeover_frame", 0)) < 0:
-                raise ValueError(f"takeover_frame {rec['takeover_frame']} < 0")
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
-            raise DatasetError(f"{path}, line {n}: malformed episode record ({err})") from None
-    return out
+    return Demonstrations(data, labels, actions, status, tuple(keys.image_keys), keys)
 
 
 def load_unlabelled(root: str | Path, keys: DataKeys = DataKeys()) -> Demonstrations:
@@ -667,23 +649,18 @@ def load_unlabelled(root: str | Path, keys: DataKeys = DataKeys()) -> Demonstrat
     column): the recorded actions as they are (the task's preprocessing needs phases) and label
     -1 on every frame. Enough for the base policy's L_flow, which reads no phase."""
     raw = load_lerobot_dataset(root, tuple(keys.image_keys), keys.state_key, keys.action_key)
-    for ep in raw.episodes:
-        if keys.image_size:
-            for k in ep.images:
-                ep.images[k] = resize_with_pad(ep.images[k], keys.image_size)  # (T, S, S, 3)
+    resize_cameras(raw, keys.image_size)
     labels = [np.full(len(ep), -1, np.int64) for ep in raw.episodes]  # -1: no phase
-    return Demonstrations(
-        raw, labels, [ep.action for ep in raw.episodes], ["no labels"] * len(labels), tuple(keys.image_keys), keys
-    )
+    actions, status = [ep.action for ep in raw.episodes], ["no labels"] * len(labels)
+    return Demonstrations(raw, labels, actions, status, tuple(keys.image_keys), keys)
 
 
 def phase_position_counts(demos: Demonstrations, episodes: list[int], H: int, K: int) -> np.ndarray:
     """(K,) how many valid positions of the training windows carry each phase label: frame j of an
-    episode is position h of the windows t = j - h + 1 >= 0 (>= train_from), so it counts min(j, H - 1) + 1 times."""
+    episode is position h of the windows t = j - h + 1 >= 0, so it counts min(j, H - 1) + 1 times."""
     counts = np.zeros(K, np.int64)
     for i in episodes:
-        t0 = demos.train_from[i] if demos.train_from else 0  # windows start at t0 or later (window_index)
-        lab = demos.labels[i][t0:]
+        lab = demos.labels[i]
         np.add.at(counts, lab, np.minimum(np.arange(len(lab)), H - 1) + 1)
     return counts
 
@@ -699,34 +676,21 @@ def split_episodes(n_episodes: int, val_fraction: float = 0.1, seed: int = 0) ->
 # ---- Windows, normalization and the torch Dataset (Sec. 2.1) --------------------------------
 
 
-def relative_pairs(action: np.ndarray, state: np.ndarray, dims, H: int) -> np.ndarray:
-    """a_{t+h}[dims] - s_t[dims] for every frame t and step h < H with t + h in the episode:
-    what a chunk of delta actions holds (ModelConfig.actions "delta"). (N, len(dims))."""
-    dims = list(dims)
-    return np.concatenate([action[h:, dims] - state[: len(state) - h, dims] for h in range(min(H, len(action)))])
-
-
 @dataclass
 class QuantileNormalizer:
-    """pi0.5's quantile normalization: x -> (x - q01) / (q99 - q01 + 1e-6) * 2 - 1. With `delta`,
-    those action dimensions are relative to the state's same dimension at t (openpi's DeltaActions:
-    a_{t+h} - s_t, the hand command absolute), and their quantiles are the relative values'."""
+    """pi0.5's quantile normalization of state and actions, per dimension:
+    x -> (x - q01) / (q99 - q01 + 1e-6) * 2 - 1, the quantiles over the training episodes' frames."""
 
     q01: dict[str, np.ndarray]
     q99: dict[str, np.ndarray]
-    delta: tuple = ()  # action dimensions predicted relative to the state (ModelConfig.actions "delta")
 
     @classmethod
-    def fit(cls, demos: Demonstrations, episodes: list[int], delta=(), H: int = 16) -> "QuantileNormalizer":
+    def fit(cls, demos: Demonstrations, episodes: list[int]) -> "QuantileNormalizer":
         state = np.concatenate([demos.episodes[i].state for i in episodes])  # (N, d_s)
         action = np.concatenate([demos.actions[i] for i in episodes])  # (N, d_a)
         q01 = {"state": np.quantile(state, 0.01, 0), "action": np.quantile(action, 0.01, 0)}
         q99 = {"state": np.quantile(state, 0.99, 0), "action": np.quantile(action, 0.99, 0)}
-        if delta:  # every (t, h) pair of a chunk: a_{t+h} - s_t
-            pairs = [relative_pairs(demos.actions[i], demos.episodes[i].state, delta, H) for i in episodes]
-            rel, dims = np.concatenate(pairs), list(delta)  # (N', len(delta))
-            q01["action"][dims], q99["action"][dims] = np.quantile(rel, 0.01, 0), np.quantile(rel, 0.99, 0)
-        return cls(q01, q99, tuple(int(j) for j in delta))
+        return cls(q01, q99)
 
     def normalize(self, x, key: str):
         return (x - self.q01[key]) / (self.q99[key] - self.q01[key] + 1e-6) * 2 - 1
@@ -734,46 +698,24 @@ class QuantileNormalizer:
     def unnormalize(self, x, key: str):
         return (x + 1) / 2 * (self.q99[key] - self.q01[key] + 1e-6) + self.q01[key]
 
-    def relative(self, actions: np.ndarray, state: np.ndarray) -> np.ndarray:
-        """Recorded actions (..., H, d_a) as the model predicts them, given the state s_t (..., d_s)."""
-        return self._offset(actions, state, -1)
-
-    def absolute(self, actions: np.ndarray, state: np.ndarray) -> np.ndarray:
-        """The model's (unnormalized) actions (..., H, d_a) as joint targets, given s_t (..., d_s)."""
-        return self._offset(actions, state, +1)
-
-    def _offset(self, actions, state, sign):
-        """actions with sign * s_t added on the delta dimensions (a copy); as they are without any."""
-        if not self.delta:
-            return actions
-        dims, out = list(self.delta), np.array(actions)  # a copy, the same dtype
-        out[..., dims] += sign * state[..., None, dims]
-        return out
-
     def to_json(self) -> dict:
-        return {
-            "q01": {k: v.tolist() for k, v in self.q01.items()},
-            "q99": {k: v.tolist() for k, v in self.q99.items()},
-            **({"delta": list(self.delta)} if self.delta else {}),  # absent: absolute actions, as before
-        }
+        return {name: {k: v.tolist() for k, v in q.items()} for name, q in (("q01", self.q01), ("q99", self.q99))}
 
     @classmethod
     def from_json(cls, d: dict) -> "QuantileNormalizer":
         return cls(
             {k: np.asarray(v, np.float32) for k, v in d["q01"].items()},
             {k: np.asarray(v, np.float32) for k, v in d["q99"].items()},
-            tuple(int(j) for j in d.get("delta", ())),
         )
 
 
 def window_index(demos: Demonstrations, episodes: list[int], H: int) -> np.ndarray:
-    """(N, 4) int64 rows (episode position, t, full, cross) for every frame t of `episodes` from
-    the episode's `demos.train_from` on (a takeover episode: the operator's frames only)."""
+    """(N, 4) int64 rows (episode position, t, full, cross) for every frame t of `episodes`."""
     rows = []
     for i in episodes:
         lab = demos.labels[i]
         T = len(lab)
-        for t in range(demos.train_from[i] if demos.train_from else 0, T):
+        for t in range(T):
             z = lab[t : t + H]  # valid positions' labels
             rows.append((i, t, int(t + H <= T), int(len(np.unique(z)) > 1)))
     return np.asarray(rows, np.int64).reshape(-1, 4)
@@ -785,8 +727,7 @@ class WindowDataset:
     head, wrist   (3, S, S) float32 in [-1, 1]
     state         (d_s,) normalized
     actions       (H, d_a) normalized processed actions a_{t+1..t+H} (rows t..t+H-1)
-    actions_raw   (H, d_a) the same, unnormalized (radians; for metrics); with normalizer.delta
-                  those dimensions relative to s_t, a_{t+h} - s_t (a joint error is the same either way)
+    actions_raw   (H, d_a) the same, unnormalized (radians; for metrics)
     phase         (H,) int64 labels z_{t+h}; valid (H,) bool; full, cross () bool
     episode, frame, task_index
     tokens, token_mask   when a `tokenize(text) -> (ids, mask)` function is given
@@ -822,7 +763,7 @@ class WindowDataset:
         T = len(ep)
         rows = np.minimum(np.arange(t, t + H), T - 1)  # (H,) frames t .. t+H-1, padded
         valid = np.arange(t, t + H) < T  # (H,)
-        raw = self.norm.relative(self.demos.actions[i][rows], ep.state[t])  # (H, d_a); as recorded unless delta
+        raw = self.demos.actions[i][rows]  # (H, d_a) as recorded
         item = {
             "state": torch.from_numpy(self.norm.normalize(ep.state[t], "state").astype(np.float32)),
             "actions": torch.from_numpy(self.norm.normalize(raw, "action").astype(np.float32)),
@@ -918,21 +859,16 @@ def _print_summary(s: dict, paper: bool):
     print("phases       " + "  ".join(f"{p} {n:,} ({100 * n / total:.1f}%)" for p, n in s["phase_frames"].items()))
     print("labels       " + ", ".join(f"{k}: {v}" for k, v in s["label_status"].items()))
     for name, w in s["split"].items():
-        print(
-            f"{name:<12} {w['episodes']} episodes, {w['windows']:,} windows (H={s['H']}), "
-            f"{w['full_windows']:,} full, of which {w['full_cross_phase_windows']:,} cross phases"
-        )
+        print(f"{name:<12} {w['episodes']} episodes, {w['windows']:,} windows (H={s['H']}),", end=" ")
+        print(f"{w['full_windows']:,} full, of which {w['full_cross_phase_windows']:,} cross phases")
     print(f"cross-phase  {100 * s['cross_phase_share']:.1f}% of the full windows (paper: 45%)")
     if s["trajectory_spread"]:
         spread = "  ".join(f"{p} {v:.3f}" for p, v in s["trajectory_spread"].items())
         print(f"spread       joint configuration at the same phase progress, std across episodes (rad): {spread}")
     if paper:
-        v = s["split"]["val"]
-        print(
-            f"paper        validation: {PAPER_COUNTS['val_windows']:,} windows, "
-            f"{PAPER_COUNTS['val_cross_windows']:,} cross phases; ours: {v['full_windows']:,} and "
-            f"{v['full_cross_phase_windows']:,}"
-        )
+        v, p = s["split"]["val"], PAPER_COUNTS
+        print(f"paper        validation: {p['val_windows']:,} windows, {p['val_cross_windows']:,}", end=" ")
+        print(f"cross phases; ours: {v['full_windows']:,} and {v['full_cross_phase_windows']:,}")
 
 
 def preprocessing_report(demos: Demonstrations) -> dict:
@@ -950,13 +886,9 @@ def preprocessing_report(demos: Demonstrations) -> dict:
         act = ep.action[lab == ACT, :7]
         if len(act) > 1:
             act_steps.append(float(np.median(np.abs(np.diff(act, axis=0)).max(1))))
-    return {
-        "wait_spread_raw": float(np.mean(out["raw"]["wait_spread"] or [0])),
-        "wait_spread_processed": float(np.mean(out["processed"]["wait_spread"] or [0])),
-        "boundary_step_raw_max": float(np.max(out["raw"]["boundary_step"] or [0])),
-        "boundary_step_processed_max": float(np.max(out["processed"]["boundary_step"] or [0])),
-        "typical_act_step": float(np.median(act_steps or [0])),
-    }
+    report = {f"wait_spread_{name}": float(np.mean(v["wait_spread"] or [0])) for name, v in out.items()}
+    report |= {f"boundary_step_{name}_max": float(np.max(v["boundary_step"] or [0])) for name, v in out.items()}
+    return report | {"typical_act_step": float(np.median(act_steps or [0]))}
 
 
 def mixture_summary(root: Path, cfg: DataConfig, overwrite: bool = False) -> dict:
@@ -978,162 +910,90 @@ def mixture_summary(root: Path, cfg: DataConfig, overwrite: bool = False) -> dic
     return {"root": str(root), "episodes": len(raw.episodes), "frames": raw.num_frames, "tasks": rows}
 
 
-def main(argv=None):
-    import argparse
+@dataclass
+class DataCommand(DataFlags):
+    """data.py's command line: build a preset's dataset (or pretraining mixture) if absent and summarize
+    it, or summarize any LeRobot dataset (--data). The dataset-key flags are DataFlags'."""
 
-    p = argparse.ArgumentParser(
-        description="Build the synthetic demonstration dataset, or summarize any LeRobot dataset."
-    )
-    p.add_argument("--preset", choices=sorted(PRESETS), default="default")
-    p.add_argument(
-        "--data",
-        type=Path,
-        default=None,
-        help="a LeRobot dataset folder to summarize (default: <runs>/<preset>/dataset, built if absent)",
-    )
-    p.add_argument("--runs", type=Path, default=Path("runs"), help="the dataset goes to <runs>/<preset>/dataset")
-    p.add_argument("--episodes", type=int, default=None, help="override the preset's episode count")
-    p.add_argument(
-        "--mixture-episodes",
-        type=int,
-        default=None,
-        help="override the preset's pretraining-mixture episode count (with --mixture; shared out by task.share)",
-    )
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--workers", type=int, default=None)
-    p.add_argument(
-        "--recovery-rate",
-        type=float,
-        default=None,
-        help="share of episodes in which the operator misses its first grasp on purpose and recovers",
-    )
-    p.add_argument(
-        "--push-rate",
-        type=float,
-        default=None,
-        help="share of episodes whose descent to the package is pushed off course once (DART-style)",
-    )
-    p.add_argument(
-        "--grasp",
-        choices=GRASPS,
-        default=None,
-        help="how the operator takes the package: track (default) follows it down, leading it by the belt speed; "
-        "wait holds the open hand on its path ahead of it and drops onto it as it passes under; pursue follows it "
-        "down aiming a fixed 2 cm ahead of where it is now, so that no step needs the belt speed",
-    )
-    p.add_argument(
-        "--mixture",
-        action="store_true",
-        help="build (if absent) and summarize the pretraining mixture <runs>/<preset>/mixture instead",
-    )
-    p.add_argument(
-        "--operator",
-        choices=OPERATORS,
-        default=None,
-        help="who demonstrates: the human operator model (default; <runs>/<preset>) or the scripted one "
-        "(<runs>/<preset>-scripted)",
-    )
-    p.add_argument("--video", action="store_true", help="store cameras as AV1 video instead of PNG")
-    p.add_argument("--overwrite", action="store_true", help="rebuild the dataset even if it exists")
-    p.add_argument("--image-keys", default=",".join(IMAGE_KEYS), help="comma-separated head,wrist camera features")
-    p.add_argument("--state-key", default="observation.state")
-    p.add_argument("--action-key", default="action")
-    p.add_argument("--phase-key", default=None, help="use this per-frame phase column instead of constructing labels")
-    p.add_argument("--phase-names", default="", help="value:PHASE pairs mapping the phase column's values")
-    p.add_argument("--hand-dim", default="last", help="action dimension of the hand command: last, none or an index")
-    p.add_argument(
-        "--check-labels",
-        action="store_true",
-        help="compare the constructed labels with the teleoperator's log and report preprocessing",
-    )
-    args = p.parse_args(argv)
-    for flag, value, least in (
-        ("--episodes", args.episodes, 1),
-        ("--mixture-episodes", args.mixture_episodes, 1),
-        ("--seed", args.seed, 0),
-        ("--workers", args.workers, 1),
-    ):
-        if value is not None and value < least:
-            raise DatasetError(f"{flag} must be >= {least}, got {value}")
-    for flag, rate in (("--recovery-rate", args.recovery_rate), ("--push-rate", args.push_rate)):
-        if rate is not None and not 0 <= rate <= 1:
-            raise DatasetError(f"{flag} must be in [0, 1], got {rate}")
+    preset: str = opt("default", "dataset preset: the episode counts of PRESETS", tuple(PRESETS))
+    data: str = opt("", "a LeRobot dataset folder to summarize ('' = <runs>/<preset>/dataset, built if absent)")
+    runs: str = opt("runs", "the dataset goes to <runs>/<preset>/dataset")
+    episodes: int = opt(DataConfig.episodes, "demonstrations of the task to record")
+    mixture_episodes: int = opt(DataConfig.mixture_episodes, "episodes of the pretraining mixture (with --mixture)")
+    seed: int = opt(DataConfig.seed, "episode i is recorded from world seed seed + i (+ skips)")
+    workers: int = opt(DataConfig.workers, "processes recording episodes")
+    mixture: bool = opt(False, "build (if absent) and summarize the pretraining mixture, <runs>/<preset>/mixture")
+    operator: str = opt("human", "who demonstrates (scripted: its data in <runs>/<preset>-scripted)", OPERATORS)
+    video: bool = opt(False, "store cameras as AV1 video instead of PNG")
+    overwrite: bool = opt(False, "rebuild the dataset even if it exists")
+    check_labels: bool = opt(False, "compare the constructed labels with the teleoperator's log, report preprocessing")
 
-    cfg = dataclasses.replace(
-        PRESETS[args.preset],
-        **{
-            k: v
-            for k, v in (
-                ("episodes", args.episodes),
-                ("mixture_episodes", args.mixture_episodes),
-                ("seed", args.seed),
-                ("workers", args.workers),
-                ("recovery_rate", args.recovery_rate),
-                ("push_rate", args.push_rate),
-                ("grasp", args.grasp),
-                ("operator", args.operator),
-            )
-            if v is not None
-        },
-    )
-    if args.video:
-        cfg = dataclasses.replace(cfg, image_storage="video")
-    folder = preset_folder(args.runs, args.preset, cfg.operator)
-    if args.mixture:
-        return mixture_summary(folder / "mixture", cfg, args.overwrite)
-    root = args.data or folder / "dataset"
-    if args.data is None and (args.overwrite or not (root / "meta" / "info.json").is_file()):
-        print(f"building the {args.preset} dataset ({cfg.episodes} episodes) in {root}")
+
+COUNTS = ("episodes", "mixture_episodes", "seed", "workers")  # what --preset sets of DataCommand
+COMMAND_RULES = {f: (lambda v: v >= 1, ">= 1") for f in ("episodes", "mixture_episodes", "workers")}
+COMMAND_RULES |= {f: (lambda v: v >= 0, ">= 0") for f in ("seed", "image_size")}
+
+
+def main(argv=None) -> dict:
+    """data.py (DataCommand): every flag is checked before anything is written; returns the summary."""
+    presets = {name: {f: getattr(c, f) for f in COUNTS} for name, c in PRESETS.items()}
+    cfg = parse_config(DataCommand, presets, argv, "Build a preset's demonstrations if absent, or summarize a dataset.")
+    check(cfg, COMMAND_RULES)
+    keys = DataKeys(**given_keys(cfg))
+    dcfg = dataclasses.replace(PRESETS[cfg.preset], operator=cfg.operator, **{f: getattr(cfg, f) for f in COUNTS})
+    if cfg.video:
+        dcfg = dataclasses.replace(dcfg, image_storage="video")
+    folder = preset_folder(cfg.runs, cfg.preset, cfg.operator)
+    if cfg.mixture:
+        return mixture_summary(folder / "mixture", dcfg, cfg.overwrite)
+    root = Path(cfg.data) if cfg.data else folder / "dataset"
+    if not cfg.data and (cfg.overwrite or not (root / "meta" / "info.json").is_file()):
+        print(f"building the {cfg.preset} dataset ({dcfg.episodes} episodes) in {root}")
         t0 = time.time()
-        generate_dataset(root, cfg, overwrite=args.overwrite)
+        generate_dataset(root, dcfg, overwrite=cfg.overwrite)
         print(f"built in {time.time() - t0:.1f}s")
-    keys = DataKeys(
-        tuple(args.image_keys.split(",")),
-        args.state_key,
-        args.action_key,
-        args.phase_key or "",
-        args.phase_names,
-        parse_hand_dim(args.hand_dim),
-    )
     try:
         demos, labelled = load_demonstrations(root, keys=keys), True
     except DatasetError as err:
         if NO_LABELS not in str(err):
             raise
         demos, labelled = load_unlabelled(root, keys), False
-    s = summarize(demos, cfg.H, cfg.val_fraction, cfg.split_seed)
-    _print_summary(s, paper=args.preset == "paper" and args.data is None)
+    s = summarize(demos, dcfg.H, dcfg.val_fraction, dcfg.split_seed)
+    _print_summary(s, paper=cfg.preset == "paper" and not cfg.data)
     if not labelled:
-        print(
-            f"no phase labels: pretrain.py, train_planner.py, train_actions.py and evaluate.py need phase labels "
-            f"({NO_LABELS})"
-        )
+        stages = "pretrain.py, train_planner.py, train_actions.py and evaluate.py"
+        print(f"no phase labels: {stages} need phase labels ({NO_LABELS})")
         return s
-    if args.check_labels:
-        log = read_phase_log(root)
-        agreement = label_agreement({ep.episode_index: lab for ep, lab in zip(demos.episodes, demos.labels)}, log)
-        s["label_agreement"] = agreement
-        s["preprocessing"] = pre = preprocessing_report(demos)
-        print(
-            f"labels vs teleoperator log: frame agreement {100 * agreement['frame_agreement']:.2f}%, "
-            f"boundaries within ±{agreement['tolerance_frames']} frame {100 * agreement['boundaries_within_tol']:.2f}% "
-            f"({agreement['boundaries']} boundaries, {agreement['frames']:,} frames)"
-        )
-        print(
-            f"preprocessing: WAIT joint-target spread {pre['wait_spread_raw']:.4f} -> "
-            f"{pre['wait_spread_processed']:.4f} rad; largest WAIT->ACT step {pre['boundary_step_raw_max']:.4f} -> "
-            f"{pre['boundary_step_processed_max']:.4f} rad "
-            f"(typical ACT step {pre['typical_act_step']:.4f} rad)"
-        )
-    out = Path(root) / "summary.json" if args.data is None else None
-    if out is not None:
+    if cfg.check_labels:
+        s |= check_labels(root, demos)
+    if not cfg.data:
+        out = root / "summary.json"
         out.write_text(json.dumps(s, indent=2))
         print(f"wrote {out}")
     return s
 
 
+def check_labels(root: Path, demos: Demonstrations) -> dict:
+    """--check-labels: the constructed labels against the teleoperator's log (label_agreement) and
+    what the preprocessing did (preprocessing_report), printed and returned."""
+    log = read_phase_log(root)
+    agreement = label_agreement({ep.episode_index: lab for ep, lab in zip(demos.episodes, demos.labels)}, log)
+    pre = preprocessing_report(demos)
+    print(
+        f"labels vs teleoperator log: frame agreement {100 * agreement['frame_agreement']:.2f}%, "
+        f"boundaries within ±{agreement['tolerance_frames']} frame {100 * agreement['boundaries_within_tol']:.2f}% "
+        f"({agreement['boundaries']} boundaries, {agreement['frames']:,} frames)"
+    )
+    print(
+        f"preprocessing: WAIT joint-target spread {pre['wait_spread_raw']:.4f} -> {pre['wait_spread_processed']:.4f} "
+        f"rad; largest WAIT->ACT step {pre['boundary_step_raw_max']:.4f} -> {pre['boundary_step_processed_max']:.4f} "
+        f"rad (typical ACT step {pre['typical_act_step']:.4f} rad)"
+    )
+    return {"label_agreement": agreement, "preprocessing": pre}
+
+
 if __name__ == "__main__":
     try:
         main()
-    except DatasetError as err:
+    except (DatasetError, FlagError) as err:
         raise SystemExit(f"error: {err}") from None

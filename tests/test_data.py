@@ -8,6 +8,7 @@ import pytest
 
 import data
 import lerobot_io
+from flags import FlagError
 
 
 @pytest.fixture(scope="module")
@@ -118,40 +119,10 @@ def test_windows_follow_the_index_convention(tiny):
     np.testing.assert_allclose(back, item["actions_raw"].numpy(), atol=1e-5)
 
 
-def test_delta_windows_and_their_quantiles(tiny):
-    """ModelConfig.actions "delta": the arm's dimensions of a window are a_{t+h} - s_t, the hand's
-    as recorded; their quantiles are those of every (t, h) pair, counted here one by one."""
-    demos, eps, arm = data.load_demonstrations(tiny), [0, 1, 2], tuple(range(7))
-    norm = data.QuantileNormalizer.fit(demos, eps, delta=arm)
-    ds = data.WindowDataset(demos, eps, norm, H=16)
-    item, s5 = ds[5], demos.episodes[0].state[5]  # episode 0, frame 5
-    rel = item["actions_raw"].numpy()
-    np.testing.assert_allclose(rel[:, :7] + s5[:7], demos.actions[0][5:21, :7], atol=1e-6)
-    np.testing.assert_array_equal(rel[:, 7], demos.actions[0][5:21, 7])  # the hand command absolute
-    np.testing.assert_allclose(norm.absolute(rel, s5), demos.actions[0][5:21], atol=1e-6)
-    pairs = [
-        demos.actions[i][t + h, j] - demos.episodes[i].state[t, j]
-        for i in eps
-        for t in range(len(demos.actions[i]))
-        for h in range(16)
-        if t + h < len(demos.actions[i])
-        for j in [3]
-    ]
-    assert np.isclose(norm.q01["action"][3], np.quantile(pairs, 0.01)) and np.isclose(
-        norm.q99["action"][3], np.quantile(pairs, 0.99)
-    )
-    plain = data.QuantileNormalizer.fit(demos, eps)
-    np.testing.assert_array_equal(norm.q01["action"][7], plain.q01["action"][7])
-    assert not np.isclose(norm.q01["action"][3], plain.q01["action"][3])
-    back = data.QuantileNormalizer.from_json(json.loads(json.dumps(norm.to_json())))
-    assert back.delta == arm and "delta" not in plain.to_json()  # an absolute normalizer.json is as before
-    assert data.QuantileNormalizer.from_json(plain.to_json()).delta == ()
-
-
 def test_window_index_on_hand_made_labels():
     """(episode, t, full, cross) of every frame, worked by hand for H = 3: cross-phase comes from
     the ground-truth labels of the valid positions only."""
-    demos = SimpleNamespace(labels=[np.array([0, 0, 0, 1, 1, 2]), np.array([3, 3])], train_from=None)
+    demos = SimpleNamespace(labels=[np.array([0, 0, 0, 1, 1, 2]), np.array([3, 3])])
     rows = data.window_index(demos, [0, 1], H=3).tolist()
     assert rows == [
         [0, 0, 1, 0],
@@ -186,6 +157,15 @@ def test_cli_summarizes(tiny, capsys):
     assert s["episodes"] == 4 and "frame agreement" in out and "cross phases" in out
 
 
+def test_dataset_key_flags_set_only_the_keys_they_name():
+    """DataFlags ('' = the default) -> DataKeys values: the cameras split at the comma, the hand parsed."""
+    cfg = data.DataCommand(image_keys="top,wrist", hand_dim="none", image_size=32)
+    assert data.DataKeys(**data.given_keys(cfg)) == data.DataKeys(("top", "wrist"), hand_dim=None, image_size=32)
+    assert data.given_keys(data.DataCommand()) == {}
+    with pytest.raises(FlagError, match="--workers must be >= 1, got 0"):
+        data.main(["--preset", "tiny", "--workers", "0"])
+
+
 def _small_dataset(root, skill=None, T=20):
     ep = {
         "task": "sort",
@@ -202,7 +182,7 @@ def _small_dataset(root, skill=None, T=20):
 def test_phase_column_replaces_label_construction(tmp_path):
     skill = np.r_[np.zeros(5), np.ones(10), 2 * np.ones(2), 3 * np.ones(3)].astype(np.int64)
     root = _small_dataset(tmp_path / "d", skill)
-    demos = data.load_demonstrations(root, phase_key="observation.skill_id")
+    demos = data.load_demonstrations(root, keys=data.DataKeys(phase_key="observation.skill_id"))
     np.testing.assert_array_equal(demos.labels[0], skill)
     assert demos.label_status == ["column observation.skill_id"]
 
@@ -215,7 +195,7 @@ def test_missing_boxes_and_bad_phase_values_are_named(tmp_path):
     bad[7] = 9
     root = _small_dataset(tmp_path / "b", bad)
     with pytest.raises(data.DatasetError, match="episode 0, frame 7"):
-        data.load_demonstrations(root, phase_key="observation.skill_id")
+        data.load_demonstrations(root, keys=data.DataKeys(phase_key="observation.skill_id"))
 
 
 def test_resize_with_pad_keeps_the_aspect_and_centres():

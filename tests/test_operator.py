@@ -77,7 +77,8 @@ def test_unknown_operator_is_refused_before_anything_is_written(world, tmp_path)
 
 
 def test_operator_picks_the_folders_and_a_mismatched_dataset_is_refused(tmp_path):
-    human = SimpleNamespace(runs=str(tmp_path), preset="tiny", operator="human", data="", base_data="mixture")
+    places = dict(runs=str(tmp_path), preset="tiny", data="", base_data="mixture", holdout=False, train_episodes=0)
+    human = SimpleNamespace(**places, operator="human")
     scripted = SimpleNamespace(**{**vars(human), "operator": "scripted"})
     assert trainer.task_dataset(human) == tmp_path / "tiny" / "dataset"
     assert trainer.task_dataset(scripted) == tmp_path / "tiny-scripted" / "dataset"
@@ -91,8 +92,6 @@ def test_operator_picks_the_folders_and_a_mismatched_dataset_is_refused(tmp_path
     with pytest.raises(trainer.StageError, match="recorded by the scripted operator, but --operator is human"):
         trainer.check_operator(human, root)
     trainer.check_operator(SimpleNamespace(**{**vars(human), "operator": "scripted"}), root)  # agrees: no error
-    (root / data.EPISODES_FILE).write_text(json.dumps({"episode_index": 0}) + "\n")  # written before the field
-    assert data.dataset_operator(root) == "scripted"
 
 
 def test_trajectory_spread_is_the_std_across_episodes_at_equal_phase_progress():
