@@ -15,7 +15,6 @@ teleoperator into <runs>/<preset>/mixture (LeRobot v3.0, generated when missing)
 
 Usage:
     python pretrain.py [--preset tiny|default|paper] [--base-data mixture|task] [--steps N] [--resume]
-    python pretrain.py --runs runs_aug --augment openpi             # openpi's image augmentation every step
     torchrun --nproc_per_node=2 pretrain.py --preset tiny          # the same, DistributedDataParallel
 
 Writes <runs>/<preset>/base/ (config.json, weights.pt = E + action expert, metrics.jsonl,
@@ -25,23 +24,30 @@ The run machinery (folders, checkpoints, DDP, the step loop) is in trainer.py.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import hashlib
+import json
+from dataclasses import dataclass, replace
 
 import torch
 
+import data
 import phaseplan as pp
 from trainer import (
+    Data,
+    Dist,
     Run,
     StageConfig,
     base_folder,
+    check_operator,
     cli,
     config_record,
     flow_loss_on,
+    load_once,
     make_windows,
+    mixture_dataset,
     model_config,
     parse_config,
     prepare_data,
-    prepare_mixture,
     setup_device,
     train,
 )
@@ -54,13 +60,31 @@ class PretrainConfig(StageConfig):
     """Base-policy pretraining (stage 0): E + action expert, L_flow, on the mixture or the task's training split."""
 
 
-# default: 16,000 steps on the 360-episode mixture (data.py's default), the released base's (bases/default);
-# before it 8,000 on 180 episodes, and 4,000 before that: each step up lifted the closed loop (README, Results).
+# default: the schedule the released base (bases/default) was pretrained with
 PRESETS = {
     "tiny": dict(steps=8, batch_size=8, warmup=2, log_every=2, eval_every=4, ckpt_every=4),
     "default": dict(steps=16000, batch_size=32, lr=1e-3, warmup=100, eval_every=1000, ckpt_every=500),
     "paper": dict(steps=30000, batch_size=64, lr=3e-4, warmup=1000, log_every=100, eval_every=2000, ckpt_every=2000),
 }
+
+
+def prepare_mixture(cfg, d: Dist) -> Data:
+    """The pretraining mixture (generated when missing): unlabelled, its own episode split and
+    normalizer (kept in the base's config.json, as a pretrained model carries its own)."""
+    dcfg = data.PRESETS[cfg.preset]
+    root = mixture_dataset(cfg)
+    if d.main and not (root / "meta" / "info.json").is_file():
+        n, tasks = dcfg.mixture_episodes, len(data.MIXTURE)
+        print(f"no pretraining mixture in {root}: generating it ({n} episodes of {tasks} tasks)")
+        data.generate_dataset(root, replace(dcfg, operator=cfg.operator), overwrite=True, mixture=True)
+    d.barrier()
+    check_operator(cfg, root)
+    # recorded by data.py: the default features, images as stored
+    demos, fingerprint = load_once(root, data.DataKeys(), data.load_unlabelled)
+    split = data.split_episodes(len(demos.episodes), dcfg.val_fraction, dcfg.split_seed)
+    norm = data.QuantileNormalizer.fit(demos, split["train"])
+    digest = hashlib.sha256(json.dumps(norm.to_json(), sort_keys=True).encode()).hexdigest()
+    return Data(root, demos, split, norm, dcfg, fingerprint, digest)
 
 
 def run_pretraining(cfg: PretrainConfig) -> dict:

@@ -6,17 +6,14 @@ pretrain.py (the base policy), train_planner.py (stage 1) and train_actions.py (
 read as their stage on top of this file; evaluate.py, simulate.py and serve.py load finished
 runs with load_run.
 
-    StageConfig, parse_config, make_config   fields every stage has, presets, command-line flags
+    StageConfig, parse_config                fields every stage has; their flags (flags.py), checked
     setup_device                             --device auto|cpu|cuda; torchrun -> DDP (gloo / NCCL)
     prepare_data, model_config               dataset (generated when missing), split, normalizer
-    prepare_mixture                          the base policy's pretraining mixture (unlabelled)
-    run_root, base_folder, split_of          where runs live: <runs>/<preset> (generalist base),
-                                             <preset>-taskbase (task-fitted base), holdout/ and
-                                             train<N>/ below (the knob sweep, the data study)
+    run_root, base_folder, split_of          where runs live: <runs>/<preset>[-scripted][-taskbase][/holdout|/train<N>]
+    install_released_base                    bases/<preset>, the released base, used instead of pretraining
     Run, load_parent, load_base              run folders, checkpoints, configuration checks
     Windows, make_windows                    batches of windows; E's outputs precomputed once
     train, flow_loss_on                      the step loop; validation flow loss
-    augment_views, WeightEMA                 its options: image augmentation (--augment), averaged weights (--ema)
     load_run                                 a finished run: config, model, normalizer
     cli                                      a stage's main with one-line errors
 
@@ -29,6 +26,7 @@ Usage:
 from __future__ import annotations
 
 import fcntl
+import functools
 import hashlib
 import json
 import math
@@ -36,7 +34,6 @@ import os
 import re
 import shutil
 import time
-from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -59,22 +56,7 @@ class StageError(RuntimeError):
 # ----------------------------------------------------------------------------- configuration
 
 
-@dataclass
-class DataFlags:
-    """Which features of the dataset the stages read; '' = what split.json recorded, else the default."""
-
-    image_keys: str = opt("", "head,wrist camera features (default observation.images.head,observation.images.wrist)")
-    state_key: str = opt("", "robot-state feature (default observation.state)")
-    action_key: str = opt("", "action feature (default action)")
-    phase_key: str = opt("", "a per-frame phase column (default: labels constructed from annotations/boxes.jsonl)")
-    phase_names: str = opt("", "value:PHASE pairs mapping the phase column's values, e.g. reach:ACT,drop:RELEASE")
-    hand_dim: str = opt("", "action dimension of the binary hand command: last (default), none, or an index")
-    image_size: int = opt(
-        0, "model input side; images resized with padding (0 = as stored if square, else the preset's)"
-    )
-
-
-AUGMENTS = ("none", "openpi")  # --augment: none, or openpi's training augmentation (augment_views)
+DataFlags = data.DataFlags  # the dataset-key flags, defined once in data.py
 BASE_DATA = ("mixture", "task")  # what the base policy is pretrained on (--base-data)
 OPERATORS = data.OPERATORS  # who demonstrated the generated data (--operator)
 
@@ -94,35 +76,17 @@ class StageConfig(DataFlags):
     )
     operator: str = opt(
         "human",
-        "who demonstrates in the generated data: the human operator model, or the scripted operator (runs in "
-        "<runs>/<preset>-scripted)",
+        "who demonstrates in generated data: the human model, or scripted (runs in <runs>/<preset>-scripted)",
         OPERATORS,
     )
-    holdout: bool = opt(
-        False, "validate on held-out training episodes, never the reported validation split (the knob sweep)"
-    )
-    train_episodes: int = opt(
-        0, "adapt on only the first N episodes of the training split (0 = all; the adaptation-data study)"
-    )
+    holdout: bool = opt(False, "validate on held-out training episodes, never the reported validation split")
+    train_episodes: int = opt(0, "adapt on only the first N episodes of the training split (0 = all)")
     steps: int = opt(2000, "optimizer steps")
     batch_size: int = opt(32, "windows per step, summed over all processes")
     lr: float = opt(1e-3, "peak learning rate (AdamW)")
     warmup: int = opt(100, "linear warm-up steps, then cosine decay to lr / 10")
     weight_decay: float = opt(1e-4, "AdamW weight decay")
     grad_clip: float = opt(1.0, "gradient-norm clipping")
-    augment: str = opt(
-        "none",
-        "image augmentation of every training batch (fresh draws each step): openpi's pi0 recipe -- the head "
-        "view cropped to 95% at a random place, resized back and rotated by up to 5 degrees, both views "
-        "colour-jittered (brightness 0.3, contrast 0.4, saturation 0.5); needs E run every step (pretraining, "
-        "or --no-cache)",
-        AUGMENTS,
-    )
-    ema: float = opt(
-        0.0,
-        "decay of an exponential moving average of the trained weights, validated and saved as weights.pt "
-        "(0 = off, the last step's weights; openpi trains pi0 with 0.99)",
-    )
     seed: int = opt(0, "seed of the initialisation, the data order and the flow noise")
     log_every: int = opt(50, "steps between metrics.jsonl lines")
     eval_every: int = opt(500, "steps between validation passes")
@@ -133,67 +97,34 @@ class StageConfig(DataFlags):
     overwrite: bool = opt(False, "retrain even if the run folder holds a finished run")
 
 
-# Where a stage's data and runs are and how it runs: what a stage that starts another one (the
-# planner pretraining a missing base) passes on, so both read and write the same folders.
+# Where a stage's data and runs are: what a stage that starts another (stage 1 pretraining a missing base) passes on
 PLACE_FIELDS = ("runs", "data", "base_data", "operator", "holdout", "device", "workers")
 
 # The dataset mapping: recorded once in split.json, compared there (as dataset.keys), not per script
-DATA_KEY_FIELDS = ("image_keys", "state_key", "action_key", "phase_key", "phase_names", "hand_dim", "image_size")
+DATA_KEY_FIELDS = tuple(f.name for f in fields(DataFlags))
 
 # How a run executes, not what it computes: not compared when a run folder is reused or resumed.
-RUNTIME_FIELDS = (
-    "runs",
-    "data",
-    "device",
-    "workers",
-    "resume",
-    "overwrite",
-    "log_every",
-    "eval_every",
-    "ckpt_every",
-    "cache",
-    *DATA_KEY_FIELDS,
-)
+RUNTIME_FIELDS = ("runs", "data", "device", "workers", "resume", "overwrite", "cache", *DATA_KEY_FIELDS)
+RUNTIME_FIELDS += ("log_every", "eval_every", "ckpt_every")
 
 
 def parse_config(cls, presets, argv, description):
-    """A stage's flags (flags.parse_config), checked before anything is read, written or deleted."""
+    """A stage's flags (flags.parse_config), checked by FLAG_RULES before anything is read, written or deleted."""
     cfg = flags.parse_config(cls, presets, argv, description)
-    check_flags(cfg)
+    flags.check(cfg, FLAG_RULES)
     return cfg
 
 
+POSITIVE, NATURAL = (lambda v: v >= 1, ">= 1"), (lambda v: v >= 0, ">= 0")
+FINITE_POSITIVE = (lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
+FINITE_NONNEGATIVE = (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 FLAG_RULES = {  # field -> (test, what it must be); checked before anything is read, written or deleted
-    "steps": (lambda v: v >= 1, ">= 1"),
-    "batch_size": (lambda v: v >= 1, ">= 1"),
-    "log_every": (lambda v: v >= 1, ">= 1"),
-    "eval_every": (lambda v: v >= 1, ">= 1"),
-    "ckpt_every": (lambda v: v >= 1, ">= 1"),
-    "warmup": (lambda v: v >= 0, ">= 0"),
-    "lr": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
-    "weight_decay": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
-    "grad_clip": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
-    "ema": (lambda v: 0 <= v < 1, "a number in [0, 1)"),
-    "workers": (lambda v: v >= 0, ">= 0"),
-    "seed": (lambda v: v >= 0, ">= 0"),
-    "train_episodes": (lambda v: v >= 0, ">= 0"),
-    "aux_weight": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
-    "box_weight": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+    **dict.fromkeys(("steps", "batch_size", "log_every", "eval_every", "ckpt_every"), POSITIVE),
+    **dict.fromkeys(("warmup", "workers", "seed", "train_episodes"), NATURAL),
+    **dict.fromkeys(("lr", "grad_clip"), FINITE_POSITIVE),
+    **dict.fromkeys(("weight_decay", "aux_weight", "box_weight"), FINITE_NONNEGATIVE),
     "name": (lambda v: v == "" or (re.fullmatch(r"[A-Za-z0-9_.=+-]+", v) and v.strip(".")), "a plain folder name"),
 }
-
-
-def check_flags(cfg):
-    """Refuse a flag value that cannot work, naming the flag (every stage, before it touches a file)."""
-    flags.check(cfg, FLAG_RULES)
-    augment = getattr(cfg, "augment", "none")  # like FLAG_RULES, only where the config has the field
-    if augment != "none":
-        if getattr(cfg, "cache", False):
-            raise StageError(
-                f"--augment {augment} needs the images at every step, but E's features are cached: add --no-cache"
-            )
-        if getattr(cfg, "box_weight", 0) > 0:
-            raise StageError(f"--augment {augment} moves the head image off its boxes: it cannot go with --box-weight")
 
 
 # ----------------------------------------------------------------------------- devices, processes
@@ -267,25 +198,22 @@ def read_weights(path, device="cpu"):
         raise StageError(f"{path}: unreadable weights ({first}); retrain it (--overwrite)") from None
 
 
-def file_digest(*paths) -> str:
-    """sha256 (16 hex digits) of the files' bytes, in order: what a run was made from."""
+def file_digest(path) -> str:
+    """sha256 (16 hex digits) of a file's bytes: what a run was made from."""
     h = hashlib.sha256()
-    for path in paths:
-        with open(path, "rb") as f:
-            while block := f.read(1 << 20):
-                h.update(block)
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
     return h.hexdigest()[:16]
-
-
-SUMMARY_FILE = "summary.json"  # data.py's report at a dataset's top: written on every summary, not content
 
 
 def dataset_fingerprint(root) -> str:
     """sha256 of every file of a dataset folder (meta, data, videos, annotations), names and bytes:
     two datasets share a fingerprint only if they hold the same content. data.py's summary.json
-    is left out: summarizing a dataset again must not make it another dataset."""
+    (its report, rewritten on every summary) is left out: summarizing a dataset again must not
+    make it another dataset."""
     root, h = Path(root), hashlib.sha256()
-    for path in sorted(p for p in root.rglob("*") if p.is_file() and p != root / SUMMARY_FILE):
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and p != root / "summary.json"):
         h.update(str(path.relative_to(root)).encode() + b"\0" + file_digest(path).encode())
     return h.hexdigest()[:16]
 
@@ -331,31 +259,30 @@ def remove_stale_tmp(folder, names=None):
 
 def preset_root(cfg) -> Path:
     """<runs>/<preset>, or <runs>/<preset>-scripted on the scripted operator's data."""
-    return data.preset_folder(cfg.runs, cfg.preset, getattr(cfg, "operator", "human"))
+    return data.preset_folder(cfg.runs, cfg.preset, cfg.operator)
 
 
 def run_root(cfg) -> Path:
     """Where a config's runs live: preset_root on the generalist (mixture) base, with -taskbase
     appended on the task-fitted one; below either, the knob sweep's (--holdout) in holdout/ and
-    the adaptation-data study's (--train-episodes N) in train<N>/."""
+    the adaptation-data study's (--train-episodes N) in train<N>/. (evaluate.py's config, which
+    has no --holdout, reads its runs through this too.)"""
     root = preset_root(cfg)
-    root = root if getattr(cfg, "base_data", "mixture") == "mixture" else root.with_name(f"{root.name}-taskbase")
+    root = root if cfg.base_data == "mixture" else root.with_name(f"{root.name}-taskbase")
     root = root / "holdout" if getattr(cfg, "holdout", False) else root
-    return root / f"train{cfg.train_episodes}" if getattr(cfg, "train_episodes", 0) else root
+    return root / f"train{cfg.train_episodes}" if cfg.train_episodes else root
 
 
 def base_folder(cfg) -> Path:
     """The base policy a config's stages start from. The mixture's never saw the task, so every
     run root of a preset shares one; a task-fitted base belongs to its run root's training split."""
-    if getattr(cfg, "base_data", "mixture") == "mixture":
-        return preset_root(cfg) / "base"
-    return run_root(cfg) / "base"
+    return (preset_root(cfg) if cfg.base_data == "mixture" else run_root(cfg)) / "base"
 
 
 # The released base policies: bases/<preset>/ holds what `python pretrain.py --preset <preset>`
-# wrote (the generalist regime, the human operator's mixture), the base behind the README's
-# results. Like pi0.5's published weights, the stages start from it instead of pretraining
-# again; `python pretrain.py` trains one anew into <runs>/<preset>/base, which then wins.
+# wrote (the generalist regime, the human operator's mixture). Like pi0.5's published weights,
+# the stages start from it instead of pretraining again; `python pretrain.py` trains one anew
+# into <runs>/<preset>/base, which then wins.
 RELEASES = Path(__file__).resolve().parent / "bases"
 RELEASED_BASE_DIGEST = {"default": "6eaa183a60af57bd"}  # file_digest of bases/<preset>/weights.pt
 RELEASED_FILES = ("config.json", "weights.pt", "summary.json", "metrics.jsonl")
@@ -367,14 +294,14 @@ def install_released_base(cfg, mcfg: pp.ModelConfig, d) -> bool:
     whose E and action expert have the release's shape (BASE_MODEL_FIELDS). Its weights are
     checked against RELEASED_BASE_DIGEST first. True when the base folder now holds it."""
     release, folder = RELEASES / cfg.preset, base_folder(cfg)
-    if cfg.preset not in RELEASED_BASE_DIGEST or getattr(cfg, "base_data", "mixture") != "mixture":
-        return False
-    if getattr(cfg, "operator", "human") != "human" or (folder.exists() and any(folder.iterdir())):
-        return False  # another operator's mixture; a base (or an interrupted pretraining) already there
+    if cfg.preset not in RELEASED_BASE_DIGEST or cfg.base_data != "mixture" or cfg.operator != "human":
+        return False  # no release of the preset; the task-fitted regime; another operator's mixture
+    if folder.exists() and any(folder.iterdir()):
+        return False  # a base (or an interrupted pretraining) already there
     if not all((release / name).is_file() for name in RELEASED_FILES):
         raise StageError(f"{release}: the released base lacks one of {', '.join(RELEASED_FILES)}")
     try:  # the check load_base makes, here before anything is copied
-        made, now = saved_model(read_json(release / "config.json")), json.loads(json.dumps(asdict(mcfg)))
+        made, now = read_json(release / "config.json")["model"], json.loads(json.dumps(asdict(mcfg)))
         check_fields(made, now, BASE_MODEL_FIELDS, f"the released base {release}")
     except StageError as err:
         d.say(f"{err}: pretraining instead")
@@ -386,12 +313,10 @@ def install_released_base(cfg, mcfg: pp.ModelConfig, d) -> bool:
             f"(a damaged copy or a Git LFS pointer): restore it, or pretrain: {command('pretrain.py', cfg)}"
         )
     d.barrier()  # every rank has decided (on the same files) before rank 0 writes
-    if d.main:
+    if d.main:  # copied beside the folder, then renamed into place: never half a base
         tmp = folder.with_name(folder.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        for name in RELEASED_FILES:
-            shutil.copy2(release / name, tmp / name)
+        shutil.copytree(release, tmp, ignore=lambda _, names: [n for n in names if n not in RELEASED_FILES])
         if folder.exists():
             folder.rmdir()  # empty (checked above)
         os.replace(tmp, folder)
@@ -412,20 +337,17 @@ def mixture_dataset(cfg) -> Path:
 def check_operator(cfg, root: Path):
     """Refuse a generated dataset recorded by another operator than --operator asks for."""
     made = data.dataset_operator(root)
-    want = getattr(cfg, "operator", "human")
-    if not cfg.data and made is not None and made != want:
-        raise StageError(
-            f"{root}: recorded by the {made} operator, but --operator is {want} (move it away, or pass "
-            f"--operator {made})"
-        )
+    if not cfg.data and made is not None and made != cfg.operator:
+        how = f"move it away, or pass --operator {made}"
+        raise StageError(f"{root}: recorded by the {made} operator, but --operator is {cfg.operator} ({how})")
 
 
 def command(script, cfg, *extra):
     """The command line that makes a missing run, for error messages."""
     words = ["python", script, "--preset", cfg.preset, *extra]
     words += ["--runs", cfg.runs] if cfg.runs != "runs" else []
-    words += ["--base-data", cfg.base_data] if getattr(cfg, "base_data", "mixture") != "mixture" else []
-    words += ["--operator", cfg.operator] if getattr(cfg, "operator", "human") != "human" else []
+    words += ["--base-data", cfg.base_data] if cfg.base_data != "mixture" else []
+    words += ["--operator", cfg.operator] if cfg.operator != "human" else []
     words += ["--holdout"] if getattr(cfg, "holdout", False) else []
     return " ".join(words + (["--data", cfg.data] if cfg.data else []))
 
@@ -442,18 +364,18 @@ def first_difference(saved, current, prefix=""):
     return None
 
 
-def comparable(record):
-    """What two runs must share to be the same run: stage, script config, model, the dataset's
-    content, the normalizer and the weights of the runs it started from."""
+def comparable(record, ignore=()):
+    """What two runs must share to be the same run: stage, script config (less RUNTIME_FIELDS and
+    `ignore`), model, the dataset's content, the normalizer and the weights of the runs it started from."""
     try:
-        script = {k: v for k, v in record["script"].items() if k not in RUNTIME_FIELDS}
+        script = {k: v for k, v in record["script"].items() if k not in RUNTIME_FIELDS + tuple(ignore)}
         return {
             "stage": record["stage"],
             "script": script,
-            "model": saved_model(record),  # a field added since the run was made reads as its default
-            "dataset": {"fingerprint": record["dataset"]["fingerprint"], "keys": record["dataset"].get("keys")},
-            "normalizer": record.get("normalizer"),
-            "parents": {k: v.get("weights_sha256") for k, v in record.get("parents", {}).items()},
+            "model": record["model"],
+            "dataset": {"fingerprint": record["dataset"]["fingerprint"], "keys": record["dataset"]["keys"]},
+            "normalizer": record["normalizer"],
+            "parents": {k: v["weights_sha256"] for k, v in record.get("parents", {}).items()},  # a base has none
         }
     except (KeyError, TypeError, AttributeError) as err:
         raise StageError(f"a config.json lacks the field {err}: not a run of this project") from None
@@ -502,11 +424,8 @@ class Run:
                 raise StageError(
                     f"{self.folder} holds an unfinished run: pass --resume to continue it or --overwrite to start over"
                 )
-            self.changed = {
-                k: (saved["script"].get(k), self.record["script"].get(k))
-                for k in RESUMABLE_FIELDS
-                if saved["script"].get(k) != self.record["script"].get(k)
-            }
+            was, now = saved["script"], self.record["script"]
+            self.changed = {k: (was.get(k), now.get(k)) for k in RESUMABLE_FIELDS if was.get(k) != now.get(k)}
             self.record = {**self.record, "resumed": saved.get("resumed", [])} if not finished else saved
 
     @property
@@ -537,14 +456,11 @@ class Run:
             with open(self.metrics, "a") as f:
                 f.write(json.dumps(line) + "\n")
 
-    def save_checkpoint(self, step, model, optimizer, ema=None):
+    def save_checkpoint(self, step, model, optimizer):
         if self.d.main:
-            state = {"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict()}
-            if ema is not None:
-                state["ema"] = ema.shadow
-            atomic_write(state, self.ckpt)
+            atomic_write({"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict()}, self.ckpt)
 
-    def restore(self, model, optimizer, ema=None):
+    def restore(self, model, optimizer):
         """Load the last checkpoint, if any; drop metrics logged after it. Returns its step.
         A resume with another learning rate is noted in config.json's "resumed" list."""
         step = 0
@@ -554,13 +470,9 @@ class Run:
                 model.load_state_dict(ckpt["model"])
                 optimizer.load_state_dict(ckpt["optimizer"])
                 step = int(ckpt["step"])
-                if ema is not None:
-                    ema.load(ckpt["ema"])
             except (KeyError, RuntimeError, ValueError, TypeError) as err:
-                raise StageError(
-                    f"{self.ckpt}: not a checkpoint of this run ({str(err).splitlines()[0]}); "
-                    f"start over with --overwrite"
-                ) from None
+                why = f"not a checkpoint of this run ({str(err).splitlines()[0]})"
+                raise StageError(f"{self.ckpt}: {why}; start over with --overwrite") from None
             self.d.say(f"resuming {self.folder} from step {step}")
         self.d.barrier()  # all have read it
         if self.changed and self.d.main:
@@ -583,39 +495,19 @@ class Run:
         self.release()
 
 
-# Script fields added after runs were made, with the value that makes what such a run made: a saved
-# run without the field is the same run as one with it at this value.
-ADDED_FIELDS = {"phase_weighting": "none", "box_weight": 0.0, "name": "", "ema": 0.0, "augment": "none"}
-
-
 def diff_of(saved, current, ignore=()):
     """The first difference (field, saved, current) between what two runs were made from, or None."""
-    a, b = comparable(saved), comparable(current)
-    for k, v in ADDED_FIELDS.items():
-        if k not in a["script"] and b["script"].get(k) == v:
-            a["script"][k] = v
-    for k in ignore:
-        a["script"].pop(k, None)
-        b["script"].pop(k, None)
-    return first_difference(a, b)
+    return first_difference(comparable(saved, ignore), comparable(current, ignore))
 
 
 def mismatch_message(folder, diff):
     field, was, now = diff
-    if field.startswith("parents."):
-        return (
-            f"{folder} was made from the {field.split('.')[1]} run's weights.pt with sha256 {was}, which has "
-            f"changed (now {now}): retrain it with --overwrite"
-        )
+    if field.startswith("parents."):  # a run it started from was retrained since
+        what = f"the {field.split('.')[1]} run's weights.pt with sha256 {was}, which has changed (now {now})"
+        return f"{folder} was made from {what}: retrain it with --overwrite"
     return (
         f"{folder} holds a run with {field} = {was!r}, this run has {field} = {now!r}: pass --overwrite to replace it"
     )
-
-
-def saved_model(record: dict) -> dict:
-    """A config.json's ModelConfig fields as JSON values; a field the record lacks (the run was made before
-    the field existed) reads as its default, which is what such a run was made with."""
-    return {**json.loads(json.dumps(asdict(pp.ModelConfig()))), **record["model"]}
 
 
 def check_fields(saved, current, names, source):
@@ -631,12 +523,11 @@ def load_parent(folder, what, make_it, mcfg, model_fields, D, same_data=True):
     if not is_finished(folder):
         raise StageError(f"no finished {what} in {folder}: run: {make_it}")
     record = read_json(folder / "config.json")
-    check_fields(saved_model(record), json.loads(json.dumps(asdict(mcfg))), model_fields, f"{what} {folder}")
-    if not same_data:
-        return record, read_weights(folder / "weights.pt")
-    made = {"dataset.fingerprint": record["dataset"]["fingerprint"], "normalizer": record.get("normalizer")}
-    now = {"dataset.fingerprint": D.fingerprint, "normalizer": D.normalizer_sha256}
-    check_fields(made, now, tuple(made), f"{what} {folder}")
+    check_fields(record["model"], json.loads(json.dumps(asdict(mcfg))), model_fields, f"{what} {folder}")
+    if same_data:
+        made = {"dataset.fingerprint": record["dataset"]["fingerprint"], "normalizer": record["normalizer"]}
+        now = {"dataset.fingerprint": D.fingerprint, "normalizer": D.normalizer_sha256}
+        check_fields(made, now, tuple(made), f"{what} {folder}")
     return record, read_weights(folder / "weights.pt")
 
 
@@ -646,12 +537,8 @@ def parent(folder) -> dict:
 
 
 # ModelConfig fields that shape E and the action expert (the others belong to the plan path)
-BASE_MODEL_FIELDS = tuple(
-    f.name
-    for f in fields(pp.ModelConfig)
-    if f.name
-    not in ("method", "planner_queries", "planner_inputs", "planner_layers", "hist_weight", "phase_weight", "num_steps")
-)
+PLAN_MODEL_FIELDS = ("method", "planner_queries", "planner_inputs", "planner_layers", "hist_weight", "phase_weight")
+BASE_MODEL_FIELDS = tuple(f.name for f in fields(pp.ModelConfig) if f.name not in (*PLAN_MODEL_FIELDS, "num_steps"))
 
 
 def load_base(folder, mcfg, D, make_it):
@@ -664,9 +551,8 @@ def load_base(folder, mcfg, D, make_it):
     except StageError as err:
         if not mixture:
             raise
-        raise StageError(
-            f"{err} (the mixture base fits the conveyor world's data; on yours pass --base-data task)"
-        ) from None
+        hint = "the mixture base fits the conveyor world's data; on yours pass --base-data task"
+        raise StageError(f"{err} ({hint})") from None
 
 
 # ----------------------------------------------------------------------------- data
@@ -686,12 +572,9 @@ class Data:
     box_masks: list | None = None  # per episode (T, N_v) head tokens inside boxes (box-level supervision)
 
     def windows(self, part, mcfg, full_only=False):
-        words = {}  # instruction -> token ids, once
-
+        @functools.cache  # instruction -> token ids, once
         def tokenize(text):
-            if text not in words:
-                words[text] = tuple(x[0] for x in pp.tokenize(text, mcfg.vocab, mcfg.max_tokens))
-            return words[text]
+            return tuple(x[0] for x in pp.tokenize(text, mcfg.vocab, mcfg.max_tokens))
 
         return data.WindowDataset(
             self.demos, self.split[part], self.normalizer, mcfg.H, tokenize, full_only, self.box_masks
@@ -699,6 +582,15 @@ class Data:
 
 
 _DEMOS = {}  # (dataset folder, mapping) -> (demonstrations, fingerprint): stages in one process load once
+
+
+def load_once(root, keys, load):
+    """(load(root, keys), dataset_fingerprint(root)): a dataset's demonstrations under a mapping and
+    its content's digest (every file hashed), made once per process."""
+    key = (str(Path(root).resolve()), keys)
+    if key not in _DEMOS:
+        _DEMOS[key] = load(root, keys), dataset_fingerprint(root)
+    return _DEMOS[key]
 
 
 def shared_json(path, make, d: Dist):
@@ -713,10 +605,9 @@ def shared_json(path, make, d: Dist):
 def prepare_data(cfg, d: Dist) -> Data:
     """The dataset (the preset's one generated when missing), split.json, normalizer.json."""
     dcfg = data.PRESETS[cfg.preset]
-    root = task_dataset(cfg)
-    made = run_root(cfg) / "split.json"
-    if not cfg.data and not (root / "meta" / "info.json").is_file() and made.is_file():
-        root = Path(read_json(made)["dataset"])  # the dataset this run root was made from (e.g. your own)
+    root, split_file = task_dataset(cfg), run_root(cfg) / "split.json"
+    if not cfg.data and not (root / "meta" / "info.json").is_file() and split_file.is_file():
+        root = Path(read_json(split_file)["dataset"])  # the dataset this run root was made from (e.g. your own)
     if d.main and not cfg.data and not (root / "meta" / "info.json").is_file():
         print(f"no dataset in {root}: generating the {cfg.preset} dataset ({dcfg.episodes} episodes)")
         data.generate_dataset(root, replace(dcfg, operator=cfg.operator), overwrite=True)
@@ -724,27 +615,18 @@ def prepare_data(cfg, d: Dist) -> Data:
     if not (root / "meta" / "info.json").is_file():
         raise StageError(f"--data {root}: no LeRobot dataset there (meta/info.json is missing)")
     check_operator(cfg, root)
-    split_file = run_root(cfg) / "split.json"
     keys = data_keys(cfg, root, split_file)
-    key = (str(root.resolve()), keys)
-    if key not in _DEMOS:  # the dataset's content (every file) hashed once with its loading
-        _DEMOS[key] = data.load_demonstrations(root, keys=keys), dataset_fingerprint(root)
-    (demos, fingerprint), n = _DEMOS[key], len(_DEMOS[key][0].episodes)
+    demos, fingerprint = load_once(root, keys, lambda root, keys: data.load_demonstrations(root, keys=keys))
+    n = len(demos.episodes)
     if d.main and run_root(cfg).is_dir():
         remove_stale_tmp(run_root(cfg), ("split.json.tmp", "normalizer.json.tmp"))
-    split = shared_json(
-        split_file,
-        lambda: {
-            "dataset": str(root),
-            "fingerprint": fingerprint,
-            "episodes": n,
-            "val_fraction": dcfg.val_fraction,
-            "split_seed": dcfg.split_seed,
-            "keys": keys.to_json(),
-            **split_of(n, dcfg, getattr(cfg, "holdout", False), getattr(cfg, "train_episodes", 0)),
-        },
-        d,
-    )
+
+    def new_split():  # what the first stage of this run root writes (evaluate.py's config has no holdout)
+        made = {"dataset": str(root), "fingerprint": fingerprint, "episodes": n, "val_fraction": dcfg.val_fraction}
+        made |= {"split_seed": dcfg.split_seed, "keys": keys.to_json()}
+        return made | split_of(n, dcfg, getattr(cfg, "holdout", False), cfg.train_episodes)
+
+    split = shared_json(split_file, new_split, d)
     if split["fingerprint"] != fingerprint or split["episodes"] != n:
         raise StageError(
             f"{split_file} was made from dataset {split['dataset']} ({split['episodes']} episodes, "
@@ -752,32 +634,15 @@ def prepare_data(cfg, d: Dist) -> Data:
             f"{fingerprint}): use another --runs folder"
         )
     norm_file = run_root(cfg) / "normalizer.json"
-    delta = delta_dims(cfg, demos)
-    fitted = json.loads(json.dumps(data.QuantileNormalizer.fit(demos, split["train"], delta).to_json()))
+    fitted = json.loads(json.dumps(data.QuantileNormalizer.fit(demos, split["train"]).to_json()))
     norm = shared_json(norm_file, lambda: fitted, d)
     if diff := first_difference(norm, fitted):  # edited, or made from other data
         raise StageError(
             f"{norm_file} has {diff[0]} = {diff[1]}, the training split gives {diff[2]}: it was edited "
             f"or made from other data (move it away to recompute it, or use another --runs folder)"
         )
-    return Data(
-        root,
-        demos,
-        {k: split[k] for k in ("train", "val")},
-        data.QuantileNormalizer.from_json(norm),
-        dcfg,
-        fingerprint,
-        file_digest(norm_file),
-    )
-
-
-def delta_dims(cfg, demos: data.Demonstrations) -> tuple:
-    """The action dimensions the preset's model predicts relative to the state (ModelConfig.actions
-    "delta"): every one but the hand command's that the state has too (the same index); () for absolute."""
-    if pp.make_config(cfg.preset).actions != "delta":
-        return ()
-    d_a, d_s, hand = demos.actions[0].shape[1], demos.episodes[0].state.shape[1], demos.keys.hand_dim
-    return tuple(j for j in range(min(d_a, d_s)) if hand is None or j != hand % d_a)
+    parts, normalizer = {k: split[k] for k in ("train", "val")}, data.QuantileNormalizer.from_json(norm)
+    return Data(root, demos, parts, normalizer, dcfg, fingerprint, file_digest(norm_file))
 
 
 def split_of(n, dcfg, holdout=False, train_episodes=0) -> dict:
@@ -797,38 +662,11 @@ def split_of(n, dcfg, holdout=False, train_episodes=0) -> dict:
     return split
 
 
-def prepare_mixture(cfg, d: Dist) -> Data:
-    """The pretraining mixture (generated when missing): unlabelled, its own episode split and
-    normalizer (kept in the base's config.json, as a pretrained model carries its own)."""
-    dcfg = data.PRESETS[cfg.preset]
-    root = mixture_dataset(cfg)
-    if d.main and not (root / "meta" / "info.json").is_file():
-        n, tasks = dcfg.mixture_episodes, len(data.MIXTURE)
-        print(f"no pretraining mixture in {root}: generating it ({n} episodes of {tasks} tasks)")
-        data.generate_dataset(root, replace(dcfg, operator=cfg.operator), overwrite=True, mixture=True)
-    d.barrier()
-    check_operator(cfg, root)
-    keys = data.DataKeys()  # recorded by data.py: the default features, images as stored
-    key = (str(root.resolve()), keys)
-    if key not in _DEMOS:
-        _DEMOS[key] = data.load_unlabelled(root, keys), dataset_fingerprint(root)
-    demos, fingerprint = _DEMOS[key]
-    split = data.split_episodes(len(demos.episodes), dcfg.val_fraction, dcfg.split_seed)
-    norm = data.QuantileNormalizer.fit(demos, split["train"], delta_dims(cfg, demos))
-    digest = hashlib.sha256(json.dumps(norm.to_json(), sort_keys=True).encode()).hexdigest()
-    return Data(root, demos, split, norm, dcfg, fingerprint, digest)
-
-
 def data_keys(cfg, root, split_file) -> data.DataKeys:
     """The dataset mapping of this run root: the flags given, else what split.json recorded, else
     the defaults; a flag that disagrees with split.json is refused (one mapping per run root).
     image_size 0 becomes the stored side when the cameras are square, else the preset's."""
-    given = {f: getattr(cfg, f, "") for f in DATA_KEY_FIELDS}
-    given = {f: v for f, v in given.items() if v}  # the flags set, as DataKeys values
-    if "image_keys" in given:
-        given["image_keys"] = tuple(given["image_keys"].split(","))
-    if "hand_dim" in given:
-        given["hand_dim"] = data.parse_hand_dim(given["hand_dim"])
+    given = data.given_keys(cfg)  # the flags set, as DataKeys values
     saved = read_json(split_file).get("keys") if split_file.is_file() else None
     if saved is not None:
         keys = data.DataKeys.from_json(saved)
@@ -857,31 +695,16 @@ def model_config(cfg, D: Data, **overrides) -> pp.ModelConfig:
     """The preset's ModelConfig with image size, state and action widths taken from the data."""
     ep = D.demos.episodes[0]
     image = ep.images[D.demos.image_keys[0]]  # (T, S, S, 3)
-    return pp.make_config(
-        cfg.preset,
-        image_size=image.shape[1],
-        d_s=ep.state.shape[1],
-        d_a=D.demos.actions[0].shape[1],
-        n_phases=len(data.PHASES),
-        **overrides,
-    )
+    widths = dict(d_s=ep.state.shape[1], d_a=D.demos.actions[0].shape[1], n_phases=len(data.PHASES))
+    return pp.make_config(cfg.preset, image_size=image.shape[1], **widths, **overrides)
 
 
 def config_record(stage, cfg, mcfg, D: Data):
     """config.json: the script config, the ModelConfig, the dataset and how it was generated."""
-    return {
-        "stage": stage,
-        "script": asdict(cfg),
-        "model": asdict(mcfg),
-        "dataset": {
-            "root": str(D.root),
-            "fingerprint": D.fingerprint,
-            "config": asdict(D.config),
-            "keys": D.demos.keys.to_json(),
-            "fps": D.demos.fps,
-        },
-        "normalizer": D.normalizer_sha256,
-    }
+    dataset = {"root": str(D.root), "fingerprint": D.fingerprint, "config": asdict(D.config)}
+    dataset |= {"keys": D.demos.keys.to_json(), "fps": D.demos.fps}
+    record = {"stage": stage, "script": asdict(cfg), "model": asdict(mcfg), "dataset": dataset}
+    return {**record, "normalizer": D.normalizer_sha256}
 
 
 # ----------------------------------------------------------------------------- batches, feature cache
@@ -963,87 +786,6 @@ def lr_at(step, cfg):
     return cfg.lr * (0.1 + 0.45 * (1 + math.cos(math.pi * progress)))
 
 
-def augment_views(batch, generator):
-    """openpi's training augmentation of the two views, one fresh draw per window; batch["head"],
-    batch["wrist"] (B, 3, S, S) in [-1, 1] -> augmented copies, the other entries as they are.
-    Head: a 95% crop at a random place resized back to S x S, rotated by U(-5, 5) degrees (one
-    affine resampling; the corners a rotation leaves empty are black). Both views: brightness
-    x U(0.7, 1.3), contrast about the image's mean grey x U(0.6, 1.4), saturation about each pixel's
-    grey x U(0.5, 1.5), clipped to [0, 1]. The wrist view keeps its geometry: where the package
-    sits between the fingers is what the grasp reads."""
-    out = dict(batch)
-    B, dev = batch["head"].shape[0], batch["head"].device
-
-    def u(lo, hi):  # (B,) uniform draws from the step's generator
-        return lo + (hi - lo) * torch.rand(B, generator=generator, device=generator.device).to(dev)
-
-    rgb_to_grey = torch.tensor([0.299, 0.587, 0.114], device=dev).view(1, 3, 1, 1)  # ITU-R 601 luma
-
-    def grey(x):  # (B, 3, S, S) -> (B, 1, S, S)
-        return (x * rgb_to_grey).sum(1, keepdim=True)
-
-    for view in ("head", "wrist"):
-        x = (batch[view] + 1) / 2  # (B, 3, S, S) in [0, 1]
-        if view == "head":
-            scale, angle = 0.95, torch.deg2rad(u(-5.0, 5.0))  # crop side / S; rotation
-            shift = torch.stack([u(-1 + scale, 1 - scale), u(-1 + scale, 1 - scale)], 1)  # (B, 2) crop centre
-            cos, sin = scale * torch.cos(angle), scale * torch.sin(angle)
-            theta = torch.stack([torch.stack([cos, -sin, shift[:, 0]], 1), torch.stack([sin, cos, shift[:, 1]], 1)], 1)
-            grid = torch.nn.functional.affine_grid(theta, list(x.shape), align_corners=False)  # (B, S, S, 2)
-            x = torch.nn.functional.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        x = x * u(0.7, 1.3).view(B, 1, 1, 1)  # brightness
-        mean = grey(x).mean((2, 3), keepdim=True)  # (B, 1, 1, 1)
-        x = (mean + u(0.6, 1.4).view(B, 1, 1, 1) * (x - mean)).clamp(0, 1)  # contrast
-        g = grey(x)
-        x = (g + u(0.5, 1.5).view(B, 1, 1, 1) * (x - g)).clamp(0, 1)  # saturation
-        out[view] = x * 2 - 1
-    return out
-
-
-class WeightEMA:
-    """An exponential moving average of the trained parameters: after update n,
-    theta_ema <- d theta_ema + (1 - d) theta with d = min(decay, (1 + n) / (10 + n)), so the first
-    steps' weights fade fast (the warm-up of timm's and diffusers' EMA). Validation and weights.pt
-    use theta_ema; the optimizer keeps stepping the trained weights."""
-
-    def __init__(self, params, decay):
-        self.params, self.decay = list(params), decay
-        self.shadow = {"updates": 0, "params": [p.detach().clone() for p in self.params]}
-
-    @torch.no_grad()
-    def update(self):
-        n = self.shadow["updates"]
-        d = min(self.decay, (1 + n) / (10 + n))
-        for avg, p in zip(self.shadow["params"], self.params):
-            avg.lerp_(p, 1 - d)  # avg + (1 - d) (p - avg)
-        self.shadow["updates"] = n + 1
-
-    def load(self, shadow):
-        """A checkpoint's shadow (checked against the stage's parameters)."""
-        saved = shadow["params"]
-        if len(saved) != len(self.params) or any(a.shape != p.shape for a, p in zip(saved, self.params)):
-            raise ValueError("its EMA does not fit the parameters this stage trains")
-        on_device = [a.to(p.device) for a, p in zip(saved, self.params)]
-        self.shadow = {"updates": int(shadow["updates"]), "params": on_device}
-
-    @contextmanager
-    def applied(self):
-        """theta_ema in the model for the block (validation), the trained weights back after it."""
-        trained = [p.detach().clone() for p in self.params]
-        self.copy_to_model()
-        try:
-            yield
-        finally:
-            with torch.no_grad():
-                for p, w in zip(self.params, trained):
-                    p.copy_(w)
-
-    @torch.no_grad()
-    def copy_to_model(self):
-        for p, avg in zip(self.params, self.shadow["params"]):
-            p.copy_(avg)
-
-
 class StepBatches(torch.utils.data.Dataset):
     """Item s = this process's share of step s's batch. The data order is one permutation per
     epoch from a generator seeded by (seed, epoch): it depends on the seed alone, so every
@@ -1098,27 +840,16 @@ def train(run, model, stage, windows, cfg, d: Dist, evaluate=None, desc=""):
 def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
     run.begin()  # every input checked: the first write (--overwrite empties the folder here)
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay, fused=True)
-    ema = WeightEMA(params, cfg.ema) if cfg.ema > 0 else None
-    start = run.restore(model, optimizer, ema)
+    start = run.restore(model, optimizer)
     net = StageLoss(model, stage)
     if d.world > 1:
         net = DistributedDataParallel(net, device_ids=[d.device.index] if d.device.type == "cuda" else None)
-    batches = StepBatches(windows, cfg.batch_size, cfg.seed, d)
-    stream = (
-        iter(
-            torch.utils.data.DataLoader(
-                batches,
-                batch_size=None,
-                sampler=range(start, cfg.steps),
-                num_workers=cfg.workers,
-                pin_memory=d.device.type == "cuda",
-            )
-        )
-        if windows.cache is None and cfg.workers > 0
-        else (batches[s] for s in range(start, cfg.steps))
-    )
+    batches, steps = StepBatches(windows, cfg.batch_size, cfg.seed, d), range(start, cfg.steps)
+    stream = (batches[s] for s in steps)  # made in this process; image batches with --workers: in worker processes
+    if windows.cache is None and cfg.workers > 0:
+        kw = dict(sampler=steps, num_workers=cfg.workers, pin_memory=d.device.type == "cuda")
+        stream = iter(torch.utils.data.DataLoader(batches, None, **kw))
     noise = torch.Generator(d.device)
-    augment = torch.Generator(d.device) if cfg.augment != "none" else None  # check_flags: no feature cache
     sums, n_sum, logged, val, eval_s = {}, 0, {}, {}, 0.0
     bar = tqdm(total=cfg.steps, initial=start, desc=desc, unit="step", disable=not d.main, dynamic_ncols=True)
     t0 = time.perf_counter()
@@ -1129,8 +860,6 @@ def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
             group["lr"] = lr_at(step, cfg)
         # 2. the stage's loss; tau and eps drawn from a generator seeded by (seed, step, rank)
         noise.manual_seed(mix_seed(cfg.seed, step, d.rank))
-        if augment is not None:  # its own generator, so tau and eps are the same draws with or without it
-            batch = augment_views(batch, augment.manual_seed(mix_seed(cfg.seed, step, d.rank, 1)))
         losses = net(batch, noise)
         # 3. stop on a non-finite loss before it reaches the weights; the last checkpoint stays
         values = mean_over_ranks(losses, d)
@@ -1143,24 +872,17 @@ def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
         if not torch.isfinite(grad_norm):
             raise StageError(f"gradient norm is {grad_norm.item()} at step {step + 1}: stopped; {kept(run)}")
         optimizer.step()
-        if ema is not None:
-            ema.update()
         bar.update()
         # 5. log the interval's mean losses; evaluate
         sums, n_sum, done, line = {k: sums.get(k, 0.0) + v for k, v in values.items()}, n_sum + 1, step + 1, {}
         if done % cfg.log_every == 0 or done == cfg.steps:
             logged, sums, n_sum = {k: v / n_sum for k, v in sums.items()}, {}, 0
-            line = {
-                "step": done,
-                "lr": lr_at(step, cfg),
-                **logged,
-                "steps_per_s": (done - start) / (time.perf_counter() - t0 - eval_s),
-            }
+            speed = (done - start) / (time.perf_counter() - t0 - eval_s)
+            line = {"step": done, "lr": lr_at(step, cfg), **logged, "steps_per_s": speed}
             bar.set_postfix(loss=f"{logged['loss']:.4f}")
         if evaluate is not None and d.main and (done % cfg.eval_every == 0 or done == cfg.steps):
             t_eval = time.perf_counter()
-            with ema.applied() if ema is not None else nullcontext():
-                val = evaluate(model)
+            val = evaluate(model)
             eval_s += time.perf_counter() - t_eval
             line = {"step": done, **line, **val}
             d.say(f"step {done}: {show(val)}")
@@ -1168,10 +890,8 @@ def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
             run.log(line)
         # 6. checkpoint (model, optimizer, step: the data order and noise follow from the step)
         if done % cfg.ckpt_every == 0 and done < cfg.steps:
-            run.save_checkpoint(done, model, optimizer, ema)
+            run.save_checkpoint(done, model, optimizer)
     bar.close()
-    if ema is not None:
-        ema.copy_to_model()  # what the stage saves and every later stage loads
     train_s = time.perf_counter() - t0 - eval_s
     if evaluate is not None and d.main and not val:  # resumed with no step left
         val = evaluate(model)
@@ -1238,7 +958,7 @@ def load_run(folder, device="cpu", parts=None) -> LoadedRun:
         first = (str(err).strip() or type(err).__name__).splitlines()[0]
         raise StageError(f"{weights} does not fit {config} ({first})") from None
     norm_file = run_root_of(folder) / "normalizer.json"
-    if record.get("normalizer") not in (None, file_digest(norm_file)):
+    if record.get("normalizer") != file_digest(norm_file):
         raise StageError(
             f"{norm_file} is not the normalizer {folder} was trained with (sha256 {record['normalizer']}, "
             f"the file has {file_digest(norm_file)}): it was edited or replaced"

@@ -3,7 +3,6 @@ preset: every flag and file is checked before anything is written or deleted, a 
 fingerprinted by what it was made from, one process per run folder, and every error a user can
 cause is one line naming the file and the field."""
 
-import dataclasses
 import fcntl
 import json
 import os
@@ -27,6 +26,7 @@ import train_planner
 import trainer
 from conftest import with_mixture
 from conveyor import SimulationError
+from flags import FlagError
 from trainer import StageError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -104,16 +104,13 @@ def copy_runs(finished, tmp_path):
         ["--lr", "nan"],
         ["--lr", "-1"],
         ["--warmup", "-5"],
-        ["--ema", "1"],
-        ["--ema", "-0.1"],
-        ["--augment", "openpi"],  # stage 2 reads E's cached features: nothing to augment
     ],
 )
 def test_overwrite_with_a_bad_flag_keeps_the_finished_run(finished, dataset, tmp_path, bad):
     runs = copy_runs(finished, tmp_path)
     folder = runs / "tiny" / "actions" / "original" / "seed0"
     before = snapshot(folder)
-    with pytest.raises(StageError, match=bad[0].lstrip("-").replace("-", "[-_]")):
+    with pytest.raises((StageError, FlagError), match=bad[0].lstrip("-").replace("-", "[-_]")):
         train_actions.main(flags(runs, dataset, "--method", "original", "--overwrite", *bad))
     assert snapshot(folder) == before
 
@@ -124,14 +121,13 @@ def test_overwrite_with_a_bad_flag_keeps_the_finished_run(finished, dataset, tmp
         ["--box-weight", "nan"],
         ["--box-weight", "-1"],
         ["--box-weight", "1", "--inputs", "state_language"],
-        ["--box-weight", "1", "--augment", "openpi", "--no-cache"],  # the crop moves the head image off its boxes
     ],
 )
 def test_box_weight_that_cannot_work_is_refused_before_the_planner_is_touched(finished, dataset, tmp_path, bad):
     runs = copy_runs(finished, tmp_path)
     folder = runs / "tiny" / "planner"
     before = snapshot(folder)
-    with pytest.raises(StageError, match="box-weight"):
+    with pytest.raises((StageError, FlagError), match="box-weight"):
         train_planner.main(flags(runs, dataset, "--overwrite", "--name", "planner", *bad))
     assert snapshot(folder) == before
 
@@ -167,20 +163,6 @@ def test_data_zero_episodes_is_refused(tmp_path, flag, episodes):
     result = run(["data.py", "--preset", "tiny", "--runs", str(tmp_path), flag, episodes, *mixture], timeout=60)
     one_line_error(result, flag, episodes)
     assert not (tmp_path / "tiny" / "dataset").exists() and not (tmp_path / "tiny" / "mixture").exists()
-
-
-@pytest.mark.parametrize("flag", ["--push-rate", "--recovery-rate"])
-def test_data_rate_outside_0_1_is_refused(tmp_path, flag):
-    result = run(["data.py", "--preset", "tiny", "--runs", str(tmp_path), flag, "1.5"], timeout=60)
-    one_line_error(result, flag, "1.5")
-    assert not (tmp_path / "tiny" / "dataset").exists()
-
-
-def test_data_unknown_grasp_is_refused_before_anything_is_written(tmp_path):
-    """A grasp that conveyor.GRASPS does not know stops before the first episode is recorded."""
-    with pytest.raises(data.DatasetError, match="grasp must be one of"):
-        data.generate_dataset(tmp_path / "dataset", dataclasses.replace(data.PRESETS["tiny"], grasp="chase"))
-    assert not (tmp_path / "dataset").exists()
 
 
 # ---- what a run folder was made from -------------------------------------------------------------
@@ -384,5 +366,5 @@ def test_a_dataset_error_in_a_training_script_is_one_line(dataset, tmp_path):
     shutil.copytree(dataset, root)
     (root / "meta" / "stats.json").write_text("{broken")
     stages = (["pretrain.py", "--base-data", "task"], ["train_planner.py"], ["train_actions.py"])  # the mixture base
-    for script in (*stages, ["evaluate.py", "--reproduce"]):  # reads no --data: pretrain.py is tried on the task
+    for script in (*stages, ["reproduce.py"]):  # reads no --data: pretrain.py is tried on the task
         one_line_error(run([*script, *flags(tmp_path / "runs", root)], timeout=120), "stats.json")

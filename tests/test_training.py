@@ -10,7 +10,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
@@ -131,16 +130,12 @@ def test_cached_features_give_the_naive_loss(dataset, tmp_path):
         assert torch.allclose(naive_loss, cached_loss, rtol=1e-5), method
 
 
-@pytest.mark.parametrize(
-    "script", ["pretrain", "pretrain --augment openpi", "train_actions", "train_actions --ema 0.9"]
-)
+@pytest.mark.parametrize("script", ["pretrain", "train_actions"])
 def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, mixture, tmp_path, monkeypatch):
-    script, *more = script.split()  # with --ema the checkpoint carries the average too; augmentation draws by step
     module = {"pretrain": pretrain, "train_actions": train_actions}[script]
     for r in ("a", "b") if script == "pretrain" else ():  # train_actions starts from the module's base
         with_mixture(tmp_path / r, mixture)
     extra = ("--method", "original", "--base", str(runs / "tiny" / "base")) if script == "train_actions" else ()
-    extra = (*extra, *more)
     argv = lambda r: flags(r, dataset, "--steps", "8", "--ckpt-every", "4", *extra)  # noqa: E731
     folder = lambda r: r / "tiny" / ("base" if script == "pretrain" else "actions/original/seed0")  # noqa: E731
     module.main(argv(tmp_path / "a"))
@@ -163,158 +158,6 @@ def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, mixture,
     assert identical(weights(folder(tmp_path / "a")), weights(b))
     steps = [json.loads(ln)["step"] for ln in (b / "metrics.jsonl").read_text().splitlines()]
     assert steps == [2, 4, 6, 8]  # step 6 redone, logged once
-
-
-def augment_of(images, seed):
-    """trainer.augment_views on one view's (B, 3, S, S) images in [-1, 1], both views the same."""
-    out = trainer.augment_views({"head": images, "wrist": images.clone()}, torch.Generator().manual_seed(seed))
-    return out["head"], out["wrist"]
-
-
-def test_augmentation_colour_draws_stay_in_their_ranges():
-    """A uniform grey image: contrast and saturation leave it as it is, so the wrist view comes out at
-    grey x brightness, brightness in [0.7, 1.3]; the head view's crop and rotation move nothing inside
-    it (its corners may turn black), so its inside stays uniform. Fresh draws per image and seed."""
-    grey = torch.zeros(64, 3, 32, 32)  # 0.5 in [0, 1]
-    head, wrist = augment_of(grey, 0)
-    b = ((wrist + 1) / 2).flatten(1) / 0.5  # (B, 3 S S)
-    assert torch.allclose(b, b[:, :1].expand_as(b), atol=1e-5)
-    assert b.min() >= 0.7 - 1e-5 and b.max() <= 1.3 + 1e-5 and b.max() - b.min() > 0.3  # drawn, not fixed
-    inner = head[:, :, 8:24, 8:24].flatten(1)  # away from the corners a rotation leaves black
-    assert torch.allclose(inner, inner[:, :1].expand_as(inner), atol=1e-5)
-    assert torch.equal(head, augment_of(grey, 0)[0]) and not torch.equal(head, augment_of(grey, 1)[0])
-
-
-def test_augmentation_moves_the_head_view_a_little_and_never_the_wrist_view():
-    """The wrist view's augmentation is a colour map of each pixel (and of the image's mean): it commutes
-    with any shuffle of the pixels. The head view's is a crop and rotation: a bright dot at the centre
-    moves by the crop's shift alone, at most 2.5% of the side on each axis (0.8 px here, 0.8 sqrt 2 / 0.95
-    ~ 1.2 px after the resize), and one 12 px from it by at most 12 (1 / 0.95 - 1) + 2 x 12 sin 2.5 deg
-    / 0.95 + 1.2 ~ 2.9 px; both do move."""
-    g = torch.Generator().manual_seed(3)
-    images = torch.rand(16, 3, 32, 32, generator=g) * 2 - 1
-    shuffle = torch.randperm(32 * 32, generator=g)
-    shuffled = images.flatten(2)[:, :, shuffle].view_as(images)
-    _, wrist = augment_of(images, 5)
-    _, wrist_of_shuffled = augment_of(shuffled, 5)
-    assert torch.allclose(wrist.flatten(2)[:, :, shuffle].view_as(wrist), wrist_of_shuffled, atol=1e-5)
-    head_shuffled, _ = augment_of(shuffled, 5)
-    assert not torch.allclose(augment_of(images, 5)[0].flatten(2)[:, :, shuffle].view_as(wrist), head_shuffled)
-    ys, xs = torch.meshgrid(torch.arange(32.0), torch.arange(32.0), indexing="ij")
-    for row, col, most in ((15.5, 15.5, 1.2), (15.5, 27.5, 2.95)):
-        dot = -torch.ones(64, 3, 32, 32)
-        dot[:, :, int(row) : int(row) + 2, int(col) : int(col) + 2] = 1.0  # a 2 x 2 white dot centred at (row, col)
-        head, _ = augment_of(dot, 7)
-        w = ((head + 1) / 2).mean(1)  # (B, S, S); the background (and the black corners) one level
-        w = w - w.amin((1, 2), keepdim=True)
-        w = w / w.sum((1, 2), keepdim=True)
-        moved = torch.hypot((w * ys).sum((1, 2)) - row, (w * xs).sum((1, 2)) - col)  # (B,)
-        assert moved.max() <= most, (row, col, moved.max())
-        assert moved.max() > 0.2  # the geometry is applied
-
-
-def test_augmented_pretraining_augments_every_step(dataset, mixture, tmp_path, monkeypatch):
-    """--augment openpi: every step's loss reads augment_views' images, drawn from a generator of its
-    own (the flow noise is untouched), and the run records the field."""
-    seen, real = [], trainer.augment_views
-
-    def spy(batch, generator):
-        out = real(batch, generator)
-        seen.append((generator.initial_seed(), out["head"]))
-        return out
-
-    monkeypatch.setattr(trainer, "augment_views", spy)
-    losses, noise = [], {"plain": [], "openpi": []}
-    real_loss = pp.PhasePlanModel.compute_loss
-
-    def loss_of(model, batch, stage, generator=None):
-        losses.append(batch["head"])
-        run_noise.append(None if generator is None else generator.get_state().clone())  # tau, eps come from it
-        return real_loss(model, batch, stage, generator)
-
-    monkeypatch.setattr(pp.PhasePlanModel, "compute_loss", loss_of)
-    for augment in ("plain", "openpi"):
-        run_noise = noise[augment]
-        runs = with_mixture(tmp_path / augment, mixture)
-        pretrain.main(flags(runs, dataset, "--steps", "4", *(("--augment", augment) if augment != "plain" else ())))
-    assert len(seen) == 4 and len({s for s, _ in seen}) == 4  # one fresh draw per step
-    assert all(any(x is h for x in losses) for _, h in seen)  # the loss read the augmented images
-    assert len(noise["plain"]) == len(noise["openpi"]) and all(  # the flow noise as without augmentation
-        (a is None and b is None) or torch.equal(a, b) for a, b in zip(noise["plain"], noise["openpi"])
-    )
-    record = json.loads((runs / "tiny" / "base" / "config.json").read_text())
-    assert record["script"]["augment"] == "openpi"
-
-
-def test_weight_ema_follows_its_recursion():
-    """theta_ema after n updates, against the recursion written out for one scalar parameter."""
-    p = torch.nn.Parameter(torch.tensor([2.0]))
-    ema, expected, values = trainer.WeightEMA([p], 0.9), 2.0, [3.0, -1.0, 0.5, 4.0, 4.0, 7.0]
-    for n, v in enumerate(values):
-        p.data.fill_(v)
-        ema.update()
-        d = min(0.9, (1 + n) / (10 + n))  # 0.1, 0.18, 0.25, ... then 0.9 from n = 71 on
-        expected = d * expected + (1 - d) * v
-    assert ema.shadow["updates"] == len(values) and abs(ema.shadow["params"][0].item() - expected) < 1e-6
-    with ema.applied():
-        assert abs(p.item() - expected) < 1e-6
-    assert p.item() == 7.0  # the trained value back
-    ema.copy_to_model()
-    assert abs(p.item() - expected) < 1e-6
-
-
-def test_ema_run_saves_the_average(runs, dataset, monkeypatch):
-    made = []
-
-    class Recorded(trainer.WeightEMA):
-        def __init__(self, *args):
-            super().__init__(*args)
-            made.append(self)
-
-    monkeypatch.setattr(trainer, "WeightEMA", Recorded)
-    plain = train_actions.main(flags(runs, dataset, "--method", "original", "--name", "original-plain"))
-    averaged = train_actions.main(
-        flags(runs, dataset, "--method", "original", "--name", "original-ema", "--ema", "0.5")
-    )
-    assert len(made) == 1 and made[0].shadow["updates"] == 8
-    saved = weights(runs / "tiny" / "actions" / "original-ema" / "seed0")
-    assert all(any(torch.equal(avg, v) for v in saved.values()) for avg in made[0].shadow["params"])
-    other = weights(runs / "tiny" / "actions" / "original-plain" / "seed0")
-    assert not identical(part(saved, "expert"), part(other, "expert"))
-    assert averaged["val"] != plain["val"]  # validated on the average too
-
-
-def test_delta_actions_train_and_execute_as_joint_targets(runs, dataset, mixture, tmp_path, monkeypatch):
-    """ModelConfig.actions "delta" end to end: its own base (the absolute one is refused), its
-    normalizer's arm dimensions relative to s_t, and served chunks back as joint targets."""
-    import serve
-
-    monkeypatch.setitem(pp.PRESETS, "tiny", {**pp.PRESETS["tiny"], "actions": "delta"})
-    with pytest.raises(StageError, match="actions = 'absolute', this run has actions = 'delta'"):
-        train_actions.main(
-            flags(tmp_path / "other", dataset, "--method", "original", "--base", str(runs / "tiny" / "base"))
-        )
-    delta_runs = with_mixture(tmp_path / "delta", mixture)
-    train_planner.main(flags(delta_runs, dataset))  # pretrains a delta base on the mixture first
-    train_actions.main(flags(delta_runs, dataset, "--method", "phaseplan"))
-    run = trainer.load_run(delta_runs / "tiny" / "actions" / "phaseplan" / "seed0")
-    assert run.model.cfg.actions == "delta" and run.normalizer.delta == tuple(range(7))
-    base = json.loads((delta_runs / "tiny" / "base" / "config.json").read_text())
-    assert trainer.saved_model(base)["actions"] == "delta"
-    policy = serve.ServedPolicy(run)
-    A = torch.rand(1, 16, 8) * 2 - 1  # what the model samples, normalized
-    monkeypatch.setattr(run.model, "sample_actions", lambda *a, **k: (A, torch.full((1, 16, 4), 0.25)))
-    state = np.linspace(-1, 1, 8).astype(np.float32)
-    obs = {
-        "observation/head_image": np.zeros((64, 64, 3), np.uint8),
-        "observation/wrist_image": np.zeros((64, 64, 3), np.uint8),
-        "observation/state": state,
-        "prompt": "pick",
-    }
-    got = policy.infer(obs, torch.Generator())["actions"]
-    rel = run.normalizer.unnormalize(A[0].numpy(), "action")
-    np.testing.assert_allclose(got[:, :7], rel[:, :7] + state[:7], atol=1e-6)
-    np.testing.assert_allclose(got[:, 7], rel[:, 7], atol=1e-6)
 
 
 @pytest.mark.parametrize("field,value", [("H", 8), ("n_phases", 5), ("d_a", 7)])
@@ -435,16 +278,14 @@ def test_inverse_frequency_weighting_trains_its_own_run(runs, dataset):
     assert not identical(part(a, "expert"), part(b, "expert"))  # the weighting changed what was learned
 
 
-def test_a_run_made_before_a_field_existed_is_reused_at_its_default(runs, dataset):
-    first = train_actions.main(flags(runs, dataset, "--method", "original"))
-    config = runs / "tiny" / "actions" / "original" / "seed0" / "config.json"
+def test_a_run_made_before_a_field_existed_is_refused_naming_it(runs, dataset):
+    train_actions.main(flags(runs, dataset, "--method", "original", "--name", "older"))
+    config = runs / "tiny" / "actions" / "older" / "seed0" / "config.json"
     record = json.loads(config.read_text())
     del record["script"]["phase_weighting"]  # as a run made before --phase-weighting existed
-    del record["model"]["keypoints"]  # and before ModelConfig.keypoints existed
     config.write_text(json.dumps(record))
-    assert train_actions.main(flags(runs, dataset, "--method", "original")) == first  # reused, not refused
-    with pytest.raises(StageError, match="phase_weighting"):
-        train_actions.main(flags(runs, dataset, "--method", "original", "--phase-weighting", "inverse_frequency"))
+    with pytest.raises(StageError, match="script.phase_weighting = None, this run has script.phase_weighting = 'none'"):
+        train_actions.main(flags(runs, dataset, "--method", "original", "--name", "older"))
 
 
 def test_the_released_base_is_intact_and_fits_the_default_model():
@@ -457,11 +298,9 @@ def test_the_released_base_is_intact_and_fits_the_default_model():
     assert record["stage"] == "pretrain" and record["script"]["preset"] == "default"
     assert record["script"]["base_data"] == "mixture" and record["script"]["operator"] == "human"
     width = conveyor.ACTION_WIDTH
-    mcfg = pp.make_config(
-        "default", image_size=data.PRESETS["default"].image_size, d_s=width, d_a=width, n_phases=len(data.PHASES)
-    )
+    mcfg = pp.make_config("default", d_s=width, d_a=width, n_phases=len(data.PHASES))
     now = json.loads(json.dumps(dataclasses.asdict(mcfg)))
-    assert {k: trainer.saved_model(record)[k] for k in trainer.BASE_MODEL_FIELDS} == {
+    assert {k: record["model"].get(k) for k in trainer.BASE_MODEL_FIELDS} == {
         k: now[k] for k in trainer.BASE_MODEL_FIELDS
     }
     pp.PhasePlanModel(mcfg).load_parts(weights(release))
@@ -525,17 +364,14 @@ def test_a_release_of_another_model_shape_is_not_installed(tiny_release, tmp_pat
     assert "has d_model = " in capsys.readouterr().out and not (tmp_path / "r").exists()
 
 
-def test_a_release_made_before_a_model_field_existed_reads_as_its_default(tiny_release, tmp_path, capsys):
-    """A config.json without a ModelConfig field added since (here proprio) was made with the field's
-    default: installed for a model with the default, refused for one with another value."""
+def test_a_release_made_before_a_model_field_existed_is_not_installed(tiny_release, tmp_path, capsys):
+    """A config.json without a ModelConfig field added since (here proprio) names the field and the
+    stages pretrain instead."""
     record = json.loads((tiny_release / "config.json").read_text())
     model = release_model(tiny_release)
     del record["model"]["proprio"]
     (tiny_release / "config.json").write_text(json.dumps(record))
-    cfg = trainer.StageConfig(preset="tiny", runs=str(tmp_path / "hand"))
-    assert not trainer.install_released_base(
-        cfg, dataclasses.replace(model, proprio="hand"), trainer.setup_device("cpu")
-    )
-    assert "was made with proprio = 'joints+hand', this run has proprio = 'hand'" in capsys.readouterr().out
     cfg = trainer.StageConfig(preset="tiny", runs=str(tmp_path / "r"))
-    assert trainer.install_released_base(cfg, model, trainer.setup_device("cpu"))
+    assert not trainer.install_released_base(cfg, model, trainer.setup_device("cpu"))
+    assert "was made with proprio = None, this run has proprio = 'joints+hand'" in capsys.readouterr().out
+    assert not (tmp_path / "r").exists()
