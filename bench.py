@@ -18,18 +18,50 @@
             images), to size a paper-scale run on this machine (not part of the default run).
 
 Usage:
-    python bench.py [--only world|data|infer|train|control|serve|paper] [--model-preset default] [--cores 1]
+    python bench.py [--only all|world|data|infer|train|control|serve|paper] [--model-preset default] [--cores 1]
                     [--policy-run runs/default/actions/phaseplan/seed0] [--out runs/bench.json]
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
+import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+
+import flags
+from flags import FlagError, opt
+
+BENCHES = ("data", "world", "infer", "train", "control", "serve", "paper")  # --only; "all" runs every one but paper
+
+
+@dataclass
+class BenchConfig:
+    """bench.py's flags: which benchmarks run, on how many cores, and how long each one measures."""
+
+    only: str = opt("all", "one benchmark (all: every one but paper)", ("all", *BENCHES))
+    train_steps: int = opt(60, "steps timed per variant in the train benchmark")
+    policy_run: str = opt(
+        "runs/default/actions/phaseplan/seed0", "trained stage-2 run for the control and serve benchmarks"
+    )
+    requests: int = opt(1000, "requests timed per path in the serve benchmark")
+    model_preset: str = opt("default", "phaseplan.py preset for the inference benchmark")
+    repeats: int = opt(30, "chunks timed per method and path in the inference benchmark")
+    episodes: int = opt(20, "episodes for the data benchmark")
+    image_size: int = opt(64, "camera side (px) in the world benchmark")
+    frames: int = opt(600, "control frames timed per variant in the world benchmark")
+    cores: int = opt(1, "pin the process to this many cores (the data benchmark uses all)")
+    out: str = opt("runs/bench.json", "where the results are written")
+
+
+FLAG_RULES = {  # field -> (test, what it must be): flags.check, before any benchmark runs
+    **{name: (lambda v: v >= 1, ">= 1") for name in ("train_steps", "requests", "repeats", "episodes", "frames")},
+    "cores": (lambda v: v >= 1, ">= 1"),
+    "image_size": (lambda v: v >= 16 and v % 16 == 0, "a multiple of 16"),
+}
 
 
 def machine() -> str:
@@ -249,98 +281,119 @@ def bench_paper_step(steps: int = 3) -> dict:
     }
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--only", choices=["world", "data", "infer", "train", "control", "serve", "paper"], default=None)
-    p.add_argument("--train-steps", type=int, default=60, help="steps timed per variant in the train benchmark")
-    p.add_argument(
-        "--policy-run",
-        default="runs/default/actions/phaseplan/seed0",
-        help="trained stage-2 run for the control and serve benchmarks",
+def report_data(c: BenchConfig) -> dict:
+    r = bench_data(c.episodes)
+    print(f"data    {r['episodes']} episodes, {r['frames']} frames, {r['workers']} worker processes")
+    print(f"  record + write      : {r['generate_frames_per_s']:8.1f} frames/s")
+    print(f"  load + label        : {r['load_frames_per_s']:8.1f} frames/s")
+    return r
+
+
+def report_world(c: BenchConfig) -> dict:
+    r = bench_world(c.image_size, c.frames)
+    print(f"world   {r['image_size']}x{r['image_size']}, both cameras, {c.cores} core(s)")
+    print(
+        f"  world step + render : {r['world_fps']:8.1f} frames/s  (target >= 200; "
+        f"{r['real_time_factor']:.0f}x real time at 10 Hz)"
     )
-    p.add_argument("--requests", type=int, default=1000, help="requests timed per path in the serve benchmark")
-    p.add_argument("--model-preset", default="default", help="phaseplan.py preset for the inference benchmark")
-    p.add_argument("--repeats", type=int, default=30)
-    p.add_argument("--episodes", type=int, default=20, help="episodes for the data benchmark")
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--frames", type=int, default=600)
-    p.add_argument("--cores", type=int, default=1, help="pin the process to this many cores")
-    p.add_argument("--out", type=Path, default=Path("runs/bench.json"))
-    args = p.parse_args(argv)
+    print(f"  physics only        : {r['physics_only_fps']:8.1f} frames/s")
+    print(f"  teleoperator + world: {r['expert_fps']:8.1f} frames/s")
+    return r
+
+
+def report_infer(c: BenchConfig) -> dict:
+    r = bench_inference(c.model_preset, c.repeats)
+    print(f"infer   {r['preset']} model, batch 1, 10 Euler steps, {r['threads']} thread(s)")
+    for method in ("original", "phaseplan"):
+        print(f"  {method:<10} cached {r[method + '_cached_ms']:7.2f} ms   naive {r[method + '_naive_ms']:7.2f} ms")
+    print(f"  planner overhead (phaseplan / original, cached): {r['planner_overhead_ratio']:.3f}x (target <= 1.15x)")
+    print(f"  naive / cached (phaseplan): {r['naive_over_cached_ratio']:.2f}x")
+    return r
+
+
+def report_train(c: BenchConfig) -> dict:
+    r = bench_train(c.train_steps)
+    print(f"train   stage 2 (phaseplan, default preset), {r['steps']} steps, {r['threads']} thread(s)")
+    print(f"  with the feature cache   : {r['cached_steps_per_s']:6.1f} steps/s")
+    print(f"  E + planner every step   : {r['no_cache_steps_per_s']:6.1f} steps/s   ({r['speedup']:.2f}x)")
+    return r
+
+
+def report_control(c: BenchConfig) -> dict | None:
+    if not (Path(c.policy_run) / "weights.pt").is_file():
+        print(
+            f"control skipped: no trained policy in {c.policy_run} (python train_planner.py && python train_actions.py)"
+        )
+        return None
+    r = bench_control(c.policy_run, 3)
+    print(
+        f"control {r['run']}: {r['control_steps_per_s']:.1f} control steps/s "
+        f"({r['real_time_factor']:.1f}x the world's 10 Hz)"
+    )
+    return r
+
+
+def report_serve(c: BenchConfig) -> dict | None:
+    if not (Path(c.policy_run) / "weights.pt").is_file():
+        print(f"serve skipped: no trained policy in {c.policy_run} (python train_actions.py)")
+        return None
+    r = bench_serve(c.policy_run, c.requests)
+    print(f"serve   {r['run']}: {r['requests']} requests, batch 1, {r['threads']} thread(s)")
+    for label, key in (("in process", "in_process"), ("websocket, loopback", "websocket")):
+        print(f"  {label:<20}: p50 {r[key]['p50_ms']:7.2f} ms   p99 {r[key]['p99_ms']:7.2f} ms")
+    print(
+        f"  protocol overhead   : p50 {r['p50_ratio']:.2f}x   p99 {r['p99_ratio']:.2f}x   "
+        f"(request {r['request_bytes'] / 1024:.1f} KiB, reply {r['reply_bytes'] / 1024:.1f} KiB)"
+    )
+    return r
+
+
+def report_paper(c: BenchConfig) -> dict:
+    r = bench_paper_step()
+    print(
+        f"paper   preset model ({r['parameters']:,} parameters), stage 0, batch 64, {r['threads']} thread(s): "
+        f"{r['seconds_per_step']:.2f} s/step"
+    )
+    return r
+
+
+REPORTS = {  # --only -> the benchmark and its printout, in the order "all" runs them (data first: every core)
+    "data": report_data,
+    "world": report_world,
+    "infer": report_infer,
+    "train": report_train,
+    "control": report_control,
+    "serve": report_serve,
+    "paper": report_paper,
+}
+
+
+def parse_config(argv=None) -> BenchConfig:
+    """The flags (BenchConfig), each refused with one line naming it before any benchmark runs."""
+    c = flags.parse_config(BenchConfig, None, argv, __doc__.split("\n\n")[0])
+    flags.check(c, FLAG_RULES)
+    return c
+
+
+def main(argv=None):
+    c = parse_config(argv)
     all_cores = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-    results = {"machine": machine(), "cores": args.cores}
-    if args.only in (None, "data"):  # uses every core (recording runs one process per core)
-        d = bench_data(args.episodes)
-        results["data"] = d
-        print(f"data    {d['episodes']} episodes, {d['frames']} frames, {d['workers']} worker processes")
-        print(f"  record + write      : {d['generate_frames_per_s']:8.1f} frames/s")
-        print(f"  load + label        : {d['load_frames_per_s']:8.1f} frames/s")
-    if all_cores is not None:
-        os.sched_setaffinity(0, set(sorted(all_cores)[: args.cores]))
-    if args.only in (None, "world"):
-        w = bench_world(args.image_size, args.frames)
-        results["world"] = w
-        print(f"world   {w['image_size']}x{w['image_size']}, both cameras, {args.cores} core(s)")
-        print(
-            f"  world step + render : {w['world_fps']:8.1f} frames/s  (target >= 200; "
-            f"{w['real_time_factor']:.0f}x real time at 10 Hz)"
-        )
-        print(f"  physics only        : {w['physics_only_fps']:8.1f} frames/s")
-        print(f"  teleoperator + world: {w['expert_fps']:8.1f} frames/s")
-    if args.only in (None, "infer"):
-        r = bench_inference(args.model_preset, args.repeats)
-        results["infer"] = r
-        print(f"infer   {r['preset']} model, batch 1, 10 Euler steps, {r['threads']} thread(s)")
-        for method in ("original", "phaseplan"):
-            print(f"  {method:<10} cached {r[method + '_cached_ms']:7.2f} ms   naive {r[method + '_naive_ms']:7.2f} ms")
-        print(
-            f"  planner overhead (phaseplan / original, cached): {r['planner_overhead_ratio']:.3f}x (target <= 1.15x)"
-        )
-        print(f"  naive / cached (phaseplan): {r['naive_over_cached_ratio']:.2f}x")
-    if args.only in (None, "train"):
-        r = bench_train(args.train_steps)
-        results["train"] = r
-        print(f"train   stage 2 (phaseplan, default preset), {r['steps']} steps, {r['threads']} thread(s)")
-        print(f"  with the feature cache   : {r['cached_steps_per_s']:6.1f} steps/s")
-        print(f"  E + planner every step   : {r['no_cache_steps_per_s']:6.1f} steps/s   ({r['speedup']:.2f}x)")
-    if args.only in (None, "control"):
-        if (Path(args.policy_run) / "weights.pt").is_file():
-            r = bench_control(args.policy_run, 3)
-            results["control"] = r
-            print(
-                f"control {r['run']}: {r['control_steps_per_s']:.1f} control steps/s "
-                f"({r['real_time_factor']:.1f}x the world's 10 Hz)"
-            )
-        else:
-            print(
-                f"control skipped: no trained policy in {args.policy_run} "
-                "(python train_planner.py && python train_actions.py)"
-            )
-    if args.only in (None, "serve"):
-        if (Path(args.policy_run) / "weights.pt").is_file():
-            r = bench_serve(args.policy_run, args.requests)
-            results["serve"] = r
-            print(f"serve   {r['run']}: {r['requests']} requests, batch 1, {r['threads']} thread(s)")
-            for label, key in (("in process", "in_process"), ("websocket, loopback", "websocket")):
-                print(f"  {label:<20}: p50 {r[key]['p50_ms']:7.2f} ms   p99 {r[key]['p99_ms']:7.2f} ms")
-            print(
-                f"  protocol overhead   : p50 {r['p50_ratio']:.2f}x   p99 {r['p99_ratio']:.2f}x   "
-                f"(request {r['request_bytes'] / 1024:.1f} KiB, reply {r['reply_bytes'] / 1024:.1f} KiB)"
-            )
-        else:
-            print(f"serve skipped: no trained policy in {args.policy_run} (python train_actions.py)")
-    if args.only == "paper":
-        r = bench_paper_step()
-        results["paper"] = r
-        print(
-            f"paper   preset model ({r['parameters']:,} parameters), stage 0, batch 64, {r['threads']} thread(s): "
-            f"{r['seconds_per_step']:.2f} s/step"
-        )
+    results = {"machine": machine(), "cores": c.cores}
+    for name in [n for n in REPORTS if n != "paper"] if c.only == "all" else [c.only]:
+        if name != "data" and all_cores is not None:  # every benchmark but data's on --cores cores
+            os.sched_setaffinity(0, set(sorted(all_cores)[: c.cores]))
+        r = REPORTS[name](c)
+        if r is not None:
+            results[name] = r
     print(f"machine: {results['machine']}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2))
-    print(f"wrote {args.out}")
+    out = Path(c.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2))
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except FlagError as err:
+        sys.exit(f"error: {err}")

@@ -24,9 +24,10 @@ class FlagError(ValueError):
     """A flag's value cannot work; the message names the flag."""
 
 
-def opt(default, help, choices=None):
-    """A documented config field: its help text and choices also make its command-line flag."""
-    return field(default=default, metadata={"help": help, "choices": choices})
+def opt(default, help, choices=None, type=None):
+    """A documented config field: its help text and choices also make its command-line flag; `type`
+    parses the flag's text where the default cannot tell it (a default of None)."""
+    return field(default=default, metadata={"help": help, "choices": choices, "type": type})
 
 
 def make_config(cls, presets, preset="default", **overrides):
@@ -49,7 +50,8 @@ def parse_config(cls, presets, argv, description):
         if isinstance(default, bool):
             p.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
         else:
-            p.add_argument(flag, type=type(default), choices=f.metadata["choices"], **kw)
+            parse = f.metadata["type"] or type(default)
+            p.add_argument(flag, type=parse, choices=f.metadata["choices"], **kw)
     return cls(**vars(p.parse_args(argv)))
 
 

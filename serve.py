@@ -35,7 +35,6 @@ Usage:
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import logging
@@ -46,6 +45,7 @@ import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from http import HTTPStatus
 from pathlib import Path
 
@@ -58,17 +58,62 @@ from websockets.frames import CloseCode
 from websockets.sync.client import connect
 
 import data
+import flags
 import phaseplan as pp
 import trainer
+from flags import FlagError, opt
 
 HEAD, WRIST, STATE, PROMPT = "observation/head_image", "observation/wrist_image", "observation/state", "prompt"
 OBSERVATION_KEYS = (HEAD, WRIST, STATE, PROMPT)
 DEFAULT_FPS = 10  # when the run's dataset (meta/info.json) is not on this machine
-# The flow's starting noise eps ~ N(0, I) is scaled by this when a policy drives a robot, chosen on
-# world seeds 200000-200049 of the closed loop (README: "Sampling nearer the typical chunk"): 0.5 while
-# each chunk ran as sampled; with temporal ensembling (simulate.ENSEMBLE) 1, the paper's sampler, again.
+# The flow's starting noise eps ~ N(0, I) is scaled by this when a policy drives a robot: 1 samples the
+# learned distribution, as the paper; below 1 the flow starts nearer the noise's mean (0: deterministic).
 NOISE_SCALE = 1.0
 log = logging.getLogger("serve")
+
+
+@dataclass
+class PolicyFlags:
+    """Which trained run a script loads and how it samples each chunk: serve.py's flags, and
+    simulate.py's (simulate.SimulateConfig adds its own)."""
+
+    runs: str = opt("runs", "root of the run folders (a method name is <runs>/<preset>/actions/<name>/seed<k>)")
+    preset: str = opt("default", "preset folder under --runs (with a method name)")
+    noise_scale: float = opt(
+        NOISE_SCALE,
+        "each chunk's flow starts from N(0, I) noise times this (1: the paper's sampler; 0: deterministic); "
+        "a client and its server must use the same",
+    )
+    device: str = opt("cpu", "where the model runs", ("cpu", "cuda"))
+
+
+@dataclass
+class ServeConfig(PolicyFlags):
+    """serve.py's flags: the run, its noise seed, and the server's address and limits."""
+
+    run: str = opt("", "a stage-2 run folder, or a method name (<runs>/<preset>/actions/<name>/seed<seed>)")
+    seed: int = opt(0, "noise seed of every connection (simulate.py's --policy-seed); with a method name also seed<k>")
+    host: str = opt("127.0.0.1", "address to bind: 127.0.0.1 = this machine only, 0.0.0.0 = the lab network")
+    port: int = opt(8000, "TCP port (0 = any free port, printed)")
+    max_message_mb: float = opt(16.0, "larger requests get a text error (frames over twice this are not read at all)")
+    max_connections: int = opt(16, "clients served at once; more get 'server busy'")
+
+
+NOISE_SCALE_RULE = (
+    lambda v: isinstance(v, (int, float)) and math.isfinite(v) and v >= 0,
+    "a finite number >= 0",
+)
+SEED_RULE = (lambda v: v >= 0, ">= 0")  # a world or noise seed (numpy's SeedSequence, torch's manual_seed)
+POLICY_RULES = {  # PolicyFlags' field -> (test, what it must be): flags.check
+    "noise_scale": NOISE_SCALE_RULE,
+    "device": (lambda v: v == "cpu" or torch.cuda.is_available(), "cpu: no CUDA device on this machine"),
+}
+FLAG_RULES = {  # ServeConfig's own fields, checked with POLICY_RULES before the run is loaded
+    "seed": SEED_RULE,
+    "port": (lambda v: 0 <= v <= 65535, "in 0..65535"),
+    "max_message_mb": (lambda v: 0 < v <= 1024, "in (0, 1024]"),
+    "max_connections": (lambda v: v >= 1, ">= 1"),
+}
 
 
 class ServeError(RuntimeError):
@@ -148,9 +193,10 @@ def run_folder(name: str, runs: Path, preset: str, seed: int) -> Path:
 
 
 def check_noise_scale(noise_scale):
-    """--noise-scale must be a finite number >= 0."""
-    if not (isinstance(noise_scale, (int, float)) and math.isfinite(noise_scale) and noise_scale >= 0):
-        raise ServeError(f"--noise-scale must be a finite number >= 0, got {noise_scale!r}")
+    """--noise-scale must be a finite number >= 0 (NOISE_SCALE_RULE)."""
+    ok, rule = NOISE_SCALE_RULE
+    if not ok(noise_scale):
+        raise ServeError(f"--noise-scale must be {rule}, got {noise_scale!r}")
 
 
 class ServedPolicy:
@@ -259,7 +305,7 @@ class ServedPolicy:
                 batch, noise=noise.to(self.device), with_plan=True, noise_scale=self.noise_scale
             )  # (1, H, d_a), p
         A = self.norm.unnormalize(A[0].cpu().numpy(), "action")  # (H, d_a) float32
-        reply = {"actions": self.norm.absolute(A, state)}  # + s_t on the delta dimensions
+        reply = {"actions": A}  # joint targets and the hand command
         if self.model.planner is not None:
             probs = p[0].float().cpu().numpy()  # (H, K)
             reply.update(phase_plan=probs.argmax(-1).astype(np.int64), phase_probs=probs)
@@ -446,57 +492,32 @@ class WebsocketPolicy:
 # ----------------------------------------------------------------------------- the command line
 
 
+def parse_config(argv=None) -> ServeConfig:
+    """The flags (ServeConfig), each refused with one line naming it before the run is loaded."""
+    cfg = flags.parse_config(ServeConfig, None, argv, __doc__.split("\n\n")[0])
+    try:
+        flags.check(cfg, {**POLICY_RULES, **FLAG_RULES})
+    except FlagError as err:
+        raise ServeError(str(err)) from None
+    if not cfg.run:
+        raise ServeError("--run is needed: a stage-2 run folder, or a method name")
+    return cfg
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    p.add_argument("--run", required=True, help="a stage-2 run folder, or a method name (<runs>/<preset>/actions/...)")
-    p.add_argument("--runs", type=Path, default=Path("runs"), help="root of the run folders (with a method name)")
-    p.add_argument("--preset", default="default", help="preset folder under --runs (with a method name)")
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=0,
-        help="noise seed of every connection (simulate.py's --policy-seed); with a method name also seed<k>",
-    )
-    p.add_argument(
-        "--noise-scale",
-        type=float,
-        default=NOISE_SCALE,
-        help="the flow starts from N(0, I) noise times this (1: the paper's sampler; 0: deterministic)",
-    )
-    p.add_argument("--host", default="127.0.0.1", help="address to bind: 127.0.0.1 = this machine only")
-    p.add_argument("--port", type=int, default=8000, help="TCP port (0 = any free port, printed)")
-    p.add_argument(
-        "--max-message-mb",
-        type=float,
-        default=16.0,
-        help="larger requests get a text error (frames over twice this are not read at all)",
-    )
-    p.add_argument("--max-connections", type=int, default=16, help="clients served at once; more get 'server busy'")
-    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where the model runs")
-    args = p.parse_args(argv)
-    if not 0 <= args.port <= 65535:
-        raise ServeError(f"--port must be 0..65535, got {args.port}")
-    if not 0 < args.max_message_mb <= 1024:
-        raise ServeError(f"--max-message-mb must be in (0, 1024], got {args.max_message_mb}")
-    if args.max_connections < 1:
-        raise ServeError(f"--max-connections must be at least 1, got {args.max_connections}")
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise ServeError("--device cuda: no CUDA device on this machine")
-    check_noise_scale(args.noise_scale)
+    cfg = parse_config(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     logging.getLogger("websockets").setLevel(logging.WARNING)
 
-    folder = run_folder(args.run, args.runs, args.preset, args.seed)
-    policy = ServedPolicy.load(folder, args.seed, args.device, args.noise_scale)
+    folder = run_folder(cfg.run, Path(cfg.runs), cfg.preset, cfg.seed)
+    policy = ServedPolicy.load(folder, cfg.seed, cfg.device, cfg.noise_scale)
     m = policy.metadata
 
     def ready(url):
         print(
             f"serving {m['title']} ({policy.run.folder}) on {url}: H={m['action_horizon']}, action width "
-            f"{m['action_dim']}, images {m['image_size']}x{m['image_size']}, noise seed {args.seed}, "
-            f"noise scale {args.noise_scale:g}; GET /healthz; Ctrl-C stops",
+            f"{m['action_dim']}, images {m['image_size']}x{m['image_size']}, noise seed {cfg.seed}, "
+            f"noise scale {cfg.noise_scale:g}; GET /healthz; Ctrl-C stops",
             flush=True,
         )
 
@@ -504,14 +525,13 @@ def main(argv=None):
         stop = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             asyncio.get_running_loop().add_signal_handler(sig, stop.set)
-        await run_server(
-            policy, args.host, args.port, stop, int(args.max_message_mb * (1 << 20)), args.max_connections, ready
-        )
+        max_bytes = int(cfg.max_message_mb * (1 << 20))
+        await run_server(policy, cfg.host, cfg.port, stop, max_bytes, cfg.max_connections, ready)
 
     try:
         asyncio.run(serve_until_signal())
     except OSError as err:  # the port is taken, the address is not this machine's, ...
-        raise ServeError(f"cannot listen on {args.host}:{args.port}: {err}") from None
+        raise ServeError(f"cannot listen on {cfg.host}:{cfg.port}: {err}") from None
     print("stopped", flush=True)
 
 

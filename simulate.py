@@ -8,37 +8,33 @@ closed loop, where they see the rendered cameras of conveyor.py's world:
                              (each chunk sampled from noise times serve.NOISE_SCALE)
   * ``run_replay_episode``   recorded images, simulated state; joint tracking error
   * ``TrainedPolicy``        a stage-2 run folder as a policy (images + state in, chunk out)
-  * ``follow_gain``          how far the policy's hand goes with the red package when it is moved
   * ``write_video``          head | wrist with the predicted phase plan as a strip
-  * ``main``                 the command line: every policy of --policy on the same seeds
+  * ``SimulateConfig``       the command line's flags; ``main`` runs every policy of --policy on the same seeds
 
 Usage:
     python simulate.py                                   # the PhasePlan policy, 5 episodes, a video
     python simulate.py --policy expert,original,phaseplan --episodes 50
     python simulate.py --mode replay --run phaseplan --episodes 10
-    python simulate.py --mode follow --policy phaseplan,original --episodes 10   # does the hand follow the package?
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 import data
+import flags
 import serve
 import trainer
 from conveyor import (
     ACTION_WIDTH,
     FAILURES,
-    HOME_TCP,
-    HOME_TOL,
-    IK,
     OPERATORS,
     PHASES,
     STATE_WIDTH,
@@ -47,16 +43,80 @@ from conveyor import (
     WorldConfig,
     run_expert_episode,
 )
+from flags import FlagError, opt
 
 EXPERT = "expert"  # the --policy name of the teleoperator (--operator: human or scripted)
-# --ensemble: what of the earlier chunks' predictions each executed frame averages (run_policy_episode)
-ENSEMBLES = ("none", "arm", "all", "home")
-STARTS = ("replan", "commit")  # --start: how the closed loop executes a chunk that leaves home (run_policy_episode)
+ENSEMBLES = ("none", "arm")  # --ensemble: each chunk as predicted, or its joint targets averaged (run_policy_episode)
 ENSEMBLE, ENSEMBLE_TAU = "arm", 4.0  # closed loop: temporal ensembling of the joint targets, weights exp(-age / 4)
-#                                    (README "Hidden joints and temporal ensembling together")
-EXECUTE_STEPS = 4  # closed loop: actions of each chunk executed before the policy is asked again (README
-#                    "success against the execution horizon": more replanning than the paper's whole chunk
-#                    helps; replay keeps the whole chunk, the paper's check)
+EXECUTE_STEPS = 4  # closed loop: actions of each chunk executed before the policy is asked again (fewer than
+#                    the paper's whole chunk: the policy sees the belt move more often); replay keeps the whole
+#                    chunk, the paper's check
+MODES = ("closed_loop", "replay")  # --mode: the rendered cameras, or a demonstration's recorded images (Sec. 4.2)
+
+
+@dataclass
+class SimulateConfig(serve.PolicyFlags):
+    """simulate.py's flags: which policies run, on which world seeds, and how each chunk is executed.
+    The run folders, the noise scale and the device are serve.PolicyFlags', shared with serve.py."""
+
+    mode: str = opt(
+        "closed_loop", "closed_loop: the policy sees the rendered cameras; replay: recorded validation images", MODES
+    )
+    policy: str = opt(
+        "phaseplan",
+        "comma-separated: expert (the teleoperator), a method name (<runs>/<preset>/actions/<name>/"
+        "seed<policy-seed>), a run folder, or a served policy ws://host:port (serve.py)",
+    )
+    run: str = opt("phaseplan", "replay mode: the policy to replay (method name or folder)")
+    data: str = opt(
+        "", "replay mode: the LeRobot dataset ('' = the one the run was trained on, read with its recorded mapping)"
+    )
+    operator: str = opt(
+        "human",
+        "the expert's operator, and whose data the runs were trained on (scripted: <runs>/<preset>-scripted)",
+        OPERATORS,
+    )
+    policy_seed: int = opt(0, "training seed of the run to load; also its noise seed")
+    episodes: int = opt(5, "episodes per policy")
+    seed: int = opt(100_000, "episode i uses world seed seed + i (the datasets use seeds from 0: these are disjoint)")
+    execute_steps: int | None = opt(
+        None,
+        f"actions executed per predicted chunk (default: closed loop {EXECUTE_STEPS}, replay all H, the paper's)",
+        type=int,
+    )
+    ensemble: str = opt(
+        ENSEMBLE,
+        "closed loop, temporal ensembling: each frame executes the mean of the joint targets every chunk "
+        "predicted for it, the hand command from the newest chunk (arm), or the newest chunk as it is (none); "
+        "replay executes each chunk as predicted",
+        ENSEMBLES,
+    )
+    ensemble_tau: float = opt(
+        ENSEMBLE_TAU,
+        "temporal ensembling: weight each chunk's prediction by exp(-age / tau), age in frames (inf: equal)",
+    )
+    video: str = opt("", "MP4 of the first policy's episodes ('' = <out>/rollout_<policy>.mp4; none: no video)")
+    out: str = opt("", "folder for summary.json or replay.json ('' = <runs>/<preset>/simulate)")
+    image_size: int = opt(WorldConfig.image_size, "camera side in pixels (a multiple of 16, the run's image size)")
+
+    @property
+    def folder(self) -> str:
+        """The runs' folder under --runs: <preset>, or <preset>-scripted on the scripted operator's data."""
+        return data.preset_folder("", self.preset, self.operator).name
+
+    @property
+    def out_dir(self) -> Path:
+        """Where summary.json or replay.json is written."""
+        return Path(self.out) if self.out else Path(self.runs) / self.folder / "simulate"
+
+
+FLAG_RULES = {  # field -> (test, what it must be), besides serve.POLICY_RULES; checked before anything runs
+    "seed": serve.SEED_RULE,
+    "policy_seed": serve.SEED_RULE,
+    "episodes": (lambda v: v >= 1, ">= 1"),
+    "ensemble_tau": (lambda v: v > 0, "a number of frames > 0 (inf: equal weights)"),  # nan fails too
+    "image_size": (lambda v: v >= 16 and v % 16 == 0, "a multiple of 16"),
+}
 
 
 def check_chunk(chunk, frame: int):
@@ -70,15 +130,6 @@ def check_chunk(chunk, frame: int):
     return chunk, None
 
 
-def leaves_home(ik: IK, chunk: np.ndarray) -> int | None:
-    """The first frame of `chunk` (H, d_a) whose joint targets put the gripper out of home
-    (farther than HOME_TOL from HOME_TCP), or None: the chunk stays home."""
-    for h, q in enumerate(chunk[:, :7]):
-        if np.linalg.norm(ik.fk(q)[0] - HOME_TCP) > HOME_TOL:
-            return h
-    return None
-
-
 def run_policy_episode(
     world: ConveyorWorld,
     policy,
@@ -87,27 +138,18 @@ def run_policy_episode(
     frames=None,
     ensemble: str = "none",
     ensemble_tau: float | None = None,
-    start: str = "replan",
 ) -> dict:
     """Closed loop (Sec. 4.2, beyond the paper's replay): the policy sees the rendered cameras
     and the simulated state, predicts a chunk of H actions, and the world executes the first
     `execute_steps` of them (None: all H, as in the paper; the command line's closed loop runs
     EXECUTE_STEPS), then the policy is asked again.
 
-    `ensemble` (ENSEMBLES; temporal ensembling, Zhao et al. 2023, ACT): "all" executes each frame
-    as the mean of what every chunk predicted so far for that frame (with 4 of H = 16 executed, up
-    to 4 chunks), so a new chunk no longer replaces the commitments of the earlier ones and a start
-    that one chunk put a few frames ahead is not put off again by the next; "arm" averages the
-    joint targets only and takes the hand command from the newest chunk; "none" executes the
-    newest chunk as it is; "home" averages everything while the arm is at home (its joint state
-    within HOME_TOL of the home pose: where a start is put off) and executes the newest chunk
-    once it has left. `ensemble_tau` (frames) weights each chunk's prediction by
-    exp(-age / tau), its age the frames since the chunk's observation (None: the plain mean).
-
-    `start` (STARTS): "replan" asks again after `execute_steps` at home as everywhere; "commit"
-    executes a chunk sampled at home that leaves home (leaves_home: frame s) through frame
-    s + execute_steps - 1 before asking again, so a start one chunk plans a few frames ahead is
-    carried out rather than re-sampled (README "committing to the start").
+    `ensemble` (ENSEMBLES; temporal ensembling, Zhao et al. 2023, ACT): "arm" executes each frame's
+    joint targets as the mean of what every chunk predicted so far for that frame (with 4 of H = 16
+    executed, up to 4 chunks), so a new chunk no longer replaces the commitments of the earlier ones,
+    and takes the hand command from the newest chunk; "none" executes the newest chunk as it is.
+    `ensemble_tau` (frames) weights each chunk's prediction by exp(-age / tau), its age the frames
+    since the chunk's observation (None: the plain mean).
 
     `policy.predict(obs) -> (chunk (H, 8) joint targets + hand, plan (H,) phase ids or None)`.
     The episode ends when the task is done (ConveyorWorld.task_done: the red package in the
@@ -118,37 +160,30 @@ def run_policy_episode(
         raise SimulationError(f"execute_steps must be >= 1, got {execute_steps}")
     if ensemble not in ENSEMBLES:
         raise SimulationError(f"ensemble must be one of {ENSEMBLES}, got {ensemble!r}")
-    if start not in STARTS:
-        raise SimulationError(f"start must be one of {STARTS}, got {start!r}")
     obs = world.reset(seed)
     if hasattr(policy, "reset"):
         policy.reset()
     error = None
     chunks = []  # (first frame, chunk) of the chunks that still predict a frame to come (ensemble)
-    ik = IK(world.model) if start == "commit" else None
     while world.frame < world.cfg.max_frames:
         chunk, plan = policy.predict(obs)
         chunk, error = check_chunk(chunk, world.frame)
         if error:
             break
         t = world.frame
-        if ensemble != "none":
+        if ensemble == "arm":
             chunks = [(s, c) for s, c in chunks if s + len(c) > t] + [(t, chunk)]
         k = len(chunk) if execute_steps is None else min(execute_steps, len(chunk))
-        if ik is not None and world.arm_home():
-            leave = leaves_home(ik, chunk)
-            if leave is not None:  # a start this chunk plans is executed, not re-sampled away
-                k = max(k, min(len(chunk), leave + k))
         for h in range(k):
             if frames is not None:
                 frames.append((obs["head"], obs["wrist"], plan, h))
             f = t + h
             action = chunk[h]
-            if ensemble != "none" and (ensemble != "home" or world.arm_home()):
+            if ensemble == "arm":
                 live = [(f - s, c[f - s]) for s, c in chunks if f - s < len(c)]  # (age, prediction for f)
                 w = [1.0 if ensemble_tau is None else np.exp(-age / ensemble_tau) for age, _ in live]
                 mean = np.average([a for _, a in live], axis=0, weights=w)  # (d_a,)
-                action = np.append(mean[:-1], chunk[h, -1]) if ensemble == "arm" else mean
+                action = np.append(mean[:-1], chunk[h, -1])  # the hand command: the newest chunk's
             obs = world.step(action)
             if world.frame >= world.cfg.max_frames:
                 break
@@ -254,7 +289,7 @@ def offset_along(result: dict) -> float | None:
 def along_per_speed(results: list[dict]) -> float | None:
     """The least-squares slope (s) of offset_along against the episode's belt speed: how far a
     hand that moves as for one belt speed ends up from the package per m/s of speed it does not
-    know (the operator, who reads the speed: about 0.1 s)."""
+    know (near 0 for the operators, who read the speed)."""
     pairs = [(r["belt_speed"], a) for r in results if (a := offset_along(r)) is not None]
     if len(pairs) < 3 or np.ptp([v for v, _ in pairs]) == 0:
         return None
@@ -268,7 +303,7 @@ def _mean(values: list) -> float | None:
 def summarize(results: list[dict]) -> dict:
     ok = [r for r in results if r["success"]]
     grasp = [r["time_to_first_grasp_s"] for r in results if r["time_to_first_grasp_s"] is not None]
-    # from the red package's cue to the arm leaving home (the operator: 0-1.2 s); later, or never, is a late start
+    # from the red package's cue to the arm leaving home; later than LATE_START_S, or never, is a late start
     delays = [r["start_delay_s"] for r in results if r.get("start_delay_s") is not None]
     never = sum(r.get("cue_frame") is not None and r.get("start_frame") is None for r in results)
     return {
@@ -365,50 +400,6 @@ class TrainedPolicy:
         return reply["actions"], reply.get("phase_plan")  # (H, d_a) unnormalized, (H,) or None
 
 
-FOLLOW_SHIFT = 0.03  # --mode follow: how far (m) the red package is moved, each way, along and across the belt
-
-
-class _Probed:
-    """`policy` as run_policy_episode drives it, with follow_gain's probe before every chunk it samples
-    on the way to the first closing (the arm off home, the hand open, the red package past its cue)."""
-
-    def __init__(self, world: ConveyorWorld, policy, execute_steps: int):
-        self.world, self.policy, self.k, self.ik, self.probes = world, policy, execute_steps, IK(world.model), []
-
-    def reset(self):
-        self.policy.reset()
-
-    def predict(self, obs):
-        w, g = self.world, self.policy.generator
-        noise = g.get_state()
-        if not w.events["closings"] and not w.arm_home() and w.held < 0 and w.package_pos(0)[1] >= w.cfg.actionable_y:
-            gain = {}
-            for name, axis in (("across", 0), ("along", 1)):  # world x: across the belt; y: along it
-                hands = []
-                for sign in (-1.0, 1.0):
-                    g.set_state(noise)
-                    chunk, _ = self.policy.predict(w.observe_moved(0, sign * FOLLOW_SHIFT * np.eye(3)[axis]))
-                    hands.append(self.ik.fk(np.asarray(chunk, np.float64)[self.k - 1, :7])[0][axis])
-                gain[name] = float((hands[1] - hands[0]) / (2 * FOLLOW_SHIFT))
-            self.probes.append({"frame": w.frame, **gain})
-            g.set_state(noise)
-        return self.policy.predict(obs)
-
-
-def follow_gain(world: ConveyorWorld, policy, seed: int, execute_steps: int = EXECUTE_STEPS) -> list[dict]:
-    """How far a policy's hand goes with the red package: closed loop on episode `seed`
-    (run_policy_episode); every chunk sampled before the first hand closing with the arm off home, the
-    hand open and the red package past its cue is sampled again, from the same noise, with the package
-    moved FOLLOW_SHIFT each way along and across the belt, and the commanded gripper position at the
-    chunk's last executed frame (forward kinematics of its joint targets) compared: d(hand) / d(package)
-    per axis. A hand that servos to the package reads about 1 (the operators track it); one that ignores
-    where the package is reads 0. Returns one {"frame", "along", "across"} per probe. `policy` is a
-    TrainedPolicy (its noise stream is rewound for each of the three samples)."""
-    probed = _Probed(world, policy, execute_steps)
-    run_policy_episode(world, probed, seed, execute_steps)
-    return probed.probes
-
-
 def check_execute_steps(execute_steps, policies):
     """--execute-steps must lie in 1..H of every policy (None: all H)."""
     for policy in policies:
@@ -425,14 +416,7 @@ def closed_loop_horizon(execute_steps, policy) -> int:
     return execute_steps if execute_steps is not None else min(EXECUTE_STEPS, policy.H)
 
 
-def noise_scale(args) -> float:
-    """--noise-scale, else the closed loop's serve.NOISE_SCALE and replay's 1 (the paper's sampler)."""
-    if args.noise_scale is not None:
-        return args.noise_scale
-    return 1.0 if args.mode == "replay" else serve.NOISE_SCALE
-
-
-def make_policy(name: str, args, cfg: WorldConfig):
+def make_policy(name: str, c: SimulateConfig, cfg: WorldConfig):
     """--policy entry -> None (the teleoperator), a served policy (ws://host:port, serve.py) or a run."""
     if name == EXPERT:
         return None
@@ -442,18 +426,18 @@ def make_policy(name: str, args, cfg: WorldConfig):
         except serve.ServeError as err:
             raise SimulationError(str(err)) from None
         theirs = policy.metadata.get("noise_scale")
-        if args.noise_scale is not None and theirs is not None and float(theirs) != args.noise_scale:
+        if theirs is not None and float(theirs) != c.noise_scale:
             raise SimulationError(
-                f"--noise-scale {args.noise_scale:g}: the server at {name} samples with noise scale {theirs:g} "
-                f"(set it with serve.py --noise-scale)"
+                f"--noise-scale {c.noise_scale:g}: the server at {name} samples with noise scale {theirs:g} "
+                f"(set the same on both: serve.py --noise-scale, simulate.py --noise-scale)"
             )
         return policy
     return TrainedPolicy(
-        serve.run_folder(name, args.runs, args.folder, args.policy_seed),
+        serve.run_folder(name, Path(c.runs), c.folder, c.policy_seed),
         cfg,
-        seed=args.policy_seed,
-        device=args.device,
-        noise_scale=noise_scale(args),
+        seed=c.policy_seed,
+        device=c.device,
+        noise_scale=c.noise_scale,
     )
 
 
@@ -501,34 +485,26 @@ def _fmt(x):
     return "-" if x is None else f"{x:.2f}"
 
 
-def _closed_loop(args, cfg: WorldConfig) -> dict:
+def _closed_loop(c: SimulateConfig, cfg: WorldConfig) -> dict:
     """Every policy of --policy on the same seeds; one table; one video of the first policy."""
     world = ConveyorWorld(cfg)
-    names = [n for n in args.policy.split(",") if n]
-    policies = {n: make_policy(n, args, cfg) for n in names}
-    check_execute_steps(args.execute_steps, [p for p in policies.values() if p is not None])
-    horizon = {n: closed_loop_horizon(args.execute_steps, p) for n, p in policies.items() if p is not None}
-    video = args.video if args.video is not None else args.out / f"rollout_{Path(names[0]).name}.mp4"
+    names = [n for n in c.policy.split(",") if n]
+    policies = {n: make_policy(n, c, cfg) for n in names}
+    check_execute_steps(c.execute_steps, [p for p in policies.values() if p is not None])
+    horizon = {n: closed_loop_horizon(c.execute_steps, p) for n, p in policies.items() if p is not None}
+    video = Path(c.video) if c.video else c.out_dir / f"rollout_{Path(names[0]).name}.mp4"
+    tau = None if np.isinf(c.ensemble_tau) else c.ensemble_tau  # None: the plain mean
     frames, results = [], {}
     for n, policy in policies.items():
         results[n] = []
-        for i in range(args.episodes):
-            seed = args.seed + i
-            grab = [] if n == names[0] and args.video != Path("none") else None
+        for i in range(c.episodes):
+            seed = c.seed + i
+            grab = [] if n == names[0] and c.video != "none" else None
             if policy is None:
-                r = run_expert_episode(world, seed, frames=grab, operator=args.operator)
+                r = run_expert_episode(world, seed, frames=grab, operator=c.operator)
                 grab = [{"head": h, "wrist": w, "text": ph} for h, w, ph in (grab or [])]
             else:
-                r = run_policy_episode(
-                    world,
-                    policy,
-                    seed,
-                    horizon[n],
-                    frames=grab,
-                    ensemble=args.ensemble,
-                    ensemble_tau=args.ensemble_tau,
-                    start=args.start,
-                )
+                r = run_policy_episode(world, policy, seed, horizon[n], grab, ensemble=c.ensemble, ensemble_tau=tau)
                 grab = [
                     {"head": h, "wrist": w, "plan": plan, "h": k, "text": "" if plan is None else PHASES[int(plan[k])]}
                     for h, w, plan, k in (grab or [])
@@ -555,31 +531,30 @@ def _closed_loop(args, cfg: WorldConfig) -> dict:
         "mode": "closed_loop",
         "policies": names,
         "execute_steps": horizon,  # per learned policy: actions executed per chunk
-        "ensemble": args.ensemble,
-        "ensemble_tau": args.ensemble_tau,
-        "start": args.start,
+        "ensemble": c.ensemble,
+        "ensemble_tau": tau,
         "noise_scale": {n: p.metadata.get("noise_scale") for n, p in policies.items() if p is not None},
         "summary": summaries,
         "episodes": results,
     }
 
 
-def _replay(args, cfg: WorldConfig) -> dict:
+def _replay(c: SimulateConfig, cfg: WorldConfig) -> dict:
     """Validation episodes of the run's dataset: recorded images, simulated state (Sec. 4.2)."""
-    folder = serve.run_folder(args.run, args.runs, args.folder, args.policy_seed)
+    folder = serve.run_folder(c.run, Path(c.runs), c.folder, c.policy_seed)
     record = trainer.read_json(Path(folder) / "config.json") if (Path(folder) / "config.json").is_file() else {}
     # the policy sees the dataset's images (resized as in training), so the world renders at any size
     cfg = dataclasses.replace(cfg, image_size=record.get("model", {}).get("image_size", cfg.image_size))
-    policy = TrainedPolicy(folder, cfg, seed=args.policy_seed, device=args.device, noise_scale=noise_scale(args))
-    check_execute_steps(args.execute_steps, [policy])
-    root = Path(args.data) if args.data else Path(policy.record["dataset"]["root"])
+    policy = TrainedPolicy(folder, cfg, seed=c.policy_seed, device=c.device, noise_scale=c.noise_scale)
+    check_execute_steps(c.execute_steps, [policy])
+    root = Path(c.data) if c.data else Path(policy.record["dataset"]["root"])
     split = trainer.read_json(trainer.run_root_of(folder) / "split.json")
     saved = policy.record["dataset"].get("keys")  # the run's dataset mapping
     keys = data.DataKeys.from_json(saved) if saved else data.DataKeys()
     demos = data.load_demonstrations(root, keys=keys)
     seeds = {i: m["seed"] for i, m in data.read_episode_meta(root).items()}  # world seed per episode, where recorded
     world, results = ConveyorWorld(cfg), []
-    for i in split["val"][: args.episodes]:
+    for i in split["val"][: c.episodes]:
         ep = demos.episodes[i]
         r = run_replay_episode(
             world,
@@ -588,7 +563,7 @@ def _replay(args, cfg: WorldConfig) -> dict:
             ep.images[keys.image_keys[0]],
             ep.images[keys.image_keys[1]],
             ep.state,
-            args.execute_steps,
+            c.execute_steps,
         )
         plan, lab = np.asarray(r["plan"][: r["frames"]]), demos.labels[i][: r["frames"]]
         r["plan_accuracy"] = float((plan == lab).mean()) if plan.min() >= 0 else None
@@ -623,143 +598,31 @@ def _replay(args, cfg: WorldConfig) -> dict:
     }
 
 
-def _follow(args, cfg: WorldConfig) -> dict:
-    """--mode follow: follow_gain for every policy of --policy on the same seeds; one line each."""
-    world = ConveyorWorld(cfg)
-    out = {}
-    for name in [n for n in args.policy.split(",") if n]:
-        policy = make_policy(name, args, cfg)
-        if not isinstance(policy, TrainedPolicy):
-            raise SimulationError(f"--mode follow probes a run's policy (it rewinds the noise), not {name}")
-        check_execute_steps(args.execute_steps, [policy])
-        k = closed_loop_horizon(args.execute_steps, policy)
-        probes = [p for i in range(args.episodes) for p in follow_gain(world, policy, args.seed + i, k)]
-        mean = {axis: _mean([p[axis] for p in probes]) for axis in ("along", "across")}
-        out[name] = {"execute_steps": k, "probes": len(probes), **{f"mean_{a}": m for a, m in mean.items()}}
-        print(
-            f"{name}: the hand {k} frames on per metre the red package is moved: along the belt "
-            f"{_fmt(mean['along'])}, across it {_fmt(mean['across'])} ({len(probes)} chunks, {args.episodes} episodes)"
-        )
-    return {"mode": "follow", "shift_m": FOLLOW_SHIFT, "noise_scale": noise_scale(args), "summary": out}
-
-
-MODES = {  # --mode: what runs, and the file it writes under --out
+RUNS = {  # --mode: what runs, and the file it writes under --out
     "closed_loop": (_closed_loop, "summary.json"),
     "replay": (_replay, "replay.json"),
-    "follow": (_follow, "follow.json"),
 }
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    p.add_argument(
-        "--mode",
-        choices=list(MODES),
-        default="closed_loop",
-        help="closed_loop: the policy sees the rendered cameras; replay: recorded validation images; follow: "
-        "closed loop to the first closing, each chunk sampled again with the red package moved (follow_gain)",
-    )
-    p.add_argument(
-        "--policy",
-        default="phaseplan",
-        help="comma-separated: expert (the teleoperator), a method name (<runs>/<preset>/actions/<name>/"
-        "seed<policy-seed>), a run folder, or a served policy ws://host:port (serve.py)",
-    )
-    p.add_argument("--run", default="phaseplan", help="replay mode: the policy to replay (method name or folder)")
-    p.add_argument(
-        "--data",
-        default="",
-        help="replay mode: the LeRobot dataset (default: the one the run was trained on, "
-        "read with its recorded feature mapping)",
-    )
-    p.add_argument("--preset", default="default")
-    p.add_argument(
-        "--operator",
-        choices=OPERATORS,
-        default="human",
-        help="the expert's operator, and whose data the runs were trained on (scripted: <runs>/<preset>-scripted)",
-    )
-    p.add_argument("--runs", type=Path, default=Path("runs"))
-    p.add_argument("--policy-seed", type=int, default=0, help="training seed of the run to load; also its noise seed")
-    p.add_argument("--episodes", type=int, default=5)
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=100_000,
-        help="episode i uses world seed seed + i (the datasets use seeds from 0: these are disjoint)",
-    )
-    p.add_argument(
-        "--execute-steps",
-        type=int,
-        default=None,
-        help=f"actions executed per predicted chunk (default: closed loop {EXECUTE_STEPS}, replay all H, the paper's)",
-    )
-    p.add_argument(
-        "--ensemble",
-        choices=ENSEMBLES,
-        default=None,
-        help="closed loop, temporal ensembling: each frame executes the mean of every chunk's prediction for it "
-        "(all), of the joint targets only, the hand from the newest chunk (arm), the mean while the arm is at home "
-        f"and the newest chunk after (home), or the newest chunk (none); default {ENSEMBLE} (replay: none)",
-    )
-    p.add_argument(
-        "--ensemble-tau",
-        type=float,
-        default=ENSEMBLE_TAU,
-        help="temporal ensembling: weight each chunk's prediction by exp(-age / tau), age in frames "
-        f"(default {ENSEMBLE_TAU:g}; inf: equal weights)",
-    )
-    p.add_argument(
-        "--start",
-        choices=STARTS,
-        default="replan",
-        help="closed loop, at home: replan after --execute-steps as elsewhere (replan), or execute a chunk that "
-        "leaves home through its start and --execute-steps - 1 frames more (commit)",
-    )
-    p.add_argument(
-        "--noise-scale",
-        type=float,
-        default=None,
-        help=f"each chunk's flow starts from N(0, I) noise times this (default: closed loop {serve.NOISE_SCALE}, "
-        "replay 1, the paper's sampler; 0: deterministic; a served policy uses serve.py's)",
-    )
-    p.add_argument("--video", type=Path, default=None, help="MP4 of the first policy's episodes ('none': no video)")
-    p.add_argument("--out", type=Path, default=None, help="folder for summary.json (default <runs>/<preset>/simulate)")
-    p.add_argument("--image-size", type=int, default=WorldConfig.image_size)
-    p.add_argument("--device", default="cpu")
-    args = p.parse_args(argv)
-    args.folder = data.preset_folder("", args.preset, args.operator).name  # the runs' folder under --runs
-    args.out = args.out or args.runs / args.folder / "simulate"
-    if args.episodes < 1:
-        raise SimulationError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.image_size < 16 or args.image_size % 16:
-        raise SimulationError(f"--image-size must be a multiple of 16, got {args.image_size}")
-    if not args.ensemble_tau > 0:  # nan fails too
-        raise SimulationError(
-            f"--ensemble-tau must be a number of frames > 0 (inf: equal weights), got {args.ensemble_tau}"
-        )
-    if args.ensemble not in (None, "none") and args.mode != "closed_loop":
-        raise SimulationError(f"--ensemble is for the closed loop, not --mode {args.mode}")
-    if args.ensemble is None:
-        args.ensemble = ENSEMBLE if args.mode == "closed_loop" else "none"
-    args.ensemble_tau = None if np.isinf(args.ensemble_tau) else args.ensemble_tau  # None: the plain mean
-    if args.start != "replan" and args.mode != "closed_loop":
-        raise SimulationError(f"--start is for the closed loop, not --mode {args.mode}")
-    if args.noise_scale is not None:
-        try:
-            serve.check_noise_scale(args.noise_scale)
-        except serve.ServeError as err:
-            raise SimulationError(str(err)) from None
+def parse_config(argv=None) -> SimulateConfig:
+    """The flags (SimulateConfig), each refused with one line naming it before anything runs."""
+    c = flags.parse_config(SimulateConfig, None, argv, __doc__.split("\n\n")[0])
+    try:
+        flags.check(c, {**serve.POLICY_RULES, **FLAG_RULES})
+    except FlagError as err:
+        raise SimulationError(str(err)) from None
+    return c
 
-    cfg = WorldConfig(image_size=args.image_size)
+
+def main(argv=None):
+    c = parse_config(argv)
+    cfg = WorldConfig(image_size=c.image_size)
     t0 = time.time()
-    run, name = MODES[args.mode]
-    payload = run(args, cfg)
-    payload.update(world=dataclasses.asdict(cfg), seed=args.seed, wall_time_s=time.time() - t0)
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / name
+    run, name = RUNS[c.mode]
+    payload = run(c, cfg)
+    payload.update(world=dataclasses.asdict(cfg), seed=c.seed, wall_time_s=time.time() - t0)
+    c.out_dir.mkdir(parents=True, exist_ok=True)
+    out = c.out_dir / name
     out.write_text(json.dumps(payload, indent=2, default=float))
     print(f"wrote {out}")
     return payload

@@ -330,6 +330,17 @@ def test_runs_that_cannot_be_served_are_refused_with_one_line(runs, tmp_path):
     assert len(out.stderr.strip().splitlines()) == 1
 
 
+def test_a_negative_noise_seed_is_refused_with_one_line(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "serve.py", "--run", str(tmp_path / "nothing"), "--port", "0", "--seed", "-5"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
+    assert out.returncode == 1 and out.stderr.strip() == "error: --seed must be >= 0, got -5", out.stderr[-2000:]
+
+
 def test_simulate_cli_runs_closed_loop_through_the_server(server, runs, tmp_path):
     """`simulate.py --policy ws://...`: the same outcomes as the in-process run, side by side."""
     local_run = str(runs / "phaseplan" / "seed0")

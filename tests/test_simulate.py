@@ -1,7 +1,9 @@
 """The conveyor world and the scripted teleoperator (simulate.py)."""
 
-import dataclasses
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -9,6 +11,8 @@ import pytest
 
 import conveyor
 import simulate as sim
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -136,6 +140,16 @@ def test_cli_without_a_trained_policy_says_what_to_run(tmp_path):
         sim.main(["--runs", str(tmp_path), "--episodes", "1"])
 
 
+@pytest.mark.parametrize("flag", ["--seed", "--policy-seed"])
+def test_a_negative_world_or_noise_seed_is_refused_with_one_line_before_anything_is_written(tmp_path, flag):
+    out = tmp_path / "sim"
+    argv = ["simulate.py", "--policy", "expert", "--episodes", "1", flag, "-5", "--video", "none", "--out", str(out)]
+    result = subprocess.run([sys.executable, *argv], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    assert result.stderr.strip().splitlines()[-1] == f"error: {flag} must be >= 0, got -5"
+    assert not out.exists()
+
+
 class _ReplayPolicy:
     """Plays back a recorded action sequence in chunks of H (the world is deterministic, so the
     teleoperator's own actions must solve the episode again)."""
@@ -164,8 +178,8 @@ def test_closed_loop_executes_chunks_and_nan_is_a_failure_not_a_crash(world):
 
 
 def test_closed_loop_replans_every_execute_steps_by_default():
-    """The command line's closed loop asks the policy again after EXECUTE_STEPS actions (the measured
-    default, README), a chunk shorter than that is executed whole, and --execute-steps wins."""
+    """The command line's closed loop asks the policy again after EXECUTE_STEPS actions, a chunk
+    shorter than that is executed whole, and --execute-steps wins."""
     assert 1 <= sim.EXECUTE_STEPS < 16
     assert sim.closed_loop_horizon(None, _ReplayPolicy(None, H=16)) == sim.EXECUTE_STEPS
     assert sim.closed_loop_horizon(None, _ReplayPolicy(None, H=2)) == min(2, sim.EXECUTE_STEPS)
@@ -262,109 +276,6 @@ def test_offset_along_the_belt_per_belt_speed_is_the_slope_of_the_attempts_at_th
     assert sim.along_per_speed(runs[:2]) is None  # too few to fit
 
 
-def _largest_command_gap(world, r):
-    """Largest TCP distance (m) between the arm's recorded state and the recorded action, hand open."""
-    ik = conveyor.IK(world.model)
-    rec = r["record"]
-    return max(
-        float(np.linalg.norm(ik.fk(s[:7])[0] - ik.fk(a[:7])[0]))
-        for s, a in zip(rec["state"][1:], rec["action"][:-1])
-        if a[7] < 0.5
-    )
-
-
-def test_pushed_demonstrations_record_the_operators_command_and_still_grasp(world):
-    """push_rate 1 (DART-style): during the descent the arm is pushed centimetres off the command the
-    dataset records, so the recorded action leads back; the operator closes only once aligned, once,
-    within the grasp tolerance, and completes the cycle. Rate 0 draws nothing."""
-    plain = conveyor.run_expert_episode(world, 4, record=True)
-    pushed = conveyor.run_expert_episode(world, 4, record=True, teleop=conveyor.TeleopConfig(push_rate=1.0))
-    assert pushed["success"] and len(pushed["closings"]) == 1 and max(pushed["closings"][0]["over_tolerance"]) < 1
-    assert _largest_command_gap(world, pushed) > 0.025 > 2 * _largest_command_gap(world, plain)
-    same = conveyor.run_expert_episode(world, 4, record=True, teleop=conveyor.TeleopConfig(push_rate=0.0))
-    assert np.array_equal(plain["record"]["action"], same["record"]["action"])
-    assert np.array_equal(plain["record"]["state"], same["record"]["state"])
-
-
-def test_waiting_operator_holds_the_open_hand_still_on_the_path_and_grasps(world):
-    """grasp "wait": the open hand stops on the package's path ahead of it with the fingertips above the
-    package tops and does not move along the belt while the package comes; it drops onto the package,
-    closes once, within the grasp tolerance, and completes the cycle (a slow and a fast belt)."""
-    cfg = conveyor.TeleopConfig(grasp="wait")
-    speeds = []
-    for seed in (3, 100010):
-        world.reset(seed)
-        op = conveyor.make_operator(world, seed, cfg)
-        held = []  # (commanded TCP y, package y, TCP height over the package centre) while the hand waits
-        while not op.done and world.frame < world.cfg.max_frames:
-            action, _ = op.act()
-            if op.sub == "hold":
-                held.append((op.p_cmd[1], world.package_pos(0)[1], world.tcp()[0][2] - world.package_pos(0)[2]))
-            world.step(op.executed(action))
-        out = world.outcome()
-        assert out["success"] and len(out["closings"]) == 1 and max(out["closings"][0]["over_tolerance"]) < 1
-        hand_y, package_y, height = np.array(held).T
-        assert np.ptp(package_y) > 0.02 and np.ptp(hand_y) < 1e-3 and (package_y < hand_y).all()
-        assert height.min() > world.cfg.package_half[2] + conveyor.FINGERTIP  # the fingertips clear the package
-        speeds.append(world.episode.belt_speed)
-    assert min(speeds) < 0.06 and max(speeds) > 0.085
-    with pytest.raises(ValueError, match="grasp must be one of"):
-        conveyor.Teleoperator(world, 0, conveyor.TeleopConfig(grasp="chase"))
-
-
-class _Misread:
-    """The world as an operator that misjudges the belt speed sees it: every fact true but the speed."""
-
-    def __init__(self, world, belt_speed):
-        self._world, self.episode = world, dataclasses.replace(world.episode, belt_speed=belt_speed)
-
-    def __getattr__(self, name):
-        return getattr(self._world, name)
-
-
-def _actions(world, seed, cfg, misread=None) -> tuple[np.ndarray, dict]:
-    """The operator's actions over episode `seed`, and its outcome; with `misread`, the operator reads that
-    belt speed while the belt runs at its own."""
-    world.reset(seed)
-    op = conveyor.make_operator(world, seed, cfg)
-    if misread is not None:
-        op.w = _Misread(world, misread)
-    actions = []
-    while not op.done and world.frame < world.cfg.max_frames:
-        action, _ = op.act()
-        actions.append(action)
-        world.step(op.executed(action))
-    return np.array(actions), world.outcome()
-
-
-def test_pursuing_operator_needs_no_belt_speed_and_grasps(world):
-    """grasp "pursue": no action depends on the belt speed the operator reads (told a wrong one, it sends
-    the same actions; "track", told the same, does not), and it grasps within the tolerance, once, on a
-    slow and a fast belt."""
-    pursue, speeds = conveyor.TeleopConfig(grasp="pursue"), []
-    for seed in (3, 100010):
-        actions, out = _actions(world, seed, pursue)
-        assert out["success"] and len(out["closings"]) == 1 and max(out["closings"][0]["over_tolerance"]) < 0.5
-        misread, _ = _actions(world, seed, pursue, misread=0.02)
-        assert np.array_equal(actions, misread)
-        speeds.append(world.episode.belt_speed)
-    assert min(speeds) < 0.06 and max(speeds) > 0.085
-    track, _ = _actions(world, 3, conveyor.TeleopConfig())
-    track_misread, _ = _actions(world, 3, conveyor.TeleopConfig(), misread=0.02)
-    assert len(track) != len(track_misread) or not np.array_equal(track, track_misread)
-
-
-def test_recovery_demonstrations_miss_on_purpose_and_grasp_again(world):
-    """fumble_rate 1: the first closing lands ahead of the package (outside the grasp tolerance along
-    the belt), the operator reopens, grasps again and completes the cycle; rate 0 draws nothing."""
-    r = conveyor.run_expert_episode(world, 4, teleop=conveyor.TeleopConfig(fumble_rate=1.0))
-    first, second = r["closings"]
-    assert r["success"] and first["over_tolerance"][1] > 1 and max(second["over_tolerance"]) < 1
-    plain = conveyor.run_expert_episode(world, 4, record=True)
-    same = conveyor.run_expert_episode(world, 4, record=True, teleop=conveyor.TeleopConfig(fumble_rate=0.0))
-    assert np.array_equal(plain["record"]["action"], same["record"]["action"]) and len(plain["closings"]) == 1
-
-
 def test_start_delay_counts_from_the_red_packages_cue_to_the_arm_leaving_home(world):
     ep = world.sample_episode(3)
     cue = int(np.ceil((world.cfg.actionable_y - ep.package_start[0, 1]) * world.cfg.control_hz / ep.belt_speed))
@@ -376,7 +287,7 @@ def test_start_delay_counts_from_the_red_packages_cue_to_the_arm_leaving_home(wo
     still = sim.run_policy_episode(world, Home(), 3, execute_steps=4)
     assert abs(still["cue_frame"] - cue) <= 1 and still["start_frame"] is None and still["start_delay_s"] is None
     experts = [conveyor.run_expert_episode(world, s) for s in range(3, 7)]
-    assert all(0 <= r["start_delay_s"] <= sim.LATE_START_S for r in experts)  # the operator reacts within 1.2 s
+    assert all(0 <= r["start_delay_s"] <= sim.LATE_START_S for r in experts)  # the operator starts in time
     r = experts[0]
     assert r["start_delay_s"] == (r["start_frame"] - r["cue_frame"]) / world.cfg.control_hz
     assert abs(r["cue_frame"] - cue) <= 1
@@ -399,40 +310,35 @@ class Stamped:
         return chunk, None
 
 
-@pytest.mark.parametrize("ensemble, tau", [(e, None) for e in sim.ENSEMBLES] + [("all", 2.0)])
-def test_temporal_ensembling_executes_the_mean_of_every_chunks_prediction_for_the_frame(world, ensemble, tau):
-    unit = 0.05 if ensemble == "home" else 0.001  # "home": the arm leaves home after a few chunks
-    sent, home, step = [], [], world.step
-    world.step = lambda a: (sent.append(np.array(a)), home.append(world.arm_home()), step(a))[2]
+@pytest.mark.parametrize("ensemble, tau", [(e, None) for e in sim.ENSEMBLES] + [("arm", 2.0)])
+def test_temporal_ensembling_executes_the_mean_of_every_chunks_joint_targets_for_the_frame(world, ensemble, tau):
+    sent, step = [], world.step
+    world.step = lambda a: (sent.append(np.array(a)), step(a))[1]
     try:
         world.cfg.max_frames, saved = 30, world.cfg.max_frames
-        sim.run_policy_episode(world, Stamped(unit), seed=1, execute_steps=4, ensemble=ensemble, ensemble_tau=tau)
+        sim.run_policy_episode(world, Stamped(), seed=1, execute_steps=4, ensemble=ensemble, ensemble_tau=tau)
     finally:
         world.cfg.max_frames = saved
         del world.step
-    got = np.array([a[0] - conveyor.HOME_Q[0] for a in sent]) / unit
+    got = np.array([a[0] - conveyor.HOME_Q[0] for a in sent]) / 0.001
     hand = np.array([a[7] for a in sent]) / 0.001
     for f, (g, c) in enumerate(zip(got, hand)):
         covering = [j for j in range(f // 4 + 1) if 4 * j <= f < 4 * j + 16]  # chunk j is predicted at frame 4 j
         w = [1.0 if tau is None else np.exp(-(f - 4 * j) / tau) for j in covering]  # older chunks weigh less
         mean = np.average(covering, weights=w)
-        averaged = ensemble in ("arm", "all") or (ensemble == "home" and home[f])
-        assert g == pytest.approx(mean if averaged else f // 4), f
-        assert c == pytest.approx(mean if averaged and ensemble != "arm" else f // 4), f
-    if ensemble == "home":
-        assert home[0] and not home[-1]  # both regimes were exercised
+        assert g == pytest.approx(mean if ensemble == "arm" else f // 4), f
+        assert c == pytest.approx(f // 4), f  # the hand command: always the newest chunk's
     with pytest.raises(conveyor.SimulationError, match="ensemble must be one of"):
         sim.run_policy_episode(world, Stamped(), seed=1, ensemble="mean")
 
 
-def test_ensemble_and_start_are_refused_in_replay_and_a_bad_tau_before_anything_runs(tmp_path):
-    with pytest.raises(conveyor.SimulationError, match="closed loop"):
-        sim.main(["--mode", "replay", "--ensemble", "arm", "--out", str(tmp_path)])
-    with pytest.raises(conveyor.SimulationError, match="closed loop"):
-        sim.main(["--mode", "replay", "--start", "commit", "--out", str(tmp_path)])
+def test_a_bad_tau_or_execute_steps_is_refused_before_anything_runs(tmp_path):
     for tau in ("0", "-1", "nan"):
         with pytest.raises(conveyor.SimulationError, match="--ensemble-tau must be"):
             sim.main(["--ensemble", "arm", "--ensemble-tau", tau, "--out", str(tmp_path)])
+    with pytest.raises(SystemExit) as refused:  # argparse: "argument --execute-steps: invalid int value"
+        sim.main(["--policy", "expert", "--execute-steps", "2.5", "--out", str(tmp_path)])
+    assert refused.value.code == 2
     assert not any(tmp_path.iterdir())
 
 
@@ -445,92 +351,3 @@ def test_the_closed_loop_ensembles_the_joint_targets_by_default_and_inf_means_eq
     out = sim.main(flags + ["--ensemble-tau", "inf", "--out", str(tmp_path / "b")])
     assert (out["ensemble"], out["ensemble_tau"]) == ("arm", None)
     assert sim.main(flags + ["--ensemble", "none", "--out", str(tmp_path / "c")])["ensemble"] == "none"
-
-
-class PutsOff:
-    """At home, every chunk holds home for `wait` frames and then jumps 20 cm toward the belt: a
-    start that each new chunk puts `wait` frames ahead again; away from home, it stays away."""
-
-    def __init__(self, world, wait=6):
-        away = conveyor.IK(world.model).solve(
-            conveyor.HOME_Q, conveyor.HOME_TCP + [0.2, 0, 0], conveyor.GRASP_ROT, rest=conveyor.HOME_Q
-        )
-        self.chunk = np.array([np.append(conveyor.HOME_Q if h < wait else away, 0.0) for h in range(16)])
-        self.calls = []
-
-    def predict(self, obs):
-        left = np.linalg.norm(obs["state"][:7] - conveyor.HOME_Q) > 0.1
-        self.calls.append(left)
-        return np.tile(self.chunk[-1], (16, 1)) if left else self.chunk, None
-
-
-@pytest.mark.parametrize("start", sim.STARTS)
-def test_commit_start_executes_a_chunk_that_leaves_home_until_it_has_left(world, start):
-    assert sim.leaves_home(conveyor.IK(world.model), PutsOff(world).chunk) == 6
-    sent, step = [], world.step
-    world.step = lambda a: (sent.append(world.frame), step(a))[1]
-    policy = PutsOff(world)
-    try:
-        world.cfg.max_frames, saved = 24, world.cfg.max_frames
-        sim.run_policy_episode(world, policy, seed=1, execute_steps=4, start=start)
-    finally:
-        world.cfg.max_frames = saved
-        del world.step
-    if start == "replan":  # every chunk is cut before its start: the arm never leaves
-        assert policy.calls == [False] * 6 and world.arm_home()
-    else:  # the first chunk runs 4 frames from its start on (10 in all); then every 4 frames, away from home
-        assert policy.calls == [False] + [True] * 4 and not world.arm_home()
-    assert sent == list(range(24))
-    with pytest.raises(conveyor.SimulationError, match="start must be one of"):
-        sim.run_policy_episode(world, policy, seed=1, start="wait")
-
-
-def test_observe_moved_shows_the_package_elsewhere_and_leaves_the_world_as_it_was(world):
-    obs = world.reset(5)
-    q = world.data.qpos.copy()
-    moved = world.observe_moved(0, [0.0, 0.03, 0.0])
-    assert not np.array_equal(moved["head"], obs["head"]) and np.array_equal(moved["state"], obs["state"])
-    assert np.array_equal(world.data.qpos, q) and np.array_equal(world.observe()["head"], obs["head"])
-
-
-class Reaches:
-    """Leaves home toward the belt with a random wobble from its noise stream; with `reads`, its first
-    joint also turns with the red pixels' mean column in the head image (it sees where the package is)."""
-
-    H = 16
-
-    def __init__(self, world, reads: bool):
-        import torch
-
-        self.away = conveyor.IK(world.model).solve(
-            conveyor.HOME_Q, conveyor.HOME_TCP + [0.2, 0, -0.1], conveyor.GRASP_ROT, rest=conveyor.HOME_Q
-        )
-        self.reads, self.generator = reads, torch.Generator()
-        self.reset()
-
-    def reset(self):
-        self.generator.manual_seed(0)
-
-    def predict(self, obs):
-        import torch
-
-        q = self.away + 0.05 * torch.randn(7, generator=self.generator).numpy()
-        if self.reads:
-            img = obs["head"].astype(int)
-            red = (img[..., 0] > 150) & (img[..., 1] < 80)
-            q[0] += 0.02 * (np.nonzero(red)[1].mean() - 32) if red.any() else 0.0
-        return np.tile(np.append(q, 0.0), (self.H, 1)), None
-
-
-def test_follow_gain_is_zero_for_a_hand_that_ignores_the_package_and_not_for_one_that_sees_it(world):
-    """The three samples of a probe share their noise (a policy that ignores the images but not its noise
-    reads exactly 0); a policy that turns with the package's image reads a gain; probes stop at the
-    cap of frames when the hand never closes."""
-    try:
-        world.cfg.max_frames, saved = 90, world.cfg.max_frames
-        blind = sim.follow_gain(world, Reaches(world, reads=False), seed=3)
-        seeing = sim.follow_gain(world, Reaches(world, reads=True), seed=3)
-    finally:
-        world.cfg.max_frames = saved
-    assert blind and all(p["along"] == 0 and p["across"] == 0 for p in blind)
-    assert len(seeing) == len(blind) and np.mean([abs(p["along"]) + abs(p["across"]) for p in seeing]) > 0.05
