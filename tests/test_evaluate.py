@@ -1,6 +1,7 @@
-"""evaluate.py on the tiny preset (paper Sec. 3.2, 4): --reproduce of every method, the report
-and its files, Table 1's Ours-P = Original, spreads over seeds and noise draws, shared noise,
-predictions.npz, missing runs, bad input."""
+"""reproduce.py and evaluate.py on the tiny preset (paper Sec. 3.2, 4): the reproduction of every
+method and study, the report and its files, Table 1's Ours-P = Original, spreads over seeds and
+noise draws, shared noise, predictions.npz, missing runs, the tables written into a docs file,
+bad input."""
 
 import json
 import math
@@ -13,6 +14,7 @@ import torch
 
 import evaluate
 import phaseplan as pp
+import reproduce
 import train_actions
 
 
@@ -202,8 +204,7 @@ def test_missing_run_row_shows_the_command(reproduced, tmp_path):
 def test_empty_folder_says_what_to_run(tmp_path):
     with pytest.raises(
         SystemExit,
-        match=r"nothing to evaluate in .*: run python evaluate.py --preset tiny "
-        r"--reproduce --runs",
+        match=r"nothing to evaluate in .*: run python reproduce.py --preset tiny --runs",
     ):
         evaluate.main(["--preset", "tiny", "--runs", str(tmp_path), "--device", "cpu"])
     (tmp_path / "tiny" / "base").mkdir(parents=True)  # a folder without runs: the same
@@ -246,14 +247,14 @@ def test_knob_sweep_scores_on_held_out_training_episodes_and_table1_uses_the_cho
         name = f"{m}-{r['knob']}-{r['chosen']:g}"
         again = evaluate.metrics_from_predictions(root / "holdout" / "actions" / name / "seed0" / "predictions.npz")
         assert np.mean([x["joint_mae"] for x in again["actions"].values()]) == scores[r["chosen"]]
-    assert "Knob sweep" in (root / "report.md").read_text()
+    assert "Knob sweep" in (root / "report.md").read_text() and "**" in (root / "knobs.md").read_text()
 
 
 def test_adaptation_data_study_gaps_are_paired_differences(reproduced, tmp_path):
     shutil.copytree(reproduced[0], tmp_path / "tiny")
     root = tmp_path / "tiny"
     argv = ["--preset", "tiny", "--runs", str(tmp_path), "--device", "cpu", "--seeds", "1", "--sizes", "2,99"]
-    res = evaluate.main([*argv, "--study", "adaptation-data"])
+    res = reproduce.main([*argv, "--study", "adaptation-data"])
     split, part = (json.loads((r / "split.json").read_text()) for r in (root, root / "train2"))
     assert res["sizes"] == [2, len(split["train"])]  # sizes beyond the split are dropped; the whole split last
     assert part["train"] == split["train"][:2] and part["val"] == split["val"]
@@ -268,7 +269,7 @@ def test_adaptation_data_study_gaps_are_paired_differences(reproduced, tmp_path)
             assert row[f"gap.{k}"][1] == pytest.approx(np.std(gaps, ddof=1), abs=1e-12)
     assert (root / "adaptation_data.png").stat().st_size > 0 and "gap" in (root / "adaptation_data.md").read_text()
     with pytest.raises(SystemExit, match="--sizes"):
-        evaluate.main([*argv[:-1], "ten", "--study", "adaptation-data"])
+        reproduce.main([*argv[:-1], "ten", "--study", "adaptation-data"])
 
 
 def test_design_study_compares_weighted_and_plain_phaseplan_on_the_same_draws(reproduced):
@@ -293,7 +294,7 @@ def test_box_supervision_study_measures_both_planners_on_the_same_windows(reprod
         assert box["planners"][variant]["attention_share"][0] == pytest.approx(np.mean(shares), abs=1e-12)
     for s in box["seeds"]:
         config = json.loads((root / f"planner-box-seed{s}" / "config.json").read_text())["script"]
-        assert config["box_weight"] == evaluate.BOX_WEIGHT and config["seed"] == s
+        assert config["box_weight"] == reproduce.BOX_WEIGHT and config["seed"] == s
         summary = json.loads((root / f"planner-box-seed{s}" / "summary.json").read_text())
         assert summary["val"]["val_box_share"] == pytest.approx(
             box["planners"]["with"]["per_seed"][s]["attention_share"], abs=1e-6
@@ -305,3 +306,77 @@ def test_box_supervision_study_measures_both_planners_on_the_same_windows(reprod
     assert box["actions"]["with"]["joint_mae"] == pytest.approx([np.mean(values), np.std(values, ddof=1)], abs=1e-12)
     assert (root / "attention_maps.png").stat().st_size > 0
     assert "attention inside boxes" in (root / "design_studies.md").read_text()
+
+
+@pytest.mark.parametrize("script", [evaluate, reproduce])
+@pytest.mark.parametrize("flag", ["--noise-seed", "--shuffle-seed"])
+def test_a_negative_noise_or_shuffle_seed_is_refused_before_anything_is_written(script, flag, tmp_path):
+    with pytest.raises(SystemExit, match=rf"^error: {flag} must be >= 0, got -1$"):
+        script.main(["--preset", "tiny", "--runs", str(tmp_path), "--device", "cpu", flag, "-1"])
+    assert not any(tmp_path.iterdir())
+
+
+def docs_file(path, blocks):
+    """A docs file: prose around a <!-- evaluate.py:NAME --> block per item NAME: content of `blocks`."""
+    parts = ["# Results\n\nProse before the tables, kept.\n"]
+    for n, content in blocks.items():
+        parts.append(f"\n## {n}\n\n<!-- evaluate.py:{n} -->\n{content}\n<!-- /evaluate.py:{n} -->\n\nkept: {n}\n")
+    path.write_text("".join(parts) + "\nThe end.\n")
+    return path
+
+
+def test_docs_blocks_get_the_fresh_tables_and_the_rest_of_the_file_stays(reproduced, tmp_path):
+    root = tmp_path / "tiny"
+    shutil.copytree(reproduced[0], root)
+    blocks = ["table1", "planner", "knobs", "design_studies"]
+    doc = docs_file(tmp_path / "results.md", dict.fromkeys(blocks, "a stale table"))
+    argv = ["--preset", "tiny", "--runs", str(tmp_path), "--device", "cpu", "--docs", str(doc)]
+    res = evaluate.main(argv)
+    tables = {
+        "table1": evaluate.table1(res),
+        "planner": evaluate.planner_tables(res)[0],
+        "knobs": (root / "knobs.md").read_text().strip(),
+        "design_studies": (root / "design_studies.md").read_text().strip(),
+    }
+    expected = docs_file(tmp_path / "expected.md", tables).read_text()
+    assert doc.read_text() == expected
+    report = (root / "report.md").read_text()
+    assert all(t in report for t in tables.values()) and "| PhasePlan " in tables["table1"]
+    evaluate.main(argv)  # again: the blocks are replaced, not appended to
+    assert doc.read_text() == expected
+
+
+@pytest.mark.parametrize(
+    "text,error",
+    [
+        ("# Results\n\nno block at all\n", "needs blocks"),
+        ("<!-- evaluate.py:table1 -->\nnever closed\n", "needs blocks"),
+        ("<!-- evaluate.py:table1 -->\n<!-- evaluate.py:planner -->\n<!-- /evaluate.py:planner -->\n", "needs blocks"),
+        ("<!-- evaluate.py:tabel1 -->\n<!-- /evaluate.py:tabel1 -->\n", "no table tabel1"),
+    ],
+)
+def test_a_docs_file_without_its_blocks_is_refused_before_anything_is_written(text, error, tmp_path):
+    doc = tmp_path / "results.md"
+    doc.write_text(text)
+    for script in (evaluate, reproduce):
+        with pytest.raises(SystemExit, match=error) as err:
+            script.main(["--preset", "tiny", "--runs", str(tmp_path / "runs"), "--device", "cpu", "--docs", str(doc)])
+        assert "\n" not in str(err.value) and str(doc) in str(err.value)
+    assert doc.read_text() == text and [p.name for p in tmp_path.iterdir()] == ["results.md"]
+    with pytest.raises(SystemExit, match="no such file"):
+        evaluate.main(["--preset", "tiny", "--runs", str(tmp_path), "--docs", str(tmp_path / "none.md")])
+
+
+def test_a_docs_block_of_a_study_not_run_is_refused_before_anything_is_written(reproduced, tmp_path):
+    root = tmp_path / "tiny"
+    shutil.copytree(reproduced[0], root)
+    for name in ("knobs.md", "report.md", "metrics.json"):
+        (root / name).unlink()
+    npz = root / "planner" / "predictions.npz"
+    stamp = npz.stat().st_mtime_ns
+    doc = docs_file(tmp_path / "results.md", {"table1": "", "knobs": ""})
+    text = doc.read_text()
+    with pytest.raises(SystemExit, match=r"the block knobs needs .*knobs\.md, which is missing"):
+        evaluate.main(["--preset", "tiny", "--runs", str(tmp_path), "--device", "cpu", "--docs", str(doc)])
+    assert doc.read_text() == text and not (root / "report.md").exists() and not (root / "metrics.json").exists()
+    assert npz.stat().st_mtime_ns == stamp

@@ -25,9 +25,9 @@ PIPELINE = [
     "train_planner",
     "train_actions",
     "evaluate",
+    "reproduce",
     "serve",
     "simulate",
-    "dagger",
 ]  # the order a reader walks: world -> ... -> execution
 
 

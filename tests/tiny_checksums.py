@@ -1,5 +1,5 @@
 """Checksums of every stage's tiny-preset outputs: the weights of every run and the numbers
-of evaluate.py's metrics.json, for one full reproduction (all methods, seed 0, the planner
+of evaluate.py's metrics.json, for one full reproduction (reproduce.py: all methods, seed 0, the planner
 ablations). Refactoring must leave them bit-identical on the same machine; each entry of the
 record lists the machine kinds that produced its checksums.
 
@@ -26,7 +26,7 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 RECORD = Path(__file__).with_name("tiny_checksums.json")
-COMMAND = ["evaluate.py", "--reproduce", "--preset", "tiny", "--device", "cpu", "--seeds", "1"]
+COMMAND = ["reproduce.py", "--preset", "tiny", "--device", "cpu", "--seeds", "1"]
 
 
 def machine() -> dict:
