@@ -1,32 +1,29 @@
 """The MuJoCo conveyor world and its teleoperators (paper Sec. 3.1).
 
-The paper's demonstrations come from a teleoperated real robot: red packages (targets) and
-white packages (distractors) ride a conveyor past a 7-DoF arm, which waits, grasps a red
-package, puts it into a blue basket and returns home (WAIT -> ACT -> RELEASE -> RETURN_HOME).
-This file builds that world in code and the operators that solve it:
+The paper's demonstrations come from a teleoperated real robot: red packages (targets) and white
+packages (distractors) ride a conveyor past a 7-DoF arm, which waits, grasps a red package, puts it
+into a blue basket and returns home (WAIT -> ACT -> RELEASE -> RETURN_HOME). This file builds that
+world and the operators that solve it; it imports nothing of the project (data.py records its
+episodes, simulate.py runs trained policies in it):
 
-  * ``WorldConfig`` / ``build_mjcf``  the scene as an MJCF string (primitive geoms only)
-  * ``ConveyorWorld``                 reset(seed) / step(action) at 10 Hz, two cameras,
-                                      per-frame 2D object boxes, task events
-  * ``Teleoperator``                  the scripted operator: IK (damped least squares), one cycle
-                                      per episode, its own phase logged (to validate data.py's labels)
-  * ``HumanTeleoperator``             the default operator: the scripted one with a human's
-                                      per-episode style, pace, pauses and curved paths
-  * ``run_expert_episode``            one teleoperated episode, optionally recorded
-  * ``TASK``, ``MIXTURE``             the evaluated task, and the tasks of the base policy's
-                                      pretraining mixture (never the red package into the basket)
-
-The first file of the pipeline (it imports nothing of the project): data.py records its
-episodes, simulate.py runs trained policies in it.
+  * WorldConfig, build_mjcf    the scene as an MJCF string (primitive geoms only)
+  * ConveyorWorld              reset(seed) / step(action) at 10 Hz, two cameras, per-frame 2D boxes, events
+  * Teleoperator               the scripted operator: IK (damped least squares), one cycle per
+                               episode, its own phase logged (to validate data.py's labels)
+  * HumanTeleoperator          the default operator: the scripted one with a human's per-episode
+                               style, pace, pauses and curved paths
+  * run_expert_episode         one teleoperated episode, optionally recorded
+  * TASK, MIXTURE              the evaluated task, and the tasks of the base policy's pretraining
+                               mixture (never the red package into the basket)
 
 Usage:
-    world = ConveyorWorld(WorldConfig(image_size=64))
+    world = ConveyorWorld(WorldConfig())
     result = run_expert_episode(world, seed=0, record=True)   # python simulate.py --policy expert
 
-Conventions: action = 7 joint targets (rad) + hand command (0 open, 1 close);
-state = 7 joint positions (rad) + hand closure (0 open .. 1 fully closed).
-The package is carried by an explicit weld that the hand command toggles when the package is
-between the fingers (never teleported); the belt carries unheld packages at its speed.
+Conventions: action = 7 joint targets (rad) + hand command (0 open, 1 close); state = 7 joint
+positions (rad) + hand closure (0 open .. 1 fully closed). The package is carried by an explicit
+weld that the hand command toggles when the package is between the fingers (never teleported);
+the belt carries unheld packages at its speed.
 """
 
 from __future__ import annotations
@@ -114,29 +111,24 @@ HAND_QUAT = _vec((np.cos(-np.pi / 8), 0, 0, np.sin(-np.pi / 8)))  # the hand tur
 def _arm_mjcf() -> str:
     """The 7-DoF arm: one body per DH frame, capsule links between joint origins, joint
     housings as cylinders, and a two-finger hand at the flange."""
-    bodies, closing = [], []
-    for i, (a, d, alpha) in enumerate(PANDA_DH):
-        # Modified DH: T_i = RotX(alpha_{i-1}) TransX(a_{i-1}) RotZ(theta_i) TransZ(d_i).
-        pos = (a, -np.sin(alpha) * d, np.cos(alpha) * d)
+    # Modified DH: T_i = RotX(alpha_{i-1}) TransX(a_{i-1}) RotZ(theta_i) TransZ(d_i); then the flange.
+    origins = [(a, -np.sin(alpha) * d, np.cos(alpha) * d) for a, d, alpha in PANDA_DH] + [(0.0, 0.0, PANDA_FLANGE)]
+    bodies = []
+    for i, (_, _, alpha) in enumerate(PANDA_DH):
         quat = (np.cos(alpha / 2), np.sin(alpha / 2), 0.0, 0.0)
-        if i + 1 < len(PANDA_DH):
-            a2, d2, al2 = PANDA_DH[i + 1]
-            nxt = (a2, -np.sin(al2) * d2, np.cos(al2) * d2)
-        else:
-            nxt = (0.0, 0.0, PANDA_FLANGE)
         lo, hi = JOINT_LIMITS[i]
         color = "0.92 0.92 0.92 1" if i % 2 == 0 else "0.8 0.8 0.82 1"
         link = ""
+        nxt = origins[i + 1]  # the next joint's origin (after joint 7: the flange)
         if np.linalg.norm(nxt) > 1e-6:
             link = f'<geom class="link" type="capsule" size="0.045" fromto="0 0 0 {_vec(nxt)}" rgba="{color}"/>'
         if i == 0:  # the column from the base up to joint 2
             link += '<geom class="link" type="capsule" size="0.05" fromto="0 0 -0.2 0 0 0" rgba="0.92 0.92 0.92 1"/>'
         bodies.append(
-            f'<body name="link{i + 1}" pos="{_vec(pos)}" quat="{_vec(quat)}" gravcomp="1">'
+            f'<body name="link{i + 1}" pos="{_vec(origins[i])}" quat="{_vec(quat)}" gravcomp="1">'
             f'<joint name="joint{i + 1}" axis="0 0 1" range="{lo} {hi}" armature="0.1" damping="1"/>'
             f'<geom class="link" type="cylinder" size="0.05 0.055" rgba="0.25 0.25 0.28 1"/>{link}'
         )
-        closing.append("</body>")
     hand = f"""
       <body name="hand" pos="0 0 {PANDA_FLANGE}" quat="{HAND_QUAT}" gravcomp="1">
         <geom class="link" type="cylinder" size="0.04 0.01" pos="0 0 0.01" rgba="0.25 0.25 0.28 1"/>
@@ -152,7 +144,7 @@ def _arm_mjcf() -> str:
           <geom class="link" type="box" size="0.009 0.008 0.027" pos="0 -0.008 0.028" rgba="0.2 0.2 0.22 1"/>
         </body>
       </body>"""
-    return "".join(bodies) + hand + "".join(closing)
+    return "".join(bodies) + hand + "</body>" * len(PANDA_DH)
 
 
 def build_mjcf(cfg: WorldConfig, n_packages: int) -> str:
@@ -181,7 +173,6 @@ def build_mjcf(cfg: WorldConfig, n_packages: int) -> str:
             (b, wall, bx, by + b + wall),
         )
     )
-    size = max(cfg.image_size, 64)
     arm = "".join(
         f'<position name="act{i + 1}" joint="joint{i + 1}" ctrlrange="{lo} {hi}"/>'
         for i, (lo, hi) in enumerate(JOINT_LIMITS)
@@ -192,7 +183,7 @@ def build_mjcf(cfg: WorldConfig, n_packages: int) -> str:
   <option timestep="{cfg.physics_dt}" integrator="implicitfast" gravity="0 0 -9.81"/>
   <visual>
     <quality shadowsize="0" offsamples="0" numslices="12" numstacks="4" numquads="1"/>
-    <global offwidth="{max(size, 640)}" offheight="{max(size, 480)}"/>
+    <global offwidth="{max(cfg.image_size, 640)}" offheight="{max(cfg.image_size, 480)}"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0.1 0.1 0.1"/>
   </visual>
   <default>
@@ -265,9 +256,7 @@ class ConveyorWorld:
         self.tcp_site = m.site("tcp").id
         self.hand_actuator = m.actuator("hand").id
         self._annotation_geoms = self._group_geoms()
-        self.renderer = None
-        if render:
-            self.renderer = _make_renderer(m, self.cfg.image_size)
+        self.renderer = _make_renderer(m, self.cfg.image_size) if render else None
         self.episode: Episode | None = None
 
     # -- geometry groups for the box annotations -------------------------------------------
@@ -318,9 +307,8 @@ class ConveyorWorld:
             d.qpos[a + 3 : a + 7] = (1, 0, 0, 0)
         self.n_packages = len(ep.package_start)
         self.frame, self.hand_command, self.held = 0, 0.0, -1  # held: the welded package's index, -1 for none
-        self.events = {"grasps": [], "wrong_picks": 0, "first_grasp_frame": None, "closings": []}
+        self.events = {"grasps": [], "closings": []}  # (frame, package) of every weld; _closing of every closing
         self.events |= {"cue_frame": None, "start_frame": None}  # the red package actionable; the arm off home
-        self._ever_held: set = set()
         mujoco.mj_forward(m, d)
         return self.observe()
 
@@ -358,12 +346,10 @@ class ConveyorWorld:
         p_tcp, R = self.tcp()
         rel = R.T @ (self.package_pos(0) - p_tcp)  # (3,) in the hand frame, as the grasp rule reads it
         axes = [int(np.argmax(np.abs(R[i]))) for i in range(3)]  # hand axis nearest world x, y, z
-        return {
-            "frame": self.frame,
-            "offset_m": [round(float(v), 4) for v in self.package_pos(0) - p_tcp],
-            "hand_offset_m": [round(float(v), 4) for v in rel],
-            "over_tolerance": [round(float(abs(rel[a]) / GRASP_TOL[a]), 2) for a in axes],
-        }
+        mm = lambda v: [round(float(x), 4) for x in v]  # metres to 0.1 mm
+        over = [round(float(abs(rel[a]) / GRASP_TOL[a]), 2) for a in axes]
+        out = {"frame": self.frame, "offset_m": mm(self.package_pos(0) - p_tcp), "hand_offset_m": mm(rel)}
+        return out | {"over_tolerance": over}
 
     def _drive_belt(self):
         """The belt: every unheld package resting on it moves with the belt speed."""
@@ -420,12 +406,7 @@ class ConveyorWorld:
         m.eq_data[eq, :11] = np.r_[0.0, 0.0, 0.0, rel_pos, rel_quat, 1.0]  # anchor, relative pose, torque scale
         d.eq_active[eq] = 1
         self.held = k
-        self._ever_held.add(k)
         self.events["grasps"].append((self.frame, k))
-        if k != 0:
-            self.events["wrong_picks"] += 1
-        if self.events["first_grasp_frame"] is None and k == 0:
-            self.events["first_grasp_frame"] = self.frame
 
     # -- observations --------------------------------------------------------------------
     def state(self) -> np.ndarray:
@@ -485,9 +466,9 @@ class ConveyorWorld:
             return "in basket, arm not home"
         if self.held == 0:
             return "still holding it"
-        if 0 in self._ever_held:
+        if 0 in self._grasped():
             return "dropped"
-        if self.events["wrong_picks"]:
+        if self._grasped() - {0}:
             return "wrong package"
         if not self.events["closings"]:
             return "never closed the hand"
@@ -498,30 +479,24 @@ class ConveyorWorld:
             return "missed: closed too early" if dy < 0 else "missed: closed too late"
         return "missed: off across the belt" if worst == 0 else "missed: off in height"
 
-    def outcome(self) -> dict:
-        """Task metrics of the episode so far."""
-        drops = sum(1 for k in self._ever_held if k != self.held and not self.in_basket(k))
-        fps = self.cfg.control_hz
-        g = self.events["first_grasp_frame"]
-        return {
-            "success": self.task_done(),
-            "failure": self.failure(),
-            "closings": list(self.events["closings"]),
-            "wrong_picks": int(self.events["wrong_picks"]),
-            "drops": int(drops),
-            "frames": int(self.frame),
-            "cycle_time_s": self.frame / fps,
-            "time_to_first_grasp_s": None if g is None else g / fps,
-            "cue_frame": self.events["cue_frame"],
-            "start_frame": self.events["start_frame"],
-            "start_delay_s": self.start_delay(),
-        }
+    def _grasped(self) -> set:
+        """The packages grasped so far."""
+        return {k for _, k in self.events["grasps"]}
 
-    def start_delay(self) -> float | None:
-        """Seconds from the red package becoming actionable to the arm first leaving home (negative:
-        it left before; the operator's reaction is 0-1.2 s); None before the cue or while still home."""
-        cue, start = self.events["cue_frame"], self.events["start_frame"]
-        return None if cue is None or start is None else (start - cue) / self.cfg.control_hz
+    def outcome(self) -> dict:
+        """Task metrics of the episode so far. start_delay_s: seconds from the red package becoming
+        actionable to the arm first leaving home (negative: it left before); None before the cue or
+        while still home."""
+        ev, fps = self.events, self.cfg.control_hz
+        drops = sum(1 for k in self._grasped() if k != self.held and not self.in_basket(k))
+        wrong_picks = sum(k != 0 for _, k in ev["grasps"])
+        g = next((t for t, k in ev["grasps"] if k == 0), None)  # the first grasp of the red package
+        cue, start = ev["cue_frame"], ev["start_frame"]
+        out = {"success": self.task_done(), "failure": self.failure(), "closings": list(ev["closings"])}
+        out |= {"wrong_picks": int(wrong_picks), "drops": int(drops), "frames": int(self.frame)}
+        out |= {"cycle_time_s": self.frame / fps, "time_to_first_grasp_s": None if g is None else g / fps}
+        delay = None if cue is None or start is None else (start - cue) / fps
+        return out | {"cue_frame": cue, "start_frame": start, "start_delay_s": delay}
 
     # -- 2D boxes in the head image ------------------------------------------------------
     def boxes(self, camera: str = "head") -> list[dict]:
@@ -577,9 +552,8 @@ def _make_renderer(model, size: int):
     except Exception as err:  # no usable OpenGL context
         raise SimulationError(
             f"MuJoCo cannot render offscreen (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {err}\n"
-            "Install an OpenGL stack: on Debian/Ubuntu `apt-get install libegl1 libgl1-mesa-dri` (EGL, the default "
-            "here) or `apt-get install libosmesa6` and set MUJOCO_GL=osmesa. MUJOCO_GL is read when mujoco is first "
-            "imported: set it in the environment if your program imports mujoco before simulate.py."
+            "Install EGL (`apt-get install libegl1 libgl1-mesa-dri`, the default here) or OSMesa (`apt-get install "
+            "libosmesa6`, with MUJOCO_GL=osmesa set before anything imports mujoco)."
         ) from err
 
 
@@ -915,8 +889,7 @@ def run_expert_episode(
             frames.append((obs["head"], obs["wrist"], phase))
         obs = world.step(action)
     out = world.outcome()
-    out |= {"success": goal_done(world, goal), "red_in_basket_at_end": any(world.in_basket(k) for k in reds)}
-    out |= {"seed": seed, "belt_speed": world.episode.belt_speed}
+    out |= {"success": goal_done(world, goal), "seed": seed, "belt_speed": world.episode.belt_speed}
     if isinstance(op, HumanTeleoperator):
         out["style"] = op.style.name
     if record:
@@ -962,7 +935,7 @@ class Task:
         place = "in the blue basket" if self.goal == "basket" else "on the table"
         return f"pick up the {self.target} package from {belt} and put it {place}"
 
-    def world_config(self, image_size: int = 64) -> WorldConfig:
+    def world_config(self, image_size: int = WorldConfig.image_size) -> WorldConfig:
         """The world of this task: the task's scene with this task's colours, belt and basket."""
         others = [c for c in self.others if c != self.target]
         colors = (self.target, *others, "white", "white", "white")[: ConveyorWorld.MAX_PACKAGES]

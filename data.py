@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +32,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
-from conveyor import MIXTURE, OPERATORS, PHASES, TASK, ConveyorWorld, Task, run_expert_episode
+from conveyor import MIXTURE, OPERATORS, PHASES, TASK, ConveyorWorld, Task, WorldConfig, run_expert_episode
 from flags import FlagError, check, opt, parse_config
 from lerobot_io import DatasetError, LeRobotData, LeRobotEpisode, load_lerobot_dataset, write_lerobot_dataset
 from metrics import joint_dims
@@ -48,6 +47,7 @@ the episode (t <= T - H) and *cross-phase* when its valid ground-truth labels ho
 one phase. Metrics use full windows.
 """
 
+H = 16  # the chunk length: positions per window (phaseplan.ModelConfig.H is this one)
 WAIT, ACT, RELEASE, RETURN_HOME = range(4)
 IMAGE_KEYS = ("observation.images.head", "observation.images.wrist")
 BOXES_FILE = "annotations/boxes.jsonl"  # per-frame object boxes
@@ -58,13 +58,12 @@ PAPER_COUNTS = {"episodes": 325, "frames": 40129, "val_windows": 3584, "val_cros
 
 @dataclass
 class DataConfig:
-    """How the synthetic demonstration dataset is generated and cut into windows."""
+    """How the synthetic demonstration dataset is generated and split."""
 
     episodes: int = 100  # demonstrations to record (only successful ones are kept)
     seed: int = 0  # episode i is recorded from world seed `seed + i` (+ skips)
-    image_size: int = 64  # head and wrist image size
+    image_size: int = WorldConfig.image_size  # head and wrist image size
     image_storage: str = "image"  # "image" (PNG in parquet) or "video" (AV1 mp4 per camera)
-    H: int = 16  # chunk length: future positions per window
     val_fraction: float = 0.1  # episode-level validation split
     split_seed: int = 0  # fixes which episodes are validation
     workers: int = 2  # processes recording episodes in parallel
@@ -120,18 +119,11 @@ def _record(args) -> dict | None:
     meta = {"operator": operator, **({"style": r["style"]} if "style" in r else {})}
     if task != TASK:
         meta |= {"task": task.name, "red_in_basket_frames": int(rec["red_in_basket"].sum())}
-    return {  # the LeRobot columns, and what sidecars() takes out for the sidecar files
-        "seed": seed,
-        "belt_speed": r["belt_speed"],
-        "meta": meta,
-        "task": task.instruction,
-        "observation.state": rec["state"],
-        "action": rec["action"],
-        "observation.images.head": rec["head"],
-        "observation.images.wrist": rec["wrist"],
-        "boxes": rec["boxes"],
-        "teleop_phase": rec["phase"],
-    }
+    # sidecars() moves seed, belt speed, meta, boxes and phase log to the sidecar files; the rest are LeRobot columns
+    ep = {"seed": seed, "belt_speed": r["belt_speed"], "meta": meta, "boxes": rec["boxes"]}
+    ep["teleop_phase"] = rec["phase"]
+    ep |= {"task": task.instruction, "observation.state": rec["state"], "action": rec["action"]}
+    return ep | {IMAGE_KEYS[0]: rec["head"], IMAGE_KEYS[1]: rec["wrist"]}
 
 
 _WORLDS: dict = {}  # one world per task and worker process
@@ -192,29 +184,21 @@ def sidecars(ep: dict, boxes: list, phases: list, meta: list) -> dict:
     return ep
 
 
-def write_dataset(root: Path, episodes, image_storage: str, boxes: list, phases: list, meta: list) -> Path:
+def write_dataset(root: Path, episodes, storage: str, boxes: list, phases: list, meta: list) -> Path:
     """Write `episodes` (the LeRobot columns of each, streamed) as a LeRobot v3.0 dataset at `root`
-    with its sidecars: `boxes` (per-frame records), `phases` (per episode the operator's log) and
-    `meta` (per episode), which the stream fills as it goes. Built in a staging folder and renamed
-    into place only when complete, replacing `root`."""
-    staging = root.with_name(f".{root.name}.staging")
-    shutil.rmtree(staging, ignore_errors=True)
-    try:
-        write_lerobot_dataset(staging, episodes, fps=10, image_storage=image_storage)
-    except DatasetError:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    (staging / "annotations").mkdir()
-    (staging / BOXES_FILE).write_text("".join(json.dumps(rec) + "\n" for rec in boxes))
-    (staging / EPISODES_FILE).write_text("".join(json.dumps(m) + "\n" for m in meta))
-    ep_col = np.concatenate([np.full(len(p), i) for i, p in enumerate(phases)])
-    fr_col = np.concatenate([np.arange(len(p)) for p in phases])
-    log = {"episode_index": ep_col, "frame_index": fr_col, "teleop_phase": np.concatenate(phases).astype(np.int64)}
-    pq.write_table(pa.table(log), staging / PHASE_LOG_FILE)
-    if root.exists():
-        shutil.rmtree(root)
-    staging.rename(root)
-    return root
+    (`storage`: image or video), replacing it, with its sidecars: `boxes` (per-frame records),
+    `phases` (per episode the operator's log) and `meta` (per episode), which the stream fills."""
+
+    def annotations(folder: Path) -> None:  # once every episode is written, before the dataset is in place
+        (folder / "annotations").mkdir()
+        (folder / BOXES_FILE).write_text("".join(json.dumps(rec) + "\n" for rec in boxes))
+        (folder / EPISODES_FILE).write_text("".join(json.dumps(m) + "\n" for m in meta))
+        ep_col = np.concatenate([np.full(len(p), i) for i, p in enumerate(phases)])
+        fr_col = np.concatenate([np.arange(len(p)) for p in phases])
+        log = {"episode_index": ep_col, "frame_index": fr_col, "teleop_phase": np.concatenate(phases).astype(np.int64)}
+        pq.write_table(pa.table(log), folder / PHASE_LOG_FILE)
+
+    return write_lerobot_dataset(root, episodes, fps=10, image_storage=storage, overwrite=True, sidecars=annotations)
 
 
 def read_boxes(root: str | Path) -> dict[tuple[int, int], list[dict]]:
@@ -373,13 +357,8 @@ def label_agreement(labels: dict[int, np.ndarray], reference: dict[int, np.ndarr
             if (ref == k).any():
                 boundaries += 1
                 hit += int((lab == k).any() and abs(int(np.argmax(lab == k)) - int(np.argmax(ref == k))) <= tol)
-    return {
-        "frame_agreement": agree / max(total, 1),
-        "boundaries_within_tol": hit / max(boundaries, 1),
-        "tolerance_frames": tol,
-        "frames": total,
-        "boundaries": boundaries,
-    }
+    out = {"frame_agreement": agree / max(total, 1), "boundaries_within_tol": hit / max(boundaries, 1)}
+    return out | {"tolerance_frames": tol, "frames": total, "boundaries": boundaries}
 
 
 BOX_LABELS = ("target_package", "gripper", "basket")  # the regions box-level supervision attends to
@@ -688,9 +667,8 @@ class QuantileNormalizer:
     def fit(cls, demos: Demonstrations, episodes: list[int]) -> "QuantileNormalizer":
         state = np.concatenate([demos.episodes[i].state for i in episodes])  # (N, d_s)
         action = np.concatenate([demos.actions[i] for i in episodes])  # (N, d_a)
-        q01 = {"state": np.quantile(state, 0.01, 0), "action": np.quantile(action, 0.01, 0)}
-        q99 = {"state": np.quantile(state, 0.99, 0), "action": np.quantile(action, 0.99, 0)}
-        return cls(q01, q99)
+        q = lambda p: {"state": np.quantile(state, p, 0), "action": np.quantile(action, p, 0)}
+        return cls(q(0.01), q(0.99))
 
     def normalize(self, x, key: str):
         return (x - self.q01[key]) / (self.q99[key] - self.q01[key] + 1e-6) * 2 - 1
@@ -703,10 +681,8 @@ class QuantileNormalizer:
 
     @classmethod
     def from_json(cls, d: dict) -> "QuantileNormalizer":
-        return cls(
-            {k: np.asarray(v, np.float32) for k, v in d["q01"].items()},
-            {k: np.asarray(v, np.float32) for k, v in d["q99"].items()},
-        )
+        q = lambda name: {k: np.asarray(v, np.float32) for k, v in d[name].items()}
+        return cls(q("q01"), q("q99"))
 
 
 def window_index(demos: Demonstrations, episodes: list[int], H: int) -> np.ndarray:
@@ -739,7 +715,7 @@ class WindowDataset:
         demos: Demonstrations,
         episodes: list[int],
         normalizer: QuantileNormalizer,
-        H: int = 16,
+        H: int = H,
         tokenize=None,
         full_only: bool = False,
         box_masks: list[np.ndarray] | None = None,
@@ -790,7 +766,7 @@ class WindowDataset:
 # ---- Command line ---------------------------------------------------------------------------
 
 
-def summarize(demos: Demonstrations, H: int = 16, val_fraction: float = 0.1, split_seed: int = 0) -> dict:
+def summarize(demos: Demonstrations, H: int = H, val_fraction: float = 0.1, split_seed: int = 0) -> dict:
     """Counts a person checks first: episodes, frames, features, phases, windows per split."""
     data = demos.data
     lab = np.concatenate(demos.labels) if demos.labels else np.zeros(0, np.int64)
@@ -798,13 +774,10 @@ def summarize(demos: Demonstrations, H: int = 16, val_fraction: float = 0.1, spl
     windows = {}
     for name, eps in split.items():
         idx = window_index(demos, eps, H)
-        windows[name] = {
-            "episodes": len(eps),
-            "windows": len(idx),
-            "full_windows": int(idx[:, 2].sum()),
-            "full_cross_phase_windows": int((idx[:, 2] & idx[:, 3]).sum()),
-        }
+        windows[name] = {"episodes": len(eps), "windows": len(idx), "full_windows": int(idx[:, 2].sum())}
+        windows[name]["full_cross_phase_windows"] = int((idx[:, 2] & idx[:, 3]).sum())
     lengths = [len(ep) for ep in data.episodes]
+    full, cross = (sum(w[k] for w in windows.values()) for k in ("full_windows", "full_cross_phase_windows"))
     return {
         "root": str(data.root),
         "codebase_version": data.info.get("codebase_version"),
@@ -822,8 +795,7 @@ def summarize(demos: Demonstrations, H: int = 16, val_fraction: float = 0.1, spl
         "label_status": {s: demos.label_status.count(s) for s in sorted(set(demos.label_status))},
         "H": H,
         "split": windows,
-        "cross_phase_share": sum(w["full_cross_phase_windows"] for w in windows.values())
-        / max(sum(w["full_windows"] for w in windows.values()), 1),
+        "cross_phase_share": cross / max(full, 1),
         "trajectory_spread": trajectory_spread(demos) if demos.labels else {},
     }
 
@@ -891,13 +863,18 @@ def preprocessing_report(demos: Demonstrations) -> dict:
     return report | {"typical_act_step": float(np.median(act_steps or [0]))}
 
 
+def build_if_absent(root: Path, cfg: DataConfig, what: str, overwrite: bool, mixture: bool = False) -> None:
+    """Record the task's dataset (`mixture`: the pretraining mixture) at `root` unless it is there."""
+    if overwrite or not (root / "meta" / "info.json").is_file():
+        print(f"building {what} ({cfg.mixture_episodes if mixture else cfg.episodes} episodes) in {root}")
+        t0 = time.time()
+        generate_dataset(root, cfg, overwrite=overwrite, mixture=mixture)
+        print(f"built in {time.time() - t0:.1f}s")
+
+
 def mixture_summary(root: Path, cfg: DataConfig, overwrite: bool = False) -> dict:
     """Build the pretraining mixture if absent; print and return episodes and frames per task."""
-    if overwrite or not (root / "meta" / "info.json").is_file():
-        print(f"building the pretraining mixture ({cfg.mixture_episodes} episodes) in {root}")
-        t0 = time.time()
-        generate_dataset(root, cfg, overwrite=overwrite, mixture=True)
-        print(f"built in {time.time() - t0:.1f}s")
+    build_if_absent(root, cfg, "the pretraining mixture", overwrite, mixture=True)
     raw = load_lerobot_dataset(root, IMAGE_KEYS, "observation.state", "action")
     rows = {t.instruction: {"task": t.name, "goal": t.goal, "episodes": 0, "frames": 0} for t in MIXTURE}
     for ep in raw.episodes:
@@ -941,24 +918,20 @@ def main(argv=None) -> dict:
     check(cfg, COMMAND_RULES)
     keys = DataKeys(**given_keys(cfg))
     dcfg = dataclasses.replace(PRESETS[cfg.preset], operator=cfg.operator, **{f: getattr(cfg, f) for f in COUNTS})
-    if cfg.video:
-        dcfg = dataclasses.replace(dcfg, image_storage="video")
+    dcfg = dataclasses.replace(dcfg, image_storage="video" if cfg.video else "image")
     folder = preset_folder(cfg.runs, cfg.preset, cfg.operator)
     if cfg.mixture:
         return mixture_summary(folder / "mixture", dcfg, cfg.overwrite)
     root = Path(cfg.data) if cfg.data else folder / "dataset"
-    if not cfg.data and (cfg.overwrite or not (root / "meta" / "info.json").is_file()):
-        print(f"building the {cfg.preset} dataset ({dcfg.episodes} episodes) in {root}")
-        t0 = time.time()
-        generate_dataset(root, dcfg, overwrite=cfg.overwrite)
-        print(f"built in {time.time() - t0:.1f}s")
+    if not cfg.data:
+        build_if_absent(root, dcfg, f"the {cfg.preset} dataset", cfg.overwrite)
     try:
         demos, labelled = load_demonstrations(root, keys=keys), True
     except DatasetError as err:
         if NO_LABELS not in str(err):
             raise
         demos, labelled = load_unlabelled(root, keys), False
-    s = summarize(demos, dcfg.H, dcfg.val_fraction, dcfg.split_seed)
+    s = summarize(demos, H, dcfg.val_fraction, dcfg.split_seed)
     _print_summary(s, paper=cfg.preset == "paper" and not cfg.data)
     if not labelled:
         stages = "pretrain.py, train_planner.py, train_actions.py and evaluate.py"

@@ -6,31 +6,20 @@ Usage:
     python evaluate.py [--preset tiny|default|paper] [--runs runs] [--device auto|cpu|cuda]
         [--base-data mixture|task] [--docs docs/results.md]
 
-Evaluates the finished runs of <runs>/<preset> on the full windows of the validation split of
-its split.json (radians, normalizer.json's unnormalize; --noise-draws fixed flow-noise tensors,
-seeds noise_seed, noise_seed + 1, ..., each shared by every method and seed). Prints Table 1
-(the paper's numbers beside ours), the planner table (full inputs, state + language, shuffled
-RGB, interactive queries; accuracy per horizon h), the action ablations and the window counts;
-a missing run shows "—" and the command that makes it; the studies' tables (<study>.md, made by
-reproduce.py) where the run root has them. Table 1 and the ablations show mean ± sample std over
-every (training seed, noise draw) result, the planner metrics over the seeds (table_spreads).
+Every finished run of <runs>/<preset> predicts the full validation windows of its split.json,
+every method and seed from the same flow-noise tensors (--noise-draws of them). Writes into
+<runs>/<preset> report.md, metrics.json (undefined values null), accuracy_vs_horizon.png,
+confusion_planner.png and examples.png; each run's predictions.npz into its folder; with --docs
+FILE, each table NAME into FILE's block <!-- evaluate.py:NAME --> ... <!-- /evaluate.py:NAME -->.
 
-Writes into <runs>/<preset>/ report.md, metrics.json (everything; undefined values are null),
-accuracy_vs_horizon.png, confusion_planner.png, examples.png; into every evaluated run folder
-predictions.npz (planner/ also predictions_shuffled_rgb.npz), from which
-metrics_from_predictions(path) recomputes its metrics; with --docs FILE, into each block of FILE
-between <!-- evaluate.py:NAME --> and <!-- /evaluate.py:NAME --> the table NAME (DOC_TABLES).
-
-predictions.npz (N full validation windows, D noise draws; all actions unnormalized, radians):
-    episode, episode_index, frame (N,)  the window: position in the dataset's episode list (as
-                                        data.WindowDataset's "episode"), LeRobot episode_index, t
+predictions.npz (N full validation windows, D noise draws; actions unnormalized, in radians), from
+which metrics_from_predictions(path) recomputes the run's metrics (the formulas: metrics.py):
+    episode, episode_index, frame (N,)  position in the dataset's episode list, LeRobot episode_index, t
     phase, valid (N, H); full (N,)      ground-truth labels z, valid positions, full windows
-    target (N, H, d_a)                  ground-truth actions a_gt
-    fps (), hand (1,) or (0,)           frame rate; the hand dimension (none: empty)
+    target (N, H, d_a); fps (); hand (1,) or (0,)   a_gt; frame rate; the hand dimension (none: empty)
     p (N, H, K)                         the planner's probabilities (planner runs; WITH_PLANNER methods)
     perm (N,)                           shuffled RGB: window n saw the images of window perm[n]
     actions (D, N, H, d_a), noise_seeds (D,)   predicted chunks a_pred per draw (stage-2 runs)
-The metric formulas are in metrics.py.
 """
 
 from __future__ import annotations
@@ -50,27 +39,21 @@ import metrics
 import phaseplan as pp
 import trainer
 from flags import FlagError, check, opt
-from trainer import OPERATORS, StageError, command, is_finished, run_root
+from trainer import BASE_DATA, OPERATORS, StageError, command, is_finished, run_root
 
 # ---- Configuration ----------------------------------------------------------------------------
 
 
 @dataclass
-class EvalConfig(trainer.DataFlags):
+class EvalConfig(data.DataFlags):
     """Offline evaluation of the finished runs of <runs>/<preset>."""
 
     preset: str = opt("default", "model, dataset and run-folder preset", tuple(pp.PRESETS))
     runs: str = opt("runs", "root of the run folders: <runs>/<preset>/...")
     data: str = opt("", "the LeRobot dataset ('' = <runs>/<preset>/dataset, else the one split.json names)")
-    base_data: str = opt(
-        "mixture",
-        "the regime: runs on the mixture base (<runs>/<preset>) or the task-fitted one (-taskbase)",
-        trainer.BASE_DATA,
-    )
+    base_data: str = opt("mixture", "the runs' base: mixture (<runs>/<preset>) or task (-taskbase)", BASE_DATA)
     train_episodes: int = opt(0, "evaluate the runs adapted on the first N training episodes (<root>/train<N>)")
-    operator: str = opt(
-        "human", "the demonstrations' operator: human (<runs>/<preset>) or scripted (-scripted)", OPERATORS
-    )
+    operator: str = opt("human", "the operator: human (<runs>/<preset>) or scripted (-scripted)", OPERATORS)
     device: str = opt("auto", "auto = CUDA when present", ("auto", "cpu", "cuda"))
     seeds: int = opt(3, "stage-2 seeds 0..seeds-1 the report expects (a missing one shows its command)")
     batch_size: int = opt(256, "windows per inference batch")
@@ -84,10 +67,8 @@ class EvalConfig(trainer.DataFlags):
 PRESETS = {"tiny": dict(batch_size=128), "default": dict(), "paper": dict(batch_size=64)}  # 224 px images
 
 EVAL_RULES = {  # field -> (test, what it must be), checked before anything is read or written
-    "seeds": (lambda v: v >= 1, ">= 1"),
-    "noise_draws": (lambda v: v >= 1, ">= 1"),
-    "noise_seed": (lambda v: v >= 0, ">= 0"),  # seeds a torch.Generator
-    "shuffle_seed": (lambda v: v >= 0, ">= 0"),
+    **dict.fromkeys(("seeds", "noise_draws"), trainer.POSITIVE),
+    **dict.fromkeys(("noise_seed", "shuffle_seed"), trainer.NATURAL),  # each seeds a torch.Generator
 }
 
 # Table 1: overall joint MAE (rad), cross-phase joint MAE (rad), hand accuracy (phaseplan.METHOD_TABLE)
@@ -111,40 +92,34 @@ FROZEN_VS_UNFROZEN = {  # planner_frozen -> (how the planner is treated in stage
     True: ("frozen after stage 1", "better transition type and timing, slightly lower joint error"),
     False: ("trained on in stage 2", "slightly higher per-position accuracy"),
 }
-# The studies' outputs in the run root, made by reproduce.py: metrics.json key -> (numbers, table, title)
+# The studies reproduce.py runs: <key>.json (its numbers, metrics.json's <key>) and <key>.md in the run root -> title
 STUDIES = {
-    "knobs": ("knobs.json", "knobs.md", "Knob sweep (held-out training episodes, never the validation split)"),
-    "adaptation_data": ("adaptation_data.json", "adaptation_data.md", "Adaptation-data study"),
-    "design_studies": ("design_studies.json", "design_studies.md", "Design studies"),
+    "knobs": "Knob sweep (held-out training episodes, never the validation split)",
+    "adaptation_data": "Adaptation-data study",
+    "design_studies": "Design studies",
 }
 
 
-def check_config(cfg):
-    """Refuse an evaluation flag that cannot work, naming it (FlagError), before any file is touched;
-    with --docs, also a docs file without well-formed blocks (docs_blocks)."""
+def parse_config(argv=None, cls=EvalConfig, doc=__doc__) -> EvalConfig:
+    """The flags of cls (EvalConfig or a subclass); a flag that cannot work, or a --docs file
+    without well-formed blocks, is refused naming it before any file is touched."""
+    cfg = trainer.parse_config(cls, PRESETS, argv, doc.split("\n\n")[0])
     check(cfg, EVAL_RULES)
     if cfg.docs:
         docs_blocks(cfg.docs)
-
-
-def parse_config(argv=None) -> EvalConfig:
-    """--preset picks the preset; every field has a flag (trainer.parse_config), checked by check_config."""
-    cfg = trainer.parse_config(EvalConfig, PRESETS, argv, __doc__.split("\n\n")[0])
-    check_config(cfg)
     return cfg
 
 
 # ---- Inputs: the validation split's full windows, run folders, models ---------------------------
 
 
-def run_folders(root):
-    return [root / "base", *sorted(root.glob("planner*")), *sorted(root.glob("actions/*/seed*"))]
-
-
-def load_data(cfg, d) -> trainer.Data:
-    """The dataset, split and normalizer the runs were made with; nothing is generated here."""
+def load_runs(cfg, d) -> tuple[trainer.Data, pp.ModelConfig]:
+    """The dataset, split and normalizer the runs were made with (nothing is generated here), and
+    their model config. Refused: no finished run, a missing dataset, a run folder made for another
+    preset, dataset or model shape than the others."""
     root = run_root(cfg)
-    if not (root / "split.json").is_file() or not any(is_finished(f) for f in run_folders(root)[1:]):
+    runs = [root / "base", *sorted(root.glob("planner*")), *sorted(root.glob("actions/*/seed*"))]
+    if not (root / "split.json").is_file() or not any(is_finished(f) for f in runs[1:]):
         raise StageError(
             f"nothing to evaluate in {root}: run {command('reproduce.py', cfg)}  "
             f"(or {command('train_planner.py', cfg)}, then {command('train_actions.py', cfg)})"
@@ -154,40 +129,28 @@ def load_data(cfg, d) -> trainer.Data:
     folder = cfg.data or (str(own) if (own / "meta" / "info.json").is_file() else split["dataset"])
     if not (Path(folder) / "meta" / "info.json").is_file():
         raise StageError(f"{root / 'split.json'} names the dataset {folder}, which is missing: pass --data")
-    return trainer.prepare_data(replace(cfg, data=folder), d)
-
-
-def check_runs(cfg, D, mcfg):
-    """Refuse run folders made for another preset, dataset or model shape than this folder's."""
-    split_file = run_root(cfg) / "split.json"
+    D = trainer.prepare_data(replace(cfg, data=folder), d)
+    mcfg = trainer.model_config(cfg, D)
     model = json.loads(json.dumps(asdict(mcfg)))
-    want = {
-        "script.preset": cfg.preset,
-        "dataset.fingerprint": D.fingerprint,
-        **{f"model.{k}": model[k] for k in trainer.BASE_MODEL_FIELDS},
-    }
-    for folder in run_folders(run_root(cfg)):
-        if not (folder / "config.json").is_file():
-            continue
+    want = {"script.preset": cfg.preset, "dataset.fingerprint": D.fingerprint}
+    want |= {f"model.{k}": model[k] for k in trainer.BASE_MODEL_FIELDS}
+    for folder in (f for f in runs if (f / "config.json").is_file()):
         r = json.loads((folder / "config.json").read_text())
         mixture = r["stage"] == "pretrain" and r["script"].get("base_data") == "mixture"  # never saw this data
-        have = {
-            "script.preset": r["script"].get("preset"),
-            "dataset.fingerprint": D.fingerprint if mixture else r["dataset"]["fingerprint"],
-            **{f"model.{k}": r["model"].get(k) for k in trainer.BASE_MODEL_FIELDS},
-        }
-        for key, value in want.items():
-            if have[key] != value:
-                raise StageError(
-                    f"{folder} was made with {key} = {have[key]!r}, but {split_file} and the "
-                    f"{cfg.preset} preset have {key} = {value!r}: one configuration per --runs "
-                    f"folder (move that run away, or retrain it with --overwrite)"
-                )
+        have = {"script.preset": r["script"].get("preset")}
+        have["dataset.fingerprint"] = D.fingerprint if mixture else r["dataset"]["fingerprint"]
+        have |= {f"model.{k}": r["model"].get(k) for k in trainer.BASE_MODEL_FIELDS}
+        for key in (k for k in want if have[k] != want[k]):
+            raise StageError(
+                f"{folder} was made with {key} = {have[key]!r}, but {root / 'split.json'} and the "
+                f"{cfg.preset} preset have {key} = {want[key]!r}: one configuration per --runs folder "
+                f"(move that run away, or retrain it with --overwrite)"
+            )
+    return D, mcfg
 
 
 def batches(ds, size, perm=None):
-    """(first window, batch) over the windows in order; with perm (N,), window n gets the head
-    and wrist images of window perm[n] (shuffled RGB)."""
+    """(first window, batch) in order; with perm (N,), window n gets window perm[n]'s images (shuffled RGB)."""
     keys = trainer.MODEL_KEYS + ("actions_raw",) + (("box_mask",) if ds.box_masks is not None else ())
     for n0 in range(0, len(ds), size):
         idx = range(n0, min(n0 + size, len(ds)))
@@ -197,14 +160,6 @@ def batches(ds, size, perm=None):
             other = [ds[int(perm[n])] for n in idx]
             batch["head"], batch["wrist"] = (torch.stack([it[v] for it in other]) for v in ("head", "wrist"))
         yield n0, batch
-
-
-def derangement(n, seed):
-    """A fixed permutation without fixed points: one cycle through a random order."""
-    order = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
-    perm = torch.empty_like(order)
-    perm[order] = order.roll(1)  # order[i] -> order[i - 1]
-    return perm
 
 
 @torch.no_grad()
@@ -221,14 +176,38 @@ def infer(model, ds, cfg, device, noise=None, phases=False, perm=None):
     return {k: torch.cat(v).double().numpy() for k, v in out.items() if v}
 
 
+def window_arrays(cfg, D, ds, mcfg) -> dict:
+    """The windows' arrays of every predictions.npz: ids, labels, masks, targets (radians)."""
+    parts = [(b["actions_raw"], b["phase"], b["valid"]) for _, b in batches(ds, cfg.batch_size)]
+    target, z, valid = (torch.cat(x) for x in zip(*parts))
+    hand = D.demos.keys.hand_dim
+    return {
+        "episode": ds.index[:, 0],
+        "episode_index": np.array([D.demos.episodes[i].episode_index for i in ds.index[:, 0]], np.int64),
+        "frame": ds.index[:, 1],
+        "full": ds.index[:, 2].astype(bool),
+        "phase": z.numpy(),  # (N, H)
+        "valid": valid.numpy(),  # (N, H)
+        "target": target.double().numpy(),  # (N, H, d_a) radians
+        "fps": np.float64(D.demos.fps),
+        "hand": np.array([] if hand is None else [hand % mcfg.d_a], np.int64),
+    }
+
+
+def noise_tensors(cfg, n, mcfg) -> dict:
+    """noise seed -> (n, H, d_a) flow noise, the same tensor for every method and seed."""
+    return {
+        s: torch.randn((n, mcfg.H, mcfg.d_a), generator=torch.Generator().manual_seed(s))
+        for s in range(cfg.noise_seed, cfg.noise_seed + cfg.noise_draws)
+    }
+
+
 # ---- Evaluation -------------------------------------------------------------------------------
 
 
-PREDICTIONS = "predictions.npz"  # in every evaluated run folder (the module docstring lists its arrays)
-
-
 def predictions_file(folder, shuffled=False):
-    return Path(folder) / (PREDICTIONS.replace(".npz", "_shuffled_rgb.npz") if shuffled else PREDICTIONS)
+    """A run folder's predictions.npz (the module docstring lists its arrays); shuffled RGB's own file."""
+    return Path(folder) / ("predictions_shuffled_rgb.npz" if shuffled else "predictions.npz")
 
 
 def write_predictions(P, path):
@@ -240,10 +219,9 @@ def write_predictions(P, path):
 
 
 def run_metrics(P) -> dict:
-    """The metrics of one run's predictions (the arrays of a predictions.npz), full windows only:
-    "phase": metrics.phase_metrics of p (with the timing error in seconds too) when P holds p;
-    "actions": {noise seed: metrics.action_metrics of that draw's chunks, and the hand accuracy
-    on the positions whose ground truth is RELEASE} when P holds actions."""
+    """The metrics of a predictions.npz's arrays P on its full windows: "phase" (with the timing error
+    in seconds) when P holds p; "actions" {noise seed: action metrics, with the hand accuracy at the
+    RELEASE positions} when P holds actions."""
     keep = np.asarray(P["full"], bool)  # (N,)
     z, valid, a_gt = P["phase"][keep], P["valid"][keep], P["target"][keep]
     hand = int(P["hand"][0]) if len(P["hand"]) else None
@@ -264,16 +242,14 @@ def run_metrics(P) -> dict:
 
 
 def metrics_from_predictions(path) -> dict:
-    """Recompute a run's metrics from its predictions.npz with metrics.py alone (run_metrics):
-    {"phase": ..., "actions": {noise seed: ...}}, the numbers metrics.json holds for that run
-    (planner.<variant>; actions.<method>.per_draw.<seed> and per_seed's planner_* keys)."""
+    """Recompute a run's metrics from its predictions.npz with metrics.py alone (run_metrics): the
+    numbers metrics.json holds for that run (planner.<variant>; actions.<method>.per_draw.<seed>)."""
     with np.load(path) as f:
         return run_metrics({k: f[k] for k in f.files})
 
 
 def score_runs(cfg: EvalConfig, D, folders) -> dict:
-    """{folder: {noise seed: action metrics}} of finished stage-2 runs on D's full validation
-    windows, on the evaluation's noise draws; each run's predictions.npz goes into its folder."""
+    """{folder: {noise seed: action metrics}} of stage-2 runs on D's full validation windows (the studies)."""
     mcfg = trainer.model_config(cfg, D)
     ds = D.windows("val", mcfg, full_only=True)
     W, noises = window_arrays(cfg, D, ds, mcfg), noise_tensors(cfg, len(ds), mcfg)
@@ -282,8 +258,8 @@ def score_runs(cfg: EvalConfig, D, folders) -> dict:
 
 
 def predict_run(folder, ds, cfg, device, W, noises, D, phases=False) -> dict:
-    """One stage-2 run on every noise draw (and its planner's p on the first, with `phases`):
-    its predictions.npz written into the folder, and run_metrics of it."""
+    """A stage-2 run on every noise draw (its planner's p too, with `phases`) into its predictions.npz:
+    run_metrics of it and the chunks (D, N, H, d_a)."""
     model = trainer.load_run(folder, device).model
     outs = [infer(model, ds, cfg, device, eps, phases=phases and d == 0) for d, eps in enumerate(noises.values())]
     a = np.stack([D.normalizer.unnormalize(o["actions"], "action") for o in outs])  # (D, N, H, d_a) radians
@@ -293,19 +269,21 @@ def predict_run(folder, ds, cfg, device, W, noises, D, phases=False) -> dict:
 
 
 def evaluate_planners(root, cfg, ds, W, device):
-    """Phase metrics of every planner variant present, and the full planner's p (N, H, K);
-    the transition timing error also in seconds at the dataset's fps. W: the windows' arrays
-    of predictions.npz, which each variant's file gets with its p."""
-    perm, results, p_full = derangement(len(ds), cfg.shuffle_seed), {}, None
+    """Phase metrics of every planner variant present, and the full planner's p (N, H, K)."""
+    order = torch.randperm(len(ds), generator=torch.Generator().manual_seed(cfg.shuffle_seed))
+    perm = torch.empty_like(order)
+    perm[order] = order.roll(1)  # shuffled RGB: one cycle through a random order, no window keeps its images
+    results, p_full = {}, None
     for name, (folder, shuffled, _, _) in PLANNERS.items():
-        if is_finished(root / folder):
-            model = trainer.load_run(root / folder, device, ("encoder", "planner")).model
-            p = infer(model, ds, cfg, device, phases=True, perm=perm if shuffled else None)["p"]
-            P = {**W, "p": p, **({"perm": perm.numpy()} if shuffled else {})}
-            write_predictions(P, predictions_file(root / folder, shuffled))
-            results[name] = {"run": folder, "shuffled_rgb": shuffled, **run_metrics(P)["phase"]}
-            p_full, r = p if name == "full" else p_full, results[name]
-            print(f"planner {name}: accuracy {pct(r['accuracy'])}, macro-F1 {pct(r['macro_f1'])}", flush=True)
+        if not is_finished(root / folder):
+            continue
+        model = trainer.load_run(root / folder, device, ("encoder", "planner")).model
+        p = infer(model, ds, cfg, device, phases=True, perm=perm if shuffled else None)["p"]
+        P = {**W, "p": p, **({"perm": perm.numpy()} if shuffled else {})}
+        write_predictions(P, predictions_file(root / folder, shuffled))
+        r = results[name] = {"run": folder, "shuffled_rgb": shuffled, **run_metrics(P)["phase"]}
+        p_full = p if name == "full" else p_full
+        print(f"planner {name}: accuracy {pct(r['accuracy'])}, macro-F1 {pct(r['macro_f1'])}", flush=True)
     return results, p_full
 
 
@@ -315,21 +293,18 @@ PLANNER_KEYS += ("timing_coverage", "macro_f1")
 
 
 def evaluate_actions(root, cfg, ds, W, noises, D, device):
-    """Every finished method x seed on every noise draw: {method: {seed: {noise seed: action
-    metrics (radians)}}}, {method: {seed: planner metrics}} (WITH_PLANNER methods) and the chunks
-    {(method, seed): (D, N, H, d_a)}; each run's predictions.npz goes into its folder."""
+    """Every finished method x seed on every noise draw: {method: {seed: {noise seed: action metrics}}},
+    {method: {seed: planner metrics}} (WITH_PLANNER methods), the chunks {(method, seed): (D, N, H, d_a)}."""
     draws, planner, chunks = {}, {}, {}
     for m in pp.METHODS:
-        for folder in sorted((root / "actions" / m).glob("seed*"), key=lambda f: int(f.name[4:])):
-            if not is_finished(folder):
-                continue
+        folders = sorted((root / "actions" / m).glob("seed*"), key=lambda f: int(f.name[4:]))
+        for folder in filter(is_finished, folders):
             s = int(folder.name[4:])
             r = predict_run(folder, ds, cfg, device, W, noises, D, phases=m in WITH_PLANNER)
-            a = r["chunks"]
             draws.setdefault(m, {})[s] = r["actions"]
+            chunks[m, s] = r["chunks"]
             if "phase" in r:
                 planner.setdefault(m, {})[s] = {f"planner_{k}": r["phase"][k] for k in PLANNER_KEYS}
-            chunks[m, s] = a
             mae = ", ".join(f"{x['joint_mae']:.6f}" for x in r["actions"].values())
             hand = ", ".join(f"{100 * x['hand_accuracy']:.2f}" for x in r["actions"].values())
             draws_of = ", ".join(map(str, noises))
@@ -361,45 +336,16 @@ def action_results(draws, planner, first):
 
 def missing_runs(root, cfg, planners, actions):
     """{row: command} of every run the tables expect and do not find finished."""
+    resume = lambda folder: ["--resume"] if (root / folder / "config.json").is_file() else []
     missing = {}
     for name, (folder, _, _, extra) in PLANNERS.items():
         if name not in planners:
-            resume = ["--resume"] if (root / folder / "config.json").is_file() else []
-            missing[f"planner {name}"] = command("train_planner.py", cfg, *extra, *resume)
+            missing[f"planner {name}"] = command("train_planner.py", cfg, *extra, *resume(folder))
     for m in pp.METHODS:
-        for s in range(cfg.seeds):
-            if s not in actions.get(m, {}):
-                resume = ["--resume"] if (root / "actions" / m / f"seed{s}" / "config.json").is_file() else []
-                missing[f"{m} seed{s}"] = command("train_actions.py", cfg, "--method", m, "--seed", str(s), *resume)
+        for s in (s for s in range(cfg.seeds) if s not in actions.get(m, {})):
+            again = resume(f"actions/{m}/seed{s}")
+            missing[f"{m} seed{s}"] = command("train_actions.py", cfg, "--method", m, "--seed", str(s), *again)
     return missing
-
-
-def window_arrays(cfg, D, ds, mcfg) -> dict:
-    """The windows' arrays of every predictions.npz: ids, labels, masks, targets (radians)."""
-    cat = {k: [] for k in ("actions_raw", "phase", "valid")}
-    for _, batch in batches(ds, cfg.batch_size):
-        for k in cat:
-            cat[k].append(batch[k])
-    hand = D.demos.keys.hand_dim
-    return {
-        "episode": ds.index[:, 0],
-        "episode_index": np.array([D.demos.episodes[i].episode_index for i in ds.index[:, 0]], np.int64),
-        "frame": ds.index[:, 1],
-        "full": ds.index[:, 2].astype(bool),
-        "phase": torch.cat(cat["phase"]).numpy(),  # (N, H)
-        "valid": torch.cat(cat["valid"]).numpy(),  # (N, H)
-        "target": torch.cat(cat["actions_raw"]).double().numpy(),  # (N, H, d_a) radians
-        "fps": np.float64(D.demos.fps),
-        "hand": np.array([] if hand is None else [hand % mcfg.d_a], np.int64),
-    }
-
-
-def noise_tensors(cfg, n, mcfg) -> dict:
-    """noise seed -> (n, H, d_a) flow noise, the same tensor for every method and seed."""
-    return {
-        s: torch.randn((n, mcfg.H, mcfg.d_a), generator=torch.Generator().manual_seed(s))
-        for s in range(cfg.noise_seed, cfg.noise_seed + cfg.noise_draws)
-    }
 
 
 def window_counts(D, H) -> dict:
@@ -416,8 +362,8 @@ def window_counts(D, H) -> dict:
 
 
 def identical_runs(draws, chunks) -> dict:
-    """For every method that must reproduce another (Method.identical_to, e.g. Ours-P = Original):
-    the seeds both have, the max |difference| of their chunks over every draw, and whether it is 0."""
+    """For every method that must reproduce another (Method.identical_to): the seeds both have, the
+    max |difference| of their chunks over every draw, and whether it is 0."""
     identical = {}
     for m in (m for m in pp.METHOD_TABLE if m.identical_to):
         shared = sorted(set(draws.get(m.identical_to, {})) & set(draws.get(m.name, {})))
@@ -433,24 +379,18 @@ def identical_runs(draws, chunks) -> dict:
 def evaluate_folder(cfg: EvalConfig) -> dict:
     """Evaluate <runs>/<preset>: print the tables, write report.md, metrics.json, the plots and,
     with --docs, the tables into that file."""
-    root = run_root(cfg)
+    root, d = run_root(cfg), trainer.setup_device(cfg.device)
     # 1. data, split and normalizer of the runs; every run folder and the docs file checked first
-    d = trainer.setup_device(cfg.device)
-    D = load_data(cfg, d)
-    mcfg = trainer.model_config(cfg, D)
-    check_runs(cfg, D, mcfg)
+    D, mcfg = load_runs(cfg, d)
     if cfg.docs:
         docs_blocks(cfg.docs, root)
     # 2. the full validation windows: targets in radians, per noise draw one flow noise per window
     ds = D.windows("val", mcfg, full_only=True)
-    W = window_arrays(cfg, D, ds, mcfg)
-    t = {"actions": W["target"], "phase": W["phase"], "valid": W["valid"]}  # (N, H, d_a) radians; (N, H)
-    noises = noise_tensors(cfg, len(ds), mcfg)
+    W, noises = window_arrays(cfg, D, ds, mcfg), noise_tensors(cfg, len(ds), mcfg)
     print(f"evaluating {root}: {len(ds)} full validation windows, device {d.device}", flush=True)
     # 3. planner variants, then every method x seed on the same noise draws
     planners, p_full = evaluate_planners(root, cfg, ds, W, d.device)
     draws, planner_after, chunks = evaluate_actions(root, cfg, ds, W, noises, D, d.device)
-    timings_file = root / "timings.json"
     results = {
         "preset": cfg.preset,
         "root": str(root),
@@ -462,24 +402,27 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
         **identical_runs(draws, chunks),
         "missing": missing_runs(root, cfg, planners, draws),
         "paper_table1": PAPER_TABLE1,
-        **{k: trainer.read_json(root / f) if (root / f).is_file() else None for k, (f, _, _) in STUDIES.items()},
-        "timings": json.loads(timings_file.read_text()) if timings_file.is_file() else {},
+        **{k: trainer.read_json(root / f"{k}.json") if (root / f"{k}.json").is_file() else None for k in STUDIES},
+        "timings": trainer.read_json(root / "timings.json") if (root / "timings.json").is_file() else {},
     }
-    # 4. tables (stdout, report.md, --docs), metrics.json, plots
+    # 4. tables (stdout, report.md, --docs), plots, metrics.json
     sections = report_sections(results, cfg, root)
-    plots = make_plots(root, results, t, chunks, p_full, ds, cfg)
+    plots = [plot_horizon(root / "accuracy_vs_horizon.png", planners)] if planners else []
+    if "full" in planners:
+        plots.append(plot_confusion(root / "confusion_planner.png", np.asarray(planners["full"]["confusion"])))
+    if chunks or p_full is not None:
+        plots.append(plot_examples(root / "examples.png", W, chunks, p_full, ds, cfg.examples))
     for _, title, body in sections:
         print(f"\n## {title}\n\n{body}")
     md = [
         f"# PhasePlan offline evaluation: `{root}`\n",
-        f"Dataset `{D.root}` (fingerprint {D.fingerprint}); "
-        f"{len(ds)} full validation windows; {cfg.noise_draws} flow-noise draws (seeds "
-        f"{', '.join(map(str, noises))}), each the same for every method and seed. Table 1 and the action "
-        f"ablations: mean ± sample std over every (training seed, noise draw) result; planner metrics: over "
-        f"the training seeds.\n",
+        f"Dataset `{D.root}` (fingerprint {D.fingerprint}); {len(ds)} full validation windows; {cfg.noise_draws} "
+        f"flow-noise draws (seeds {', '.join(map(str, noises))}), each the same for every method and seed. Table 1 "
+        f"and the action ablations: mean ± sample std over every (training seed, noise draw) result; planner "
+        f"metrics: over the training seeds.\n",
+        *(f"## {title}\n\n{body}\n" for _, title, body in sections),
+        *(f"![{name}]({name})\n" for name in plots),
     ]
-    md += [f"## {title}\n\n{body}\n" for _, title, body in sections]
-    md += [f"![{name}]({name})\n" for name in plots]
     (root / "report.md").write_text("\n".join(md))
     (root / "metrics.json").write_text(json.dumps(jsonable(results), indent=1) + "\n")
     written = [root / "report.md", root / "metrics.json", *(root / p for p in plots)]
@@ -506,7 +449,7 @@ def md_table(header, rows):
     """A Markdown table, padded so that it also reads as plain text."""
     rows = [[str(c) for c in r] for r in [header, *rows]]
     w = [max(len(r[i]) for r in rows) for i in range(len(header))]
-    line = lambda r: "| " + " | ".join(c.ljust(n) for c, n in zip(r, w)) + " |"  # noqa: E731
+    line = lambda r: "| " + " | ".join(c.ljust(n) for c, n in zip(r, w)) + " |"
     return "\n".join([line(rows[0]), "|" + "|".join("-" * (n + 2) for n in w) + "|", *map(line, rows[1:])])
 
 
@@ -539,10 +482,8 @@ def seeds_cell(res, m):
 
 
 def table_spreads(A):
-    """{method: {metric: [mean, spread]}} the tables show: the action metrics over every (seed s,
-    noise draw d) result x_{s,d} (metrics.json: actions.<method>.mean_spread_seeds_draws, from
-    per_draw.<s>.<noise seed>), the planner metrics (no noise) over the seeds (mean_spread, which
-    with per_seed also keeps the first draw's action metrics over the seeds)."""
+    """{method: {metric: [mean, spread]}} the tables show: the action metrics over every (seed,
+    noise draw) result (mean_spread_seeds_draws), the planner metrics over the seeds (mean_spread)."""
     return {m: {**A[m]["mean_spread"], **A[m]["mean_spread_seeds_draws"]} for m in A}
 
 
@@ -613,9 +554,10 @@ def planner_tables(res):
             f"predicted transition types match (timing coverage = their share); shuffled RGB: every window gets "
             f"the head and wrist images of another validation window (a fixed permutation)"
         )
-    H = len(next(iter(P.values()))["accuracy_per_h"]) if P else 0
-    horizon = md_table(["Planner (accuracy %)"] + [f"h={h}" for h in range(1, H + 1)], per_h) if per_h else "—"
-    return main, horizon
+    if not per_h:
+        return main, "—"
+    H = len(per_h[0]) - 1
+    return main, md_table(["Planner (accuracy %)"] + [f"h={h}" for h in range(1, H + 1)], per_h)
 
 
 def ablation_tables(res):
@@ -639,44 +581,34 @@ def ablation_tables(res):
     return actions, md_table(header + ["overall joint MAE", "paper"], rows)
 
 
-def window_table(w):
-    return md_table(
+def report_sections(res, cfg, root):
+    """(name, title, Markdown body) of every table, in the order printed and written; the names
+    are DOC_TABLES'. A study's table is its <study>.md in the run root, where reproduce.py made it."""
+    planner, horizon = planner_tables(res)
+    actions, frozen = ablation_tables(res)
+    w = res["windows"]
+    windows = md_table(
         ["", "validation episodes", "all windows", "full windows (evaluated)", "full cross-phase"],
         [
             ["ours", w["episodes"], f"{w['all']:,}", f"{w['full']:,}", f"{w['full_cross_phase']:,}"],
             ["paper", "—", "—", f"{w['paper']['full']:,}", f"{w['paper']['full_cross_phase']:,}"],
         ],
     )
-
-
-def timings_table(timings):
-    rows = [
-        [k, f"{v['seconds']:.1f}", v.get("device", ""), "reused" if v["reused"] else ""] for k, v in timings.items()
-    ]
-    total = sum(v["seconds"] for v in timings.values())
-    return md_table(["stage", "seconds", "device", ""], rows) + f"\n\n- total {total:.0f} s ({total / 60:.1f} min)"
-
-
-def report_sections(res, cfg, root):
-    """(name, title, Markdown body) of every table, in the order printed and written; the names
-    are DOC_TABLES'. A study's table is its <study>.md in the run root, where reproduce.py made it."""
-    planner, horizon = planner_tables(res)
-    actions, frozen = ablation_tables(res)
     sections = [
         ("table1", "Table 1: offline action prediction (validation split)", table1(res)),
         ("planner", "Planner: future-phase prediction", planner),
         ("planner_per_h", "Planner accuracy per horizon h", horizon),
         ("ablations", "Action ablations", actions),
         ("frozen_planner", "Frozen vs unfrozen planner, after stage 2", frozen),
-        ("windows", "Validation windows", window_table(res["windows"])),
+        ("windows", "Validation windows", windows),
     ]
-    sections += [
-        (name, title, (root / md).read_text().strip())
-        for name, (_, md, title) in STUDIES.items()
-        if (root / md).is_file()
-    ]
-    if res["timings"]:
-        sections.append(("wall_time", "Reproduction wall time", timings_table(res["timings"])))
+    studies = [(k, title, root / f"{k}.md") for k, title in STUDIES.items()]
+    sections += [(k, title, md.read_text().strip()) for k, title, md in studies if md.is_file()]
+    if T := res["timings"]:
+        rows = [[k, f"{v['seconds']:.1f}", v.get("device", ""), "reused" if v["reused"] else ""] for k, v in T.items()]
+        total = sum(v["seconds"] for v in T.values())
+        body = md_table(["stage", "seconds", "device", ""], rows) + f"\n\n- total {total:.0f} s ({total / 60:.1f} min)"
+        sections.append(("wall_time", "Reproduction wall time", body))
     if res["missing"]:
         lines = [f"- {k}: `{v}`" for k, v in res["missing"].items()]
         lines.append(f"- all at once: `{command('reproduce.py', cfg)}`")
@@ -689,7 +621,7 @@ def report_sections(res, cfg, root):
 # NAME of <!-- evaluate.py:NAME --> -> what the run root must hold for report_sections to make it
 DOC_TABLES = {
     **dict.fromkeys(("table1", "planner", "planner_per_h", "ablations", "frozen_planner", "windows"), None),
-    **{name: md for name, (_, md, _) in STUDIES.items()},
+    **{name: f"{name}.md" for name in STUDIES},
     "wall_time": "timings.json",
 }
 MARKER = re.compile(r"<!-- (/?)evaluate\.py:(\w+) -->")
@@ -730,16 +662,6 @@ def write_docs(path, tables) -> Path:
 # ---- Plots --------------------------------------------------------------------------------------
 
 
-def example_windows(t, n):
-    """Up to n windows: n - 1 cross-phase ones spread over the split, and one single-phase one."""
-    cross = metrics.cross_phase(t["phase"], t["valid"])  # (N,)
-    c, s = np.flatnonzero(cross), np.flatnonzero(~cross)
-    picks = list(c[np.linspace(0, len(c) - 1, n + 1)[1:-1].round().astype(int)]) if len(c) else []
-    picks += [s[len(s) // 2]] if len(s) else []
-    picks += [k for k in range(len(cross)) if k not in picks][: max(0, n - len(picks))]
-    return sorted({int(k) for k in picks})[:n]
-
-
 def pyplot():
     """matplotlib.pyplot on the file-only Agg backend."""
     import matplotlib
@@ -750,22 +672,10 @@ def pyplot():
     return plt
 
 
-def save(fig, path, rect=(0, 0, 1, 1)):
+def save(fig, path, rect=(0, 0, 1, 1), dpi=110):
     fig.tight_layout(rect=rect)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=dpi)
     pyplot().close(fig)
-
-
-def make_plots(root, res, t, chunks, p_full, ds, cfg):
-    """PNGs into root (names returned): accuracy vs horizon, the full planner's confusion, examples."""
-    files, P = [], res["planner"]
-    if P:
-        files.append(plot_horizon(root / "accuracy_vs_horizon.png", P))
-    if "full" in P:
-        files.append(plot_confusion(root / "confusion_planner.png", np.asarray(P["full"]["confusion"])))
-    if chunks or p_full is not None:
-        files.append(plot_examples(root / "examples.png", t, chunks, p_full, ds, cfg))
-    return files
 
 
 def plot_horizon(path, P):
@@ -797,14 +707,21 @@ def plot_confusion(path, cm):
     return path.name
 
 
-def plot_examples(path, t, chunks, p_full, ds, cfg):
-    """Ground-truth vs predicted plan strip of a few windows, and the chunks of the 3 most moving joints."""
+def plot_examples(path, W, chunks, p_full, ds, n):
+    """Ground-truth vs predicted plan strip of n windows, and the chunks of the 3 most moving joints."""
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Patch
 
-    picks, H = example_windows(t, cfg.examples), t["phase"].shape[1]
-    J = np.arange(t["actions"].shape[-1])[metrics.joint_dims(t["actions"].shape[-1])]  # joint dimensions
-    joints = J[np.argsort(-t["actions"][..., J].reshape(-1, len(J)).std(0))[:3]]
+    z, a_gt, (_, H, d_a) = W["phase"], W["target"], W["target"].shape
+    # n - 1 cross-phase windows spread over the split and one single-phase one (others where too few)
+    cross = metrics.cross_phase(z, W["valid"])  # (N,)
+    c, s = np.flatnonzero(cross), np.flatnonzero(~cross)
+    picks = list(c[np.linspace(0, len(c) - 1, n + 1)[1:-1].round().astype(int)]) if len(c) else []
+    picks += [s[len(s) // 2]] if len(s) else []
+    picks += [k for k in range(len(cross)) if k not in picks][: max(0, n - len(picks))]
+    picks = sorted({int(k) for k in picks})[:n]
+    J = np.arange(d_a)[metrics.joint_dims(d_a)]  # joint dimensions
+    joints = J[np.argsort(-a_gt[..., J].reshape(-1, len(J)).std(0))[:3]]
     first = {m: chunks[m, s][0] for m, s in sorted(chunks, key=lambda ms: -ms[1])}  # method -> lowest seed, draw 0
     colors = ListedColormap(["#9e9e9e", "#d62728", "#1f77b4", "#2ca02c"])  # WAIT, ACT, RELEASE, RETURN_HOME
     fig, axes = pyplot().subplots(
@@ -812,19 +729,19 @@ def plot_examples(path, t, chunks, p_full, ds, cfg):
     )
     h = np.arange(1, H + 1)
     strip = dict(cmap=colors, vmin=0, vmax=len(data.PHASES) - 1, aspect="auto", interpolation="nearest")  # plan
-    for c, n in enumerate(picks):
-        strips = np.stack([t["phase"][n]] + ([p_full[n].argmax(-1)] if p_full is not None else []))  # (1|2, H)
+    for c, w in enumerate(picks):
+        strips = np.stack([z[w]] + ([p_full[w].argmax(-1)] if p_full is not None else []))  # (1|2, H)
         ax = axes[0, c]
         ax.imshow(strips, extent=(0.5, H + 0.5, len(strips) - 0.5, -0.5), **strip)
         ax.set_yticks(range(len(strips)), ["truth", "planner"][: len(strips)])
-        ep, t0 = (int(v) for v in ds.index[n][:2])
-        kind = "cross-phase" if len(metrics.transitions(t["phase"][n], t["valid"][n])) else "one phase"
+        ep, t0 = (int(v) for v in ds.index[w][:2])
+        kind = "cross-phase" if len(metrics.transitions(z[w], W["valid"][w])) else "one phase"
         ax.set_title(f"episode #{ep}, t = {t0} ({kind})", fontsize=9)
         for r, j in enumerate(joints, 1):
             ax = axes[r, c]
-            ax.plot(h, t["actions"][n, :, j], color="black", lw=2.5, label="ground truth")
+            ax.plot(h, a_gt[w, :, j], color="black", lw=2.5, label="ground truth")
             for i, (m, a) in enumerate(first.items()):
-                ax.plot(h, a[n, :, j], lw=1.2, ls=("-", "--", ":", "-.")[i % 4], label=TITLE[m])
+                ax.plot(h, a[w, :, j], lw=1.2, ls=("-", "--", ":", "-.")[i % 4], label=TITLE[m])
             ax.set_ylabel(f"joint {j} (rad)" if c == 0 else "")
             ax.grid(alpha=0.3)
     for ax in axes[-1]:
@@ -839,15 +756,19 @@ def plot_examples(path, t, chunks, p_full, ds, cfg):
 # ---- Command line -------------------------------------------------------------------------------
 
 
-def main(argv=None):
-    """Bad input (a bad flag, no runs, mixed configurations, a docs file without its blocks) ends as
-    one line, not a traceback."""
+def one_line_errors(run, interrupted="run the same command again to continue"):
+    """run(): bad input (a bad flag or file, no runs, mixed configurations, a failing stage) ends as
+    one line, not a traceback; Ctrl-C says how to continue."""
     try:
-        return evaluate_folder(parse_config(argv))
+        return run()
     except (StageError, FlagError, data.DatasetError) as err:
         raise SystemExit(f"error: {err}") from None
     except KeyboardInterrupt:
-        raise SystemExit("interrupted: run the same command again to continue") from None
+        raise SystemExit(f"interrupted: {interrupted}") from None
+
+
+def main(argv=None):
+    return one_line_errors(lambda: evaluate_folder(parse_config(argv)))
 
 
 if __name__ == "__main__":

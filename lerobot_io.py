@@ -25,7 +25,7 @@ import string
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import av
 import numpy as np
@@ -68,16 +68,11 @@ and meta/tasks.jsonl. The reader takes both layouts; the writer writes v3.0.
 
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+VIDEO_COLUMNS = ("chunk_index", "file_index", "from_timestamp", "to_timestamp")  # of videos/{key}/ in meta/episodes
 JOINT_NAMES = ["j0", "j1", "j2", "j3", "j4", "j5", "j6", "hand"]  # of an 8-wide state or action
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 IMAGE_ARROW_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
-BOOKKEEPING = {
-    "timestamp": "float32",
-    "frame_index": "int64",
-    "episode_index": "int64",
-    "index": "int64",
-    "task_index": "int64",
-}
+BOOKKEEPING = {"timestamp": "float32"} | dict.fromkeys(("frame_index", "episode_index", "index", "task_index"), "int64")
 
 
 class DatasetError(ValueError):
@@ -223,12 +218,8 @@ def _check_episode(raw: Mapping[str, Any], e: int) -> dict[str, Any]:
 
 def _infer_features(ep: dict[str, np.ndarray], image_storage: str) -> dict[str, dict]:
     """info.json `features` from the first episode: cameras, then numeric columns, then bookkeeping."""
-    image_names = ["height", "width", "channels"]
-    features = {
-        k: {"dtype": image_storage, "shape": list(x.shape[1:]), "names": image_names}
-        for k, x in ep.items()
-        if x.ndim == 4
-    }
+    camera = lambda x: {"dtype": image_storage, "shape": list(x.shape[1:]), "names": ["height", "width", "channels"]}
+    features = {k: camera(x) for k, x in ep.items() if x.ndim == 4}
     for key, x in ep.items():
         if x.ndim < 4:
             width = 1 if x.ndim == 1 else x.shape[1]
@@ -315,40 +306,22 @@ class _VideoFiles:
         """The `info` block of a LeRobot video feature, read back from the first file."""
         with av.open(str(self.first_path)) as container:
             s = container.streams.video[0]
-            return {
-                "video.height": s.height,
-                "video.width": s.width,
-                "video.codec": s.codec_context.codec.canonical_name,
-                "video.pix_fmt": s.pix_fmt,
-                "video.is_depth_map": False,
-                "video.fps": int(self.fps),
-                "video.channels": 3,
-                "has_audio": False,
-            }
+            codec = s.codec_context.codec.canonical_name
+            info = {"video.height": s.height, "video.width": s.width, "video.codec": codec}
+            info |= {"video.pix_fmt": s.pix_fmt, "video.is_depth_map": False, "video.fps": int(self.fps)}
+            return info | {"video.channels": 3, "has_audio": False}
 
 
 def _write_tasks(path: Path, tasks: list[str]) -> None:
     """meta/tasks.parquet as pandas writes a frame indexed by task string with a task_index column."""
-    text = {"pandas_type": "unicode", "numpy_type": "object"}
-    pandas_meta = {
-        "index_columns": ["__index_level_0__"],
-        "column_indexes": [{"name": None, "field_name": None, **text, "metadata": {"encoding": "UTF-8"}}],
-        "columns": [
-            {
-                "name": "task_index",
-                "field_name": "task_index",
-                "pandas_type": "int64",
-                "numpy_type": "int64",
-                "metadata": None,
-            },
-            {"name": None, "field_name": "__index_level_0__", **text, "metadata": None},
-        ],
-        "attributes": {},
-        "creator": {"library": "pyarrow", "version": pa.__version__},
-    }
-    table = pa.table(
-        {"task_index": pa.array(range(len(tasks)), pa.int64()), "__index_level_0__": pa.array(tasks, pa.large_string())}
-    )
+    text, int64 = {"pandas_type": "unicode", "numpy_type": "object"}, {"pandas_type": "int64", "numpy_type": "int64"}
+    column_indexes = [{"name": None, "field_name": None, **text, "metadata": {"encoding": "UTF-8"}}]
+    columns = [{"name": "task_index", "field_name": "task_index", **int64, "metadata": None}]
+    columns.append({"name": None, "field_name": "__index_level_0__", **text, "metadata": None})  # the index
+    pandas_meta = {"index_columns": ["__index_level_0__"], "column_indexes": column_indexes, "columns": columns}
+    pandas_meta |= {"attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__}}
+    index = pa.array(tasks, pa.large_string())
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "__index_level_0__": index})
     pq.write_table(table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)}), path)
 
 
@@ -360,45 +333,39 @@ def write_lerobot_dataset(
     image_storage: str = "image",
     video_codec: str = "libsvtav1",
     overwrite: bool = False,
-    extra_features: dict[str, dict] | None = None,
     chunks_size: int = 1000,
     data_files_size_in_mb: float = 100,
     video_files_size_in_mb: float = 200,
+    sidecars: Callable[[Path], None] | None = None,
 ) -> Path:
     """Write episodes as a LeRobot v3.0 dataset at `root`; return `root`.
 
     Each episode is a dict: "task" (str), "observation.state" (T, d_s), "action" (T, d_a), cameras
     (T, H, W, 3) uint8 under any key (e.g. "observation.images.head"), and optional extra per-frame
     numeric columns (T,) or (T, d). `image_storage` is "image" (PNG in the parquet) or "video" (one
-    mp4 stream per camera, encoded with `video_codec`: "libsvtav1", "h264" or "hevc").
-    `extra_features` overrides inferred feature specs ({"dtype", "shape", "names"}) by key.
-    Episodes are streamed, one held at a time. The dataset is built in a temporary folder beside
-    `root` and renamed into place when complete; an existing non-empty `root` is replaced only
-    with overwrite=True.
+    mp4 stream per camera, encoded with `video_codec`: "libsvtav1", "h264" or "hevc"). Episodes are
+    streamed, one held at a time. The dataset is built in a temporary folder beside `root` and
+    renamed into place when complete (after `sidecars(folder)` has added its own files, e.g. data.py's
+    annotations/); an existing non-empty `root` is replaced only with overwrite=True.
     """
     root = Path(root)
     if image_storage not in ("image", "video"):
         raise DatasetError(f"image_storage must be 'image' or 'video', got {image_storage!r}")
     if root.exists() and (not root.is_dir() or (any(root.iterdir()) and not overwrite)):
         raise DatasetError(
-            f"refusing to overwrite {root}: it exists and is not an empty folder (pass overwrite=True to replace it)"
+            f"refusing to overwrite {root}: it is not an empty folder (pass overwrite=True to replace it)"
         )
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
     try:
         writer = _DatasetWriter(
-            tmp,
-            fps,
-            image_storage,
-            video_codec,
-            extra_features or {},
-            chunks_size,
-            data_files_size_in_mb,
-            video_files_size_in_mb,
+            tmp, fps, image_storage, video_codec, chunks_size, data_files_size_in_mb, video_files_size_in_mb
         )
         for raw in episodes:
             writer.add(raw)
         writer.finish(robot_type)
+        if sidecars is not None:
+            sidecars(tmp)
         if root.exists():
             old = tmp.with_name(tmp.name.replace(".tmp-", ".old-"))
             root.rename(old)
@@ -416,23 +383,10 @@ class _DatasetWriter:
     """Streams episodes into a v3.0 folder: frames and videos as they come, the metadata at the end."""
 
     def __init__(
-        self,
-        root: Path,
-        fps: int,
-        image_storage: str,
-        video_codec: str,
-        extra_features: dict[str, dict],
-        chunks_size: int,
-        data_mb: float,
-        video_mb: float,
+        self, root: Path, fps: int, storage: str, codec: str, chunks_size: int, data_mb: float, video_mb: float
     ):
-        self.root, self.fps, self.image_storage, self.video_codec = root, fps, image_storage, video_codec
-        self.extra_features, self.chunks_size, self.data_mb, self.video_mb = (
-            extra_features,
-            chunks_size,
-            data_mb,
-            video_mb,
-        )
+        self.root, self.fps, self.image_storage, self.video_codec = root, fps, storage, codec
+        self.chunks_size, self.data_mb, self.video_mb = chunks_size, data_mb, video_mb
         self.features: dict[str, dict] = {}  # info.json features, fixed by the first episode
         self.tasks: dict[str, int] = {}  # task string -> task_index, in order of first appearance
         self.rows: list[dict] = []  # meta/episodes rows
@@ -441,7 +395,7 @@ class _DatasetWriter:
         self.total = 0  # frames written so far
 
     def _start(self, ep: dict[str, np.ndarray]) -> None:
-        self.features = _infer_features(ep, self.image_storage) | {k: dict(v) for k, v in self.extra_features.items()}
+        self.features = _infer_features(ep, self.image_storage)
         self.columns = {k: f for k, f in self.features.items() if f["dtype"] != "video"}  # in the parquet
         hf = json.dumps({"info": {"features": {k: _hf_feature(f) for k, f in self.columns.items()}}})
         self.schema = pa.schema([(k, _arrow_type(f)) for k, f in self.columns.items()], metadata={"huggingface": hf})
@@ -461,40 +415,21 @@ class _DatasetWriter:
         if sorted(ep) != expected:
             raise DatasetError(f"episode {e}: columns {sorted(ep)} differ from episode 0's {expected}")
         for key, x in ep.items():
-            if (list(x.shape[1:]) or [1]) != self.features[key]["shape"]:
+            if (shape := list(x.shape[1:]) or [1]) != self.features[key]["shape"]:
                 raise DatasetError(
-                    f"episode {e}: {key!r} has shape {list(x.shape[1:])} per frame, "
-                    f"the dataset has {self.features[key]['shape']}"
+                    f"episode {e}: {key!r} has shape {shape} per frame, the dataset has {self.features[key]['shape']}"
                 )
         T, t = len(ep["observation.state"]), np.arange(len(ep["observation.state"]))
         task_index = self.tasks.setdefault(raw["task"], len(self.tasks))
-        ep |= {
-            "timestamp": t / self.fps,
-            "frame_index": t,
-            "episode_index": np.full(T, e),
-            "index": self.total + t,
-            "task_index": np.full(T, task_index),
-        }
-
+        ep |= {"timestamp": t / self.fps, "frame_index": t, "episode_index": np.full(T, e), "index": self.total + t}
+        ep["task_index"] = np.full(T, task_index)
         table = pa.table({k: _arrow_column(ep[k], f) for k, f in self.columns.items()}, schema=self.schema)
         chunk, file = self.data_files.write(table)
-        row = {
-            "episode_index": e,
-            "tasks": [raw["task"]],
-            "length": T,
-            "data/chunk_index": chunk,
-            "data/file_index": file,
-            "dataset_from_index": self.total,
-            "dataset_to_index": self.total + T,
-        }
+        row = {"episode_index": e, "tasks": [raw["task"]], "length": T, "data/chunk_index": chunk}
+        row |= {"data/file_index": file, "dataset_from_index": self.total, "dataset_to_index": self.total + T}
         for key, video in self.videos.items():
-            v_chunk, v_file, from_ts, to_ts = video.write(ep[key])
-            row |= {
-                f"videos/{key}/chunk_index": v_chunk,
-                f"videos/{key}/file_index": v_file,
-                f"videos/{key}/from_timestamp": from_ts,
-                f"videos/{key}/to_timestamp": to_ts,
-            }
+            written = video.write(ep[key])  # chunk_index, file_index, from_timestamp, to_timestamp
+            row |= {f"videos/{key}/{name}": v for name, v in zip(VIDEO_COLUMNS, written)}
         for key, stats in self._episode_stats(ep, T).items():
             row |= {f"stats/{key}/{name}": v for name, v in _as_lists(stats).items()}
         self.rows.append(row | {"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
@@ -521,32 +456,18 @@ class _DatasetWriter:
         for key, video in self.videos.items():
             video.close()
             self.features[key]["info"] = video.info()
-        stats = {
-            k: _histogram_stats(self.hists[k], self.total)
-            if k in self.hists
-            else _numeric_stats(np.concatenate(self.numeric[k]))
-            for k in self.features
-        }
+        stats = {k: _histogram_stats(hist, self.total) for k, hist in self.hists.items()}
+        stats |= {k: _numeric_stats(np.concatenate(xs)) for k, xs in self.numeric.items()}
+        stats = {k: stats[k] for k in self.features}  # in the features' order
         meta = self.root / "meta"
         (meta / "episodes/chunk-000").mkdir(parents=True)
         pq.write_table(pa.Table.from_pylist(self.rows), meta / "episodes/chunk-000/file-000.parquet")
         _write_tasks(meta / "tasks.parquet", list(self.tasks))
         n = len(self.rows)
-        info = {
-            "codebase_version": "v3.0",
-            "robot_type": robot_type,
-            "total_episodes": n,
-            "total_frames": self.total,
-            "total_tasks": len(self.tasks),
-            "chunks_size": self.chunks_size,
-            "data_files_size_in_mb": self.data_mb,
-            "video_files_size_in_mb": self.video_mb,
-            "fps": self.fps,
-            "splits": {"train": f"0:{n}"},
-            "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH if self.videos else None,
-            "features": self.features,
-        }
+        info = {"codebase_version": "v3.0", "robot_type": robot_type, "total_episodes": n, "total_frames": self.total}
+        info |= {"total_tasks": len(self.tasks), "chunks_size": self.chunks_size, "data_files_size_in_mb": self.data_mb}
+        info |= {"video_files_size_in_mb": self.video_mb, "fps": self.fps, "splits": {"train": f"0:{n}"}}
+        info |= {"data_path": DATA_PATH, "video_path": VIDEO_PATH if self.videos else None, "features": self.features}
         (meta / "info.json").write_text(json.dumps(info, indent=4))
         (meta / "stats.json").write_text(json.dumps({k: _as_lists(s) for k, s in stats.items()}, indent=4))
 
@@ -576,10 +497,8 @@ def _read_info(root: Path) -> dict:
     fps = info["fps"]  # every time in seconds derives from it: a JSON number > 0, not a bool or a string
     if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0 or not math.isfinite(fps):
         raise DatasetError(f"{path}: fps must be a number > 0, got {json.dumps(fps)}")
-    if info["codebase_version"] not in ("v3.0", "v2.1", "v2.0"):
-        raise DatasetError(
-            f"{path}: unsupported codebase_version {info['codebase_version']!r} (readable: v3.0, v2.1, v2.0)"
-        )
+    if (version := info["codebase_version"]) not in ("v3.0", "v2.1", "v2.0"):
+        raise DatasetError(f"{path}: unsupported codebase_version {version!r} (readable: v3.0, v2.1, v2.0)")
     return info
 
 
@@ -600,10 +519,11 @@ def _read_table(path: Path, columns: list[str], optional: tuple[str, ...] = ()) 
 TEMPLATE_FIELDS = {"chunk_index", "file_index", "video_key", "episode_chunk", "episode_index"}
 
 
-def _dataset_path(root: Path, template: str, name: str, **values) -> Path:
-    """A file path from an info.json template (`data_path`, `video_path`), kept inside the dataset:
+def _dataset_path(root: Path, info: dict, name: str, **values) -> Path:
+    """A file path from the info.json template `name` (data_path, video_path), kept inside the dataset:
     only the known fields with a plain format spec (e.g. {file_index:03d}), no attribute or index
     access, and the formatted path may not be absolute or climb out of `root`."""
+    template = info[name]
     where = f"{root / 'meta/info.json'}: {name} {template!r}"
     if not isinstance(template, str):
         raise DatasetError(f"{where} is not a string")
@@ -615,11 +535,9 @@ def _dataset_path(root: Path, template: str, name: str, **values) -> Path:
         if name_ is None:
             continue
         if name_ not in TEMPLATE_FIELDS or conversion or not re.fullmatch(r"0?\d*d?", spec or ""):
-            raise DatasetError(
-                f"{where}: field {{{name_}{'!' + conversion if conversion else ''}"
-                f"{':' + spec if spec else ''}}} is not allowed (fields: {', '.join(sorted(TEMPLATE_FIELDS))}, "
-                f"format like :03d)"
-            )
+            field_ = name_ + ("!" + conversion if conversion else "") + (":" + spec if spec else "")
+            fields = ", ".join(sorted(TEMPLATE_FIELDS))
+            raise DatasetError(f"{where}: field {{{field_}}} is not allowed (fields: {fields}, format like :03d)")
     try:
         rel = template.format(**values)
     except (KeyError, ValueError) as err:
@@ -640,61 +558,25 @@ def _episode_refs(root: Path, info: dict, video_keys: list[str]) -> list[dict]:
         if not files:
             raise DatasetError(f"no episode table meta/episodes/chunk-*/file-*.parquet in {root}")
         columns = ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index"]
-        columns += [f"videos/{k}/{c}" for k in video_keys for c in ("chunk_index", "file_index", "from_timestamp")]
+        columns += [f"videos/{k}/{c}" for k in video_keys for c in VIDEO_COLUMNS[:3]]
+        file = lambda row, prefix: {name: row[f"{prefix}/{name}"] for name in ("chunk_index", "file_index")}
         for row in (r for path in files for r in _read_table(path, columns).to_pylist()):
-            data = _dataset_path(
-                root,
-                info["data_path"],
-                "data_path",
-                chunk_index=row["data/chunk_index"],
-                file_index=row["data/file_index"],
-            )
-            videos = {
-                k: (
-                    _dataset_path(
-                        root,
-                        info["video_path"],
-                        "video_path",
-                        video_key=k,
-                        chunk_index=row[f"videos/{k}/chunk_index"],
-                        file_index=row[f"videos/{k}/file_index"],
-                    ),
-                    row[f"videos/{k}/from_timestamp"],
-                )
-                for k in video_keys
-            }
-            refs.append(
-                {
-                    "episode_index": row["episode_index"],
-                    "task": (row["tasks"] or [""])[0],
-                    "length": row["length"],
-                    "data": data,
-                    "videos": videos,
-                }
-            )
+            data = _dataset_path(root, info, "data_path", **file(row, "data"))
+            videos = {}
+            for k in video_keys:
+                mp4 = _dataset_path(root, info, "video_path", video_key=k, **file(row, f"videos/{k}"))
+                videos[k] = mp4, row[f"videos/{k}/from_timestamp"]
+            task = (row["tasks"] or [""])[0]
+            e, length = row["episode_index"], row["length"]
+            refs.append(dict(episode_index=e, task=task, length=length, data=data, videos=videos))
     else:  # v2.x: one parquet and one mp4 per episode, each starting at time 0
         for row in _read_json(root / "meta" / "episodes.jsonl", lines=True):
             e = row["episode_index"]
-            chunk = e // info.get("chunks_size", 1000)
-            data = _dataset_path(root, info["data_path"], "data_path", episode_chunk=chunk, episode_index=e)
-            videos = {
-                k: (
-                    _dataset_path(
-                        root, info["video_path"], "video_path", episode_chunk=chunk, video_key=k, episode_index=e
-                    ),
-                    0.0,
-                )
-                for k in video_keys
-            }
-            refs.append(
-                {
-                    "episode_index": e,
-                    "task": (row.get("tasks") or [""])[0],
-                    "length": row.get("length"),
-                    "data": root / data,
-                    "videos": videos,
-                }
-            )
+            where = dict(episode_chunk=e // info.get("chunks_size", 1000), episode_index=e)
+            data = _dataset_path(root, info, "data_path", **where)
+            videos = {k: (_dataset_path(root, info, "video_path", video_key=k, **where), 0.0) for k in video_keys}
+            task = (row.get("tasks") or [""])[0]
+            refs.append(dict(episode_index=e, task=task, length=row.get("length"), data=data, videos=videos))
     return sorted(refs, key=lambda r: r["episode_index"])
 
 
@@ -723,17 +605,11 @@ def _episode_rows(episode_col: np.ndarray, frame_col: np.ndarray, ref: dict, pat
     rows = np.flatnonzero(episode_col == e)
     if len(rows) == 0:
         raise DatasetError(f"{path}: no frames of episode {e}")
-    gaps = np.flatnonzero(np.diff(rows) != 1)
-    if len(gaps):
-        raise DatasetError(
-            f"{path}: frames of episode {e} are not contiguous: rows {rows[gaps[0]]} and {rows[gaps[0] + 1]} are apart"
-        )
-    wrong = np.flatnonzero(frame_col[rows] != np.arange(len(rows)))
-    if len(wrong):
-        raise DatasetError(
-            f"{path}: frames of episode {e} are not contiguous: its frame {wrong[0]} "
-            f"has frame_index {frame_col[rows[wrong[0]]]}"
-        )
+    broken = f"{path}: frames of episode {e} are not contiguous"
+    if len(gaps := np.flatnonzero(np.diff(rows) != 1)):
+        raise DatasetError(f"{broken}: rows {rows[gaps[0]]} and {rows[gaps[0] + 1]} are apart")
+    if len(wrong := np.flatnonzero(frame_col[rows] != np.arange(len(rows)))):
+        raise DatasetError(f"{broken}: its frame {wrong[0]} has frame_index {frame_col[rows[wrong[0]]]}")
     if ref["length"] is not None and len(rows) != ref["length"]:
         raise DatasetError(f"{path}: episode {e} has {len(rows)} frames, its episode metadata says {ref['length']}")
     return slice(int(rows[0]), int(rows[-1]) + 1)
@@ -763,8 +639,10 @@ def _decode_pngs(column: pa.ChunkedArray, key: str, shape: list[int], e: int, pa
     return out
 
 
-def _decode_video(path: Path, key: str, e: int) -> tuple[np.ndarray, np.ndarray]:
-    """Every frame of an mp4 (AV1, H.264, ...): frames (N, H, W, 3) uint8 and times (N,) in seconds."""
+def _decode_video(path: Path, key: str, e: int, feature: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Every frame of an mp4 (AV1, H.264, ...): frames (N, H, W, 3) uint8 and times (N,) in seconds. The
+    frames must have the shape meta/info.json declares for the feature ([h, w, 3], or [3, h, w] where its
+    names say channels come first)."""
     if not path.is_file():
         raise DatasetError(f"video file {path} not found ({key!r}, episode {e})")
     frames, times = [], []
@@ -779,25 +657,18 @@ def _decode_video(path: Path, key: str, e: int) -> tuple[np.ndarray, np.ndarray]
         raise DatasetError(f"cannot read video file {path} ({key!r}, episode {e}): {err}") from None
     if not frames:
         raise DatasetError(f"video file {path} has no frames ({key!r}, episode {e})")
-    return np.stack(frames), np.asarray(times)
-
-
-def _check_video_shape(frames: np.ndarray, feature: dict, path: Path, key: str, e: int) -> None:
-    """Decoded frames (N, h, w, 3) must have the shape meta/info.json declares for the feature
-    ([h, w, 3], or [3, h, w] where its names say channels come first)."""
     shape, names = list(feature.get("shape", [])), list(feature.get("names") or [])
     if len(shape) == 3 and names[:1] in (["channels"], ["channel"], ["c"]):
         shape = shape[1:] + shape[:1]
-    if list(frames.shape[1:]) != shape:
+    if list(frames[0].shape) != shape:
         raise DatasetError(
             f"video file {path} ({key!r}, episode {e}) decodes to frames of shape "
-            f"{tuple(frames.shape[1:])}, meta/info.json declares {tuple(feature.get('shape', []))}"
+            f"{frames[0].shape}, meta/info.json declares {tuple(feature.get('shape', []))}"
         )
+    return np.stack(frames), np.asarray(times)
 
 
-def _frames_at(
-    video: tuple[np.ndarray, np.ndarray], query: np.ndarray, fps: float, path: Path, key: str, e: int
-) -> np.ndarray:
+def _frames_at(video: tuple[np.ndarray, np.ndarray], query: np.ndarray, fps: float, path: Path, key: str, e: int):
     """For each query time (T,), the nearest decoded frame, which must lie within 1 / (2 fps)."""
     frames, times = video
     after = np.searchsorted(times, query).clip(0, len(times) - 1)  # (T,) first frame at or after
@@ -828,10 +699,9 @@ def load_lerobot_dataset(
     uint8 array per camera in `image_keys`, its task string, and the `phase_key` column (T,)
     as stored (ints or strings; data.py maps them to phase indices) when given. A video frame
     is matched by time: frame t of an episode is the decoded frame nearest to from_timestamp +
-    timestamp[t], within half a frame period. Stats come from
-    meta/stats.json; where it lacks state or action (v2.1 keeps per-episode stats only), theirs
-    are computed from the loaded arrays. Anything malformed raises DatasetError naming the file
-    and the episode, frame or field.
+    timestamp[t], within half a frame period. Stats come from meta/stats.json; where it lacks state
+    or action (v2.1 keeps per-episode stats only), theirs are computed from the loaded arrays.
+    Anything malformed raises DatasetError naming the file and the episode, frame or field.
     """
     root = Path(root)
     if not root.is_dir():
@@ -841,18 +711,14 @@ def load_lerobot_dataset(
     extra = [phase_key] if phase_key else []
     where = root / "meta/info.json"
     if phase_key in BOOKKEEPING:
-        raise DatasetError(
-            f"--phase-key {phase_key!r} is a bookkeeping column ({', '.join(BOOKKEEPING)}), not a per-frame phase label"
-        )
+        raise DatasetError(f"--phase-key {phase_key!r} is a bookkeeping column ({', '.join(BOOKKEEPING)}), not a phase")
     for key in (state_key, action_key, *image_keys, *extra):
         if key not in features:
             raise DatasetError(f"{where}: no feature {key!r} (features: {', '.join(features)})")
-    for key in image_keys:
-        if features[key].get("dtype") not in ("image", "video"):
-            raise DatasetError(
-                f"{where}: {key!r} is not a camera (dtype {features[key].get('dtype')!r}; cameras: "
-                f"{', '.join(k for k, f in features.items() if f.get('dtype') in ('image', 'video'))})"
-            )
+    cameras = [k for k, f in features.items() if f.get("dtype") in ("image", "video")]
+    for key in (k for k in image_keys if k not in cameras):
+        dtype = features[key].get("dtype")
+        raise DatasetError(f"{where}: {key!r} is not a camera (dtype {dtype!r}; cameras: {', '.join(cameras)})")
     png_keys = [k for k in image_keys if features[k]["dtype"] == "image"]
     refs = _episode_refs(root, info, [k for k in image_keys if features[k]["dtype"] == "video"])
     by_file: dict[Path, list[dict]] = {}
@@ -882,8 +748,7 @@ def load_lerobot_dataset(
                     continue
                 video_path, from_ts = ref["videos"][key]
                 if video_path not in videos:
-                    videos[video_path] = _decode_video(video_path, key, e)
-                    _check_video_shape(videos[video_path][0], features[key], video_path, key, e)
+                    videos[video_path] = _decode_video(video_path, key, e, features[key])
                 query = from_ts + times[rows].astype(np.float64)  # (T,) seconds into the mp4
                 images[key] = _frames_at(videos[video_path], query, fps, video_path, key, e)
             phase = table[phase_key].to_numpy(zero_copy_only=False)[rows] if phase_key else None  # raw values

@@ -1,18 +1,11 @@
-"""PhasePlan model: observation encoder E, ordered future-phase planner, plan-conditioned
-flow-matching action expert; then what the baselines, the control and the studies add.
-
-Implements Sec. 2.2 (ordered planner, Eq. 3-4), Sec. 2.3 (plan-conditioned action generation,
-Eq. 5-7), Sec. 2.4 (two-stage training, inference Eq. 8) and the baselines and ablations of
-Sec. 3.2 and 4.3, on a small pi0.5-style base policy: observation prefix E(o_t), an action
-expert with adaRMSNorm time conditioning, and flow matching with pi0/pi0.5's conventions.
-The file reads in the paper's order: the config, E, the planner and L_phase, the plan feature,
-f_M, the expert whose norms apply Eq. (7), flow matching, the model and one-pass sampling; the
-marked section after it holds what the other methods add and METHOD_TABLE, the one place a
-method is described.
+"""PhasePlan model (paper Sec. 2.2-2.4, Eq. 1-8): observation encoder E, ordered future-phase planner,
+plan-conditioned flow-matching action expert, on a small pi0.5-style base policy (observation prefix
+E(o_t), an action expert with adaRMSNorm time conditioning, pi0/pi0.5's flow-matching conventions).
+It reads in the paper's order; a marked section after the model holds what the baselines and
+ablations of Sec. 3.2 and 4.3 add, and METHOD_TABLE, the one place a method is described.
 
 Usage:
-    cfg = make_config("tiny", method="phaseplan")
-    model = PhasePlanModel(cfg)
+    model = PhasePlanModel(make_config("tiny", method="phaseplan"))
     params = model.set_stage(1); losses = model.stage1_loss(batch)   # {"loss", "phase"}
     actions = model.sample_actions(batch)                             # (B, H, d_a)
 
@@ -25,20 +18,16 @@ Equation map:
     Eq. (6) (gamma, beta) = f_M(e)                     PlanConditioner.forward
     Eq. (7) x~ = (1 + gamma) * RMSNorm(x) + beta       modulate, AdaRMSNorm, ExpertBlock
     Eq. (8) o_t -> (Q, p) -> A_t                       PhasePlanModel.sample_actions
-    flow matching (pi0/pi0.5 convention)               sample_tau, flow_interpolate, flow_loss,
-                                                       euler_sample, ActionExpert
-    Sec. 4.3 box-level supervision, attention share    box_attention_share, box_loss
+    flow matching (pi0/pi0.5)                          sample_tau, flow_interpolate, flow_loss, euler_sample
+    Sec. 4.3 box-level supervision                     box_attention_share, box_loss
     Sec. 4.3 inverse-phase-frequency weights           inverse_frequency_weights, position_weights
 
-Batch (dict of tensors): "head", "wrist" (B, 3, S, S) float in [-1, 1]; "state" (B, d_s)
-normalized; "tokens" (B, L) long and "token_mask" (B, L) bool (see tokenize); "actions"
-(B, H, d_a) normalized; "phase" (B, H) long, the labels z_{t+h}; "valid" (B, H) bool,
-False for positions past the episode end.
+Batch (dict of tensors): "head", "wrist" (B, 3, S, S) in [-1, 1]; "state" (B, d_s) and "actions"
+(B, H, d_a) normalized; "tokens" (B, L) long and "token_mask" (B, L) bool (tokenize); "phase" (B, H)
+long, the labels z_{t+h}; "valid" (B, H) bool, False past the episode end.
 
-Stages (PhasePlanModel.set_stage; one loss each, compute_loss(batch, stage) picks it):
-0 = pretrain_loss, base pretraining (E + action expert, L_flow, no plan); 1 = stage1_loss, the
-planner (L_phase on the frozen base); 2 = stage2_loss, action adaptation (L_flow, plus the
-method's auxiliary loss). E is frozen in stages 1 and 2 for every method.
+Stages (set_stage; compute_loss(batch, stage)): 0 pretrain_loss, the base (E + expert, L_flow, no plan);
+1 stage1_loss, the planner (L_phase); 2 stage2_loss, the actions (L_flow + auxiliary loss); E frozen in 1, 2.
 """
 
 from __future__ import annotations
@@ -51,11 +40,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import data
+
 # ----------------------------------------------------------------------------- the config
 PROPRIO = ("joints+hand", "hand")  # ModelConfig.proprio: the state E reads (the state's last entry is the hand)
 PAD, UNK = "<pad>", "<unk>"
-# the instruction words: the task's, then the pretraining mixture's (conveyor.MIXTURE), appended so the task's
-# indices stay
+# the instruction words: the task's, then the pretraining mixture's (conveyor.MIXTURE), appended after them
 VOCAB = (PAD, UNK) + tuple(
     "pick up grasp the a red white blue package packages box from off conveyor belt and then place put drop it "
     "in into on to basket bin wait for release return home move ignore target sort "
@@ -70,7 +60,7 @@ class ModelConfig:
     image_size: int = 64  # side S of the square head / wrist images (pixels)
     d_s: int = 8  # robot-state dimension (7 joints + hand)
     d_a: int = 8  # action dimension (7 joint targets + hand command)
-    H: int = 16  # action-chunk length = number of phase queries u_1..u_H
+    H: int = data.H  # action-chunk length = number of phase queries u_1..u_H
     n_phases: int = 4  # |Z|: WAIT, ACT, RELEASE, RETURN_HOME (data.PHASES)
     vocab: tuple = VOCAB  # instruction word vocabulary (index 0 <pad>, 1 <unk>)
     max_tokens: int = 16  # instruction length L (tokenize's max_len)
@@ -80,8 +70,7 @@ class ModelConfig:
     cnn_channels: int = 32  # channels of the image CNN's hidden convolutions
     cnn_downsample: int = 4  # stride-2 convs; tokens per view = (S / 2**cnn_downsample)**2
     enc_layers: int = 2  # transformer layers of E over [image, state, word] tokens
-    proprio: str = "joints+hand"  # PROPRIO: what of the state (d_s,) E reads; "hand": the hand closure alone (the
-    #                               joint positions zeroed), so the arm's place comes from the images
+    proprio: str = "joints+hand"  # PROPRIO: what E reads of the state; "hand": the hand closure alone (joints zeroed)
     planner_layers: int = 2  # planner layers (cross-attention to X_t + MLP)
     expert_layers: int = 3  # action-expert blocks (self-attn, cross-attn to X_t, MLP)
     planner_queries: str = "independent"  # "independent" (no query-query attention) | "interactive"
@@ -104,9 +93,7 @@ class ModelConfig:
 PRESETS = {
     # tests: a few seconds on a CPU (the datasets' 64x64 images, 16 tokens per view)
     "tiny": dict(
-        image_size=64,
         cnn_channels=8,
-        cnn_downsample=4,
         max_tokens=8,
         d_model=32,
         n_heads=2,
@@ -115,15 +102,13 @@ PRESETS = {
         planner_layers=1,
         expert_layers=2,
     ),
-    # the main job: trains in minutes on a 2-core CPU (64x64 images, 16 tokens per view). E reads the hand
-    # closure alone of the state: with the joints it keyed the grasp on the arm's place, not on the package
-    # in the wrist view
+    # the main job: minutes on a 2-core CPU. E reads the hand closure alone of the state: with the joints it keyed
+    # the grasp on the arm's place, not on the package in the wrist view
     "default": dict(proprio="hand"),
     # paper scale (GPU): larger images and widths
     "paper": dict(
         image_size=224,
         cnn_channels=64,
-        cnn_downsample=4,
         max_tokens=32,
         d_model=512,
         n_heads=8,
@@ -155,8 +140,7 @@ def mlp(d_in, d_hidden, d_out):
 
 
 class Attention(nn.Module):
-    """Multi-head attention. kv(y) computes keys/values separately so a fixed context
-    (the prefix X_t) can be projected once and reused."""
+    """Multi-head attention; kv(y) projects a fixed context (the prefix X_t) once, for reuse."""
 
     def __init__(self, d, n_heads):
         super().__init__()
@@ -197,9 +181,8 @@ class EncoderBlock(nn.Module):
 
 
 def tokenize(text, vocab=VOCAB, max_len=16):
-    """Word tokenizer: lower-case words -> indices in `vocab` (unknown words -> <unk>),
-    truncated/padded with <pad> to max_len. text: a string or a list of strings.
-    Returns ids (B, max_len) long and mask (B, max_len) bool (True = a word); B = 1 for a string."""
+    """Lower-case words of a string (B = 1) or a list of strings -> indices in `vocab` (<unk> if unknown),
+    cut or padded with <pad> to max_len: ids (B, max_len) long, mask (B, max_len) bool (True = a word)."""
     texts = [text] if isinstance(text, str) else list(text)
     index = {w: i for i, w in enumerate(vocab)}
     ids = torch.full((len(texts), max_len), index[PAD], dtype=torch.long)
@@ -210,10 +193,8 @@ def tokenize(text, vocab=VOCAB, max_len=16):
 
 
 class ObservationEncoder(nn.Module):
-    """E(o_t) -> X_t (Eq. 1, Sec. 2.2): image tokens of the head and wrist views (a small
-    CNN shared by both views + 2-D position and learned view embeddings), one state token,
-    instruction word tokens, then enc_layers transformer layers.
-    Returns X_t (B, N, D) and its key mask (B, N); N = n_image_tokens + 1 + L."""
+    """E(o_t) -> X_t (Eq. 1): head and wrist image tokens (one small CNN + position and view embeddings), a state
+    token, word tokens, enc_layers transformer layers; X_t (B, N, D), mask (B, N), N = n_image_tokens + 1 + L."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -233,8 +214,7 @@ class ObservationEncoder(nn.Module):
         self.word_pos = nn.Parameter(0.02 * torch.randn(cfg.max_tokens, D))
         self.blocks = nn.ModuleList(EncoderBlock(cfg) for _ in range(cfg.enc_layers))
         self.norm = nn.RMSNorm(D, eps=1e-6)
-        # The "state_language" ablation: no token may read the images, so they are masked out
-        # of every attention (masking them only in the planner would let E leak them in).
+        # "state_language": the images are masked out of every attention, or E would leak them to the planner
         self.images_visible = cfg.planner_inputs != "state_language"
 
     def image_tokens(self, image, view):
@@ -258,8 +238,7 @@ class ObservationEncoder(nn.Module):
 
 # ----------------------------------------------------------------------------- planner, Eq. (3)-(4)
 class PlannerLayer(nn.Module):
-    """Queries read X_t by cross-attention, then a per-token MLP. Only in interactive mode is
-    there self-attention among the queries; without it Q_{t,h} depends on u_h and X_t only."""
+    """Cross-attention to X_t, then an MLP; interactive queries also attend to each other (else Q_{t,h}(u_h, X_t))."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -282,8 +261,7 @@ class PlannerLayer(nn.Module):
 
 
 class OrderedPlanner(nn.Module):
-    """Eq. (3): Q_{t,h} = P_{θ_P}(u_h, X_t), p_{t,h} = softmax(W_z Q_{t,h} + b_z). forward returns Q (B, n, D)
-    and the logits (B, n, K); n = H (histogram_film: one query predicting the window histogram)."""
+    """Eq. (3): Q_{t,h} = P_{θ_P}(u_h, X_t), p_{t,h} = softmax(W_z Q_{t,h} + b_z); n = H queries (the control: 1)."""
 
     def __init__(self, cfg, n_queries=None):
         super().__init__()
@@ -295,8 +273,7 @@ class OrderedPlanner(nn.Module):
         self.skip = n_image_tokens(cfg) if cfg.planner_inputs == "state_language" else 0
 
     def forward(self, X_t, X_mask, attention=False):
-        """With `attention`, also alpha (B, H, N): each query's cross-attention over X_t's N tokens,
-        averaged over heads and layers (the image tokens come first; "state_language" has none)."""
+        """With `attention`, also alpha (B, H, N): each query's cross-attention over X_t, mean over heads, layers."""
         X_t, X_mask = X_t[:, self.skip :], X_mask[:, self.skip :]  # "state_language": no image tokens
         q = self.u.expand(X_t.shape[0], -1, -1)  # (B, H, D)
         alphas = []
@@ -320,8 +297,7 @@ def phase_loss(logits, z, valid):
 
 # ----------------------------------------------------------------------------- plan path, Eq. (5)-(6)
 class PlanConditioner(nn.Module):
-    """Eq. (5)-(6): plan features e and the per-position modulation (gamma, beta) = f_M(e), each
-    (B, n, expert_layers, D), one pair per expert block; n = H (histogram_film: 1, one global pair)."""
+    """Eq. (5)-(6): plan features e (B, n, D) and (gamma, beta) = f_M(e), each (B, n, expert_layers, D)."""
 
     def __init__(self, cfg, use_Q=True):
         super().__init__()
@@ -337,8 +313,7 @@ class PlanConditioner(nn.Module):
         e_bar = p @ self.E_z  # Eq. (5): e_bar = E_z^T p   (B, n, D)
         if self.W_Q is None:
             return self.W_P(e_bar)  # (B, n, D)
-        # Eq. (5): e_{t,h} = W_Q Q_{t,h} + W_P E_z^T p_{t,h}
-        return self.W_Q(Q) + self.W_P(e_bar)  # (B, n, D)
+        return self.W_Q(Q) + self.W_P(e_bar)  # Eq. (5): e_{t,h} = W_Q Q_{t,h} + W_P E_z^T p_{t,h}  (B, n, D)
 
     def forward(self, Q, p):
         e = self.plan_feature(Q, p)  # (B, n, D)
@@ -365,9 +340,7 @@ def modulate(x, gamma, beta):
 
 
 class AdaRMSNorm(nn.Module):
-    """pi0.5's adaRMSNorm: RMSNorm(x) * (1 + scale) + shift and a residual gate, (scale, shift, gate) =
-    Linear(c) of the time condition c, zero-initialised. The plan's (gamma, beta) add to (scale, shift):
-    Eq. (7) on top of the time modulation; with gamma = beta = 0 it is the base norm exactly."""
+    """pi0.5's adaRMSNorm, (scale, shift, gate) = Linear(c) of the time condition, zero-initialised, + (gamma, beta)."""
 
     def __init__(self, D, gated=True):
         super().__init__()
@@ -384,8 +357,7 @@ class AdaRMSNorm(nn.Module):
 
 
 class ExpertBlock(nn.Module):
-    """[self-attention over the chunk, cross-attention to the prefix X_t, MLP], each behind
-    an adaRMSNorm (time + plan modulation) and a gated residual, as in pi0.5."""
+    """[self-attention over the chunk, cross-attention to X_t, MLP], each behind an adaRMSNorm and a gate."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -409,9 +381,8 @@ class ExpertBlock(nn.Module):
 
 
 class ActionExpert(nn.Module):
-    """v_θ(x_tau, tau, X_t): H action tokens (linear embedding of the noisy chunk + position embedding),
-    expert_layers ExpertBlocks with adaRMSNorm time conditioning (pi0.5). forward returns the velocity
-    v_t (B, H, d_a) and the final token features x (B, H, D)."""
+    """v_θ(x_tau, tau, X_t): H action tokens (the noisy chunk embedded + position embedding) through
+    expert_layers ExpertBlocks; forward returns v_t (B, H, d_a) and the final token features x (B, H, D)."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -445,8 +416,7 @@ class ActionExpert(nn.Module):
 
 # ----------------------------------------------------------------------------- flow matching
 def sample_tau(n, generator=None, device=None):
-    """tau ~ Beta(1.5, 1) * 0.999 + 0.001 (pi0/pi0.5). Beta(a, 1) has CDF x^a, so U^(1/a)
-    with U ~ U[0, 1) samples it exactly (and honours a torch.Generator)."""
+    """tau ~ Beta(1.5, 1) * 0.999 + 0.001 (pi0/pi0.5); Beta(a, 1) has CDF x^a, so U^(1/a), U ~ U[0, 1)."""
     U = torch.rand(n, generator=generator, device=device)
     return U.pow(1 / 1.5) * 0.999 + 0.001  # (n,) in [0.001, 1]
 
@@ -461,16 +431,14 @@ def flow_interpolate(A, eps, tau):
 
 
 def flow_loss(v_t, u_t, valid, w=None):
-    """L_flow = mean over valid positions (and action dims) of ||v_θ(x_tau, tau, o_t) - u_t||^2; w (B, H)
-    weighs each position's term (still divided by the valid count: weights of mean 1 keep the scale)."""
+    """L_flow = mean over valid positions and action dims of ||v_θ(x_tau, tau, o_t) - u_t||^2, w (B, H)-weighted."""
     err = (v_t - u_t).pow(2).mean(-1)  # (B, H)
     err = err if w is None else err * w
     return torch.where(valid, err, torch.zeros_like(err)).sum() / valid.sum().clamp_min(1)
 
 
 def euler_sample(velocity, eps, num_steps=10):
-    """Integrate dx/dtau = velocity(x, tau) from tau = 1 (x = eps ~ N(0, I)) to tau = 0 with
-    num_steps Euler steps, dt = -1 / num_steps (pi0: 10 steps, dt = -0.1): x <- x + dt * v."""
+    """dx/dtau = velocity(x, tau) from tau = 1 (x = eps) to tau = 0 in num_steps Euler steps: x <- x + dt * v."""
     dt = -1.0 / num_steps
     x = eps
     for i in range(num_steps):
@@ -484,11 +452,8 @@ BASE_PARTS = ("encoder", "expert")  # E + action expert: the same key names in e
 
 
 class PhasePlanModel(nn.Module):
-    """The base policy (E, action expert) plus the parts its METHOD_TABLE entry owns: planner (Eq. 3),
-    plan_cond (Eq. 5-6), the baselines' heads (histogram_parts). E and the expert are built first, so
-    they draw the same random numbers and have the same state-dict keys in every method (load_parts);
-    the method's parts draw from a fork of the generator, so the global random state after construction
-    (hence later noise) is the same for every method."""
+    """The base policy (E, action expert) plus its METHOD_TABLE entry's parts (planner, plan_cond, histogram heads),
+    drawn from a fork of the generator: E, the expert and the random state after it are the same in every method."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -510,8 +475,7 @@ class PhasePlanModel(nn.Module):
         return None if planner is None else planner(X_t, X_mask)
 
     def plan_modulation(self, batch, X_t, X_mask, plan=None):
-        """Eq. (5)-(6): (gamma, beta) (B, H or 1, expert_layers, D), or (None, None) where the plan never
-        reaches the actions. plan: the planner's output (Q, logits) computed before, else computed here."""
+        """Eq. (5)-(6): (gamma, beta) (B, n, expert_layers, D) or (None, None); plan: (Q, logits) if computed."""
         if self.plan_cond is None:
             return None, None
         Q, logits = self.plan(X_t, X_mask) if plan is None else plan  # Eq. (3)  (B, H, D), (B, H, K)
@@ -521,16 +485,13 @@ class PhasePlanModel(nn.Module):
     # -- inference, Eq. (8)
     @torch.no_grad()
     def sample_actions(self, batch, noise=None, cached=True, generator=None, with_plan=False, noise_scale=1.0):
-        """Eq. (8): o_t -> (Q_{t,1:H}, p_{t,1:H}) -> A_t (B, H, d_a), num_steps Euler steps from eps ~ N(0, I)
-        (or `noise`) times noise_scale: 1 samples the learned distribution (the paper's sampler,
-        serve.NOISE_SCALE), below 1 ends nearer its typical chunk, 0 is deterministic. cached: X_t, the
-        prefix keys/values and (gamma, beta) once per chunk, else every step redoes all. with_plan: also
-        p (B, H, K) from the same pass (histogram_film: (B, 1, K); None without a planner)."""
-        s = batch["state"]
-        shape = (s.shape[0], self.cfg.H, self.cfg.d_a)
-        eps = (
-            noise if noise is not None else torch.randn(shape, generator=generator, device=s.device, dtype=s.dtype)
-        ) * noise_scale  # (B, H, d_a) eps ~ N(0, noise_scale^2 I)
+        """Eq. (8): o_t -> (Q_{t,1:H}, p_{t,1:H}) -> A_t (B, H, d_a), Euler steps from eps ~ N(0, I) (or `noise`)
+        times noise_scale (1: the paper's sampler, 0: deterministic). cached: X_t, the prefix keys/values and
+        (gamma, beta) once per chunk, else every step. with_plan: also p (B, n, K) from the same pass, or None."""
+        s = batch["state"]  # (B, d_s)
+        if noise is None:
+            noise = torch.randn((len(s), self.cfg.H, self.cfg.d_a), generator=generator, device=s.device, dtype=s.dtype)
+        eps = noise * noise_scale  # (B, H, d_a) eps ~ N(0, noise_scale^2 I)
         p = None
         if cached or with_plan:
             X_t, X_mask = self.encoder(batch)  # once per chunk
@@ -553,8 +514,7 @@ class PhasePlanModel(nn.Module):
 
     # -- training: one loss per stage, each a dict with "loss" (the total to minimise) and its terms
     def pretrain_loss(self, batch, generator=None):
-        """Stage 0, the base policy: L_flow of E and the action expert, no plan; tau and eps come from
-        `generator` (the global generator when None)."""
+        """Stage 0, the base policy: L_flow of E and the action expert, no plan; tau and eps from `generator`."""
         X_t, X_mask = self.encoder(batch)  # (B, N, D), (B, N)
         A = batch["actions"]  # (B, H, d_a)
         tau = sample_tau(A.shape[0], generator, A.device)  # (B,)
@@ -565,8 +525,7 @@ class PhasePlanModel(nn.Module):
         return {"flow": L_flow, "loss": L_flow}
 
     def stage1_loss(self, batch, generator=None):
-        """Stage 1: L_phase (Eq. 4) of the planner on the frozen E. The control's histogram head and
-        box-level supervision have their own (extra_stage1_loss, below)."""
+        """Stage 1: L_phase (Eq. 4) of the planner on the frozen E (else extra_stage1_loss, below)."""
         X_t, X_mask = self.prefix(batch)
         if self.planner is None or self.box_weight > 0:
             return extra_stage1_loss(self, batch, X_t, X_mask)
@@ -574,8 +533,7 @@ class PhasePlanModel(nn.Module):
         return {"loss": L_phase, "phase": L_phase}
 
     def stage2_loss(self, batch, generator=None):
-        """Stage 2: L_flow of the action expert conditioned on the frozen plan (Eq. 5-7), tau and eps from
-        `generator`, plus the method's auxiliary loss (with_auxiliary_loss, below)."""
+        """Stage 2: L_flow of the expert conditioned on the frozen plan (Eq. 5-7), + the method's auxiliary loss."""
         X_t, X_mask = self.prefix(batch)
         A = batch["actions"]  # (B, H, d_a)
         tau = sample_tau(A.shape[0], generator, A.device)  # (B,)
@@ -596,8 +554,7 @@ class PhasePlanModel(nn.Module):
         return {0: self.pretrain_loss, 1: self.stage1_loss, 2: self.stage2_loss}[stage](batch, generator)
 
     def prefix(self, batch):
-        """X_t (B, N, D) and X_mask (B, N): frozen_features' when the batch carries them (E is
-        frozen in stages 1 and 2), else E(o_t)."""
+        """X_t (B, N, D) and X_mask (B, N): the cached frozen_features if the batch has them, else E(o_t)."""
         if "X_t" in batch:
             return batch["X_t"], batch["X_mask"].bool()
         return self.encoder(batch)
@@ -623,8 +580,7 @@ class PhasePlanModel(nn.Module):
         return {k: v for k, v in self.state_dict().items() if k.split(".")[0] in parts}
 
     def load_parts(self, state_dict, parts=BASE_PARTS):
-        """Load the named parts (default: E + action expert) from any method's state dict;
-        every key of those parts must be present. Other parts keep their values."""
+        """Load the named parts (default: E + action expert) from any method's state dict, every key present."""
         own = self.part_state_dict(parts)
         missing = sorted(set(own) - set(state_dict))
         if missing:
@@ -638,10 +594,7 @@ class PhasePlanModel(nn.Module):
 
     @torch.no_grad()
     def frozen_features(self, batch, stage):
-        """What stays fixed while `stage` trains, for a feature cache: X_t and its mask (E is
-        frozen in stages 1 and 2) and, in stage 2 for methods that read a frozen plan, the planner's
-        Q and logits (histogram_film: its one-query head). The stage losses read these keys from
-        a batch instead of recomputing them."""
+        """The feature cache of `stage`: X_t, X_mask and, in stage 2 with a frozen plan, its Q and logits."""
         assert stage in (1, 2), "E trains in stage 0: nothing to cache"
         X_t, X_mask = self.encoder(batch)  # (B, N, D), (B, N)
         out = {"X_t": X_t, "X_mask": X_mask}
@@ -651,24 +604,17 @@ class PhasePlanModel(nn.Module):
 
 
 # ======================================================================================================================
-# What the baselines, the control and the studies add (Sec. 3.2, 4.3): the histogram baseline's head and its KL, the
-# histogram-FiLM control's one-query head, the ablations' stand-ins for p, box-level attention supervision,
-# inverse-phase-frequency weights, and the method table. The model above calls them (histogram_parts, plan_input,
-# extra_stage1_loss, with_auxiliary_loss, position_weights) where its Method or a study's weight asks for them.
+# What the baselines, the control and the studies add (Sec. 3.2, 4.3), and the method table.
 # ======================================================================================================================
 def histogram_parts(cfg, m):
-    """The window-histogram heads of a Method m, each None when m has none: hist_planner, one query
-    over X_t predicting the window histogram y (the control, stage 1), and hist_aux, a head on the
-    mean-pooled final action-expert tokens predicting y (the histogram baseline, stage 2)."""
+    """Method m's histogram heads or None: the control's one-query hist_planner, the baseline's hist_aux."""
     hist_planner = OrderedPlanner(cfg, n_queries=1) if m.planner == "window_histogram" else None
     hist_aux = mlp(cfg.d_model, cfg.d_model, cfg.n_phases) if m.aux_loss == "histogram_kl" else None
     return hist_planner, hist_aux
 
 
 def plan_input(kind, Q, logits, batch):
-    """What stands for p in Eq. (5), Method.plan_input: "p" (and "window_histogram", the control's
-    one-query head) the planner's softmax; "argmax_p" its one-hot argmax; "ground_truth" the one-hot
-    labels z_{t+h} (needs batch["phase"] at inference too).  (B, n, K)"""
+    """p in Eq. (5), Method.plan_input: the softmax, its one-hot argmax or one-hot labels z_{t+h}.  (B, n, K)"""
     K = logits.shape[-1]
     if kind == "argmax_p":
         return F.one_hot(logits.argmax(-1), K).to(Q.dtype)  # (B, H, K) one-hot of argmax p
@@ -690,19 +636,16 @@ def kl_loss(y, log_p_hat):
 
 
 def box_attention_share(alpha, box_mask):
-    """Box-level supervision (paper Sec. 4.3): the share of a query's attention over the head
-    image that falls on tokens inside annotated boxes,
-        a_{t,h} = sum_{n in M_t} alpha_{t,h,n} / sum_{n in I_head} alpha_{t,h,n},
-    alpha (B, H, N) cross-attention (head-image tokens first), box_mask (B, N_v) bool: the N_v
-    head-image tokens covered by the frame's boxes (data.box_token_masks). Returns (B, H)."""
+    """Box-level supervision (Sec. 4.3): a_{t,h} = sum_{n in M_t} alpha_{t,h,n} / sum_{n in I_head} alpha_{t,h,n},
+    the share of a query's head-image attention inside the boxes. alpha (B, H, N) (head tokens first),
+    box_mask (B, N_v) bool: the head tokens the frame's boxes cover (data.box_token_masks). Returns (B, H)."""
     head = alpha[..., : box_mask.shape[1]]  # (B, H, N_v)
     inside = (head * box_mask[:, None, :].to(head.dtype)).sum(-1)  # (B, H)
     return inside / head.sum(-1).clamp_min(1e-12)
 
 
 def box_loss(alpha, box_mask):
-    """L_box = -mean over frames with a box and positions h of log a_{t,h} (box_attention_share):
-    pulls the planner queries' attention over the head image into the annotated regions."""
+    """L_box = -mean over frames with a box and positions h of log a_{t,h} (box_attention_share)."""
     share = box_attention_share(alpha, box_mask)  # (B, H)
     has_box = box_mask.any(-1)  # (B,)
     if not has_box.any():
@@ -711,9 +654,7 @@ def box_loss(alpha, box_mask):
 
 
 def extra_stage1_loss(model, batch, X_t, X_mask):
-    """Stage 1 of a PhasePlanModel other than plain L_phase: with box_weight > 0, L_phase +
-    box_weight * L_box (box_mask (B, N_v) in the batch); for the control, KL(y || y_hat) of its
-    one-query head."""
+    """L_phase + box_weight * L_box (box_mask (B, N_v) in the batch), or the control's KL(y || y_hat)."""
     valid, z = batch["valid"].bool(), batch["phase"]
     if model.planner is not None:  # box-level supervision
         _, logits, alpha = model.planner(X_t, X_mask, attention=True)
@@ -727,10 +668,8 @@ def extra_stage1_loss(model, batch, X_t, X_mask):
 
 
 def with_auxiliary_loss(model, out, batch, x, plan):
-    """out ({"flow": L_flow}) with the method's auxiliary stage-2 loss (Method.aux_loss) and "loss":
-    "histogram_kl" adds hist_weight * KL(y || p_hat), p_hat from hist_aux on the final action tokens
-    x (B, H, D) mean-pooled over valid positions; "phase" adds phase_weight * L_phase (Eq. 4) of the
-    planner that keeps training (plan = its (Q, logits))."""
+    """out ({"flow": L_flow}) with Method.aux_loss and "loss": "histogram_kl" adds hist_weight * KL(y || p_hat),
+    p_hat from the final action tokens x (B, H, D); "phase" adds phase_weight * L_phase (Eq. 4) of `plan`."""
     m, cfg, loss = model.method, model.cfg, out["flow"]
     valid, z = batch["valid"].bool(), batch["phase"]
     if m.aux_loss == "histogram_kl":
@@ -747,9 +686,8 @@ def with_auxiliary_loss(model, out, batch, x, plan):
 
 
 def inverse_frequency_weights(counts) -> torch.Tensor:
-    """Inverse-phase-frequency weights (paper Sec. 4.3): w_k = (1 / f_k) / K', f_k = counts_k / sum(counts)
-    the share of valid training positions labelled k, K' the number of phases present (absent
-    phases get 0). Then sum_k f_k w_k = 1: the mean weight over the training positions is 1."""
+    """Inverse-phase-frequency weights (Sec. 4.3): w_k = (1 / f_k) / K', f_k the share of training positions
+    labelled k, K' the number of phases present (absent ones get 0), so that sum_k f_k w_k = 1."""
     counts = torch.as_tensor(counts, dtype=torch.float64)
     f = counts / counts.sum()
     present = f > 0
@@ -759,8 +697,7 @@ def inverse_frequency_weights(counts) -> torch.Tensor:
 
 
 def position_weights(phase_weights, z):
-    """Each position's stage-2 flow-loss weight w_{z_{t+h}} (B, H) from per-phase weights (K,)
-    (PhasePlanModel.phase_weights), or None without them."""
+    """Each position's flow-loss weight w_{z_{t+h}} (B, H) from per-phase weights (K,), or None."""
     if phase_weights is None:
         return None
     return phase_weights.to(z.device)[z.clamp_min(0)]  # (B, H); padding labels (-1) read phase 0
@@ -773,47 +710,31 @@ KNOB_VALUES = (0.1, 0.3, 1.0, 3.0)  # the one sweep every method with an extra k
 
 @dataclass(frozen=True)
 class Method:
-    """What a compared method has and does. The one place that knows methods by name: the
-    model, the stages, evaluation and execution read these fields, never a method's name.
-
-    planner         the stage-1 part it owns: "ordered" (H queries, Eq. 3), "window_histogram" (one
-                    query predicting the window's phase histogram) or None
-    conditions      how stage 2 feeds the plan to the action expert: "per_position" (token h
-                    gets its own (gamma, beta), Eq. 5-7), "global" (one (gamma, beta) for every
-                    token) or None (the plan never reaches the actions)
-    plan_input      what stands for p in Eq. (5): "p" (the planner's softmax), "argmax_p"
-                    (its one-hot argmax), "ground_truth" (one-hot z_{t+h}: needs labels at
-                    inference) or "window_histogram" (the predicted window histogram)
-    uses_Q          W_Q Q_{t,h} enters e_{t,h} (Eq. 5); else e = W_P E_z^T p only
-    planner_frozen  the planner stays fixed in stage 2 (False: L_flow + L_phase train it)
-    aux_loss        stage-2 loss added to L_flow: "histogram_kl" (hist_weight * KL(y || p_hat)
-                    from pooled action tokens), "phase" (phase_weight * L_phase) or None
-    planner_run     (stage-1 run folder, train_planner.py --method) of the planner it reads
-    group           where the report lists it: "table1", "ablation" or "control"
-    title           its row name
-    paper           the paper's Table 1 numbers (joint MAE, cross-phase MAE, hand accuracy),
-                    or what Sec. 4.3 says about the ablation relative to the proposed method
-    identical_to    a method whose actions it must reproduce bit for bit (Ours-P: Original)
-    proposed        the paper's method: the reference of every comparison"""
+    """What a compared method has and does: the one place that knows methods by name (the model, the
+    stages, evaluation and execution read these fields, never a method's name)."""
 
     name: str
-    title: str
-    group: str
-    planner: str | None = None
-    conditions: str | None = None
-    plan_input: str | None = None
-    uses_Q: bool = False
-    planner_frozen: bool = True
-    aux_loss: str | None = None
-    planner_run: tuple | None = None
-    paper: tuple | str = ()
-    identical_to: str | None = None
-    proposed: bool = False
+    title: str  # its row name
+    group: str  # where the report lists it: "table1", "ablation" or "control"
+    planner: str | None = None  # stage-1 part: "ordered" (H queries, Eq. 3), "window_histogram" (one query) or None
+    conditions: str | None = None  # the plan reaches the expert "per_position" (Eq. 5-7), "global" or not at all
+    plan_input: str | None = None  # what stands for p in Eq. (5): "p", "argmax_p", "ground_truth", "window_histogram"
+    uses_Q: bool = False  # W_Q Q_{t,h} enters e_{t,h} (Eq. 5); else e = W_P E_z^T p
+    planner_frozen: bool = True  # the planner stays fixed in stage 2 (False: L_flow + L_phase train it)
+    aux_loss: str | None = None  # stage-2 loss added to L_flow: "histogram_kl" (KL(y || p_hat)), "phase" (L_phase)
+    paper: tuple | str = ()  # Table 1's (joint MAE, cross-phase MAE, hand accuracy), or what Sec. 4.3 says
+    identical_to: str | None = None  # a method whose actions it must reproduce bit for bit (Ours-P: Original)
+    proposed: bool = False  # the paper's method: the reference of every comparison
 
     @property
     def knob(self) -> str | None:
         """The ModelConfig field weighting the auxiliary loss: the method's one extra knob (swept)."""
         return AUX_WEIGHTS.get(self.aux_loss)
+
+    @property
+    def planner_run(self) -> tuple | None:
+        """(stage-1 run folder, train_planner.py --method) of the planner it reads."""
+        return PLANNER_RUNS.get(self.planner)
 
     @property
     def trains_planner_in_stage2(self):
@@ -829,20 +750,14 @@ class Method:
         return self.plan_input == "ground_truth"
 
 
-ORDERED, HISTOGRAM = ("planner", "phaseplan"), ("planner_histogram", "histogram_film")
+PLANNER_RUNS = {"ordered": ("planner", "phaseplan"), "window_histogram": ("planner_histogram", "histogram_film")}
 METHOD_TABLE = (
     Method("original", "Original", "table1", paper=(0.044653, 0.051292, 0.90394)),
     Method(
         "histogram", "Future-skill histogram", "table1", aux_loss="histogram_kl", paper=(0.039619, 0.046721, 0.91864)
     ),
     Method(
-        "ours_p",
-        "Ours-P",
-        "table1",
-        planner="ordered",
-        planner_run=ORDERED,
-        identical_to="original",
-        paper=(0.044653, 0.051292, 0.90394),
+        "ours_p", "Ours-P", "table1", planner="ordered", identical_to="original", paper=(0.044653, 0.051292, 0.90394)
     ),
     Method(
         "phaseplan",
@@ -852,7 +767,6 @@ METHOD_TABLE = (
         conditions="per_position",
         plan_input="p",
         uses_Q=True,
-        planner_run=ORDERED,
         paper=(0.034605, 0.041318, 0.93162),
         proposed=True,
     ),
@@ -863,7 +777,6 @@ METHOD_TABLE = (
         planner="ordered",
         conditions="per_position",
         plan_input="argmax_p",
-        planner_run=ORDERED,
         paper="higher joint error (Q adds information beyond p)",
     ),
     Method(
@@ -876,7 +789,6 @@ METHOD_TABLE = (
         uses_Q=True,
         planner_frozen=False,
         aux_loss="phase",
-        planner_run=ORDERED,
         paper="slightly higher joint error",
     ),
     Method(
@@ -887,7 +799,6 @@ METHOD_TABLE = (
         conditions="per_position",
         plan_input="ground_truth",
         uses_Q=True,
-        planner_run=ORDERED,
         paper="lower error (upper bound); largest gap on RELEASE hand",
     ),
     Method(
@@ -897,7 +808,6 @@ METHOD_TABLE = (
         planner="window_histogram",
         conditions="global",
         plan_input="window_histogram",
-        planner_run=HISTOGRAM,
         paper="not in the paper (the histogram as one global modulation)",
     ),
 )
@@ -907,27 +817,21 @@ PROPOSED = next(m.name for m in METHOD_TABLE if m.proposed)
 
 def method_table_markdown() -> str:
     """The README's method list, generated from METHOD_TABLE (a test keeps the README in step)."""
-    yes = lambda b: "yes" if b else "no"  # noqa: E731
     rows = [
         "| `--method` | row | planner (stage 1) | conditions the actions | with Q | planner in stage 2 "
         "| auxiliary loss |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for m in METHOD_TABLE:
-        cond = (
-            "no" if m.conditions is None else f"{m.conditions.replace('_', ' ')}, from {m.plan_input.replace('_', ' ')}"
-        )
+        cond = "no" if m.conditions is None else f"{m.conditions}, from {m.plan_input}".replace("_", " ")
         frozen = "—" if m.planner is None else ("frozen" if m.planner_frozen else "trained")
-        rows.append(
-            f"| `{m.name}` | {m.title} | {m.planner or '—'} | {cond} | {yes(m.uses_Q)} | {frozen} "
-            f"| {m.aux_loss or '—'} |"
-        )
+        cells = (f"`{m.name}`", m.title, m.planner or "—", cond, "yes" if m.uses_Q else "no", frozen, m.aux_loss or "—")
+        rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
 
 def random_batch(cfg, batch_size=2, generator=None):
-    """A batch in the model's input layout filled with random values (tests, benchmarks).
-    Sample 0 ends mid-chunk (positions H/2.. invalid); sample 1 has a short instruction."""
+    """A random batch in the model's input layout (tests, benchmarks); sample 0 ends mid-chunk at H/2."""
     g, B, S = generator, batch_size, cfg.image_size
     texts = ["pick the red package from the conveyor and place it in the blue basket", "pick the red package"]
     tokens, token_mask = tokenize([texts[b % 2] for b in range(B)], cfg.vocab, cfg.max_tokens)

@@ -3,15 +3,13 @@ initialization").
 
 The paper starts every method from one pretrained pi0.5, a generalist that never saw the
 conveyor task; its weights are not public. This script trains a small base policy of the same
-structure: the observation encoder E(o_t) -> X_t and the flow-matching action expert, with
-L_flow only (PhasePlanModel stage 0, no plan). Both PhasePlan stages start from its weights.
-
-By default (--base-data mixture) it learns from the pretraining mixture, conveyor.MIXTURE:
-instruction-conditioned tasks in the same world (other colours, places, belts, basket
-positions, hovering, holding home) that never perform the evaluated task, recorded by the same
-teleoperator into <runs>/<preset>/mixture (LeRobot v3.0, generated when missing). With
---base-data task it learns from the task's own training split instead, the second regime
-(runs in <runs>/<preset>-taskbase).
+structure, E(o_t) -> X_t and the flow-matching action expert, with L_flow only (PhasePlanModel
+stage 0, no plan); both PhasePlan stages start from its weights. By default (--base-data
+mixture) it learns from the pretraining mixture, conveyor.MIXTURE: instruction-conditioned tasks
+in the same world (other colours, places, belts, basket positions, hovering, holding home) that
+never perform the evaluated task, recorded by the same teleoperator into <runs>/<preset>/mixture
+(generated when missing). With --base-data task it learns from the task's own training split
+instead, the second regime (runs in <runs>/<preset>-taskbase).
 
 Usage:
     python pretrain.py [--preset tiny|default|paper] [--base-data mixture|task] [--steps N] [--resume]
@@ -19,7 +17,6 @@ Usage:
 
 Writes <runs>/<preset>/base/ (config.json, weights.pt = E + action expert, metrics.jsonl,
 summary.json); with --base-data task also <runs>/<preset>-taskbase/split.json and normalizer.json.
-The run machinery (folders, checkpoints, DDP, the step loop) is in trainer.py.
 """
 
 from __future__ import annotations
@@ -32,27 +29,8 @@ import torch
 
 import data
 import phaseplan as pp
-from trainer import (
-    Data,
-    Dist,
-    Run,
-    StageConfig,
-    base_folder,
-    check_operator,
-    cli,
-    config_record,
-    flow_loss_on,
-    load_once,
-    make_windows,
-    mixture_dataset,
-    model_config,
-    parse_config,
-    prepare_data,
-    setup_device,
-    train,
-)
-
-# ----------------------------------------------------------------------------- stage 0: the base policy
+import trainer
+from trainer import Data, StageConfig, cli
 
 
 @dataclass
@@ -68,19 +46,19 @@ PRESETS = {
 }
 
 
-def prepare_mixture(cfg, d: Dist) -> Data:
+def prepare_mixture(cfg, d: trainer.Dist) -> Data:
     """The pretraining mixture (generated when missing): unlabelled, its own episode split and
     normalizer (kept in the base's config.json, as a pretrained model carries its own)."""
     dcfg = data.PRESETS[cfg.preset]
-    root = mixture_dataset(cfg)
+    root = trainer.mixture_dataset(cfg)
     if d.main and not (root / "meta" / "info.json").is_file():
         n, tasks = dcfg.mixture_episodes, len(data.MIXTURE)
         print(f"no pretraining mixture in {root}: generating it ({n} episodes of {tasks} tasks)")
         data.generate_dataset(root, replace(dcfg, operator=cfg.operator), overwrite=True, mixture=True)
     d.barrier()
-    check_operator(cfg, root)
+    trainer.check_operator(cfg, root)
     # recorded by data.py: the default features, images as stored
-    demos, fingerprint = load_once(root, data.DataKeys(), data.load_unlabelled)
+    demos, fingerprint = trainer.load_once(root, data.DataKeys(), data.load_unlabelled)
     split = data.split_episodes(len(demos.episodes), dcfg.val_fraction, dcfg.split_seed)
     norm = data.QuantileNormalizer.fit(demos, split["train"])
     digest = hashlib.sha256(json.dumps(norm.to_json(), sort_keys=True).encode()).hexdigest()
@@ -90,38 +68,29 @@ def prepare_mixture(cfg, d: Dist) -> Data:
 def run_pretraining(cfg: PretrainConfig) -> dict:
     """Pretrain (or reuse) the base policy (trainer.base_folder); returns its summary."""
     # 1. device, dataset (the mixture, or the task's), split, normalizer
-    d = setup_device(cfg.device)
+    d = trainer.setup_device(cfg.device)
     if cfg.base_data == "mixture" and cfg.data:
         d.say(f"pretraining on the mixture: --data {cfg.data} is what stages 1 and 2 adapt on, not read here")
-    D = prepare_mixture(cfg, d) if cfg.base_data == "mixture" else prepare_data(cfg, d)
-    mcfg = model_config(cfg, D, method="original")
-    run = Run(base_folder(cfg), config_record("pretrain", cfg, mcfg, D), d, cfg.resume, cfg.overwrite)
+    D = prepare_mixture(cfg, d) if cfg.base_data == "mixture" else trainer.prepare_data(cfg, d)
+    mcfg = trainer.model_config(cfg, D, method="original")
+    record = trainer.config_record("pretrain", cfg, mcfg, D)
+    run = trainer.Run(trainer.base_folder(cfg), record, d, cfg.resume, cfg.overwrite)
     if run.finished:
-        run.release()
-        d.say(f"{run.folder} holds a finished base policy: reusing it (--overwrite retrains)")
-        return run.summary()
+        return run.reuse("base policy")
     # 2. the base policy: E and the action expert, initialised from the seed
     torch.manual_seed(cfg.seed)
     model = pp.PhasePlanModel(mcfg).to(d.device)
-    train_w = make_windows(model, D, mcfg, 0, d, cache=False)
-    val_w = make_windows(model, D, mcfg, 0, d, cache=False, full_only=True, part="val")
-    d.say(
-        f"pretraining the base policy: {len(train_w)} training windows, {cfg.steps} steps, "
-        f"{sum(p.numel() for p in model.parameters()):,} parameters, {d.device} x {d.world}"
-    )
+    train_w = trainer.make_windows(model, D, mcfg, 0, d, cache=False)
+    val_w = trainer.make_windows(model, D, mcfg, 0, d, cache=False, full_only=True, part="val")
+    n_params = sum(p.numel() for p in model.parameters())
+    d.say(f"pretraining: {len(train_w)} windows, {cfg.steps} steps, {n_params:,} parameters, {d.device} x {d.world}")
     # 3. L_flow = ||v(x_tau, tau, o_t) - (eps - A)||^2, x_tau = tau eps + (1 - tau) A (pi0.5), no plan
-    evaluate = lambda m: {"val_flow": flow_loss_on(m, val_w, 0, d.device)}  # noqa: E731
-    result = train(run, model, 0, train_w, cfg, d, evaluate, desc="pretrain")
+    evaluate = lambda m: {"val_flow": trainer.flow_loss_on(m, val_w, 0, d.device)}  # noqa: E731
+    result = trainer.train(run, model, 0, train_w, cfg, d, evaluate, desc="pretrain")
     # 4. weights: E + action expert, the initialization every method shares
-    summary = {
-        "stage": "pretrain",
-        "steps": cfg.steps,
-        **result,
-        "data": cfg.base_data,
-        "tasks": len({ep.task for ep in D.demos.episodes}),
-        "train_windows": len(train_w),
-        "val_full_windows": len(val_w),
-    }
+    tasks = len({ep.task for ep in D.demos.episodes})
+    summary = {"stage": "pretrain", "steps": cfg.steps, **result, "data": cfg.base_data, "tasks": tasks}
+    summary |= {"train_windows": len(train_w), "val_full_windows": len(val_w)}
     run.finish(model.part_state_dict(pp.BASE_PARTS), summary)
     if d.main:  # rank 0 evaluated
         d.say(f"base policy: val L_flow {result['val']['val_flow']:.4f}; wrote {run.folder}")
@@ -129,7 +98,7 @@ def run_pretraining(cfg: PretrainConfig) -> dict:
 
 
 def main(argv=None):
-    return run_pretraining(parse_config(PretrainConfig, PRESETS, argv, __doc__.split("\n\n")[0]))
+    return run_pretraining(trainer.parse_config(PretrainConfig, PRESETS, argv, __doc__.split("\n\n")[0]))
 
 
 if __name__ == "__main__":

@@ -9,14 +9,10 @@ Usage:
     python reproduce.py --study adaptation-data --sizes 10,30   # PhasePlan - Original vs adaptation episodes
     python reproduce.py --study design                 # inverse-phase-frequency weighting, box supervision
 
-Calls pretrain.py, train_planner.py and train_actions.py with --resume (finished runs are
-reused: the same command continues an interrupted reproduction), in this order: the dataset,
-the base (the released bases/<preset> where it applies: trainer.install_released_base), the
-planner and its ablations, the knob sweep, every method x seeds 0..seeds-1 (a knob at the
-sweep's choice), the adaptation-data study, the design studies; wall times go to
-<root>/timings.json. Then evaluate.evaluate_folder writes the tables (and --docs). Each study
-scores its runs with evaluate.score_runs and writes <study>.json (its numbers, in metrics.json)
-and <study>.md (its table, in the report) into the run root (evaluate.STUDIES).
+Calls pretrain.py, train_planner.py and train_actions.py with --resume, so finished runs are
+reused and the same command continues an interrupted reproduction; wall times go to
+<root>/timings.json. Each study writes <study>.json and <study>.md into the run root
+(evaluate.STUDIES); then evaluate.evaluate_folder writes the tables (and --docs).
 """
 
 from __future__ import annotations
@@ -37,8 +33,8 @@ import pretrain
 import train_actions
 import train_planner
 import trainer
-from evaluate import PLANNERS, STUDIES, TITLE, md_table, score_runs, spread
-from flags import FlagError, check, opt
+from evaluate import PLANNERS, TITLE, md_table, score_runs, spread
+from flags import check, opt
 from trainer import StageError, is_finished, run_root
 
 # ---- Configuration ----------------------------------------------------------------------------
@@ -51,12 +47,7 @@ class ReproduceConfig(evaluate.EvalConfig):
     methods: str = opt(",".join(pp.METHODS), "comma-separated stage-2 methods to train, seeds 0..seeds-1 each")
     planner_ablations: bool = opt(True, "train the planner ablations planner_interactive and planner_state_language")
     sizes: str = opt("10,30", "adaptation-data study: training-episode counts, besides the whole training split")
-    study: str = opt(
-        "",
-        "run one study and stop: knobs (each extra knob swept on held-out training episodes), adaptation-data "
-        "(PhasePlan - Original against the number of adaptation episodes) or design (the paper's design studies)",
-        ("", "knobs", "adaptation-data", "design"),
-    )
+    study: str = opt("", "run one study alone (see the usage above)", ("", "knobs", "adaptation-data", "design"))
 
     @property
     def method_list(self):
@@ -74,68 +65,69 @@ REPRODUCE_RULES = {  # field -> (test, what it must be), checked before anything
 
 
 def parse_config(argv=None) -> ReproduceConfig:
-    """--preset picks the preset (evaluate.PRESETS); every field has a flag, checked before anything is written."""
-    cfg = trainer.parse_config(ReproduceConfig, evaluate.PRESETS, argv, __doc__.split("\n\n")[0])
-    evaluate.check_config(cfg)
+    """evaluate.parse_config's flags and checks, and what to train (REPRODUCE_RULES)."""
+    cfg = evaluate.parse_config(argv, ReproduceConfig, __doc__)
     check(cfg, REPRODUCE_RULES)
     if cfg.study and cfg.docs:
         raise StageError("--docs goes with the whole reproduction, which evaluates; --study runs one study alone")
     return cfg
 
 
-def evaluate_config(cfg: ReproduceConfig) -> evaluate.EvalConfig:
-    """The evaluation part of the config, for evaluate.evaluate_folder."""
-    return evaluate.EvalConfig(**{f.name: getattr(cfg, f.name) for f in fields(evaluate.EvalConfig)})
-
-
 # ---- Jobs: stage scripts called in order, finished runs reused, timed ----------------------------
 
 
+# What every stage gets from this config: the preset, where the data and runs are, the dataset keys
+STAGE_FIELDS = ("preset", "runs", "data", "base_data", "operator", "device", *trainer.DATA_KEY_FIELDS)
+
+
 def stage_flags(cfg: ReproduceConfig) -> list[str]:
-    """The flags every stage script gets from this config."""
-    flags = ["--preset", cfg.preset, "--runs", cfg.runs, "--device", cfg.device, "--resume"]
-    flags += ["--base-data", cfg.base_data, "--operator", cfg.operator]
-    flags += ["--data", cfg.data] if cfg.data else []
-    keys = [f for f in trainer.DATA_KEY_FIELDS if getattr(cfg, f)]
-    return flags + [w for f in keys for w in (f"--{f.replace('_', '-')}", str(getattr(cfg, f)))]
+    """The STAGE_FIELDS flags every stage script gets (those set: not '' or 0), and --resume."""
+    given = [(f, getattr(cfg, f)) for f in STAGE_FIELDS if getattr(cfg, f)]
+    return ["--resume"] + [w for f, v in given for w in (f"--{f.replace('_', '-')}", str(v))]
 
 
 def stage_config(cfg: ReproduceConfig, **fields) -> trainer.StageConfig:
-    """The stages' view of this config (preset, runs, data, mapping, regime) for prepare_data and run_root."""
-    keys = {f: getattr(cfg, f) for f in trainer.DATA_KEY_FIELDS}
-    place = dict(preset=cfg.preset, runs=cfg.runs, data=cfg.data, base_data=cfg.base_data, operator=cfg.operator)
-    return trainer.StageConfig(**place, device=cfg.device, **keys, **fields)
+    """The stages' view of this config (STAGE_FIELDS and `fields`), for prepare_data and run_root."""
+    return trainer.StageConfig(**{f: getattr(cfg, f) for f in STAGE_FIELDS}, **fields)
 
 
-class Timings:
-    """<root>/timings.json: the wall time of every stage run (a reused run keeps its first timing)."""
-
-    def __init__(self, root, device):
-        self.file, self.device = Path(root) / "timings.json", device
-        self.t = json.loads(self.file.read_text()) if self.file.is_file() else {}
-
-    def run(self, name, fn, reused):
-        t0 = time.perf_counter()
-        out = fn()
-        if not reused or name not in self.t:
-            self.t[name] = {"seconds": round(time.perf_counter() - t0, 2), "reused": reused, "device": self.device}
-            trainer.atomic_write(self.t, self.file)
-        return out
+def planner_job(planner_run, flags) -> dict:
+    """{folder: job} of a Method.planner_run (folder, stage-1 method); PhasePlan's planner is the default."""
+    folder, stage1 = planner_run
+    extra = [] if stage1 == pp.METHODS[pp.PROPOSED].planner_run[1] else ["--method", stage1]
+    return {folder: (train_planner.main, flags + extra)}
 
 
-def run_jobs(root, jobs, timings, prefix=""):
-    """(name, main, argv) in order; finished runs are reused (the scripts say so)."""
-    for i, (name, main, argv) in enumerate(jobs, 1):
-        reused = is_finished(root / name)
-        print(f"[{i}/{len(jobs)}] {root / name}: {'finished, reused' if reused else 'training'}", flush=True)
-        timings.run(prefix + name, lambda main=main, argv=argv: main(argv), reused)
+def actions_jobs(name, flags, seeds, *extra) -> dict:
+    """{actions/<name>/seed<s>: job} of the stage-2 runs with `flags` and `extra`, one per seed s."""
+    return {f"actions/{name}/seed{s}": (train_actions.main, [*flags, *extra, "--seed", str(s)]) for s in seeds}
+
+
+def timed(root, name, device, reused, fn, *args):
+    """fn(*args), its wall time recorded in <root>/timings.json under name (a reused run keeps its first)."""
+    t0, file = time.perf_counter(), Path(root) / "timings.json"
+    out = fn(*args)
+    timings = json.loads(file.read_text()) if file.is_file() else {}
+    if not reused or name not in timings:
+        timings[name] = {"seconds": round(time.perf_counter() - t0, 2), "reused": reused, "device": device}
+        trainer.atomic_write(timings, file)
+    return out
+
+
+def run_jobs(folder, jobs, device, root=None):
+    """The jobs {run folder under folder: (stage main, argv)} in order, finished runs reused; their wall
+    times in <root or folder>/timings.json, each under its path there."""
+    root = root or folder
+    for i, (name, (main, argv)) in enumerate(jobs.items(), 1):
+        reused = is_finished(folder / name)
+        print(f"[{i}/{len(jobs)}] {folder / name}: {'finished, reused' if reused else 'training'}", flush=True)
+        timed(root, str((folder / name).relative_to(root)), device, reused, main, argv)
 
 
 def write_study(root, key, result, table):
-    """A study's numbers and table into the run root (STUDIES[key]'s files); the table printed."""
-    numbers, md, _ = STUDIES[key]
-    trainer.atomic_write(result, root / numbers)
-    (root / md).write_text(table + "\n")
+    """A study's numbers and table into the run root (<key>.json, <key>.md: evaluate.STUDIES); the table printed."""
+    trainer.atomic_write(result, root / f"{key}.json")
+    (root / f"{key}.md").write_text(table + "\n")
     print(table)
 
 
@@ -147,57 +139,48 @@ def pooled(per_run, key) -> list[float]:
 # ---- The reproduction -------------------------------------------------------------------------
 
 
-def reproduce(cfg: ReproduceConfig):
-    """Train what the tables need and is missing (finished runs are reused), timing each stage:
-    the base, the planners, the knob sweep, every method x seed (knob methods at the chosen
-    value), then the adaptation-data study and the design studies."""
+def reproduce(cfg: ReproduceConfig) -> dict:
+    """Train what the tables need and is missing, in dependency order, timing each stage: the
+    dataset, the base, the planners, the knob sweep, every method x seed (a knob at the sweep's
+    choice), the adaptation-data study, the design studies; then evaluate."""
     root, flags = run_root(cfg), stage_flags(cfg)
-    jobs = [("base", pretrain.main, []), ("planner", train_planner.main, [])]
-    if cfg.planner_ablations:
-        jobs += [(PLANNERS[v][0], train_planner.main, list(PLANNERS[v][3])) for v in ("interactive", "state_language")]
-    default_stage1 = pp.METHODS[pp.PROPOSED].planner_run
-    runs = dict.fromkeys(pp.METHODS[m].planner_run for m in cfg.method_list if pp.METHODS[m].planner_run)
-    runs = [(folder, stage1) for folder, stage1 in runs if (folder, stage1) != default_stage1]  # planner_histogram
-    jobs += [(folder, train_planner.main, ["--method", stage1]) for folder, stage1 in runs]
     stage, d = stage_config(cfg), trainer.setup_device(cfg.device)
-    timings = Timings(root, str(d.device))
     # 1. the dataset (generated when missing), split.json, normalizer.json
     have = (trainer.task_dataset(cfg) / "meta" / "info.json").is_file()
-    D = timings.run("dataset", lambda: trainer.prepare_data(stage, d), have)
-    # 2. base, planners, in dependency order; the base of the mixture regime is shared (trainer.base_folder)
-    #    and, where none is there, the released one (trainer.install_released_base)
+    D = timed(root, "dataset", str(d.device), have, trainer.prepare_data, stage, d)
+    # 2. the base (the mixture regime's is shared; where none is there, the released one), the planners
     trainer.install_released_base(stage, trainer.model_config(stage, D, method="original"), d)
-    run_jobs(root, [(name, main, flags + extra) for name, main, extra in jobs], timings)
+    jobs = {"base": (pretrain.main, flags), "planner": (train_planner.main, flags)}
+    ablations = [PLANNERS[v] for v in ("interactive", "state_language")] if cfg.planner_ablations else []
+    jobs |= {folder: (train_planner.main, flags + list(extra)) for folder, _, _, extra in ablations}
+    for m in (m for m in cfg.method_list if pp.METHODS[m].planner_run):
+        jobs |= planner_job(pp.METHODS[m].planner_run, flags)  # the stage-1 run of another method's planner
+    run_jobs(root, jobs, str(d.device))
     # 3. the knob sweep on held-out training episodes, then every method x seed
     chosen = {m: r["chosen"] for m, r in sweep_knobs(cfg)["methods"].items()}
-    method_jobs = [
-        (f"actions/{m}/seed{s}", train_actions.main, flags + ["--method", m, "--seed", str(s)] + knob_flag(m, chosen))
-        for m in cfg.method_list
-        for s in range(cfg.seeds)
-    ]
-    run_jobs(root, method_jobs, timings)
+    jobs = {}
+    for m in cfg.method_list:
+        knob = ["--aux-weight", repr(chosen[m])] if m in chosen else []
+        jobs |= actions_jobs(m, flags, range(cfg.seeds), "--method", m, *knob)
+    run_jobs(root, jobs, str(d.device))
     # 4. the adaptation-data study (its runs in train<N>/; the whole split's are the ones above), the design studies
     study_adaptation_data(cfg)
     study_design(cfg)
-
-
-def knob_flag(method, chosen) -> list[str]:
-    """--aux-weight of a method with an extra knob, at the sweep's choice."""
-    return ["--aux-weight", repr(chosen[method])] if method in chosen else []
+    evaluation = {f.name: getattr(cfg, f.name) for f in fields(evaluate.EvalConfig)}
+    return evaluate.evaluate_folder(evaluate.EvalConfig(**evaluation))
 
 
 # ---- Knob sweep: each baseline's extra knob chosen on held-out training episodes -----------------
 
 
 def sweep_knobs(cfg: ReproduceConfig) -> dict:
-    """Fair baselines (--study knobs): every method of --methods with an extra knob
-    (Method.knob, e.g. the histogram's hist_weight) trains at each value of pp.KNOB_VALUES,
-    seed 0, on the training split less its last len(val) episodes (--holdout), and is scored on
-    those held-out training episodes, never on the validation split that Table 1 reports. The
-    value with the lowest overall joint MAE (mean over the noise draws) is chosen. Written to
-    <root>/knobs.json, reused once it covers every such method."""
+    """Fair baselines (--study knobs): every method of --methods with an extra knob (Method.knob)
+    trains at each value of pp.KNOB_VALUES, seed 0, on the training split less its last len(val)
+    episodes (--holdout), scored on those held-out training episodes, never on the validation split
+    that Table 1 reports; the value with the lowest joint MAE (mean over the noise draws) is chosen.
+    Written to <root>/knobs.json, reused once it covers every such method."""
     root = run_root(cfg)
-    file = root / STUDIES["knobs"][0]
+    file = root / "knobs.json"
     methods = [m for m in cfg.method_list if pp.METHODS[m].knob]
     saved = trainer.read_json(file) if file.is_file() else {"methods": {}}
     if all(m in saved["methods"] for m in methods):
@@ -205,28 +188,26 @@ def sweep_knobs(cfg: ReproduceConfig) -> dict:
         return saved
     hcfg = stage_config(cfg, holdout=True)
     hold, flags = run_root(hcfg), stage_flags(cfg) + ["--holdout"]
-    default_stage1 = pp.METHODS[pp.PROPOSED].planner_run[1]
-    jobs, names = {}, {}
+    jobs, folders = {}, {}
     for m in methods:
         M = pp.METHODS[m]
         if M.planner_run:  # the planner it reads, trained on the held-in episodes too
-            folder, stage1 = M.planner_run
-            jobs[folder] = (train_planner.main, flags + ([] if stage1 == default_stage1 else ["--method", stage1]))
+            jobs |= planner_job(M.planner_run, flags)
         for v in pp.KNOB_VALUES:
-            names[m, v] = name = f"{m}-{M.knob}-{v:g}"
-            argv = ["--method", m, "--aux-weight", repr(v), "--name", name, "--seed", "0"]
-            jobs[f"actions/{name}/seed0"] = (train_actions.main, flags + argv)
-    print(f"knob sweep: {len(names)} runs in {hold}, scored on held-out training episodes", flush=True)
-    run_jobs(hold, [(k, main, argv) for k, (main, argv) in jobs.items()], Timings(hold, cfg.device))
+            name = f"{m}-{M.knob}-{v:g}"
+            jobs |= actions_jobs(name, flags, [0], "--method", m, "--aux-weight", repr(v), "--name", name)
+            folders[m, v] = hold / "actions" / name / "seed0"
+    print(f"knob sweep: {len(folders)} runs in {hold}, scored on held-out training episodes", flush=True)
+    run_jobs(hold, jobs, cfg.device)
     D = trainer.prepare_data(hcfg, trainer.setup_device(cfg.device))
-    scores = score_runs(cfg, D, [hold / "actions" / name / "seed0" for name in names.values()])
+    scores = score_runs(cfg, D, folders.values())
     result = {
         "scored_on": {"episodes": D.split["val"], "what": "held-out training episodes (--holdout)"},
         "values": list(pp.KNOB_VALUES),
         "methods": {},
     }
     for m in methods:
-        draws = {v: scores[str(hold / "actions" / names[m, v] / "seed0")] for v in pp.KNOB_VALUES}
+        draws = {v: scores[str(folders[m, v])] for v in pp.KNOB_VALUES}
         rows = {
             v: {k: float(np.mean([r[k] for r in x.values()])) for k in evaluate.ACTION_COLUMNS}
             for v, x in draws.items()
@@ -262,25 +243,19 @@ def study_adaptation_data(cfg: ReproduceConfig) -> dict:
     first N training episodes, N in --sizes and the whole training split (Table 1's runs), each
     with its own stage-1 planner, the same base, budget, validation windows and noise draws,
     seeds 0..seeds-1. The gap PhasePlan - Original is taken per (seed, noise draw) pair (the same
-    training order and noise) and reported as mean ± sample std. Writes <root>/adaptation_data.json,
-    adaptation_data.md and adaptation_data.png; runs in <root>/train<N>/."""
+    training order and noise), mean ± sample std. Writes <root>/adaptation_data.json, .md and
+    .png; runs in <root>/train<N>/."""
     root, flags, d = run_root(cfg), stage_flags(cfg), trainer.setup_device(cfg.device)
     full = len(trainer.prepare_data(stage_config(cfg), d).split["train"])
     sizes = sorted({int(n) for n in cfg.sizes.split(",") if n and int(n) < full}) + [full]
     methods, seeds = ("original", pp.PROPOSED), range(cfg.seeds)
-    timings = Timings(root, str(d.device))
-    for n in sizes:
-        sub = [] if n == full else ["--train-episodes", str(n)]
-        jobs = [("planner", train_planner.main, flags + sub)]
-        jobs += [
-            (f"actions/{m}/seed{s}", train_actions.main, flags + sub + ["--method", m, "--seed", str(s)])
-            for m in methods
-            for s in seeds
-        ]
-        run_jobs(root if n == full else root / f"train{n}", jobs, timings, prefix="" if n == full else f"train{n}/")
     rows = []
     for n in sizes:
-        r = root if n == full else root / f"train{n}"
+        r, sub = (root, []) if n == full else (root / f"train{n}", ["--train-episodes", str(n)])
+        jobs = {"planner": (train_planner.main, flags + sub)}
+        for m in methods:
+            jobs |= actions_jobs(m, flags + sub, seeds, "--method", m)
+        run_jobs(r, jobs, str(d.device), root)
         D = trainer.prepare_data(stage_config(cfg, train_episodes=0 if n == full else n), d)
         folders = {(m, s): r / "actions" / m / f"seed{s}" for m in methods for s in seeds}
         scores = score_runs(cfg, D, folders.values())
@@ -319,6 +294,7 @@ def adaptation_table(res) -> str:
 
 
 def plot_adaptation(path, res):
+    """The three gaps against the number of adaptation episodes, with their spread."""
     n = [r["episodes"] for r in res["rows"]]
     fig, axes = evaluate.pyplot().subplots(1, 3, figsize=(11, 3.2))
     panels = (
@@ -336,9 +312,7 @@ def plot_adaptation(path, res):
         ax.set_xlabel("adaptation episodes")
         ax.set_title(label, fontsize=9)
     fig.suptitle("PhasePlan - Original (mean ± std over seeds x noise draws)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    evaluate.pyplot().close(fig)
+    evaluate.save(fig, path, dpi=120)
 
 
 # ---- Design studies: inverse-phase-frequency weighting, box-level attention supervision ----------
@@ -348,65 +322,48 @@ BOX_WEIGHT = 1.0  # λ_box of the design study: L_phase and L_box are both negat
 BOX_KEYS = ("attention_share", "accuracy", "macro_f1")
 
 
-def box_planners(seeds) -> dict:
-    """(variant, seed) -> the planner folder of the box-supervision study: without (Table 1's
-    planner for seed 0) and with --box-weight BOX_WEIGHT."""
-    out = {("without", s): "planner" if s == 0 else f"planner-seed{s}" for s in seeds}
-    return out | {("with", s): f"planner-box-seed{s}" for s in seeds}
-
-
-def design_jobs(cfg, root, planners, variants, box_actions) -> list:
-    """The design studies' runs in order: the planners without and with --box-weight, PhasePlan
-    without and with inverse-frequency weighting, PhasePlan on the seed-0 box planner."""
-    flags, seeds = stage_flags(cfg), range(cfg.seeds)
-    phaseplan = lambda s: flags + ["--method", pp.PROPOSED, "--seed", str(s)]  # stage 2 of PhasePlan, seed s
-    jobs = [("planner", train_planner.main, flags)]
-    for (v, s), folder in planners.items():
-        box = ["--box-weight", repr(BOX_WEIGHT)] if v == "with" else []
-        if folder != "planner":
-            jobs.append((folder, train_planner.main, flags + ["--seed", str(s), "--name", folder, *box]))
-    for variant, folder in variants.items():
-        extra = ["--phase-weighting", "inverse_frequency", "--name", folder] if variant == "with" else []
-        jobs += [(f"actions/{folder}/seed{s}", train_actions.main, phaseplan(s) + extra) for s in seeds]
-    box = ["--name", box_actions, "--planner", str(root / planners["with", 0])]
-    return jobs + [(f"actions/{box_actions}/seed{s}", train_actions.main, phaseplan(s) + box) for s in seeds]
-
-
 def study_design(cfg: ReproduceConfig) -> dict:
     """The paper's design studies (Sec. 4.3), on the default base, Table 1's windows, noise draws
     and budget, seeds 0..seeds-1. Inverse-phase-frequency weighting: PhasePlan trained with
-    --phase-weighting inverse_frequency (actions/phaseplan-ipf/) against Table 1's PhasePlan;
-    hand accuracy at the RELEASE positions, overall and cross-phase joint MAE, mean ± sample std
-    over seeds x draws. Box-level supervision: planners of seeds 0..seeds-1 without and with
-    --box-weight (their attention share inside the boxes and phase metrics, over planner seeds),
-    and PhasePlan's stage 2 (seeds 0..seeds-1) on the seed-0 box planner (actions/phaseplan-box/)
+    --phase-weighting inverse_frequency (actions/phaseplan-ipf/) against Table 1's PhasePlan,
+    mean ± sample std over seeds x draws. Box-level supervision: planners of seeds 0..seeds-1
+    without and with --box-weight (their attention share inside the boxes and phase metrics, over
+    planner seeds), and PhasePlan's stage 2 on the seed-0 box planner (actions/phaseplan-box/)
     against Table 1's PhasePlan, which uses the seed-0 planner. Writes <root>/design_studies.json,
     design_studies.md and attention_maps.png."""
-    root, d, seeds = run_root(cfg), trainer.setup_device(cfg.device), range(cfg.seeds)
-    planners, box_actions = box_planners(seeds), f"{pp.PROPOSED}-box"
-    variants = {"without": pp.PROPOSED, "with": f"{pp.PROPOSED}-ipf"}
-    run_jobs(root, design_jobs(cfg, root, planners, variants, box_actions), Timings(root, str(d.device)))
+    root, d, seeds, flags = run_root(cfg), trainer.setup_device(cfg.device), range(cfg.seeds), stage_flags(cfg)
+    planners = {("without", s): "planner" if s == 0 else f"planner-seed{s}" for s in seeds}  # seed 0: Table 1's
+    planners |= {("with", s): f"planner-box-seed{s}" for s in seeds}
+    variants = {"without": pp.PROPOSED, "with": f"{pp.PROPOSED}-ipf", "box": f"{pp.PROPOSED}-box"}
+    # the planners without and with --box-weight, then PhasePlan: plain, inverse-frequency weighted, on the box planner
+    jobs = {"planner": (train_planner.main, flags)}
+    for (v, s), folder in planners.items():
+        box = ["--box-weight", repr(BOX_WEIGHT)] if v == "with" else []
+        if folder != "planner":  # seed 0 without boxes is the job above
+            jobs[folder] = (train_planner.main, flags + ["--seed", str(s), "--name", folder, *box])
+    extra = {
+        "without": [],
+        "with": ["--phase-weighting", "inverse_frequency", "--name", variants["with"]],
+        "box": ["--name", variants["box"], "--planner", str(root / planners["with", 0])],
+    }
+    for v, folder in variants.items():
+        jobs |= actions_jobs(folder, flags, seeds, "--method", pp.PROPOSED, *extra[v])
+    run_jobs(root, jobs, str(d.device))
     D = trainer.prepare_data(stage_config(cfg), d)
     folders = {(v, s): root / "actions" / f / f"seed{s}" for v, f in variants.items() for s in seeds}
-    folders |= {("box", s): root / "actions" / box_actions / f"seed{s}" for s in seeds}
     scores = score_runs(cfg, D, folders.values())
-
-    def rows_of(names):
-        return {
-            v: {k: pooled([scores[str(folders[n, s])] for s in seeds], k) for k in DESIGN_METRICS}
-            for v, n in names.items()
-        }
-
+    rows = {v: {k: pooled([scores[str(folders[v, s])] for s in seeds], k) for k in DESIGN_METRICS} for v in variants}
     weights = trainer.read_json(folders["with", 0] / "summary.json")["phase_weights"]
-    result = {"inverse_frequency": {"rows": rows_of({"without": "without", "with": "with"}), "phase_weights": weights}}
-    result["inverse_frequency"] |= {"seeds": list(seeds), "noise_draws": cfg.noise_draws}
-    result["box_supervision"] = {
-        "box_weight": BOX_WEIGHT,
-        "labels": list(data.BOX_LABELS),
-        "planners": box_attention(cfg, D, {k: root / f for k, f in planners.items()}, d.device, root),
-        "actions": rows_of({"without": "without", "with": "box"}),
-        "seeds": list(seeds),
-        "noise_draws": cfg.noise_draws,
+    runs = {"seeds": list(seeds), "noise_draws": cfg.noise_draws}
+    result = {
+        "inverse_frequency": {"rows": {v: rows[v] for v in ("without", "with")}, "phase_weights": weights, **runs},
+        "box_supervision": {
+            "box_weight": BOX_WEIGHT,
+            "labels": list(data.BOX_LABELS),
+            "planners": box_attention(cfg, D, {k: root / f for k, f in planners.items()}, d.device, root),
+            "actions": {"without": rows["without"], "with": rows["box"]},
+            **runs,
+        },
     }
     write_study(root, "design_studies", result, design_table(result))
     return result
@@ -448,9 +405,8 @@ def box_attention(cfg, D, planners, device, root) -> dict:
 
 
 def plot_attention(path, ds, without, with_box, grid, n=3):
-    """Head images of n validation windows (in ACT, boxes visible) with the planner's attention
-    over the head image's tokens (mean over h), without and with box-level supervision; the
-    annotated boxes drawn on top."""
+    """Head images of n validation windows in ACT with a box, the planner's attention over the head
+    image's tokens (mean over h) without and with box-level supervision, the annotated boxes on top."""
     from matplotlib.patches import Rectangle
 
     boxes = data.read_boxes(ds.demos.data.root)
@@ -516,18 +472,14 @@ STUDY_RUNS = {"knobs": sweep_knobs, "adaptation-data": study_adaptation_data, "d
 
 
 def main(argv=None):
-    """A study alone (--study), else the whole reproduction and then the evaluation. Bad input (a
-    bad flag, a damaged dataset, a failing stage) ends as one line, not a traceback."""
-    try:
+    """A study alone (--study), else the whole reproduction and then the evaluation; bad input (a
+    bad flag, a damaged dataset, a failing stage) ends as one line (evaluate.one_line_errors)."""
+
+    def run():
         cfg = parse_config(argv)
-        if cfg.study:
-            return STUDY_RUNS[cfg.study](cfg)
-        reproduce(cfg)
-        return evaluate.evaluate_folder(evaluate_config(cfg))
-    except (StageError, FlagError, data.DatasetError) as err:
-        raise SystemExit(f"error: {err}") from None
-    except KeyboardInterrupt:
-        raise SystemExit("interrupted: run the same command again to continue (finished runs are reused)") from None
+        return STUDY_RUNS[cfg.study](cfg) if cfg.study else reproduce(cfg)
+
+    return evaluate.one_line_errors(run, "run the same command again to continue (finished runs are reused)")
 
 
 if __name__ == "__main__":

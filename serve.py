@@ -1,31 +1,13 @@
 """Deployment: a trained run served over a websocket with openpi's policy-server protocol
-(inference as in paper Sec. 2.4, Eq. 8: o_t -> (Q, p) -> A_t from one pass of E per chunk).
+(inference as in paper Sec. 2.4, Eq. 8: o_t -> (Q, p) -> A_t from one pass of E per chunk), so the
+unmodified `openpi-client` drives it. Keys, types and limits in full: docs/serving.md.
 
-Any client that speaks to openpi's servers (the unmodified `openpi-client` from PyPI,
-`WebsocketClientPolicy` and `ActionChunkBroker`) can drive a policy trained here:
-
-  * the wire       msgpack with openpi's numpy encoding (``pack``, ``unpack``): an ndarray
-                   is {b"__ndarray__": True, b"data": bytes, b"dtype": str, b"shape": list}
-  * on connect     the server sends one binary frame: the metadata dict (``ServedPolicy.metadata``)
-  * per request    one observation dict in, one reply dict out:
-                     in   observation/head_image, observation/wrist_image  uint8 (h, w, 3), any size
-                          observation/state  (d_s,) unnormalized;  prompt  str
-                     out  actions (H, d_a) float32 unnormalized; phase_plan (H,) int64 and
-                          phase_probs (H, K) float32 (ordered planner); phase_histogram (H, K)
-                          (window-histogram planner, the same row H times); server_timing {infer_ms}
+  * the wire       msgpack with openpi's numpy maps (``pack``, ``unpack``); on connect, the metadata dict
+  * per request    observation/{head_image, wrist_image, state}, prompt -> actions (H, d_a), the plan
   * errors         one text frame "error: <field>: <what is wrong>", then the connection closes
                    (1008 bad request, 1009 too big, 1011 internal); the server goes on serving
   * GET /healthz   200 OK
-  * noise          every connection has its own generator seeded by --seed: a fresh connection
-                   replays the noise of simulate.TrainedPolicy(seed) after its reset(), so
-                   ``WebsocketPolicy`` (which reconnects on reset) gives the in-process outcomes;
-                   the flow starts from that noise times --noise-scale (NOISE_SCALE, as
-                   simulate.py's closed loop; 1 samples the learned distribution, as the paper)
-
-Safe defaults: binds 127.0.0.1 (--host 0.0.0.0 to serve the lab network), messages over
---max-message-mb get a text error (the websocket layer never reads one over twice that),
-at most --max-connections clients at once, inference one request at a time in a worker thread
-while the event loop keeps serving the others. SIGTERM / Ctrl-C close every connection and exit 0.
+  * noise          each connection's generator is seeded by --seed, as simulate.TrainedPolicy's after reset()
 
 Usage:
     python serve.py --run runs/default/actions/phaseplan/seed0 [--port 8000] [--host 127.0.0.1]
@@ -36,7 +18,6 @@ Usage:
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import math
 import queue
@@ -65,10 +46,10 @@ from flags import FlagError, opt
 
 HEAD, WRIST, STATE, PROMPT = "observation/head_image", "observation/wrist_image", "observation/state", "prompt"
 OBSERVATION_KEYS = (HEAD, WRIST, STATE, PROMPT)
-DEFAULT_FPS = 10  # when the run's dataset (meta/info.json) is not on this machine
 # The flow's starting noise eps ~ N(0, I) is scaled by this when a policy drives a robot: 1 samples the
 # learned distribution, as the paper; below 1 the flow starts nearer the noise's mean (0: deterministic).
 NOISE_SCALE = 1.0
+PLAN_KEYS = {"ordered": ["phase_plan", "phase_probs"], "window_histogram": ["phase_histogram"], None: []}  # per planner
 log = logging.getLogger("serve")
 
 
@@ -79,11 +60,7 @@ class PolicyFlags:
 
     runs: str = opt("runs", "root of the run folders (a method name is <runs>/<preset>/actions/<name>/seed<k>)")
     preset: str = opt("default", "preset folder under --runs (with a method name)")
-    noise_scale: float = opt(
-        NOISE_SCALE,
-        "each chunk's flow starts from N(0, I) noise times this (1: the paper's sampler; 0: deterministic); "
-        "a client and its server must use the same",
-    )
+    noise_scale: float = opt(NOISE_SCALE, "the flow starts from N(0, I) noise times this (client and server alike)")
     device: str = opt("cpu", "where the model runs", ("cpu", "cuda"))
 
 
@@ -99,10 +76,7 @@ class ServeConfig(PolicyFlags):
     max_connections: int = opt(16, "clients served at once; more get 'server busy'")
 
 
-NOISE_SCALE_RULE = (
-    lambda v: isinstance(v, (int, float)) and math.isfinite(v) and v >= 0,
-    "a finite number >= 0",
-)
+NOISE_SCALE_RULE = (lambda v: isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, "a finite number >= 0")
 SEED_RULE = (lambda v: v >= 0, ">= 0")  # a world or noise seed (numpy's SeedSequence, torch's manual_seed)
 POLICY_RULES = {  # PolicyFlags' field -> (test, what it must be): flags.check
     "noise_scale": NOISE_SCALE_RULE,
@@ -129,8 +103,6 @@ class MessageTooBig(RequestError):
 
 
 # ----------------------------------------------------------------------------- the wire: msgpack + numpy
-
-
 def _encode_numpy(obj):
     """msgpack `default`: ndarrays and numpy scalars as openpi_client.msgpack_numpy writes them."""
     if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in "VOc":
@@ -161,11 +133,10 @@ def _decode_numpy(obj: dict):
     shape, buf = obj.get(b"shape"), obj.get(b"data")
     if not isinstance(shape, (list, tuple)) or len(shape) > 8 or not all(isinstance(n, int) and n >= 0 for n in shape):
         raise RequestError(f"an encoded array has an invalid shape {shape!r}")
-    if not isinstance(buf, bytes) or len(buf) != math.prod(shape) * dtype.itemsize:
-        raise RequestError(
-            f"an encoded {dtype} array of shape {tuple(shape)} needs {math.prod(shape) * dtype.itemsize} bytes, "
-            f"got {len(buf) if isinstance(buf, bytes) else type(buf).__name__}"
-        )
+    need = math.prod(shape) * dtype.itemsize
+    if not isinstance(buf, bytes) or len(buf) != need:
+        got = len(buf) if isinstance(buf, bytes) else type(buf).__name__
+        raise RequestError(f"an encoded {dtype} array of shape {tuple(shape)} needs {need} bytes, got {got}")
     return np.frombuffer(buf, dtype).reshape(shape)
 
 
@@ -184,40 +155,26 @@ def unpack(message: bytes):
 
 
 # ----------------------------------------------------------------------------- the policy behind the socket
-
-
 def run_folder(name: str, runs: Path, preset: str, seed: int) -> Path:
     """A run folder path, or a method name -> <runs>/<preset>/actions/<name>/seed<seed>."""
     path = Path(name)
     return path if path.exists() or "/" in name else runs / preset / "actions" / name / f"seed{seed}"
 
 
-def check_noise_scale(noise_scale):
-    """--noise-scale must be a finite number >= 0 (NOISE_SCALE_RULE)."""
-    ok, rule = NOISE_SCALE_RULE
-    if not ok(noise_scale):
-        raise ServeError(f"--noise-scale must be {rule}, got {noise_scale!r}")
-
-
 class ServedPolicy:
-    """A finished stage-2 run (trainer.load_run) answering openpi-style observation dicts:
-    the observation is checked field by field, images are resized as in training
-    (data.resize_with_pad to the run's image size), the state normalized, and one pass of E
-    yields the chunk and the plan (PhasePlanModel.sample_actions with_plan)."""
+    """A finished stage-2 run (trainer.load_run) answering openpi-style observation dicts: the
+    fields checked, the images resized as in training (data.resize_with_pad), the state normalized,
+    and one pass of E gives the chunk and the plan (PhasePlanModel.sample_actions with_plan)."""
 
     def __init__(self, run: trainer.LoadedRun, seed: int = 0, device: str = "cpu", noise_scale: float = NOISE_SCALE):
         if run.method.needs_ground_truth:
-            raise ServeError(f"{run.folder}: {run.method.title} reads ground-truth future phases and cannot be served")
-        check_noise_scale(noise_scale)
+            raise ServeError(f"{run.folder}: {run.method.title} reads ground-truth future phases: no robot has them")
+        ok, rule = NOISE_SCALE_RULE
+        if not ok(noise_scale):
+            raise ServeError(f"--noise-scale must be {rule}, got {noise_scale!r}")
         self.run, self.cfg, self.seed, self.device = run, run.model.cfg, seed, device
         self.noise_scale = float(noise_scale)
         self.model, self.norm = run.model, run.normalizer
-        if self.model.planner is not None:
-            self.plan_keys = ["phase_plan", "phase_probs"]
-        elif self.model.hist_planner is not None:
-            self.plan_keys = ["phase_histogram"]
-        else:
-            self.plan_keys = []
         self.metadata = self._metadata()
 
     @classmethod
@@ -229,8 +186,6 @@ class ServedPolicy:
 
     def _metadata(self) -> dict:
         cfg, S = self.cfg, self.cfg.image_size
-        info = Path(self.run.record["dataset"]["root"]) / "meta" / "info.json"
-        fps = json.loads(info.read_text()).get("fps", DEFAULT_FPS) if info.is_file() else DEFAULT_FPS
         image = f"uint8 (h, w, 3) RGB, any size: resized with padding to {S}x{S}"
         return {
             "method": self.run.method.name,
@@ -240,7 +195,7 @@ class ServedPolicy:
             "action_dim": cfg.d_a,
             "state_dim": cfg.d_s,
             "image_size": S,
-            "fps": fps,
+            "fps": self.run.record["dataset"]["fps"],  # the training data's control rate
             "phases": list(data.PHASES),
             "planner": self.run.method.planner,
             "observation_keys": list(OBSERVATION_KEYS),
@@ -250,7 +205,7 @@ class ServedPolicy:
                 STATE: f"({cfg.d_s},) numbers, unnormalized (as the dataset's observation.state)",
                 PROMPT: "str, the task instruction",
             },
-            "reply_keys": ["actions", *self.plan_keys, "server_timing"],
+            "reply_keys": ["actions", *PLAN_KEYS[self.run.method.planner], "server_timing"],
             "noise_seed": self.seed,
             "noise_scale": self.noise_scale,
         }
@@ -286,7 +241,7 @@ class ServedPolicy:
         return images[0], images[1], state, obs[PROMPT]
 
     def infer(self, obs: dict, generator: torch.Generator) -> dict:
-        """One observation dict -> the reply dict (module docstring). Noise from `generator`."""
+        """One observation dict -> the reply dict (docs/serving.md), the noise from `generator`."""
         t0 = time.perf_counter()
         head, wrist, state, prompt = self.check(obs)
         image = lambda x: torch.from_numpy(np.array(x)).permute(2, 0, 1)[None].float() / 127.5 - 1  # noqa: E731
@@ -299,11 +254,9 @@ class ServedPolicy:
             "token_mask": token_mask,
         }
         batch = {k: v.to(self.device) for k, v in batch.items()}
-        noise = torch.randn((1, self.cfg.H, self.cfg.d_a), generator=generator)  # on the CPU: any device, same noise
-        with torch.inference_mode():
-            A, p = self.model.sample_actions(
-                batch, noise=noise.to(self.device), with_plan=True, noise_scale=self.noise_scale
-            )  # (1, H, d_a), p
+        noise = torch.randn((1, self.cfg.H, self.cfg.d_a), generator=generator).to(self.device)  # drawn on the CPU
+        with torch.inference_mode():  # A: (1, H, d_a); p: the plan (planner) or the window histogram
+            A, p = self.model.sample_actions(batch, noise=noise, with_plan=True, noise_scale=self.noise_scale)
         A = self.norm.unnormalize(A[0].cpu().numpy(), "action")  # (H, d_a) float32
         reply = {"actions": A}  # joint targets and the hand command
         if self.model.planner is not None:
@@ -319,34 +272,20 @@ class ServedPolicy:
         if isinstance(message, str):
             raise RequestError("expected a binary msgpack frame, got a text frame")
         if len(message) > max_bytes:
-            raise MessageTooBig(
-                f"message of {len(message):,} bytes is over the limit of {max_bytes:,} (--max-message-mb)"
-            )
+            raise MessageTooBig(f"{len(message):,} bytes: over the limit of {max_bytes:,} (--max-message-mb)")
         return pack(self.infer(unpack(message), generator))
 
 
 # ----------------------------------------------------------------------------- the server
-
-
 def _healthz(connection, request):
-    """process_request hook: GET /healthz -> 200 OK without a websocket handshake."""
-    if request.path == "/healthz":
-        return connection.respond(HTTPStatus.OK, "OK\n")
-    return None
+    """process_request hook: GET /healthz -> 200 OK without a websocket handshake (None: go on)."""
+    return connection.respond(HTTPStatus.OK, "OK\n") if request.path == "/healthz" else None
 
 
-async def run_server(
-    policy: ServedPolicy,
-    host: str,
-    port: int,
-    stop: asyncio.Event,
-    max_message_bytes: int = 16 << 20,
-    max_connections: int = 16,
-    on_ready=None,
-):
-    """Serve until `stop` is set. Each connection: metadata, then request -> reply; inference runs
-    in one worker thread (requests of all clients one at a time), each connection with its own
-    noise generator. on_ready(url) once listening (port 0 -> a free port)."""
+async def run_server(policy, host, port, stop, on_ready, max_message_bytes=16 << 20, max_connections=16):
+    """Serve until `stop` (an asyncio.Event) is set. Each connection: metadata, then request -> reply,
+    with its own noise generator; inference runs in one worker thread (requests of all clients one at
+    a time) while the event loop serves the others. on_ready(url) once listening (port 0: a free port)."""
     executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="infer")
     loop = asyncio.get_running_loop()
     active = set()
@@ -377,88 +316,70 @@ async def run_server(
                     await ws.close(CloseCode.INTERNAL_ERROR, "internal error")
                     return
                 await ws.send(reply)
-        except websockets.exceptions.ConnectionClosedError as err:  # the client vanished, or a frame over 2x the limit
+        except websockets.exceptions.ConnectionClosed as err:  # the client left, or a frame over 2x the limit
             log.info("%s: connection closed: %s", peer, err)
-        except websockets.exceptions.ConnectionClosedOK:
-            pass
         finally:
             active.discard(ws)
             log.info("%s disconnected (%d open)", peer, len(active))
 
+    limits = dict(max_size=2 * max_message_bytes, max_queue=4)  # frames over max_size are not read: closed with 1009
     try:
-        async with serve(
-            handle,
-            host,
-            port,
-            process_request=_healthz,
-            compression=None,
-            max_size=2 * max_message_bytes,  # frames over this are never read: closed with 1009
-            max_queue=4,
-        ) as server:
-            bound = server.sockets[0].getsockname()
-            if on_ready is not None:
-                on_ready(f"ws://{host if ':' not in host else f'[{host}]'}:{bound[1]}")
+        async with serve(handle, host, port, process_request=_healthz, compression=None, **limits) as server:
+            port = server.sockets[0].getsockname()[1]
+            on_ready(f"ws://{host if ':' not in host else f'[{host}]'}:{port}")
             await stop.wait()
     finally:
         executor.shutdown(wait=True)
 
 
-def serve_in_thread(policy: ServedPolicy, host: str = "127.0.0.1", port: int = 0, **kw):
-    """run_server in a background thread (bench.py): returns (url, stop); stop() closes it."""
-    ready, box = queue.Queue(), {}
-
-    async def until_stopped():
-        box["loop"], box["stop"] = asyncio.get_running_loop(), asyncio.Event()
-        await run_server(policy, host, port, box["stop"], on_ready=ready.put, **kw)
-
-    def target():
-        try:
-            asyncio.run(until_stopped())
-        except Exception as err:
-            ready.put(err)
-
-    thread = threading.Thread(target=target, daemon=True)
+def serve_in_thread(policy: ServedPolicy, host: str = "127.0.0.1", port: int = 0):
+    """run_server in a background thread (bench.py): returns (url, close); close() stops it."""
+    loop, stop, ready = asyncio.new_event_loop(), asyncio.Event(), queue.Queue()
+    server = run_server(policy, host, port, stop, ready.put)
+    thread = threading.Thread(target=loop.run_until_complete, args=(server,), daemon=True)
     thread.start()
     url = ready.get(timeout=60)
-    if isinstance(url, Exception):
-        raise ServeError(f"server did not start: {url}")
 
-    def stop():
-        box["loop"].call_soon_threadsafe(box["stop"].set)
+    def close():
+        loop.call_soon_threadsafe(stop.set)
         thread.join(30)
+        loop.close()
 
-    return url, stop
+    return url, close
 
 
 # ----------------------------------------------------------------------------- the client
-
-
 def to_request(obs: dict) -> dict:
     """conveyor.ConveyorWorld.observe()'s dict (head, wrist, state, instruction) -> the wire's keys."""
     return {HEAD: obs["head"], WRIST: obs["wrist"], STATE: np.asarray(obs["state"]), PROMPT: obs["instruction"]}
 
 
 class WebsocketPolicy:
-    """A served policy (ws://host:port) with simulate.TrainedPolicy's interface: reset(),
-    predict(obs) -> (chunk (H, d_a) unnormalized, plan (H,) phase ids or None), name.
-    reset() opens a fresh connection when the current one has answered anything, so the
-    server's noise restarts at its --seed every episode, as TrainedPolicy's generator does."""
+    """A served policy (ws://host:port) with simulate.TrainedPolicy's interface: reset(), name, H and
+    predict(obs) -> (chunk (H, d_a) unnormalized, plan (H,) phase ids or None)."""
 
     def __init__(self, url: str, timeout: float = 60.0):
-        self.url, self.timeout, self.ws, self.used = url, timeout, None, False
-        self._connect()
+        self.url, self.timeout, self.ws, self.used = url, timeout, None, True
+        self.reset()  # connects: the metadata comes first
         self.name, self.H = f"{self.metadata['method']}@{url}", int(self.metadata["action_horizon"])
 
-    def _connect(self):
+    def reset(self):
+        """A fresh connection once the current one has answered anything: the server's noise restarts
+        at its --seed every episode, as TrainedPolicy's generator does."""
+        if not self.used:
+            return
         self.close()
         try:
             self.ws = connect(self.url, compression=None, max_size=None, open_timeout=self.timeout)
         except (OSError, TimeoutError, websockets.exceptions.InvalidHandshake, websockets.exceptions.InvalidURI) as err:
             raise ServeError(f"cannot connect to {self.url}: {err}") from None
-        self.metadata, self.used = self._recv(), False
+        self.metadata, self.used = self._exchange(), False
 
-    def _recv(self):
+    def _exchange(self, request: dict | None = None):
+        """Send `request` (None: nothing, the metadata comes first), then one reply; a text frame is an error."""
         try:
+            if request is not None:
+                self.ws.send(pack(request))
             message = self.ws.recv(timeout=self.timeout)
         except (websockets.exceptions.ConnectionClosed, TimeoutError) as err:
             raise ServeError(f"{self.url}: connection lost ({err})") from None
@@ -466,18 +387,10 @@ class WebsocketPolicy:
             raise ServeError(f"{self.url}: {message}")
         return unpack(message)
 
-    def reset(self):
-        if self.used:
-            self._connect()
-
     def infer(self, request: dict) -> dict:
         """One request dict (the wire's keys) -> the reply dict."""
         self.used = True
-        try:
-            self.ws.send(pack(request))
-        except websockets.exceptions.ConnectionClosed as err:
-            raise ServeError(f"{self.url}: connection lost ({err})") from None
-        return self._recv()
+        return self._exchange(request)
 
     def predict(self, obs: dict):
         reply = self.infer(to_request(obs))
@@ -490,43 +403,27 @@ class WebsocketPolicy:
 
 
 # ----------------------------------------------------------------------------- the command line
-
-
-def parse_config(argv=None) -> ServeConfig:
-    """The flags (ServeConfig), each refused with one line naming it before the run is loaded."""
+def main(argv=None):
     cfg = flags.parse_config(ServeConfig, None, argv, __doc__.split("\n\n")[0])
-    try:
-        flags.check(cfg, {**POLICY_RULES, **FLAG_RULES})
-    except FlagError as err:
-        raise ServeError(str(err)) from None
+    flags.check(cfg, {**POLICY_RULES, **FLAG_RULES})  # a bad flag: one line naming it, before the run is loaded
     if not cfg.run:
         raise ServeError("--run is needed: a stage-2 run folder, or a method name")
-    return cfg
-
-
-def main(argv=None):
-    cfg = parse_config(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     logging.getLogger("websockets").setLevel(logging.WARNING)
 
     folder = run_folder(cfg.run, Path(cfg.runs), cfg.preset, cfg.seed)
     policy = ServedPolicy.load(folder, cfg.seed, cfg.device, cfg.noise_scale)
-    m = policy.metadata
 
     def ready(url):
-        print(
-            f"serving {m['title']} ({policy.run.folder}) on {url}: H={m['action_horizon']}, action width "
-            f"{m['action_dim']}, images {m['image_size']}x{m['image_size']}, noise seed {cfg.seed}, "
-            f"noise scale {cfg.noise_scale:g}; GET /healthz; Ctrl-C stops",
-            flush=True,
-        )
+        what = f"{policy.run.method.title} ({policy.run.folder}) on {url}: noise seed {cfg.seed} x {cfg.noise_scale:g}"
+        print(f"serving {what}; GET /healthz; Ctrl-C stops", flush=True)
 
     async def serve_until_signal():
         stop = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             asyncio.get_running_loop().add_signal_handler(sig, stop.set)
         max_bytes = int(cfg.max_message_mb * (1 << 20))
-        await run_server(policy, cfg.host, cfg.port, stop, max_bytes, cfg.max_connections, ready)
+        await run_server(policy, cfg.host, cfg.port, stop, ready, max_bytes, cfg.max_connections)
 
     try:
         asyncio.run(serve_until_signal())
@@ -538,5 +435,5 @@ def main(argv=None):
 if __name__ == "__main__":
     try:
         main()
-    except ServeError as err:
+    except (ServeError, FlagError) as err:
         sys.exit(f"error: {err}")

@@ -1,15 +1,10 @@
-"""Policy execution in the conveyor world (paper Sec. 4.2): replay and closed loop.
+"""Policy execution in the conveyor world (paper Sec. 4.2): replay, as the paper checks its
+policy (recorded images, simulated state), and closed loop (the rendered cameras of conveyor.py):
 
-The paper checks its trained policy in MuJoCo by replay: the recorded images of a
-demonstration with the simulated robot's state. This file does that, and also runs policies
-closed loop, where they see the rendered cameras of conveyor.py's world:
-
-  * ``run_policy_episode``   closed loop: chunk of H actions, execute EXECUTE_STEPS of them, observe, repeat
-                             (each chunk sampled from noise times serve.NOISE_SCALE)
+  * ``run_policy_episode``   closed loop: a chunk of H actions, execute EXECUTE_STEPS of them, observe, repeat
   * ``run_replay_episode``   recorded images, simulated state; joint tracking error
   * ``TrainedPolicy``        a stage-2 run folder as a policy (images + state in, chunk out)
   * ``write_video``          head | wrist with the predicted phase plan as a strip
-  * ``SimulateConfig``       the command line's flags; ``main`` runs every policy of --policy on the same seeds
 
 Usage:
     python simulate.py                                   # the PhasePlan policy, 5 episodes, a video
@@ -28,30 +23,20 @@ from pathlib import Path
 
 import numpy as np
 
+import conveyor
 import data
 import flags
 import serve
 import trainer
-from conveyor import (
-    ACTION_WIDTH,
-    FAILURES,
-    OPERATORS,
-    PHASES,
-    STATE_WIDTH,
-    ConveyorWorld,
-    SimulationError,
-    WorldConfig,
-    run_expert_episode,
-)
+from conveyor import ACTION_WIDTH, STATE_WIDTH, ConveyorWorld, SimulationError, WorldConfig
 from flags import FlagError, opt
 
 EXPERT = "expert"  # the --policy name of the teleoperator (--operator: human or scripted)
 ENSEMBLES = ("none", "arm")  # --ensemble: each chunk as predicted, or its joint targets averaged (run_policy_episode)
 ENSEMBLE, ENSEMBLE_TAU = "arm", 4.0  # closed loop: temporal ensembling of the joint targets, weights exp(-age / 4)
-EXECUTE_STEPS = 4  # closed loop: actions of each chunk executed before the policy is asked again (fewer than
-#                    the paper's whole chunk: the policy sees the belt move more often); replay keeps the whole
-#                    chunk, the paper's check
-MODES = ("closed_loop", "replay")  # --mode: the rendered cameras, or a demonstration's recorded images (Sec. 4.2)
+# Closed loop: actions of each chunk executed before the policy is asked again (fewer than the paper's whole
+# chunk, so the policy sees the belt move more often); replay executes whole chunks, the paper's check.
+EXECUTE_STEPS = 4
 
 
 @dataclass
@@ -59,42 +44,17 @@ class SimulateConfig(serve.PolicyFlags):
     """simulate.py's flags: which policies run, on which world seeds, and how each chunk is executed.
     The run folders, the noise scale and the device are serve.PolicyFlags', shared with serve.py."""
 
-    mode: str = opt(
-        "closed_loop", "closed_loop: the policy sees the rendered cameras; replay: recorded validation images", MODES
-    )
-    policy: str = opt(
-        "phaseplan",
-        "comma-separated: expert (the teleoperator), a method name (<runs>/<preset>/actions/<name>/"
-        "seed<policy-seed>), a run folder, or a served policy ws://host:port (serve.py)",
-    )
+    mode: str = opt("closed_loop", "closed_loop: rendered cameras; replay: recorded images", ("closed_loop", "replay"))
+    policy: str = opt("phaseplan", "comma-separated: expert, a method name, a run folder, or ws://host:port (serve.py)")
     run: str = opt("phaseplan", "replay mode: the policy to replay (method name or folder)")
-    data: str = opt(
-        "", "replay mode: the LeRobot dataset ('' = the one the run was trained on, read with its recorded mapping)"
-    )
-    operator: str = opt(
-        "human",
-        "the expert's operator, and whose data the runs were trained on (scripted: <runs>/<preset>-scripted)",
-        OPERATORS,
-    )
+    data: str = opt("", "replay mode: the LeRobot dataset ('' = the run's own, with its recorded mapping)")
+    operator: str = opt("human", "the expert's operator, and whose data the runs learned from", conveyor.OPERATORS)
     policy_seed: int = opt(0, "training seed of the run to load; also its noise seed")
     episodes: int = opt(5, "episodes per policy")
     seed: int = opt(100_000, "episode i uses world seed seed + i (the datasets use seeds from 0: these are disjoint)")
-    execute_steps: int | None = opt(
-        None,
-        f"actions executed per predicted chunk (default: closed loop {EXECUTE_STEPS}, replay all H, the paper's)",
-        type=int,
-    )
-    ensemble: str = opt(
-        ENSEMBLE,
-        "closed loop, temporal ensembling: each frame executes the mean of the joint targets every chunk "
-        "predicted for it, the hand command from the newest chunk (arm), or the newest chunk as it is (none); "
-        "replay executes each chunk as predicted",
-        ENSEMBLES,
-    )
-    ensemble_tau: float = opt(
-        ENSEMBLE_TAU,
-        "temporal ensembling: weight each chunk's prediction by exp(-age / tau), age in frames (inf: equal)",
-    )
+    execute_steps: int | None = opt(None, f"actions run per chunk (closed loop {EXECUTE_STEPS}, replay H)", type=int)
+    ensemble: str = opt(ENSEMBLE, "joint targets: averaged over the chunks (arm), the newest chunk's (none)", ENSEMBLES)
+    ensemble_tau: float = opt(ENSEMBLE_TAU, "arm: a chunk's prediction weighs exp(-age / tau) (inf: equal)")
     video: str = opt("", "MP4 of the first policy's episodes ('' = <out>/rollout_<policy>.mp4; none: no video)")
     out: str = opt("", "folder for summary.json or replay.json ('' = <runs>/<preset>/simulate)")
     image_size: int = opt(WorldConfig.image_size, "camera side in pixels (a multiple of 16, the run's image size)")
@@ -130,40 +90,35 @@ def check_chunk(chunk, frame: int):
     return chunk, None
 
 
-def run_policy_episode(
-    world: ConveyorWorld,
-    policy,
-    seed: int,
-    execute_steps: int | None = None,
-    frames=None,
-    ensemble: str = "none",
-    ensemble_tau: float | None = None,
-) -> dict:
-    """Closed loop (Sec. 4.2, beyond the paper's replay): the policy sees the rendered cameras
-    and the simulated state, predicts a chunk of H actions, and the world executes the first
-    `execute_steps` of them (None: all H, as in the paper; the command line's closed loop runs
-    EXECUTE_STEPS), then the policy is asked again.
-
-    `ensemble` (ENSEMBLES; temporal ensembling, Zhao et al. 2023, ACT): "arm" executes each frame's
-    joint targets as the mean of what every chunk predicted so far for that frame (with 4 of H = 16
-    executed, up to 4 chunks), so a new chunk no longer replaces the commitments of the earlier ones,
-    and takes the hand command from the newest chunk; "none" executes the newest chunk as it is.
-    `ensemble_tau` (frames) weights each chunk's prediction by exp(-age / tau), its age the frames
-    since the chunk's observation (None: the plain mean).
-
-    `policy.predict(obs) -> (chunk (H, 8) joint targets + hand, plan (H,) phase ids or None)`.
-    The episode ends when the task is done (ConveyorWorld.task_done: the red package in the
-    basket and the arm home, the one success rule), when the red package is lost (off the belt's end or on the floor),
-    after `world.cfg.max_frames` frames, or when the policy outputs a non-finite action (a
-    failure with a message, not an exception)."""
+def _start(world: ConveyorWorld, policy, seed: int, execute_steps: int | None) -> dict:
+    """An episode's first observation, with the policy reset (its noise restarts)."""
     if execute_steps is not None and execute_steps < 1:
         raise SimulationError(f"execute_steps must be >= 1, got {execute_steps}")
-    if ensemble not in ENSEMBLES:
-        raise SimulationError(f"ensemble must be one of {ENSEMBLES}, got {ensemble!r}")
     obs = world.reset(seed)
     if hasattr(policy, "reset"):
         policy.reset()
-    error = None
+    return obs
+
+
+def run_policy_episode(
+    world, policy, seed, execute_steps=None, frames=None, ensemble="none", ensemble_tau=None
+) -> dict:
+    """Closed loop (Sec. 4.2, beyond the paper's replay): the policy sees the rendered cameras and
+    the simulated state, predicts a chunk of H actions (`policy.predict(obs) -> (chunk (H, 8) joint
+    targets + hand, plan (H,) phase ids or None)`), the world executes the first `execute_steps` of
+    them (None: all H, as in the paper), and the policy is asked again. `frames`: a list that gets
+    each executed frame for write_video.
+
+    `ensemble` "arm" (temporal ensembling, Zhao et al. 2023, ACT) executes each frame's joint targets
+    as the mean of what every chunk so far predicted for that frame, weighted by exp(-age / ensemble_tau)
+    (age: frames since the chunk's observation; None: equal weights), so a new chunk does not replace
+    the earlier ones' commitments, and the newest chunk's hand command; "none" executes the newest
+    chunk as it is. The episode ends when the task is done (ConveyorWorld.task_done, the one success
+    rule), when the red package is lost, after max_frames, or at a non-finite action (a failure with a
+    message, not an exception)."""
+    if ensemble not in ENSEMBLES:
+        raise SimulationError(f"ensemble must be one of {ENSEMBLES}, got {ensemble!r}")
+    obs, error = _start(world, policy, seed, execute_steps), None
     chunks = []  # (first frame, chunk) of the chunks that still predict a frame to come (ensemble)
     while world.frame < world.cfg.max_frames:
         chunk, plan = policy.predict(obs)
@@ -176,7 +131,8 @@ def run_policy_episode(
         k = len(chunk) if execute_steps is None else min(execute_steps, len(chunk))
         for h in range(k):
             if frames is not None:
-                frames.append((obs["head"], obs["wrist"], plan, h))
+                text = "" if plan is None else conveyor.PHASES[int(plan[h])]
+                frames.append({"head": obs["head"], "wrist": obs["wrist"], "plan": plan, "h": h, "text": text})
             f = t + h
             action = chunk[h]
             if ensemble == "arm":
@@ -196,26 +152,12 @@ def run_policy_episode(
     return out
 
 
-def run_replay_episode(
-    world: ConveyorWorld,
-    policy,
-    seed: int,
-    head: np.ndarray,
-    wrist: np.ndarray,
-    demo_state: np.ndarray,
-    execute_steps: int | None = None,
-) -> dict:
-    """The paper's MuJoCo check (Sec. 4.2): the policy sees the *recorded* head and wrist images
-    of a demonstration (head, wrist: (T, S, S, 3)) with the *simulated* robot's joint and hand
-    state, predicts a chunk, the simulated robot executes it, and so on to the recording's end.
-    Returns the joint tracking error against the demonstration's state (rad) and the phase
-    plan over time (the plan's entry for each executed frame)."""
-    if execute_steps is not None and execute_steps < 1:
-        raise SimulationError(f"execute_steps must be >= 1, got {execute_steps}")
-    obs = world.reset(seed)
-    if hasattr(policy, "reset"):
-        policy.reset()
-    T = len(demo_state)
+def run_replay_episode(world, policy, seed, head, wrist, demo_state, execute_steps=None) -> dict:
+    """The paper's MuJoCo check (Sec. 4.2): the policy sees a demonstration's *recorded* images
+    (head, wrist: (T, S, S, 3)) with the *simulated* robot's state, and the simulated robot executes
+    its chunks to the recording's end. Returns the joint tracking error against the demonstration's
+    state (rad) and the plan's phase for each executed frame."""
+    obs, T = _start(world, policy, seed, execute_steps), len(demo_state)
     q_sim = np.zeros((T, ACTION_WIDTH), np.float32)
     plan_at = np.full(T, -1, np.int64)
     t, error = 0, None
@@ -233,17 +175,15 @@ def run_replay_episode(
                 plan_at[t] = int(plan[h])
             obs = world.step(chunk[h])
             t += 1
-    done = t
-    err = np.abs(q_sim[:done, :7] - demo_state[:done, :7])  # (T, 7) radians
+    err = np.abs(q_sim[:t, :7] - demo_state[:t, :7])  # (t, 7) radians
     return {
         "seed": seed,
-        "frames": int(done),
+        "frames": t,
         "error": error,
-        "tracking_mae_rad": float(err.mean()) if done else float("nan"),
-        "tracking_max_rad": float(err.max()) if done else float("nan"),
-        "hand_state_mae": float(np.abs(q_sim[:done, 7] - demo_state[:done, 7]).mean()) if done else float("nan"),
+        "tracking_mae_rad": float(err.mean()) if t else float("nan"),
+        "tracking_max_rad": float(err.max()) if t else float("nan"),
+        "hand_state_mae": float(np.abs(q_sim[:t, 7] - demo_state[:t, 7]).mean()) if t else float("nan"),
         "plan": plan_at.tolist(),
-        "sim_state": q_sim[:done].tolist(),
     }
 
 
@@ -277,9 +217,8 @@ NEAR_M = 0.10  # m: a first closing this close to the red package along the belt
 
 
 def offset_along(result: dict) -> float | None:
-    """Where the red package was along the belt at the episode's first closing, in the hand frame
-    (m, + downstream: the hand closed behind it), if that closing was an attempt at it (within
-    NEAR_M; not a late chase, not a wrong package); else None."""
+    """Where the red package was along the belt at the first closing, in the hand frame (m, +
+    downstream: the hand closed behind it), if that closing was an attempt at it (within NEAR_M)."""
     if not result.get("closings"):
         return None
     along = float(result["closings"][0]["hand_offset_m"][0])
@@ -287,9 +226,8 @@ def offset_along(result: dict) -> float | None:
 
 
 def along_per_speed(results: list[dict]) -> float | None:
-    """The least-squares slope (s) of offset_along against the episode's belt speed: how far a
-    hand that moves as for one belt speed ends up from the package per m/s of speed it does not
-    know (near 0 for the operators, who read the speed)."""
+    """The least-squares slope (s) of offset_along against the belt speed: how far a hand that moves as
+    for one belt speed ends up from the package per m/s it does not know (near 0 for the operators)."""
     pairs = [(r["belt_speed"], a) for r in results if (a := offset_along(r)) is not None]
     if len(pairs) < 3 or np.ptp([v for v, _ in pairs]) == 0:
         return None
@@ -313,7 +251,7 @@ def summarize(results: list[dict]) -> dict:
         "drops": sum(r["drops"] for r in results),
         "mean_cycle_time_s": float(np.mean([r["cycle_time_s"] for r in ok])) if ok else None,
         "mean_time_to_first_grasp_s": float(np.mean(grasp)) if grasp else None,
-        "failures": {f: n for f in FAILURES[1:] if (n := sum(r.get("failure") == f for r in results))},
+        "failures": {f: n for f in conveyor.FAILURES[1:] if (n := sum(r.get("failure") == f for r in results))},
         "median_start_delay_s": float(np.median(delays)) if delays else None,
         "late_starts": sum(d > LATE_START_S for d in delays) + never,
         "by_belt_speed": by_belt_speed(results),
@@ -325,10 +263,8 @@ PHASE_COLORS = ((150, 150, 150), (240, 150, 40), (60, 190, 80), (70, 130, 230)) 
 
 
 def write_video(path: Path, frames: list, fps: float, scale: int = 4):
-    """MP4 of head | wrist side by side (upscaled), a text line on top, and, where a frame
-    carries a phase plan, the predicted plan as a strip of H coloured cells below (the cell of
-    the action being executed outlined). `frames`: dicts with head, wrist, text and optionally
-    plan (H phase ids) and h (position being executed)."""
+    """MP4 of head | wrist side by side (upscaled), a text line on top and, where a frame carries a
+    plan (H phase ids), the plan as a strip of H coloured cells below, the executed one (h) outlined."""
     import av
     from PIL import Image, ImageDraw
 
@@ -359,24 +295,17 @@ def write_video(path: Path, frames: list, fps: float, scale: int = 4):
 
 
 class TrainedPolicy:
-    """A stage-2 run folder (<runs>/<preset>/actions/<method>/seed<k>, from train_actions.py) as
-    a policy for this world: images and state in, an unnormalized (H, d_a) chunk and the
-    planner's phase plan out, from one pass of E and the planner per chunk (10 Euler steps).
-    The same code answers over the socket (serve.ServedPolicy), so in process and served the
-    policy is one and the same."""
+    """A stage-2 run folder (<runs>/<preset>/actions/<method>/seed<k>) as a policy for this world:
+    images and state in, an unnormalized (H, d_a) chunk and the phase plan out. The same code answers
+    over the socket (serve.ServedPolicy), so in process and served the policy is one and the same."""
 
-    def __init__(
-        self, folder: Path, world_cfg: WorldConfig, seed: int = 0, device: str = "cpu", noise_scale=serve.NOISE_SCALE
-    ):
-        try:
-            run = trainer.load_run(folder, device)
-        except trainer.StageError as err:
+    def __init__(self, folder: Path, world_cfg: WorldConfig, seed=0, device="cpu", noise_scale=serve.NOISE_SCALE):
+        try:  # the noise is drawn on the CPU: any device, the same stream
+            self.served = serve.ServedPolicy(trainer.load_run(folder, device), seed, device, noise_scale)
+        except (trainer.StageError, serve.ServeError) as err:
             raise SimulationError(str(err)) from None
-        self.cfg, self.method, self.folder, self.record = run.model.cfg, run.method, run.folder, run.record
-        if self.method.needs_ground_truth:
-            raise SimulationError(
-                f"{folder}: {self.method.title} reads ground-truth future phases and cannot drive the robot"
-            )
+        self.cfg, self.record = self.served.cfg, self.served.run.record
+        self.metadata = self.served.metadata  # as a served policy's: noise_scale, noise_seed, ...
         for name, ours, theirs, fix in (
             ("camera size", world_cfg.image_size, self.cfg.image_size, f"set --image-size {self.cfg.image_size} or "),
             ("action width", ACTION_WIDTH, self.cfg.d_a, ""),
@@ -387,8 +316,6 @@ class TrainedPolicy:
                     f"{folder} was trained for {name} {theirs}, this world has {name} {ours} "
                     f"({fix}use a run of this world)"
                 )
-        self.served = serve.ServedPolicy(run, seed, device, noise_scale)  # noise on the CPU: any device, same stream
-        self.metadata = self.served.metadata  # as a served policy's: noise_scale, noise_seed, ...
         self.name, self.H = f"{self.cfg.method}/{Path(folder).name}", self.cfg.H
         self.reset()
 
@@ -403,10 +330,9 @@ class TrainedPolicy:
 def check_execute_steps(execute_steps, policies):
     """--execute-steps must lie in 1..H of every policy (None: all H)."""
     for policy in policies:
-        H = policy.H
-        if execute_steps is not None and not 1 <= execute_steps <= H:
+        if execute_steps is not None and not 1 <= execute_steps <= policy.H:
             raise SimulationError(
-                f"--execute-steps must be between 1 and the policy's chunk length H = {H}, "
+                f"--execute-steps must be between 1 and the policy's chunk length H = {policy.H}, "
                 f"got {execute_steps} ({policy.name})"
             )
 
@@ -432,13 +358,8 @@ def make_policy(name: str, c: SimulateConfig, cfg: WorldConfig):
                 f"(set the same on both: serve.py --noise-scale, simulate.py --noise-scale)"
             )
         return policy
-    return TrainedPolicy(
-        serve.run_folder(name, Path(c.runs), c.folder, c.policy_seed),
-        cfg,
-        seed=c.policy_seed,
-        device=c.device,
-        noise_scale=c.noise_scale,
-    )
+    folder = serve.run_folder(name, Path(c.runs), c.folder, c.policy_seed)
+    return TrainedPolicy(folder, cfg, seed=c.policy_seed, device=c.device, noise_scale=c.noise_scale)
 
 
 def _print_table(summaries: dict):
@@ -455,23 +376,15 @@ def _print_table(summaries: dict):
     ]
     if any("policy_errors" in s for s in summaries.values()):
         rows.append(("episodes ended by a policy error", lambda s: str(s.get("policy_errors", "-"))))
-    seen = [f for f in FAILURES[1:] if any(f in s["failures"] for s in summaries.values())]  # the taxonomy
+    seen = [f for f in conveyor.FAILURES[1:] if any(f in s["failures"] for s in summaries.values())]  # the taxonomy
     rows += [(f"failure: {f}", lambda s, f=f: str(s["failures"].get(f, 0))) for f in seen]
-    for i, (lo, hi) in enumerate(s["belt_speed_m_s"] for s in next(iter(summaries.values()))["by_belt_speed"]):
-        rows.append(
-            (
-                f"belt {lo:.3f}-{hi:.3f} m/s: success / early / late",
-                lambda s, i=i: "{successes}/{episodes} / {closed_too_early} / {closed_too_late}".format(
-                    **s["by_belt_speed"][i]
-                ),
-            )
-        )
-    rows.append(
-        (
-            "first closing: package along the hand per belt speed (s)",
-            lambda s: _fmt(s.get("offset_along_per_speed_s")),
-        )
-    )
+    cell = "{successes}/{episodes} / {closed_too_early} / {closed_too_late}"
+    for i, row in enumerate(next(iter(summaries.values()))["by_belt_speed"]):
+        lo, hi = row["belt_speed_m_s"]
+        label = f"belt {lo:.3f}-{hi:.3f} m/s: success / early / late"
+        rows.append((label, lambda s, i=i: cell.format(**s["by_belt_speed"][i])))
+    along = "first closing: package along the hand per belt speed (s)"
+    rows.append((along, lambda s: _fmt(s.get("offset_along_per_speed_s"))))
     width = max(len(r[0]) for r in rows)
     cols = [max(len(n), 8) for n in summaries]
     print("-" * (width + 2 + sum(c + 2 for c in cols)))
@@ -501,16 +414,12 @@ def _closed_loop(c: SimulateConfig, cfg: WorldConfig) -> dict:
             seed = c.seed + i
             grab = [] if n == names[0] and c.video != "none" else None
             if policy is None:
-                r = run_expert_episode(world, seed, frames=grab, operator=c.operator)
+                r = conveyor.run_expert_episode(world, seed, frames=grab, operator=c.operator)
                 grab = [{"head": h, "wrist": w, "text": ph} for h, w, ph in (grab or [])]
             else:
                 r = run_policy_episode(world, policy, seed, horizon[n], grab, ensemble=c.ensemble, ensemble_tau=tau)
-                grab = [
-                    {"head": h, "wrist": w, "plan": plan, "h": k, "text": "" if plan is None else PHASES[int(plan[k])]}
-                    for h, w, plan, k in (grab or [])
-                ]
             tag = "success" if r["success"] else "failure"
-            frames += [dict(f, text=f"{n} seed {seed}  {f['text']}  [{tag}]") for f in grab]
+            frames += [dict(f, text=f"{n} seed {seed}  {f['text']}  [{tag}]") for f in grab or []]
             results[n].append(r)
             note = f"  error: {r['error']}" if r.get("error") else ""
             print(
@@ -556,34 +465,22 @@ def _replay(c: SimulateConfig, cfg: WorldConfig) -> dict:
     world, results = ConveyorWorld(cfg), []
     for i in split["val"][: c.episodes]:
         ep = demos.episodes[i]
-        r = run_replay_episode(
-            world,
-            policy,
-            seeds.get(ep.episode_index, ep.episode_index),
-            ep.images[keys.image_keys[0]],
-            ep.images[keys.image_keys[1]],
-            ep.state,
-            c.execute_steps,
-        )
+        head, wrist = (ep.images[key] for key in keys.image_keys[:2])
+        seed = seeds.get(ep.episode_index, ep.episode_index)
+        r = run_replay_episode(world, policy, seed, head, wrist, ep.state, c.execute_steps)
         plan, lab = np.asarray(r["plan"][: r["frames"]]), demos.labels[i][: r["frames"]]
         r["plan_accuracy"] = float((plan == lab).mean()) if plan.min() >= 0 else None
         r["episode_index"] = ep.episode_index
         results.append(r)
         acc = "-" if r["plan_accuracy"] is None else f"{100 * r['plan_accuracy']:.1f}%"
-        print(
-            f"episode {ep.episode_index:4d}  frames {r['frames']:3d}  "
-            f"joint tracking MAE {r['tracking_mae_rad']:.4f} rad  "
-            f"(max {r['tracking_max_rad']:.3f})  executed-plan phase accuracy {acc}",
-            flush=True,
-        )
+        where = f"episode {ep.episode_index:4d}  frames {r['frames']:3d}"
+        mae = f"joint tracking MAE {r['tracking_mae_rad']:.4f} rad  (max {r['tracking_max_rad']:.3f})"
+        print(f"{where}  {mae}  executed-plan phase accuracy {acc}", flush=True)
+    accuracies = [r["plan_accuracy"] for r in results]
     summary = {
         "episodes": len(results),
-        "tracking_mae_rad": float(np.mean([r["tracking_mae_rad"] for r in results])) if results else None,
-        "plan_accuracy": (
-            float(np.mean([r["plan_accuracy"] for r in results]))
-            if results and all(r["plan_accuracy"] is not None for r in results)
-            else None
-        ),
+        "tracking_mae_rad": _mean([r["tracking_mae_rad"] for r in results]),
+        "plan_accuracy": _mean(accuracies) if None not in accuracies else None,
     }
     print(
         f"replay {policy.name}: {summary['episodes']} validation episodes, mean joint tracking MAE "
@@ -594,14 +491,11 @@ def _replay(c: SimulateConfig, cfg: WorldConfig) -> dict:
         "run": str(folder),
         "noise_scale": policy.metadata["noise_scale"],
         "summary": summary,
-        "episodes": [{k: v for k, v in r.items() if k != "sim_state"} for r in results],
+        "episodes": results,
     }
 
 
-RUNS = {  # --mode: what runs, and the file it writes under --out
-    "closed_loop": (_closed_loop, "summary.json"),
-    "replay": (_replay, "replay.json"),
-}
+RUNS = {"closed_loop": (_closed_loop, "summary.json"), "replay": (_replay, "replay.json")}  # --mode: its run, its file
 
 
 def parse_config(argv=None) -> SimulateConfig:

@@ -31,29 +31,9 @@ import torch
 
 import data
 import phaseplan as pp
+import trainer
 from flags import make_config, opt
-from trainer import (
-    Run,
-    StageConfig,
-    StageError,
-    base_folder,
-    cli,
-    command,
-    config_record,
-    flow_loss_on,
-    is_finished,
-    load_base,
-    load_parent,
-    make_windows,
-    model_config,
-    parent,
-    parse_config,
-    prepare_data,
-    read_json,
-    run_root,
-    setup_device,
-    train,
-)
+from trainer import StageConfig, StageError, cli, command, run_root
 
 
 @dataclass
@@ -89,11 +69,6 @@ PLANNER_MODEL_FIELDS = tuple(
 )
 
 
-def train_planner_default_method():
-    """train_planner.py's --method default: the proposed method's stage-1 run."""
-    return pp.METHODS[pp.PROPOSED].planner_run[1]
-
-
 def find_planner(cfg):
     """(folder, the command that makes it, its ablation settings) of the finished stage-1 run
     the method reads; (None, None, {}) for original and histogram."""
@@ -101,16 +76,14 @@ def find_planner(cfg):
         return None, None, {}
     name, stage1_method = pp.METHODS[cfg.method].planner_run
     folder = Path(cfg.planner) if cfg.planner else run_root(cfg) / name
-    default = train_planner_default_method()
-    make_it = command("train_planner.py", cfg, *([] if stage1_method == default else ["--method", stage1_method]))
-    if not is_finished(folder):
+    default = stage1_method == pp.METHODS[pp.PROPOSED].planner_run[1]  # train_planner.py's --method default
+    make_it = command("train_planner.py", cfg, *([] if default else ["--method", stage1_method]))
+    if not trainer.is_finished(folder):
         raise StageError(f"no finished planner in {folder} (--method {cfg.method} needs one): run: {make_it}")
-    record = read_json(folder / "config.json")
+    record = trainer.read_json(folder / "config.json")
     if record["script"]["method"] != stage1_method:
-        raise StageError(
-            f"planner {folder} was made with method = {record['script']['method']!r}, "
-            f"--method {cfg.method} needs method = {stage1_method!r}: run: {make_it}"
-        )
+        made = f"method = {record['script']['method']!r}, --method {cfg.method} needs method = {stage1_method!r}"
+        raise StageError(f"planner {folder} was made with {made}: run: {make_it}")
     return folder, make_it, {k: record["model"][k] for k in ("planner_queries", "planner_inputs")}
 
 
@@ -125,115 +98,77 @@ def build_model(cfg, mcfg, base_weights, planner_weights, device):
 
 
 def main(argv=None):
-    cfg = parse_config(ActionsConfig, PRESETS, argv, __doc__.split("\n\n")[0])
+    cfg = trainer.parse_config(ActionsConfig, PRESETS, argv, __doc__.split("\n\n")[0])
     knob = pp.METHODS[cfg.method].knob
     if knob is None and cfg.aux_weight != 1.0:
         raise StageError(f"--aux-weight: --method {cfg.method} has no auxiliary loss to weight")
     # 1. device, dataset, split, normalizer
-    d = setup_device(cfg.device)
-    D = prepare_data(cfg, d)
+    d = trainer.setup_device(cfg.device)
+    D = trainer.prepare_data(cfg, d)
     # 2. the frozen stage-1 planner the method reads (its ablation settings carry over), the base
     planner_dir, make_planner, ablation = find_planner(cfg)
-    mcfg = model_config(cfg, D, method=cfg.method, **ablation, **({knob: cfg.aux_weight} if knob else {}))
-    planner_weights = (
-        load_parent(planner_dir, "planner", make_planner, mcfg, PLANNER_MODEL_FIELDS, D)[1] if planner_dir else None
-    )
-    base = Path(cfg.base) if cfg.base else base_folder(cfg)
-    base_weights = load_base(
-        base, mcfg, D, command("train_planner.py", cfg) + " (it copies the released base or pretrains one)"
-    )
-    parents = {"base": parent(base), **({"planner": parent(planner_dir)} if planner_dir else {})}
-    record = {
-        **config_record("actions", cfg, mcfg, D),
-        "base": str(base),
-        "planner": str(planner_dir),
-        "parents": parents,
-    }
-    run = Run(
-        run_root(cfg) / "actions" / (cfg.name or cfg.method) / f"seed{cfg.seed}", record, d, cfg.resume, cfg.overwrite
-    )
+    mcfg = trainer.model_config(cfg, D, method=cfg.method, **ablation, **({knob: cfg.aux_weight} if knob else {}))
+    planner_weights = None
+    if planner_dir:
+        planner_weights = trainer.load_parent(planner_dir, "planner", make_planner, mcfg, PLANNER_MODEL_FIELDS, D)[1]
+    base = Path(cfg.base) if cfg.base else trainer.base_folder(cfg)
+    make_base = command("train_planner.py", cfg) + " (it copies the released base or pretrains one)"
+    base_weights = trainer.load_base(base, mcfg, D, make_base)
+    parents = {"base": trainer.parent(base), **({"planner": trainer.parent(planner_dir)} if planner_dir else {})}
+    record = {**trainer.config_record("actions", cfg, mcfg, D), "base": str(base), "planner": str(planner_dir)}
+    folder = run_root(cfg) / "actions" / (cfg.name or cfg.method) / f"seed{cfg.seed}"
+    run = trainer.Run(folder, record | {"parents": parents}, d, cfg.resume, cfg.overwrite)
     if run.finished:
-        run.release()
-        d.say(f"{run.folder} holds a finished run: reusing it (--overwrite retrains)")
-        return run.summary()
+        return run.reuse("run")
     model = build_model(cfg, mcfg, base_weights, planner_weights, d.device)
     if cfg.phase_weighting == "inverse_frequency":
         counts = data.phase_position_counts(D.demos, D.split["train"], mcfg.H, mcfg.n_phases)
         model.phase_weights = pp.inverse_frequency_weights(counts)  # (K,), sum_k f_k w_k = 1
-        d.say(
-            f"phase weights (inverse frequency) {model.phase_weights.tolist()} from position counts {counts.tolist()}"
-        )
+        d.say(f"phase weights (inverse frequency) {model.phase_weights.tolist()} from the counts {counts.tolist()}")
     # 3. X_t = E(o_t) and the frozen plan (Q_{t,h}, p_{t,h}) of every window, once
     t0 = time.perf_counter()
-    train_w = make_windows(model, D, mcfg, 2, d, cfg.cache)
-    val_w = make_windows(model, D, mcfg, 2, d, cfg.cache, full_only=True, part="val")
+    train_w = trainer.make_windows(model, D, mcfg, 2, d, cfg.cache)
+    val_w = trainer.make_windows(model, D, mcfg, 2, d, cfg.cache, full_only=True, part="val")
     cache_s = time.perf_counter() - t0
-    d.say(
-        f"stage 2 ({cfg.method}, seed {cfg.seed}): {len(train_w)} training windows, {cfg.steps} steps, "
-        f"trains {', '.join(model.trainable_parts(2))}, cache {'on' if cfg.cache else 'off'} "
-        f"({cache_s:.1f}s), {d.device} x {d.world}"
-    )
+    what = f"{len(train_w)} training windows, {cfg.steps} steps, trains {', '.join(model.trainable_parts(2))}"
+    cache = f"cache {'on' if cfg.cache else 'off'} ({cache_s:.1f}s), {d.device} x {d.world}"
+    d.say(f"stage 2 ({cfg.method}, seed {cfg.seed}): {what}, {cache}")
     # 4. L_flow on x_tau = tau eps + (1 - tau) A (pi0.5's convention), the expert conditioned per
     #    position by Eq. (5)-(7); + KL(y || p_hat) for histogram, + L_phase, Eq. (4), for unfrozen
-    evaluate = lambda mdl: {"val_flow": flow_loss_on(mdl, val_w, 2, d.device)}  # noqa: E731
-    result = train(run, model, 2, train_w, cfg, d, evaluate, desc=f"{cfg.method} seed{cfg.seed}")
+    evaluate = lambda mdl: {"val_flow": trainer.flow_loss_on(mdl, val_w, 2, d.device)}  # noqa: E731
+    result = trainer.train(run, model, 2, train_w, cfg, d, evaluate, desc=f"{cfg.method} seed{cfg.seed}")
     # 5. weights: the whole model of the method (E, expert, plan path, planner)
-    summary = {
-        "stage": "actions",
-        "method": cfg.method,
-        "seed": cfg.seed,
-        "steps": cfg.steps,
-        **result,
-        "cache": cfg.cache,
-        "cache_s": cache_s,
-        "phase_weights": None if model.phase_weights is None else model.phase_weights.tolist(),
-        "train_windows": len(train_w),
-        "val_full_windows": len(val_w),
-    }
+    phase_weights = None if model.phase_weights is None else model.phase_weights.tolist()
+    summary = {"stage": "actions", "method": cfg.method, "seed": cfg.seed, "steps": cfg.steps, **result}
+    summary |= {"cache": cfg.cache, "cache_s": cache_s, "phase_weights": phase_weights}
+    summary |= {"train_windows": len(train_w), "val_full_windows": len(val_w)}
     run.finish(model.state_dict(), summary)
     if d.main:  # rank 0 evaluated
-        d.say(
-            f"{cfg.method} seed {cfg.seed}: val L_flow {result['val']['val_flow']:.4f}, train L_flow "
-            f"{result['train']['flow']:.4f}, {result['steps_per_s']:.1f} steps/s; wrote {run.folder}"
-        )
+        val, speed = result["val"]["val_flow"], result["steps_per_s"]
+        losses = f"val L_flow {val:.4f}, train L_flow {result['train']['flow']:.4f}, {speed:.1f} steps/s"
+        d.say(f"{cfg.method} seed {cfg.seed}: {losses}; wrote {run.folder}")
     return summary
 
 
-def measure_steps_per_second(
-    preset="default", cached=True, steps=30, method="phaseplan", runs="runs", device="cpu", batch_size=None
-):
-    """Stage-2 optimizer steps per second of the real training loop on the preset's dataset
-    (<runs>/<preset>/dataset, generated when missing), from the feature cache or running E
-    every step. The model is freshly initialised (speed does not depend on the weights); the
-    one-off cache construction is not counted. Nothing is written outside a temporary folder."""
-    root = Path(runs) / preset / "dataset"
+def measure_steps_per_second(preset="default", cached=True, steps=30):
+    """Stage-2 optimizer steps per second of the real training loop on the CPU, on the preset's dataset
+    (runs/<preset>/dataset, generated when missing), from the feature cache or running E every step. The
+    model is freshly initialised; the cache construction is not counted; nothing is written but a temporary
+    folder."""
+    root = Path("runs") / preset / "dataset"
     if not (root / "meta" / "info.json").is_file():
         data.generate_dataset(root, data.PRESETS[preset], overwrite=True)
     with tempfile.TemporaryDirectory() as tmp:
-        overrides = dict(batch_size=batch_size) if batch_size else {}
-        cfg = make_config(
-            ActionsConfig,
-            PRESETS,
-            preset,
-            runs=tmp,
-            data=str(root),
-            device=device,
-            cache=cached,
-            method=method,
-            steps=steps,
-            log_every=steps,
-            eval_every=steps,
-            ckpt_every=steps,
-            **overrides,
-        )
-        d = setup_device(device)
-        D = prepare_data(cfg, d)
-        mcfg = model_config(cfg, D, method=method)
+        every = dict.fromkeys(("steps", "log_every", "eval_every", "ckpt_every"), steps)
+        cfg = make_config(ActionsConfig, PRESETS, preset, runs=tmp, data=str(root), device="cpu", cache=cached, **every)
+        d = trainer.setup_device("cpu")
+        D = trainer.prepare_data(cfg, d)
+        mcfg = trainer.model_config(cfg, D, method=cfg.method)
         torch.manual_seed(0)
         model = pp.PhasePlanModel(mcfg).to(d.device)
-        windows = make_windows(model, D, mcfg, 2, d, cached)
-        run = Run(Path(tmp) / "bench", config_record("bench", cfg, mcfg, D), d)
-        return train(run, model, 2, windows, cfg, d)["steps_per_s"]
+        windows = trainer.make_windows(model, D, mcfg, 2, d, cached)
+        run = trainer.Run(Path(tmp) / "bench", trainer.config_record("bench", cfg, mcfg, D), d)
+        return trainer.train(run, model, 2, windows, cfg, d)["steps_per_s"]
 
 
 if __name__ == "__main__":

@@ -13,10 +13,9 @@ Usage:
     python train_planner.py --box-weight 0.1 --name planner_box   # box-level supervision (Sec. 4.3)
 
 When <runs>/<preset>/base has no finished weights (and --base names none) it starts from the
-released base, bases/<preset> (trainer.RELEASES: default preset, generalist regime, human
-operator), copied there; else it pretrains the base first (pretrain.py). Writes
-<runs>/<preset>/planner, or, for the ablations and histogram_film's stage-1 head,
-planner_interactive, planner_state_language, planner_histogram.
+released base, bases/<preset> (trainer.RELEASES), copied there; else it pretrains the base first
+(pretrain.py). Writes <runs>/<preset>/planner, or, for the ablations and histogram_film's
+stage-1 head, planner_interactive, planner_state_language, planner_histogram.
 """
 
 from __future__ import annotations
@@ -30,28 +29,9 @@ import data
 import metrics
 import phaseplan as pp
 import pretrain
+import trainer
 from flags import make_config, opt
-from trainer import (
-    PLACE_FIELDS,
-    Run,
-    StageConfig,
-    StageError,
-    base_folder,
-    cli,
-    command,
-    config_record,
-    install_released_base,
-    is_finished,
-    load_base,
-    make_windows,
-    model_config,
-    parent,
-    parse_config,
-    prepare_data,
-    run_root,
-    setup_device,
-    train,
-)
+from trainer import StageConfig, StageError, cli, command, run_root
 
 # the train_planner.py --method of every stage-1 run some method reads (phaseplan.METHOD_TABLE)
 STAGE1_METHODS = tuple(dict.fromkeys(m.planner_run[1] for m in pp.METHOD_TABLE if m.planner_run))
@@ -63,9 +43,8 @@ class PlannerConfig(StageConfig):
 
     method: str = opt(
         pp.METHODS[pp.PROPOSED].planner_run[1],
-        "the method whose stage-1 part is trained: "
-        "phaseplan: the ordered planner, Eq. (3); histogram_film: that method's one-query "
-        "window-histogram head",
+        "the method whose stage-1 part is trained: phaseplan, the ordered planner (Eq. 3); histogram_film, that "
+        "method's one-query window-histogram head",
         STAGE1_METHODS,
     )
     queries: str = opt(
@@ -101,19 +80,13 @@ def planner_folder(cfg) -> Path:
     return run_root(cfg) / name
 
 
-def prefix(model, batch):
-    """X_t, X_mask: from the cache, or from the frozen E."""
-    return (batch["X_t"], batch["X_mask"]) if "X_t" in batch else model.encoder(batch)
-
-
 @torch.no_grad()
 def phase_accuracy(model, windows, device):
-    """Per-position accuracy on full validation windows: argmax_k p_{t,h} = z_{t+h}
-    (metrics.phase_accuracy). val_acc_h has one entry per h = 1..H; val_acc is the mean. With
-    box masks in the windows, also val_box_share: the mean attention share inside the boxes."""
+    """Per-position accuracy on full validation windows, argmax_k p_{t,h} = z_{t+h} (metrics.phase_accuracy):
+    val_acc_h for h = 1..H, their mean val_acc; with box masks, val_box_share, the attention inside boxes."""
     z, z_hat, valid, share = [], [], [], []
     for batch in windows.chunks(device):
-        _, logits, alpha = model.planner(*prefix(model, batch), attention=True)  # Eq. (3)  (B, H, K)
+        _, logits, alpha = model.planner(*model.prefix(batch), attention=True)  # Eq. (3)  (B, H, K)
         z_hat.append(logits.argmax(-1).cpu())
         z.append(batch["phase"].cpu())
         valid.append(batch["valid"].bool().cpu())
@@ -130,7 +103,7 @@ def histogram_error(model, windows, device):
     """histogram_film's head on validation windows: KL(y || y_hat) and the mean L1 distance."""
     kl, l1, n = 0.0, 0.0, 0
     for batch in windows.chunks(device):
-        log_y_hat = model.hist_planner(*prefix(model, batch))[1][:, 0].log_softmax(-1)  # (B, K)
+        log_y_hat = model.hist_planner(*model.prefix(batch))[1][:, 0].log_softmax(-1)  # (B, K)
         y = pp.phase_histogram(batch["phase"], batch["valid"].bool(), model.cfg.n_phases)  # (B, K)
         kl += pp.kl_loss(y, log_y_hat).item() * len(y)
         l1 += (y - log_y_hat.exp()).abs().sum(-1).sum().item()
@@ -140,85 +113,64 @@ def histogram_error(model, windows, device):
 
 def accuracy_table(summary):
     """The final per-position accuracy: a heading and two lines, positions h and percentages."""
-    acc_h = summary["val"]["val_acc_h"]
-    return (
-        f"validation per-position phase accuracy ({summary['val_full_windows']} full windows), mean "
-        f"{100 * summary['val']['val_acc']:.1f}%:\n"
-        + "h     "
-        + " ".join(f"{h:>4d}" for h in range(1, len(acc_h) + 1))
-        + "\n"
-        + "acc % "
-        + " ".join(f"{100 * a:4.1f}" for a in acc_h)
-    )
+    acc_h, n = summary["val"]["val_acc_h"], summary["val_full_windows"]
+    heading = f"validation per-position phase accuracy ({n} full windows), mean {100 * summary['val']['val_acc']:.1f}%:"
+    positions = "h     " + " ".join(f"{h:>4d}" for h in range(1, len(acc_h) + 1))
+    return "\n".join([heading, positions, "acc % " + " ".join(f"{100 * a:4.1f}" for a in acc_h)])
+
+
+def base_weights(cfg, mcfg, D, d):
+    """(folder, E + expert weights) of the base: --base, else the run root's, else the released one (copied
+    there), else pretrained first."""
+    base = Path(cfg.base) if cfg.base else trainer.base_folder(cfg)
+    if not cfg.base and not trainer.is_finished(base) and not trainer.install_released_base(cfg, mcfg, d):
+        d.say(f"no finished base policy in {base}: pretraining it first ({command('pretrain.py', cfg)})")
+        place = {f: getattr(cfg, f) for f in trainer.PLACE_FIELDS} | {"resume": True}
+        pretrain.run_pretraining(make_config(pretrain.PretrainConfig, pretrain.PRESETS, cfg.preset, **place))
+    return base, trainer.load_base(base, mcfg, D, command("pretrain.py", cfg))
 
 
 def main(argv=None):
-    cfg = parse_config(PlannerConfig, PRESETS, argv, __doc__.split("\n\n")[0])
+    cfg = trainer.parse_config(PlannerConfig, PRESETS, argv, __doc__.split("\n\n")[0])
     if cfg.box_weight and (cfg.inputs != "full" or pp.METHODS[cfg.method].planner != "ordered"):
-        raise StageError(
-            "--box-weight needs the ordered planner that reads the images (--method phaseplan, --inputs full)"
-        )
+        raise StageError("--box-weight needs the ordered planner on the images (--method phaseplan, --inputs full)")
     # 1. device, dataset, split, normalizer
-    d = setup_device(cfg.device)
-    D = prepare_data(cfg, d)
-    # 2. the shared base policy: when there is none, the released one (trainer.RELEASES), else pretrained first
-    mcfg = model_config(cfg, D, method=cfg.method, planner_queries=cfg.queries, planner_inputs=cfg.inputs)
-    base = Path(cfg.base) if cfg.base else base_folder(cfg)
-    if not cfg.base and not is_finished(base) and not install_released_base(cfg, mcfg, d):
-        d.say(f"no finished base policy in {base}: pretraining it first ({command('pretrain.py', cfg)})")
-        pretrain.run_pretraining(
-            make_config(
-                pretrain.PretrainConfig,
-                pretrain.PRESETS,
-                cfg.preset,
-                **{f: getattr(cfg, f) for f in PLACE_FIELDS},
-                resume=True,
-            )
-        )
-    base_weights = load_base(base, mcfg, D, command("pretrain.py", cfg))
-    record = {**config_record("planner", cfg, mcfg, D), "base": str(base), "parents": {"base": parent(base)}}
-    run = Run(planner_folder(cfg), record, d, cfg.resume, cfg.overwrite)
+    d = trainer.setup_device(cfg.device)
+    D = trainer.prepare_data(cfg, d)
+    # 2. the shared base policy, its E and action expert frozen
+    mcfg = trainer.model_config(cfg, D, method=cfg.method, planner_queries=cfg.queries, planner_inputs=cfg.inputs)
+    base, weights = base_weights(cfg, mcfg, D, d)
+    parents = {"base": trainer.parent(base)}
+    record = {**trainer.config_record("planner", cfg, mcfg, D), "base": str(base), "parents": parents}
+    run = trainer.Run(planner_folder(cfg), record, d, cfg.resume, cfg.overwrite)
+    hist = pp.METHODS[cfg.method].planner == "window_histogram"
     if run.finished:
-        run.release()
-        d.say(f"{run.folder} holds a finished planner: reusing it (--overwrite retrains)")
-        summary = run.summary()
-        if pp.METHODS[cfg.method].planner == "ordered":
+        summary = run.reuse("planner")
+        if not hist:
             d.say(accuracy_table(summary))
         return summary
-    # 3. the planner model: E and the expert from the base (frozen), fresh queries u_h and layers
+    # 3. the planner model: E and the expert from the base, fresh queries u_h and layers
     torch.manual_seed(cfg.seed)
     model = pp.PhasePlanModel(mcfg)
-    model.load_parts(base_weights)
+    model.load_parts(weights)
     model.to(d.device)
-    # 4. X_t = E(o_t) of every window, once: E is frozen in stage 1 (with --box-weight, each
-    #    window also carries its frame's box mask over the head image's token grid)
+    # 4. X_t = E(o_t) of every window, once (with --box-weight, each window also carries its frame's box mask over
+    #    the head image's token grid)
     if cfg.box_weight:
-        grid = pp.grid_side(mcfg)
-        D = replace(D, box_masks=data.box_token_masks(D.root, D.demos, grid))
+        D = replace(D, box_masks=data.box_token_masks(D.root, D.demos, pp.grid_side(mcfg)))
         model.box_weight = cfg.box_weight
-    train_w = make_windows(model, D, mcfg, 1, d, cfg.cache)
-    val_w = make_windows(model, D, mcfg, 1, d, cfg.cache, full_only=True, part="val")
-    hist = pp.METHODS[cfg.method].planner == "window_histogram"
+    train_w = trainer.make_windows(model, D, mcfg, 1, d, cfg.cache)
+    val_w = trainer.make_windows(model, D, mcfg, 1, d, cfg.cache, full_only=True, part="val")
     metric = histogram_error if hist else phase_accuracy
     evaluate = lambda m: metric(m, val_w, d.device)  # noqa: E731
-    d.say(
-        f"stage 1 ({run.folder.name}): {len(train_w)} training windows, {len(val_w)} full validation "
-        f"windows, {cfg.steps} steps, cache {'on' if cfg.cache else 'off'}, {d.device} x {d.world}"
-    )
+    sizes = f"{len(train_w)} training windows, {len(val_w)} full validation windows, {cfg.steps} steps"
+    d.say(f"stage 1 ({run.folder.name}): {sizes}, cache {'on' if cfg.cache else 'off'}, {d.device} x {d.world}")
     # 5. Eq. (3) Q_{t,h} = P(u_h, X_t), p_{t,h} = softmax(W_z Q_{t,h} + b_z); Eq. (4) L_phase
     #    (histogram_film: KL(y || y_hat) of the window histogram)
-    result = train(run, model, 1, train_w, cfg, d, evaluate, desc=run.folder.name)
+    result = trainer.train(run, model, 1, train_w, cfg, d, evaluate, desc=run.folder.name)
     # 6. weights: E + expert (unchanged) + the trained planner
-    summary = {
-        "stage": "planner",
-        "method": cfg.method,
-        "queries": cfg.queries,
-        "inputs": cfg.inputs,
-        "steps": cfg.steps,
-        **result,
-        "train_windows": len(train_w),
-        "val_full_windows": len(val_w),
-    }
+    summary = {"stage": "planner", "method": cfg.method, "queries": cfg.queries, "inputs": cfg.inputs}
+    summary |= {"steps": cfg.steps, **result, "train_windows": len(train_w), "val_full_windows": len(val_w)}
     run.finish(model.part_state_dict(pp.BASE_PARTS + model.trainable_parts(1)), summary)
     if d.main and not hist:  # rank 0 evaluated
         d.say(accuracy_table(summary))

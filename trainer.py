@@ -1,25 +1,13 @@
-"""What the training stages share: configuration and flags, devices and torchrun, run folders,
-checkpoints and resume, the dataset and its normalizer, feature caches, the step loop, and
-loading a finished run.
-
-pretrain.py (the base policy), train_planner.py (stage 1) and train_actions.py (stage 2) each
-read as their stage on top of this file; evaluate.py, simulate.py and serve.py load finished
-runs with load_run.
-
-    StageConfig, parse_config                fields every stage has; their flags (flags.py), checked
-    setup_device                             --device auto|cpu|cuda; torchrun -> DDP (gloo / NCCL)
-    prepare_data, model_config               dataset (generated when missing), split, normalizer
-    run_root, base_folder, split_of          where runs live: <runs>/<preset>[-scripted][-taskbase][/holdout|/train<N>]
-    install_released_base                    bases/<preset>, the released base, used instead of pretraining
-    Run, load_parent, load_base              run folders, checkpoints, configuration checks
-    Windows, make_windows                    batches of windows; E's outputs precomputed once
-    train, flow_loss_on                      the step loop; validation flow loss
-    load_run                                 a finished run: config, model, normalizer
-    cli                                      a stage's main with one-line errors
+"""What the training stages (pretrain.py, train_planner.py, train_actions.py) share: StageConfig and its
+flags, devices and torchrun (setup_device), where runs live (run_root, base_folder: <runs>/<preset>
+[-scripted][-taskbase][/holdout|/train<N>]), the released base (install_released_base), run folders with
+checkpoints and resume (Run), the dataset, split and normalizer (prepare_data), feature caches
+(make_windows), the step loop (train) and a finished run (load_run, which evaluation and serving use).
 
 Usage:
     cfg = parse_config(MyConfig, PRESETS, argv, "description")
-    d = setup_device(cfg.device); D = prepare_data(cfg, d)
+    d = setup_device(cfg.device)
+    D = prepare_data(cfg, d)
     result = train(Run(folder, record, d), model, stage, make_windows(model, D, mcfg, stage, d, True), cfg, d)
 """
 
@@ -54,31 +42,19 @@ class StageError(RuntimeError):
 
 
 # ----------------------------------------------------------------------------- configuration
-
-
-DataFlags = data.DataFlags  # the dataset-key flags, defined once in data.py
 BASE_DATA = ("mixture", "task")  # what the base policy is pretrained on (--base-data)
 OPERATORS = data.OPERATORS  # who demonstrated the generated data (--operator)
 
 
 @dataclass
-class StageConfig(DataFlags):
-    """Fields every stage has; each script's config adds its own."""
+class StageConfig(data.DataFlags):
+    """Fields every stage has (with data.py's dataset-key flags); each script's config adds its own."""
 
     preset: str = opt("default", "model, dataset and run-folder preset", tuple(pp.PRESETS))
     runs: str = opt("runs", "root of the run folders: <runs>/<preset>/...")
     data: str = opt("", "a LeRobot dataset folder ('' = <runs>/<preset>/dataset, generated when missing)")
-    base_data: str = opt(
-        "mixture",
-        "the base policy's pretraining data: the conveyor mixture, never the task (the pi0.5 stand-in; runs in "
-        "<runs>/<preset>), or the task's own training split (runs in <runs>/<preset>-taskbase)",
-        BASE_DATA,
-    )
-    operator: str = opt(
-        "human",
-        "who demonstrates in generated data: the human model, or scripted (runs in <runs>/<preset>-scripted)",
-        OPERATORS,
-    )
+    base_data: str = opt("mixture", "the base's pretraining data (task: runs in <runs>/<preset>-taskbase)", BASE_DATA)
+    operator: str = opt("human", "who demonstrates in generated data (scripted: <runs>/<preset>-scripted)", OPERATORS)
     holdout: bool = opt(False, "validate on held-out training episodes, never the reported validation split")
     train_episodes: int = opt(0, "adapt on only the first N episodes of the training split (0 = all)")
     steps: int = opt(2000, "optimizer steps")
@@ -99,13 +75,11 @@ class StageConfig(DataFlags):
 
 # Where a stage's data and runs are: what a stage that starts another (stage 1 pretraining a missing base) passes on
 PLACE_FIELDS = ("runs", "data", "base_data", "operator", "holdout", "device", "workers")
-
 # The dataset mapping: recorded once in split.json, compared there (as dataset.keys), not per script
-DATA_KEY_FIELDS = tuple(f.name for f in fields(DataFlags))
-
-# How a run executes, not what it computes: not compared when a run folder is reused or resumed.
-RUNTIME_FIELDS = ("runs", "data", "device", "workers", "resume", "overwrite", "cache", *DATA_KEY_FIELDS)
-RUNTIME_FIELDS += ("log_every", "eval_every", "ckpt_every")
+DATA_KEY_FIELDS = tuple(f.name for f in fields(data.DataFlags))
+# How a run executes, not what it computes: not compared when a run folder is reused or resumed
+RUNTIME_FIELDS = ("runs", "data", "device", "workers", "resume", "overwrite", "cache", "log_every", "eval_every")
+RUNTIME_FIELDS += ("ckpt_every", *DATA_KEY_FIELDS)
 
 
 def parse_config(cls, presets, argv, description):
@@ -128,8 +102,6 @@ FLAG_RULES = {  # field -> (test, what it must be); checked before anything is r
 
 
 # ----------------------------------------------------------------------------- devices, processes
-
-
 @dataclass
 class Dist:
     """This process's rank among `world` processes (torchrun) and its device."""
@@ -152,8 +124,7 @@ class Dist:
 
 
 def setup_device(name="auto") -> Dist:
-    """--device auto|cpu|cuda. Under torchrun (WORLD_SIZE > 1) joins the process group:
-    gloo on CPU, NCCL on GPU, one GPU per process (LOCAL_RANK)."""
+    """--device auto|cpu|cuda; under torchrun (WORLD_SIZE > 1) the process group: gloo, or NCCL one GPU a process."""
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
@@ -168,11 +139,8 @@ def setup_device(name="auto") -> Dist:
 
 
 # ----------------------------------------------------------------------------- run folders
-
-
 def atomic_write(obj, path):
-    """JSON (.json) or torch.save (anything else) into a temporary file, then a rename: a
-    reader never sees half a file, and an interrupted write leaves the old one."""
+    """JSON (.json) or torch.save (anything else) into a temporary file, then a rename: never half a file."""
     tmp = Path(f"{path}.tmp")
     if str(path).endswith(".json"):
         tmp.write_text(json.dumps(obj, indent=2) + "\n")
@@ -200,18 +168,12 @@ def read_weights(path, device="cpu"):
 
 def file_digest(path) -> str:
     """sha256 (16 hex digits) of a file's bytes: what a run was made from."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()[:16]
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 def dataset_fingerprint(root) -> str:
-    """sha256 of every file of a dataset folder (meta, data, videos, annotations), names and bytes:
-    two datasets share a fingerprint only if they hold the same content. data.py's summary.json
-    (its report, rewritten on every summary) is left out: summarizing a dataset again must not
-    make it another dataset."""
+    """sha256 of every file of a dataset folder, names and bytes, less data.py's summary.json (a report,
+    rewritten on every summary): two datasets share a fingerprint only if they hold the same content."""
     root, h = Path(root), hashlib.sha256()
     for path in sorted(p for p in root.rglob("*") if p.is_file() and p != root / "summary.json"):
         h.update(str(path.relative_to(root)).encode() + b"\0" + file_digest(path).encode())
@@ -219,8 +181,7 @@ def dataset_fingerprint(root) -> str:
 
 
 class RunLock:
-    """One process per run folder: an exclusive flock on <folder>/.lock. The kernel releases it
-    when the holder exits, however it exits, so a killed process never leaves it stuck."""
+    """One process per run folder: an exclusive flock on <folder>/.lock (the kernel frees it however we exit)."""
 
     def __init__(self, folder):
         self.folder, self.file = Path(folder), None
@@ -234,11 +195,9 @@ class RunLock:
             f.seek(0)
             holder = f.read().strip() or "?"
             f.close()
-            raise StageError(
-                f"{self.folder} is in use by another process (pid {holder}): wait for it, or stop it and --resume"
-            ) from None
-        f.seek(0)
-        f.truncate()
+            why = f"in use by another process (pid {holder}): wait for it, or stop it and --resume"
+            raise StageError(f"{self.folder} is {why}") from None
+        f.truncate(0)
         f.write(str(os.getpid()))
         f.flush()
         self.file = f
@@ -263,10 +222,8 @@ def preset_root(cfg) -> Path:
 
 
 def run_root(cfg) -> Path:
-    """Where a config's runs live: preset_root on the generalist (mixture) base, with -taskbase
-    appended on the task-fitted one; below either, the knob sweep's (--holdout) in holdout/ and
-    the adaptation-data study's (--train-episodes N) in train<N>/. (evaluate.py's config, which
-    has no --holdout, reads its runs through this too.)"""
+    """Where a config's runs live: preset_root, with -taskbase on the task-fitted base; below it the knob
+    sweep's (--holdout) in holdout/, the adaptation-data study's (--train-episodes N) in train<N>/."""
     root = preset_root(cfg)
     root = root if cfg.base_data == "mixture" else root.with_name(f"{root.name}-taskbase")
     root = root / "holdout" if getattr(cfg, "holdout", False) else root
@@ -274,25 +231,20 @@ def run_root(cfg) -> Path:
 
 
 def base_folder(cfg) -> Path:
-    """The base policy a config's stages start from. The mixture's never saw the task, so every
-    run root of a preset shares one; a task-fitted base belongs to its run root's training split."""
+    """The base a config's stages start from: the mixture's, shared by the preset, or the run root's own."""
     return (preset_root(cfg) if cfg.base_data == "mixture" else run_root(cfg)) / "base"
 
 
-# The released base policies: bases/<preset>/ holds what `python pretrain.py --preset <preset>`
-# wrote (the generalist regime, the human operator's mixture). Like pi0.5's published weights,
-# the stages start from it instead of pretraining again; `python pretrain.py` trains one anew
-# into <runs>/<preset>/base, which then wins.
+# bases/<preset>/ holds what `python pretrain.py --preset <preset>` wrote (the mixture, the human operator): like
+# pi0.5's published weights, the stages start from it instead of pretraining; a base in <runs>/<preset>/base wins.
 RELEASES = Path(__file__).resolve().parent / "bases"
 RELEASED_BASE_DIGEST = {"default": "6eaa183a60af57bd"}  # file_digest of bases/<preset>/weights.pt
 RELEASED_FILES = ("config.json", "weights.pt", "summary.json", "metrics.jsonl")
 
 
 def install_released_base(cfg, mcfg: pp.ModelConfig, d) -> bool:
-    """Copy bases/<preset> into base_folder(cfg) when that folder is absent or empty and the
-    release applies: the generalist regime (--base-data mixture), the human operator, a model
-    whose E and action expert have the release's shape (BASE_MODEL_FIELDS). Its weights are
-    checked against RELEASED_BASE_DIGEST first. True when the base folder now holds it."""
+    """Copy bases/<preset> into an absent or empty base_folder(cfg) when the release applies (the mixture, the
+    human operator, E and expert of its shape) and matches RELEASED_BASE_DIGEST; True when it was copied."""
     release, folder = RELEASES / cfg.preset, base_folder(cfg)
     if cfg.preset not in RELEASED_BASE_DIGEST or cfg.base_data != "mixture" or cfg.operator != "human":
         return False  # no release of the preset; the task-fitted regime; another operator's mixture
@@ -306,20 +258,16 @@ def install_released_base(cfg, mcfg: pp.ModelConfig, d) -> bool:
     except StageError as err:
         d.say(f"{err}: pretraining instead")
         return False
-    digest = file_digest(release / "weights.pt")
-    if digest != RELEASED_BASE_DIGEST[cfg.preset]:
-        raise StageError(
-            f"{release / 'weights.pt'}: sha256 {digest}, the release is {RELEASED_BASE_DIGEST[cfg.preset]} "
-            f"(a damaged copy or a Git LFS pointer): restore it, or pretrain: {command('pretrain.py', cfg)}"
-        )
+    digest, pinned = file_digest(release / "weights.pt"), RELEASED_BASE_DIGEST[cfg.preset]
+    if digest != pinned:
+        why = f"sha256 {digest}, the release is {pinned} (a damaged copy or a Git LFS pointer)"
+        raise StageError(f"{release / 'weights.pt'}: {why}: restore it, or pretrain: {command('pretrain.py', cfg)}")
     d.barrier()  # every rank has decided (on the same files) before rank 0 writes
     if d.main:  # copied beside the folder, then renamed into place: never half a base
         tmp = folder.with_name(folder.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.copytree(release, tmp, ignore=lambda _, names: [n for n in names if n not in RELEASED_FILES])
-        if folder.exists():
-            folder.rmdir()  # empty (checked above)
-        os.replace(tmp, folder)
+        os.replace(tmp, folder)  # onto an absent or empty folder (checked above)
     d.barrier()
     d.say(f"base policy: the released one ({release}, made by python pretrain.py) copied to {folder}")
     return True
@@ -365,18 +313,14 @@ def first_difference(saved, current, prefix=""):
 
 
 def comparable(record, ignore=()):
-    """What two runs must share to be the same run: stage, script config (less RUNTIME_FIELDS and
-    `ignore`), model, the dataset's content, the normalizer and the weights of the runs it started from."""
+    """What two runs must share to be the same run: stage, script config (less RUNTIME_FIELDS, `ignore`), model,
+    the dataset's content, the normalizer and the weights of the runs it started from."""
     try:
         script = {k: v for k, v in record["script"].items() if k not in RUNTIME_FIELDS + tuple(ignore)}
-        return {
-            "stage": record["stage"],
-            "script": script,
-            "model": record["model"],
-            "dataset": {"fingerprint": record["dataset"]["fingerprint"], "keys": record["dataset"]["keys"]},
-            "normalizer": record["normalizer"],
-            "parents": {k: v["weights_sha256"] for k, v in record.get("parents", {}).items()},  # a base has none
-        }
+        dataset = {"fingerprint": record["dataset"]["fingerprint"], "keys": record["dataset"]["keys"]}
+        parents = {k: v["weights_sha256"] for k, v in record.get("parents", {}).items()}  # a base has none
+        made = {"stage": record["stage"], "script": script, "model": record["model"], "dataset": dataset}
+        return made | {"normalizer": record["normalizer"], "parents": parents}
     except (KeyError, TypeError, AttributeError) as err:
         raise StageError(f"a config.json lacks the field {err}: not a run of this project") from None
 
@@ -390,12 +334,9 @@ RESUMABLE_FIELDS = ("lr",)
 
 
 class Run:
-    """A run folder: config.json, checkpoint.pt (while unfinished), weights.pt, metrics.jsonl,
-    summary.json (written last: a run is finished when it exists), .lock. Only rank 0 writes.
-
-    Opening a run only reads and checks: it takes the folder's lock (refused while another process
-    holds it) and removes stale *.tmp files. Nothing is written or deleted before begin(), which
-    train() calls once every input has been checked; --overwrite empties the folder there."""
+    """A run folder: config.json, checkpoint.pt (while unfinished), weights.pt, metrics.jsonl, summary.json
+    (written last: a run is finished when it exists), .lock. Only rank 0 writes. Opening one takes the lock
+    and checks; nothing is written or deleted before begin() (train() calls it once every input is checked)."""
 
     def __init__(self, folder, record, d: Dist, resume=False, overwrite=False):
         self.folder, self.d, self.record = Path(folder), d, json.loads(json.dumps(record))
@@ -413,20 +354,17 @@ class Run:
             else:
                 remove_stale_tmp(self.folder)
         d.barrier()
-        if saved is not None:
-            finished = is_finished(self.folder)
-            diff = diff_of(saved, self.record, ignore=RESUMABLE_FIELDS if resume and not finished else ())
-            if diff:
-                self.release()
-                raise StageError(mismatch_message(self.folder, diff))
-            if not finished and not resume:
-                self.release()
-                raise StageError(
-                    f"{self.folder} holds an unfinished run: pass --resume to continue it or --overwrite to start over"
-                )
-            was, now = saved["script"], self.record["script"]
-            self.changed = {k: (was.get(k), now.get(k)) for k in RESUMABLE_FIELDS if was.get(k) != now.get(k)}
-            self.record = {**self.record, "resumed": saved.get("resumed", [])} if not finished else saved
+        if saved is None:
+            return
+        finished = is_finished(self.folder)
+        diff = diff_of(saved, self.record, ignore=RESUMABLE_FIELDS if resume and not finished else ())
+        if diff or not (finished or resume):
+            self.release()
+            unfinished = "holds an unfinished run: pass --resume to continue it or --overwrite to start over"
+            raise StageError(mismatch_message(self.folder, diff) if diff else f"{self.folder} {unfinished}")
+        was, now = saved["script"], self.record["script"]
+        self.changed = {k: (was.get(k), now.get(k)) for k in RESUMABLE_FIELDS if was.get(k) != now.get(k)}
+        self.record = {**self.record, "resumed": saved.get("resumed", [])} if not finished else saved
 
     @property
     def finished(self):
@@ -448,7 +386,10 @@ class Run:
         if self.lock is not None:
             self.lock.release()
 
-    def summary(self):
+    def reuse(self, what) -> dict:
+        """The summary of the finished run in the folder, which is only read."""
+        self.release()
+        self.d.say(f"{self.folder} holds a finished {what}: reusing it (--overwrite retrains)")
         return read_json(self.folder / "summary.json")
 
     def log(self, line):
@@ -461,8 +402,7 @@ class Run:
             atomic_write({"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict()}, self.ckpt)
 
     def restore(self, model, optimizer):
-        """Load the last checkpoint, if any; drop metrics logged after it. Returns its step.
-        A resume with another learning rate is noted in config.json's "resumed" list."""
+        """Load the last checkpoint, if any, drop metrics logged after it, note a changed --lr; returns its step."""
         step = 0
         if self.ckpt.is_file():
             ckpt = read_weights(self.ckpt, self.d.device)
@@ -505,9 +445,7 @@ def mismatch_message(folder, diff):
     if field.startswith("parents."):  # a run it started from was retrained since
         what = f"the {field.split('.')[1]} run's weights.pt with sha256 {was}, which has changed (now {now})"
         return f"{folder} was made from {what}: retrain it with --overwrite"
-    return (
-        f"{folder} holds a run with {field} = {was!r}, this run has {field} = {now!r}: pass --overwrite to replace it"
-    )
+    return f"{folder} was made with {field} = {was!r}, this run has {field} = {now!r}: pass --overwrite to replace it"
 
 
 def check_fields(saved, current, names, source):
@@ -517,8 +455,8 @@ def check_fields(saved, current, names, source):
 
 
 def load_parent(folder, what, make_it, mcfg, model_fields, D, same_data=True):
-    """(config record, state dict) of the finished run a stage starts from; refused when it
-    was made with other values of `model_fields` or (same_data) from another dataset."""
+    """(config record, state dict) of the finished run a stage starts from, if made with these `model_fields`
+    (and, same_data, from this dataset and normalizer)."""
     folder = Path(folder)
     if not is_finished(folder):
         raise StageError(f"no finished {what} in {folder}: run: {make_it}")
@@ -542,22 +480,17 @@ BASE_MODEL_FIELDS = tuple(f.name for f in fields(pp.ModelConfig) if f.name not i
 
 
 def load_base(folder, mcfg, D, make_it):
-    """E + action-expert weights of a finished base policy that fits mcfg; a task-fitted base must
-    also come from this dataset and normalizer (a mixture base never saw the task's data)."""
+    """E + action-expert weights of a finished base that fits mcfg (a task-fitted one: from this very data)."""
     record = read_json(Path(folder) / "config.json") if is_finished(folder) else {}
     mixture = record.get("script", {}).get("base_data") == "mixture"
     try:
         return load_parent(folder, "base policy", make_it, mcfg, BASE_MODEL_FIELDS, D, same_data=not mixture)[1]
     except StageError as err:
-        if not mixture:
-            raise
-        hint = "the mixture base fits the conveyor world's data; on yours pass --base-data task"
-        raise StageError(f"{err} ({hint})") from None
+        hint = " (the mixture base fits the conveyor world's data; on yours pass --base-data task)" if mixture else ""
+        raise StageError(f"{err}{hint}") from None
 
 
 # ----------------------------------------------------------------------------- data
-
-
 @dataclass
 class Data:
     """The demonstrations, their episode split and the normalizer, shared by every stage."""
@@ -572,21 +505,15 @@ class Data:
     box_masks: list | None = None  # per episode (T, N_v) head tokens inside boxes (box-level supervision)
 
     def windows(self, part, mcfg, full_only=False):
-        @functools.cache  # instruction -> token ids, once
-        def tokenize(text):
-            return tuple(x[0] for x in pp.tokenize(text, mcfg.vocab, mcfg.max_tokens))
-
-        return data.WindowDataset(
-            self.demos, self.split[part], self.normalizer, mcfg.H, tokenize, full_only, self.box_masks
-        )
+        ids = functools.cache(lambda text: tuple(x[0] for x in pp.tokenize(text, mcfg.vocab, mcfg.max_tokens)))
+        return data.WindowDataset(self.demos, self.split[part], self.normalizer, mcfg.H, ids, full_only, self.box_masks)
 
 
 _DEMOS = {}  # (dataset folder, mapping) -> (demonstrations, fingerprint): stages in one process load once
 
 
 def load_once(root, keys, load):
-    """(load(root, keys), dataset_fingerprint(root)): a dataset's demonstrations under a mapping and
-    its content's digest (every file hashed), made once per process."""
+    """(load(root, keys), dataset_fingerprint(root)), made once per process."""
     key = (str(Path(root).resolve()), keys)
     if key not in _DEMOS:
         _DEMOS[key] = load(root, keys), dataset_fingerprint(root)
@@ -628,27 +555,22 @@ def prepare_data(cfg, d: Dist) -> Data:
 
     split = shared_json(split_file, new_split, d)
     if split["fingerprint"] != fingerprint or split["episodes"] != n:
-        raise StageError(
-            f"{split_file} was made from dataset {split['dataset']} ({split['episodes']} episodes, "
-            f"fingerprint {split['fingerprint']}), not from {root} ({n} episodes, fingerprint "
-            f"{fingerprint}): use another --runs folder"
-        )
+        made = f"dataset {split['dataset']} ({split['episodes']} episodes, fingerprint {split['fingerprint']})"
+        now = f"{root} ({n} episodes, fingerprint {fingerprint})"
+        raise StageError(f"{split_file} was made from {made}, not from {now}: use another --runs folder")
     norm_file = run_root(cfg) / "normalizer.json"
     fitted = json.loads(json.dumps(data.QuantileNormalizer.fit(demos, split["train"]).to_json()))
     norm = shared_json(norm_file, lambda: fitted, d)
     if diff := first_difference(norm, fitted):  # edited, or made from other data
-        raise StageError(
-            f"{norm_file} has {diff[0]} = {diff[1]}, the training split gives {diff[2]}: it was edited "
-            f"or made from other data (move it away to recompute it, or use another --runs folder)"
-        )
+        how = "it was edited or made from other data (move it away, or use another --runs folder)"
+        raise StageError(f"{norm_file} has {diff[0]} = {diff[1]}, the training split gives {diff[2]}: {how}")
     parts, normalizer = {k: split[k] for k in ("train", "val")}, data.QuantileNormalizer.from_json(norm)
     return Data(root, demos, parts, normalizer, dcfg, fingerprint, file_digest(norm_file))
 
 
 def split_of(n, dcfg, holdout=False, train_episodes=0) -> dict:
-    """The episode split; with `holdout`, the training split less its last len(val) episodes,
-    which become the validation part (the reported validation episodes are not used at all);
-    with `train_episodes` N, only the first N training episodes (the same validation part)."""
+    """The episode split; `holdout`: the training split's last len(val) episodes validate instead (the reported
+    validation split unused); `train_episodes` N: only the first N training episodes."""
     split = data.split_episodes(n, dcfg.val_fraction, dcfg.split_seed)
     if holdout:
         k = len(split["val"])
@@ -663,19 +585,16 @@ def split_of(n, dcfg, holdout=False, train_episodes=0) -> dict:
 
 
 def data_keys(cfg, root, split_file) -> data.DataKeys:
-    """The dataset mapping of this run root: the flags given, else what split.json recorded, else
-    the defaults; a flag that disagrees with split.json is refused (one mapping per run root).
-    image_size 0 becomes the stored side when the cameras are square, else the preset's."""
+    """The run root's dataset mapping: what split.json recorded (a flag that disagrees is refused), else the
+    flags and defaults; image_size 0 becomes the stored side when the cameras are square, else the preset's."""
     given = data.given_keys(cfg)  # the flags set, as DataKeys values
     saved = read_json(split_file).get("keys") if split_file.is_file() else None
     if saved is not None:
         keys = data.DataKeys.from_json(saved)
         for f, value in given.items():
             if value != getattr(keys, f):
-                raise StageError(
-                    f"{split_file} maps the dataset with --{f.replace('_', '-')} {getattr(keys, f)!r}, "
-                    f"this run has {value!r}: one mapping per --runs folder"
-                )
+                flag = f"--{f.replace('_', '-')} {getattr(keys, f)!r}, this run has {value!r}"
+                raise StageError(f"{split_file} maps the dataset with {flag}: one mapping per --runs folder")
         return keys
     keys = data.DataKeys(**given)
     if len(keys.image_keys) != 2 or not all(keys.image_keys):
@@ -694,9 +613,9 @@ def data_keys(cfg, root, split_file) -> data.DataKeys:
 def model_config(cfg, D: Data, **overrides) -> pp.ModelConfig:
     """The preset's ModelConfig with image size, state and action widths taken from the data."""
     ep = D.demos.episodes[0]
-    image = ep.images[D.demos.image_keys[0]]  # (T, S, S, 3)
+    S = ep.images[D.demos.image_keys[0]].shape[1]  # images (T, S, S, 3)
     widths = dict(d_s=ep.state.shape[1], d_a=D.demos.actions[0].shape[1], n_phases=len(data.PHASES))
-    return pp.make_config(cfg.preset, image_size=image.shape[1], **widths, **overrides)
+    return pp.make_config(cfg.preset, image_size=S, **widths, **overrides)
 
 
 def config_record(stage, cfg, mcfg, D: Data):
@@ -708,13 +627,11 @@ def config_record(stage, cfg, mcfg, D: Data):
 
 
 # ----------------------------------------------------------------------------- batches, feature cache
-
 MODEL_KEYS = ("head", "wrist", "state", "tokens", "token_mask", "actions", "phase", "valid")
 
 
 class Windows:
-    """Windows as batches: collated WindowDataset items (images; E runs every step), or rows
-    of a feature cache when E is frozen (make_windows)."""
+    """Windows as batches: collated WindowDataset items (E runs every step), or rows of a feature cache."""
 
     def __init__(self, dataset, cache=None):
         self.dataset, self.cache = dataset, cache
@@ -741,10 +658,8 @@ def to_device(batch, device):
 
 @torch.no_grad()
 def make_windows(model, D, mcfg, stage, d, cache, full_only=False, part="train"):
-    """Windows of a split (one per frame t). With `cache`, what stays frozen in `stage` is
-    computed once (PhasePlanModel.frozen_features): X_t (N, N_x, D), X_mask (N, N_x) and, for
-    stage-2 methods with a frozen plan, Q (N, n, D) and logits (N, n, K); kept with the
-    targets actions (N, H, d_a), phase (N, H), valid (N, H)."""
+    """Windows of a split (one per frame t). With `cache`, what stays frozen in `stage` once (frozen_features):
+    X_t (N, N_x, D), X_mask (N, N_x) [, Q (N, n, D), logits (N, n, K)], with actions, phase and valid."""
     windows = Windows(D.windows(part, mcfg, full_only))
     if not cache:
         return windows
@@ -758,8 +673,6 @@ def make_windows(model, D, mcfg, stage, d, cache, full_only=False, part="train")
 
 
 # ----------------------------------------------------------------------------- the step loop
-
-
 class StageLoss(torch.nn.Module):
     """compute_loss as a forward pass, so DistributedDataParallel can wrap it."""
 
@@ -773,8 +686,7 @@ class StageLoss(torch.nn.Module):
 
 
 def mix_seed(*keys) -> int:
-    """One 32-bit generator seed from several integers (torch's CPU generator keeps 32 bits of
-    a seed, so arithmetic like seed * 2**40 + step would lose the seed)."""
+    """One 32-bit generator seed from several integers (torch's CPU generator keeps 32 bits of a seed)."""
     return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0])
 
 
@@ -787,9 +699,8 @@ def lr_at(step, cfg):
 
 
 class StepBatches(torch.utils.data.Dataset):
-    """Item s = this process's share of step s's batch. The data order is one permutation per
-    epoch from a generator seeded by (seed, epoch): it depends on the seed alone, so every
-    method sees the same windows at the same step, and --resume needs no saved state."""
+    """Item s = this process's share of step s's batch; one permutation per epoch seeded by (seed, epoch), so
+    every method sees the same windows at the same step and --resume needs no saved state."""
 
     def __init__(self, windows, batch_size, seed, d: Dist):
         self.windows, self.B, self.seed, self.d, self.epoch = windows, batch_size, seed, d, None
@@ -802,15 +713,6 @@ class StepBatches(torch.utils.data.Dataset):
         return self.windows.batch(self.order[k * self.B : (k + 1) * self.B][self.d.rank :: self.d.world])
 
 
-def mean_over_ranks(losses, d: Dist):
-    """The loss terms averaged over the processes: every rank logs and decides alike."""
-    values = torch.stack([v.detach() for v in losses.values()]).float()
-    if d.world > 1:
-        dist.all_reduce(values)
-        values /= d.world
-    return dict(zip(losses, values.tolist()))
-
-
 def show(metrics):
     """A compact line: per-position lists as percentages, the rest with 4 digits."""
     return " | ".join(
@@ -820,24 +722,20 @@ def show(metrics):
 
 
 def train(run, model, stage, windows, cfg, d: Dist, evaluate=None, desc=""):
-    """The optimisation loop of every stage, over model.set_stage(stage)'s parameters.
-    evaluate(model) -> dict runs on rank 0 every eval_every steps and at the end.
-    Returns {"train": last logged losses, "val": last evaluation, "steps_per_s", "train_s"}."""
-    params = model.set_stage(stage)
-    if cfg.batch_size > len(windows) or cfg.batch_size % d.world:
-        run.release()
-        raise StageError(
-            f"--batch-size {cfg.batch_size} must be at most the {len(windows)} training windows "
-            f"and a multiple of the {d.world} processes"
-        )
+    """The optimisation loop of every stage over model.set_stage(stage)'s parameters; evaluate(model) -> dict
+    runs on rank 0 every eval_every steps and at the end. Returns {"train", "val", "steps_per_s", "train_s"}."""
     try:
-        return _train(run, model, stage, windows, cfg, d, params, evaluate, desc)
+        return _train(run, model, stage, windows, cfg, d, evaluate, desc)
     except BaseException:
         run.release()  # another process may now resume it
         raise
 
 
-def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
+def _train(run, model, stage, windows, cfg, d, evaluate, desc):
+    params = model.set_stage(stage)
+    if cfg.batch_size > len(windows) or cfg.batch_size % d.world:
+        many = f"at most the {len(windows)} training windows and a multiple of the {d.world} processes"
+        raise StageError(f"--batch-size {cfg.batch_size} must be {many}")
     run.begin()  # every input checked: the first write (--overwrite empties the folder here)
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay, fused=True)
     start = run.restore(model, optimizer)
@@ -861,8 +759,12 @@ def _train(run, model, stage, windows, cfg, d, params, evaluate, desc):
         # 2. the stage's loss; tau and eps drawn from a generator seeded by (seed, step, rank)
         noise.manual_seed(mix_seed(cfg.seed, step, d.rank))
         losses = net(batch, noise)
-        # 3. stop on a non-finite loss before it reaches the weights; the last checkpoint stays
-        values = mean_over_ranks(losses, d)
+        # 3. the terms averaged over the processes (every rank decides alike); stop on a non-finite loss
+        terms = torch.stack([v.detach() for v in losses.values()]).float()
+        if d.world > 1:
+            dist.all_reduce(terms)
+            terms /= d.world
+        values = dict(zip(losses, terms.tolist()))
         if not math.isfinite(values["loss"]):
             raise StageError(f"loss is {values['loss']} at step {step + 1}: stopped; {kept(run)}")
         # 4. backward (DDP averages the gradients over the processes), clip, update
@@ -907,8 +809,7 @@ def kept(run):
 
 @torch.no_grad()
 def flow_loss_on(model, windows, stage, device, seed=12345):
-    """Validation L_flow, noise and tau from a fixed seed (comparable across methods and
-    steps): the mean over all valid positions."""
+    """Validation L_flow over all valid positions, tau and noise from a fixed seed (comparable across runs)."""
     g, total, count = torch.Generator(device).manual_seed(seed), 0.0, 0
     for batch in windows.chunks(device):
         n = int(batch["valid"].sum())
@@ -917,8 +818,6 @@ def flow_loss_on(model, windows, stage, device, seed=12345):
 
 
 # ----------------------------------------------------------------------------- a finished run
-
-
 @dataclass
 class LoadedRun:
     """A finished run folder, ready to predict: what evaluation, execution and serving load."""
@@ -939,14 +838,12 @@ def run_root_of(folder) -> Path:
 
 
 def load_run(folder, device="cpu", parts=None) -> LoadedRun:
-    """The one way to load a trained run: its config.json's ModelConfig, weights.pt (all of
-    them, or only `parts`, e.g. ("encoder", "planner")) and the normalizer of its run root."""
+    """The one way to load a trained run: config.json's ModelConfig, weights.pt (all, or only `parts`, e.g.
+    ("encoder", "planner")) and its run root's normalizer."""
     folder = Path(folder)
     if not is_finished(folder):
-        raise StageError(
-            f"no finished run in {folder} (config.json, weights.pt and summary.json): train it with "
-            f"train_planner.py / train_actions.py (--preset, --method, --seed to match the folder)"
-        )
+        how = "train it with train_planner.py / train_actions.py (--preset, --method, --seed to match the folder)"
+        raise StageError(f"no finished run in {folder} (config.json, weights.pt and summary.json): {how}")
     config, weights = folder / "config.json", folder / "weights.pt"
     record, state = read_json(config), read_weights(weights)
     read_json(folder / "summary.json")
@@ -959,10 +856,8 @@ def load_run(folder, device="cpu", parts=None) -> LoadedRun:
         raise StageError(f"{weights} does not fit {config} ({first})") from None
     norm_file = run_root_of(folder) / "normalizer.json"
     if record.get("normalizer") != file_digest(norm_file):
-        raise StageError(
-            f"{norm_file} is not the normalizer {folder} was trained with (sha256 {record['normalizer']}, "
-            f"the file has {file_digest(norm_file)}): it was edited or replaced"
-        )
+        digests = f"sha256 {record['normalizer']}, the file has {file_digest(norm_file)}"
+        raise StageError(f"{norm_file} is not the normalizer {folder} was trained with ({digests}): edited or replaced")
     normalizer = data.QuantileNormalizer.from_json(read_json(norm_file))
     return LoadedRun(folder, record, model.method, model.to(device).eval(), normalizer)
 
@@ -974,9 +869,7 @@ def cli(main):
     except (StageError, FlagError, data.DatasetError) as err:
         raise SystemExit(f"error: {err}") from None
     except KeyboardInterrupt:
-        raise SystemExit(
-            "interrupted: run the same command with --resume to continue from the last checkpoint"
-        ) from None
+        raise SystemExit("interrupted: the same command with --resume continues from the last checkpoint") from None
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()

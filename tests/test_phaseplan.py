@@ -481,7 +481,7 @@ def test_phase_position_counts_match_counting_the_windows():
     import data
 
     labels = [np.array([0, 0, 1, 1, 2, 3, 3]), np.array([1, 2, 2])]
-    demos = types.SimpleNamespace(labels=labels, episodes=[None, None], train_from=None)
+    demos = types.SimpleNamespace(labels=labels, episodes=[None, None])
     H, counts = 3, np.zeros(4, np.int64)
     for i, t, _, _ in data.window_index(demos, [0, 1], H):  # every window, its valid positions
         for z in labels[i][t : t + H]:

@@ -58,6 +58,12 @@ def start_server(run, *flags, tmp_path):
     return proc, match.group(1), lines
 
 
+def cli(*argv, timeout=TIMEOUT):
+    """`python *argv` in the repository: (exit status, stderr)."""
+    out = subprocess.run([sys.executable, *argv], cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    return out.returncode, out.stderr
+
+
 def stop_server(proc):
     if proc.poll() is None:
         proc.terminate()
@@ -319,68 +325,29 @@ def test_runs_that_cannot_be_served_are_refused_with_one_line(runs, tmp_path):
     assert set(reply) == {"actions", "phase_histogram", "server_timing"} and reply["phase_histogram"].shape == (H, K)
     np.testing.assert_allclose(reply["phase_histogram"].sum(-1), 1, rtol=1e-5)
     assert (reply["phase_histogram"] == reply["phase_histogram"][0]).all()
-    out = subprocess.run(
-        [sys.executable, "serve.py", "--run", str(runs / "oracle" / "seed0"), "--port", "0"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT,
-    )
-    assert out.returncode != 0 and out.stderr.strip().startswith("error: ") and "ground-truth" in out.stderr
-    assert len(out.stderr.strip().splitlines()) == 1
+    code, err = cli("serve.py", "--run", str(runs / "oracle" / "seed0"), "--port", "0")
+    assert code != 0 and err.strip().startswith("error: ") and "ground-truth" in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_a_negative_noise_seed_is_refused_with_one_line(tmp_path):
-    out = subprocess.run(
-        [sys.executable, "serve.py", "--run", str(tmp_path / "nothing"), "--port", "0", "--seed", "-5"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT,
-    )
-    assert out.returncode == 1 and out.stderr.strip() == "error: --seed must be >= 0, got -5", out.stderr[-2000:]
+    code, err = cli("serve.py", "--run", str(tmp_path / "nothing"), "--port", "0", "--seed", "-5")
+    assert code == 1 and err.strip() == "error: --seed must be >= 0, got -5", err[-2000:]
 
 
 def test_simulate_cli_runs_closed_loop_through_the_server(server, runs, tmp_path):
     """`simulate.py --policy ws://...`: the same outcomes as the in-process run, side by side."""
     local_run = str(runs / "phaseplan" / "seed0")
-    out = simulate.main(
-        [
-            "--policy",
-            f"{local_run},{server}",
-            "--episodes",
-            "2",
-            "--seed",
-            "700",
-            "--video",
-            "none",
-            "--out",
-            str(tmp_path),
-        ]
-    )
+    argv = ["--policy", f"{local_run},{server}", "--episodes", "2", "--seed", "700", "--video", "none"]
+    out = simulate.main([*argv, "--out", str(tmp_path)])
     here, there = (out["episodes"][name] for name in (local_run, server))
+    keys = ("success", "frames", "wrong_picks", "drops")
     for a, b in zip(here, there):
-        assert {k: a[k] for k in ("success", "frames", "wrong_picks", "drops")} == {
-            k: b[k] for k in ("success", "frames", "wrong_picks", "drops")
-        }
-    result = subprocess.run(
-        [
-            sys.executable,
-            "simulate.py",
-            "--policy",
-            "ws://127.0.0.1:9",
-            "--episodes",
-            "1",
-            "--out",
-            str(tmp_path / "x"),
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert result.returncode == 1 and "Traceback" not in result.stderr
-    assert result.stderr.strip().splitlines()[-1].startswith("error: cannot connect to ws://127.0.0.1:9")
+        assert {k: a[k] for k in keys} == {k: b[k] for k in keys}
+    argv = ["--policy", "ws://127.0.0.1:9", "--episodes", "1", "--out", str(tmp_path / "x")]
+    code, err = cli("simulate.py", *argv, timeout=60)
+    assert code == 1 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("error: cannot connect to ws://127.0.0.1:9")
 
 
 def test_noise_scale_reaches_the_sampler_and_bad_scales_are_refused(runs, server, tmp_path):
@@ -401,24 +368,12 @@ def test_noise_scale_reaches_the_sampler_and_bad_scales_are_refused(runs, server
     for bad in (-0.5, float("nan"), float("inf"), "1"):
         with pytest.raises(serve.ServeError, match="--noise-scale"):
             serve.ServedPolicy.load(folder, noise_scale=bad)
-    out = subprocess.run(
-        [sys.executable, "serve.py", "--run", str(folder), "--port", "0", "--noise-scale", "-1"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT,
-    )
-    assert out.returncode == 1 and out.stderr.strip() == "error: --noise-scale must be a finite number >= 0, got -1.0"
+    code, err = cli("serve.py", "--run", str(folder), "--port", "0", "--noise-scale", "-1")
+    assert code == 1 and err.strip() == "error: --noise-scale must be a finite number >= 0, got -1.0"
     # simulate.py asked for another scale than the server samples with: refused, nothing written
-    result = subprocess.run(
-        [sys.executable, "simulate.py", "--policy", server, "--noise-scale", "0.25", "--episodes", "1"]
-        + ["--video", "none", "--out", str(tmp_path / "x")],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-2000:]
-    line = result.stderr.strip().splitlines()[-1]
+    argv = ["--policy", server, "--noise-scale", "0.25", "--episodes", "1", "--video", "none"]
+    code, err = cli("simulate.py", *argv, "--out", str(tmp_path / "x"), timeout=60)
+    assert code == 1 and "Traceback" not in err, err[-2000:]
+    line = err.strip().splitlines()[-1]
     assert line.startswith("error: --noise-scale 0.25:") and f"noise scale {serve.NOISE_SCALE:g}" in line, line
     assert not (tmp_path / "x").exists()
