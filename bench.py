@@ -6,11 +6,13 @@
     infer    chunk latency at batch 1 (10 Euler steps), `original` and `phaseplan`, cached prefix vs naive
     train    stage-2 steps/s of the real training loop (default preset, phaseplan), feature cache vs none
     control  closed-loop control steps/s of a trained policy (--policy-run) as simulate.py runs it
+    eval     wall time of --eval-episodes closed-loop episodes, one world after another (--num-envs 1) and
+             side by side (one batched policy call per step), their ratio and how many outcomes differ
     serve    p50 / p99 of a chunk request in process and as a websocket round trip over loopback
     paper    seconds per base-pretraining step of the paper preset (batch 64, 64x64 images; not in "all")
 
 Usage:
-    python bench.py [--only all|world|data|infer|train|control|serve|paper] [--cores 1] [--policy-run RUN]
+    python bench.py [--only all|world|data|infer|train|control|eval|serve|paper] [--cores 1] [--policy-run RUN]
 """
 
 from __future__ import annotations
@@ -36,7 +38,17 @@ import simulate
 import train_actions
 from flags import FlagError, opt
 
-BENCHES = ("data", "world", "infer", "train", "control", "serve", "paper")  # --only; "all": in this order, but paper
+EVAL_SEED = 200_000  # the control and eval benchmarks' first world seed
+BENCHES = (
+    "data",
+    "world",
+    "infer",
+    "train",
+    "control",
+    "eval",
+    "serve",
+    "paper",
+)  # --only; "all": in this order, but paper
 
 
 @dataclass
@@ -45,7 +57,8 @@ class BenchConfig:
 
     only: str = opt("all", "one benchmark (all: every one but paper; data first, on every core)", ("all", *BENCHES))
     train_steps: int = opt(60, "steps timed per variant in the train benchmark")
-    policy_run: str = opt("runs/default/actions/phaseplan/seed0", "trained stage-2 run for control and serve")
+    policy_run: str = opt("runs/default/actions/phaseplan/seed0", "trained stage-2 run for control, eval and serve")
+    eval_episodes: int = opt(50, f"episodes per variant in the eval benchmark (world seeds from {EVAL_SEED})")
     requests: int = opt(1000, "requests timed per path in the serve benchmark")
     model_preset: str = opt("default", "phaseplan.py preset for the inference benchmark")
     repeats: int = opt(30, "chunks timed per method and path in the inference benchmark")
@@ -57,7 +70,10 @@ class BenchConfig:
 
 
 FLAG_RULES = {  # field -> (test, what it must be): flags.check, before any benchmark runs
-    **{f: (lambda v: v >= 1, ">= 1") for f in ("train_steps", "requests", "repeats", "episodes", "frames", "cores")},
+    **{
+        f: (lambda v: v >= 1, ">= 1")
+        for f in ("train_steps", "requests", "repeats", "episodes", "eval_episodes", "frames", "cores")
+    },
     "image_size": (lambda v: v >= 16 and v % 16 == 0, "a multiple of 16"),
 }
 
@@ -156,7 +172,7 @@ def bench_infer(c: BenchConfig) -> dict:
         print(f"  {method:<10} cached {r[method + '_cached_ms']:7.2f} ms   naive {r[method + '_naive_ms']:7.2f} ms")
     r["planner_overhead_ratio"] = r["phaseplan_cached_ms"] / r["original_cached_ms"]
     r["naive_over_cached_ratio"] = r["phaseplan_naive_ms"] / r["phaseplan_cached_ms"]
-    print(f"  planner overhead (phaseplan / original, cached): {r['planner_overhead_ratio']:.3f}x (target <= 1.15x)")
+    print(f"  planner overhead (phaseplan / original, cached): {r['planner_overhead_ratio']:.3f}x (target <= 1.10x)")
     print(f"  naive / cached (phaseplan): {r['naive_over_cached_ratio']:.2f}x")
     return r
 
@@ -181,11 +197,50 @@ def bench_control(c: BenchConfig) -> dict:
     policy = simulate.TrainedPolicy(Path(c.policy_run), world.cfg)
     ensemble = dict(ensemble=simulate.ENSEMBLE, ensemble_tau=simulate.ENSEMBLE_TAU)
     n, t0 = 0, time.perf_counter()
-    for seed in range(200_000, 200_003):
+    for seed in range(EVAL_SEED, EVAL_SEED + 3):
         n += simulate.run_policy_episode(world, policy, seed, simulate.EXECUTE_STEPS, **ensemble)["frames"]
     fps, hz = n / (time.perf_counter() - t0), world.cfg.control_hz
     print(f"control {c.policy_run}: {fps:.1f} control steps/s ({fps / hz:.1f}x the world's {hz:g} Hz)")
     return {"run": c.policy_run, "frames": n, "control_steps_per_s": fps, "real_time_factor": fps / hz}
+
+
+def bench_eval(c: BenchConfig) -> dict:
+    """simulate.run_policy_episodes over the same seeds as simulate.py runs them: one world (--num-envs 1,
+    batch 1, torch on every core), one world per episode (at most simulate.MAX_ENVS, one batched policy
+    call per step) in this process, and the same worlds in simulate.world_processes' default processes
+    of their own (this process's torch on one thread): wall times, the ratios to one world, and the
+    episodes whose outcome differs from one world's. The processes inherit --cores' pinning."""
+    r = {"run": c.policy_run, "episodes": c.eval_episodes, "cores": threads()}
+    cfg = conveyor.WorldConfig()
+    policy = simulate.TrainedPolicy(Path(c.policy_run), cfg)
+    seeds = list(range(EVAL_SEED, EVAL_SEED + c.eval_episodes))
+    n = min(len(seeds), simulate.MAX_ENVS)
+    ensemble = (simulate.ENSEMBLE, simulate.ENSEMBLE_TAU)
+    print(f"eval    {c.policy_run}: {c.eval_episodes} episodes (seeds {seeds[0]}..), {r['cores']} core(s)")
+    variants = {"sequential": (1, 0), "batched": (n, 0), "batched_processes": (n, simulate.world_processes(n))}
+    if variants["batched_processes"][1] == 0:  # one core: no process of its own would help
+        del variants["batched_processes"]
+    outcomes = {}
+    for key, (n_envs, processes) in variants.items():
+        torch.set_num_threads(1 if processes else r["cores"])
+        groups = simulate.world_groups(cfg, n_envs, processes)
+        try:
+            t0 = time.perf_counter()
+            outcomes[key] = simulate.run_policy_episodes(groups, policy, seeds, simulate.EXECUTE_STEPS, None, *ensemble)
+            r[f"{key}_s"] = time.perf_counter() - t0
+        finally:
+            simulate.close_groups(groups)
+        r[f"{key}_successes"] = sum(o["success"] for o in outcomes[key])
+        r[f"{key}_speedup"] = r["sequential_s"] / r[f"{key}_s"]
+        differ = sum(a["failure"] != b["failure"] for a, b in zip(outcomes["sequential"], outcomes[key]))
+        r[f"{key}_outcomes_differ"] = differ
+        what = f"--num-envs {n_envs} --world-processes {processes}"
+        print(
+            f"  {what:<34}: {r[f'{key}_s']:7.1f} s  {r[f'{key}_speedup']:5.2f}x  "
+            f"{r[f'{key}_successes']} successes, {differ} outcome(s) differ from --num-envs 1"
+        )
+    r["num_envs"] = n
+    return r
 
 
 def bench_serve(c: BenchConfig) -> dict:
@@ -236,7 +291,7 @@ def bench_paper(c: BenchConfig) -> dict:
 
 
 BENCH = dict(data=bench_data, world=bench_world, infer=bench_infer, train=bench_train, control=bench_control)
-BENCH.update(serve=bench_serve, paper=bench_paper)  # --only name -> its benchmark
+BENCH.update(eval=bench_eval, serve=bench_serve, paper=bench_paper)  # --only name -> its benchmark
 
 
 def main(argv=None):
@@ -244,7 +299,7 @@ def main(argv=None):
     flags.check(c, FLAG_RULES)
     all_cores, results = cores(), {"machine": machine(), "cores": c.cores}
     for name in BENCHES[:-1] if c.only == "all" else [c.only]:
-        if name in ("control", "serve") and not (Path(c.policy_run) / "weights.pt").is_file():
+        if name in ("control", "eval", "serve") and not (Path(c.policy_run) / "weights.pt").is_file():
             print(f"{name} skipped: no trained policy in {c.policy_run} (train_planner.py, then train_actions.py)")
             continue
         if name != "data" and hasattr(os, "sched_setaffinity"):  # every benchmark but data's on --cores cores

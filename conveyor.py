@@ -55,6 +55,7 @@ JOINT_LIMITS = np.array(  # (7, 2) lower and upper limit of each joint (rad): jo
 )
 FINGER_OPEN = 0.04  # finger travel per side (m) when open
 COLORS = dict(red="0.85 0.08 0.08 1", white="0.93 0.93 0.93 1", green="0.1 0.62 0.2 1", yellow="0.95 0.78 0.1 1")
+COLORS["blue"] = "0.15 0.3 0.85 1"  # in no dataset: diagnose.py's recoloured distractors
 
 
 class SimulationError(RuntimeError):
@@ -241,8 +242,12 @@ class ConveyorWorld:
 
     MAX_PACKAGES = 5
 
-    def __init__(self, cfg: WorldConfig | None = None, render: bool = True):
+    def __init__(self, cfg: WorldConfig | None = None, render: bool = True, share_renderer=None):
+        """share_renderer: a ConveyorWorld of the same config whose renderer (one GL context) this world
+        draws with too; the scene's geometry is the same, so the images are."""
         self.cfg = cfg or WorldConfig()
+        if share_renderer is not None and share_renderer.cfg != self.cfg:
+            raise SimulationError("a shared renderer needs worlds of the same WorldConfig")
         self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.cfg, self.MAX_PACKAGES))
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -256,7 +261,10 @@ class ConveyorWorld:
         self.tcp_site = m.site("tcp").id
         self.hand_actuator = m.actuator("hand").id
         self._annotation_geoms = self._group_geoms()
-        self.renderer = _make_renderer(m, self.cfg.image_size) if render else None
+        if share_renderer is not None:
+            self.renderer = share_renderer.renderer
+        else:
+            self.renderer = _make_renderer(m, self.cfg.image_size) if render else None
         self.episode: Episode | None = None
 
     # -- geometry groups for the box annotations -------------------------------------------
@@ -353,16 +361,15 @@ class ConveyorWorld:
 
     def _drive_belt(self):
         """The belt: every unheld package resting on it moves with the belt speed."""
-        cfg, d = self.cfg, self.data
+        cfg, d, n = self.cfg, self.data, self.n_packages
         top = cfg.belt_top + cfg.package_half[2]
-        for k in range(self.n_packages):
-            if k == self.held:
-                continue
-            x, y, z = d.qpos[self.pkg_qpos[k] : self.pkg_qpos[k] + 3]
-            if abs(x - cfg.belt_x) < cfg.belt_half_width and -2.3 < y < 1.3 and z < top + 0.01:  # on the belt
-                v = self.pkg_dof[k]
-                d.qvel[v : v + 2] = (0.0, self.episode.belt_speed)
-                d.qvel[v + 3 : v + 6] = 0.0
+        x, y, z = d.qpos[self.pkg_qpos[:n, None] + np.arange(3)].T  # (n,) each
+        on = (np.abs(x - cfg.belt_x) < cfg.belt_half_width) & (-2.3 < y) & (y < 1.3) & (z < top + 0.01)  # on the belt
+        if 0 <= self.held < n:
+            on[self.held] = False
+        v = self.pkg_dof[:n][on]  # each package's free joint: 3 linear, 3 angular velocities
+        d.qvel[v], d.qvel[v + 1] = 0.0, self.episode.belt_speed
+        d.qvel[(v[:, None] + np.arange(3, 6)).ravel()] = 0.0
 
     def _package_in_hand(self) -> int:
         """Index of the package whose centre lies between the fingers, or -1."""

@@ -350,7 +350,15 @@ class AdaRMSNorm(nn.Module):
         nn.init.zeros_(self.mod.bias)
 
     def forward(self, x, c, gamma=None, beta=None):
-        scale, shift, *gate = self.mod(c)[:, None].chunk(self.n, -1)  # (B, 1, D) each
+        return self.modulated(x, self.modulation(c), gamma, beta)
+
+    def modulation(self, c):
+        """(scale, shift[, gate]) of the time condition c (B, D): (B, 1, D) each."""
+        return self.mod(c)[:, None].chunk(self.n, -1)
+
+    def modulated(self, x, modulation, gamma=None, beta=None):
+        """Eq. (7) with a modulation(c) computed before (sampling: once per Euler step for every chunk)."""
+        scale, shift, *gate = modulation  # (B, 1, D) each
         if gamma is not None:  # per position h (or global)
             scale, shift = scale + gamma, shift + beta  # (B, H, D)
         return modulate(x, scale, shift), (gate[0] if gate else None)  # Eq. (7)
@@ -371,12 +379,14 @@ class ExpertBlock(nn.Module):
         """Keys/values of the prefix: they depend on X_t only, so once per chunk."""
         return self.cross_attn.kv(self.prefix_norm(X_t))  # 2 x (B, heads, N, d_h)
 
-    def forward(self, x, c, kv, X_mask, gamma=None, beta=None):
-        h, g = self.norm1(x, c, gamma, beta)
+    def forward(self, x, c, kv, X_mask, gamma=None, beta=None, modulations=None):
+        """modulations: the three norms' modulation(c), computed before (sampling), else computed here from c."""
+        m1, m2, m3 = modulations or (None, None, None)
+        h, g = self.norm1.modulated(x, m1 or self.norm1.modulation(c), gamma, beta)
         x = x + g * self.self_attn(h, self.self_attn.kv(h))  # (B, H, D)
-        h, g = self.norm2(x, c, gamma, beta)
+        h, g = self.norm2.modulated(x, m2 or self.norm2.modulation(c), gamma, beta)
         x = x + g * self.cross_attn(h, kv, X_mask)  # (B, H, D)
-        h, g = self.norm3(x, c, gamma, beta)
+        h, g = self.norm3.modulated(x, m3 or self.norm3.modulation(c), gamma, beta)
         return x + g * self.mlp(h)  # (B, H, D)
 
 
@@ -403,14 +413,23 @@ class ActionExpert(nn.Module):
         t = sinusoidal_time_embedding(tau, self.action_in.out_features, *self.periods)  # (B, D)
         return F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(t))))  # (B, D)
 
-    def forward(self, x_tau, tau, kv, X_mask, gamma=None, beta=None):
-        x = self.action_in(x_tau) + self.pos_emb  # (B, H, D) action tokens x_{t,h}
+    def time_modulations(self, tau) -> list:
+        """Every norm's modulation of the time condition of tau (B,): per block its three, then the
+        final norm's. They depend on tau alone, so sampling computes each Euler step's once."""
         c = self.time_condition(tau)  # (B, D)
+        blocks = [tuple(norm.modulation(c) for norm in (b.norm1, b.norm2, b.norm3)) for b in self.blocks]
+        return blocks + [self.final_norm.modulation(c)]
+
+    def forward(self, x_tau, tau, kv, X_mask, gamma=None, beta=None, modulations=None):
+        """modulations: time_modulations(tau), computed before (sampling), else computed here from tau."""
+        x = self.action_in(x_tau) + self.pos_emb  # (B, H, D) action tokens x_{t,h}
+        c = self.time_condition(tau) if modulations is None else None  # (B, D)
         for l, block in enumerate(self.blocks):
             g_l = None if gamma is None else gamma[:, :, l]  # (B, H or 1, D)
             b_l = None if beta is None else beta[:, :, l]
-            x = block(x, c, kv[l], X_mask, g_l, b_l)
-        v_t = self.action_out(self.final_norm(x, c)[0])  # (B, H, d_a)
+            x = block(x, c, kv[l], X_mask, g_l, b_l, None if modulations is None else modulations[l])
+        final = self.final_norm.modulation(c) if modulations is None else modulations[-1]
+        v_t = self.action_out(self.final_norm.modulated(x, final)[0])  # (B, H, d_a)
         return v_t, x
 
 
@@ -500,11 +519,26 @@ class PhasePlanModel(nn.Module):
         if cached:
             kv = self.expert.prefix_kv(X_t)  # once per chunk
             gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan)  # once per chunk
-            velocity = lambda x, tau: self.expert(x, tau, kv, X_mask, gamma, beta)[0]  # noqa: E731
+            steps = iter(self.time_modulations(eps))  # once per batch size: euler_sample's taus are fixed
+            velocity = lambda x, tau: self.expert(x, tau, kv, X_mask, gamma, beta, next(steps))[0]  # noqa: E731
         else:
             velocity = lambda x, tau: self.velocity(batch, x, tau)  # noqa: E731
         A = euler_sample(velocity, eps, self.cfg.num_steps)
         return (A, p) if with_plan else A
+
+    def time_modulations(self, eps) -> list:
+        """ActionExpert.time_modulations of each of euler_sample's taus for a batch like eps (B, H, d_a),
+        kept between calls while the batch size, device, dtype and the expert's time weights stay the same."""
+        B, dt, n = eps.shape[0], -1.0 / self.cfg.num_steps, self.cfg.num_steps
+        if not hasattr(self, "_time_weights"):  # the expert's time MLP and adaRMSNorm weights
+            self._time_weights = [
+                p for name, p in self.expert.named_parameters() if "time_mlp" in name or ".mod." in name
+            ]
+        key = (B, eps.device, eps.dtype, n, *((p.data_ptr(), p._version) for p in self._time_weights))
+        if getattr(self, "_time_cache", (None,))[0] != key:
+            taus = [torch.full((B,), 1.0 + i * dt, device=eps.device, dtype=eps.dtype) for i in range(n)]  # (B,)
+            self._time_cache = key, [self.expert.time_modulations(tau) for tau in taus]
+        return self._time_cache[1]
 
     def velocity(self, batch, x_tau, tau):
         """v_θ(x_tau, tau, o_t), recomputing X_t, the prefix keys/values and the plan."""

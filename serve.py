@@ -242,30 +242,44 @@ class ServedPolicy:
 
     def infer(self, obs: dict, generator: torch.Generator) -> dict:
         """One observation dict -> the reply dict (docs/serving.md), the noise from `generator`."""
-        t0 = time.perf_counter()
-        head, wrist, state, prompt = self.check(obs)
+        return self.infer_many([obs], [generator])[0]
+
+    def batch(self, observations: list) -> dict:
+        """B checked observation dicts -> the model's batch on self.device (images in [-1, 1], state normalized)."""
+        checked = [self.check(obs) for obs in observations]  # B x (head, wrist, state, prompt)
         image = lambda x: torch.from_numpy(np.array(x)).permute(2, 0, 1)[None].float() / 127.5 - 1  # noqa: E731
-        tokens, token_mask = pp.tokenize(prompt, self.cfg.vocab, self.cfg.max_tokens)  # (1, L)
+        norm = lambda state: torch.from_numpy(self.norm.normalize(state, "state").astype(np.float32))[None]  # noqa: E731
+        tokens, token_mask = pp.tokenize([o[3] for o in checked], self.cfg.vocab, self.cfg.max_tokens)  # (B, L)
         batch = {
-            "head": image(head),  # (1, 3, S, S) in [-1, 1]
-            "wrist": image(wrist),
-            "state": torch.from_numpy(self.norm.normalize(state, "state").astype(np.float32))[None],  # (1, d_s)
+            "head": torch.cat([image(o[0]) for o in checked]),  # (B, 3, S, S)
+            "wrist": torch.cat([image(o[1]) for o in checked]),
+            "state": torch.cat([norm(o[2]) for o in checked]),  # (B, d_s)
             "tokens": tokens,
             "token_mask": token_mask,
         }
-        batch = {k: v.to(self.device) for k, v in batch.items()}
-        noise = torch.randn((1, self.cfg.H, self.cfg.d_a), generator=generator).to(self.device)  # drawn on the CPU
-        with torch.inference_mode():  # A: (1, H, d_a); p: the plan (planner) or the window histogram
+        return {k: v.to(self.device) for k, v in batch.items()}
+
+    def infer_many(self, observations: list, generators: list) -> list[dict]:
+        """infer for B observations in one batched pass (simulate.run_policy_episodes): observation b's
+        noise (1, H, d_a) from generators[b], so each gets the noise it would get alone."""
+        t0 = time.perf_counter()
+        batch = self.batch(observations)
+        shape = (1, self.cfg.H, self.cfg.d_a)
+        noise = torch.cat([torch.randn(shape, generator=g) for g in generators]).to(self.device)  # drawn on the CPU
+        with torch.inference_mode():  # A: (B, H, d_a); p: the plan (planner) or the window histogram
             A, p = self.model.sample_actions(batch, noise=noise, with_plan=True, noise_scale=self.noise_scale)
-        A = self.norm.unnormalize(A[0].cpu().numpy(), "action")  # (H, d_a) float32
-        reply = {"actions": A}  # joint targets and the hand command
-        if self.model.planner is not None:
-            probs = p[0].float().cpu().numpy()  # (H, K)
-            reply.update(phase_plan=probs.argmax(-1).astype(np.int64), phase_probs=probs)
-        elif self.model.hist_planner is not None:  # (1, K): one histogram for the window, on every row
-            reply["phase_histogram"] = np.repeat(p[0].float().cpu().numpy(), self.cfg.H, axis=0)
-        reply["server_timing"] = {"infer_ms": 1000 * (time.perf_counter() - t0)}
-        return reply
+        A, p = A.cpu().numpy(), None if p is None else p.float().cpu().numpy()
+        replies = []
+        for b in range(len(observations)):
+            reply = {"actions": self.norm.unnormalize(A[b], "action")}  # (H, d_a) float32: joint targets, hand
+            if self.model.planner is not None:  # (H, K)
+                reply.update(phase_plan=p[b].argmax(-1).astype(np.int64), phase_probs=p[b])
+            elif self.model.hist_planner is not None:  # (1, K): one histogram for the window, on every row
+                reply["phase_histogram"] = np.repeat(p[b], self.cfg.H, axis=0)
+            replies.append(reply)
+        for reply in replies:
+            reply["server_timing"] = {"infer_ms": 1000 * (time.perf_counter() - t0)}
+        return replies
 
     def answer(self, message, generator: torch.Generator, max_bytes: int) -> bytes:
         """One websocket message -> the packed reply, or RequestError (size, msgpack, fields)."""

@@ -2,13 +2,16 @@
 policy (recorded images, simulated state), and closed loop (the rendered cameras of conveyor.py):
 
   * ``run_policy_episode``   closed loop: a chunk of H actions, execute EXECUTE_STEPS of them, observe, repeat
+  * ``run_policy_episodes``  the same episodes on N worlds side by side, one batched policy call per step
   * ``run_replay_episode``   recorded images, simulated state; joint tracking error
   * ``TrainedPolicy``        a stage-2 run folder as a policy (images + state in, chunk out)
   * ``write_video``          head | wrist with the predicted phase plan as a strip
 
 Usage:
     python simulate.py                                   # the PhasePlan policy, 5 episodes, a video
-    python simulate.py --policy expert,original,phaseplan --episodes 50
+    python simulate.py --policy expert,original,phaseplan --episodes 50      # 50 worlds, one batched call a step
+    python simulate.py --policy phaseplan --episodes 50 --num-envs 1         # one episode after another
+    python simulate.py --policy phaseplan --episodes 150 --world-processes 0 # every world in this process
     python simulate.py --mode replay --run phaseplan --episodes 10
 """
 
@@ -16,12 +19,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 import conveyor
 import data
@@ -37,6 +42,7 @@ ENSEMBLE, ENSEMBLE_TAU = "arm", 4.0  # closed loop: temporal ensembling of the j
 # Closed loop: actions of each chunk executed before the policy is asked again (fewer than the paper's whole
 # chunk, so the policy sees the belt move more often); replay executes whole chunks, the paper's check.
 EXECUTE_STEPS = 4
+MAX_ENVS = 64  # --num-envs' default: one world per episode, at most this many (memory: a model and its data per world)
 
 
 @dataclass
@@ -51,6 +57,18 @@ class SimulateConfig(serve.PolicyFlags):
     operator: str = opt("human", "the expert's operator, and whose data the runs learned from", conveyor.OPERATORS)
     policy_seed: int = opt(0, "training seed of the run to load; also its noise seed")
     episodes: int = opt(5, "episodes per policy")
+    num_envs: int | None = opt(
+        None,
+        f"worlds stepped side by side, one batched policy call per step (default: one per episode, at most "
+        f"{MAX_ENVS}, to bound memory; 1: one episode after another). The expert and ws:// policies run one at a time",
+        type=int,
+    )
+    world_processes: int | None = opt(
+        None,
+        "processes of their own that step the --num-envs worlds while this one runs the policy (0: this process; "
+        "default: one per core this process may use, 0 on one core)",
+        type=int,
+    )
     seed: int = opt(100_000, "episode i uses world seed seed + i (the datasets use seeds from 0: these are disjoint)")
     execute_steps: int | None = opt(None, f"actions run per chunk (closed loop {EXECUTE_STEPS}, replay H)", type=int)
     ensemble: str = opt(ENSEMBLE, "joint targets: averaged over the chunks (arm), the newest chunk's (none)", ENSEMBLES)
@@ -74,6 +92,8 @@ FLAG_RULES = {  # field -> (test, what it must be), besides serve.POLICY_RULES; 
     "seed": serve.SEED_RULE,
     "policy_seed": serve.SEED_RULE,
     "episodes": (lambda v: v >= 1, ">= 1"),
+    "num_envs": (lambda v: v is None or v >= 1, ">= 1"),
+    "world_processes": (lambda v: v is None or v >= 0, ">= 0"),
     "ensemble_tau": (lambda v: v > 0, "a number of frames > 0 (inf: equal weights)"),  # nan fails too
     "image_size": (lambda v: v >= 16 and v % 16 == 0, "a multiple of 16"),
 }
@@ -91,13 +111,64 @@ def check_chunk(chunk, frame: int):
 
 
 def _start(world: ConveyorWorld, policy, seed: int, execute_steps: int | None) -> dict:
-    """An episode's first observation, with the policy reset (its noise restarts)."""
+    """An episode's first observation, with the policy reset (its noise restarts; None: no policy to reset)."""
     if execute_steps is not None and execute_steps < 1:
         raise SimulationError(f"execute_steps must be >= 1, got {execute_steps}")
     obs = world.reset(seed)
     if hasattr(policy, "reset"):
         policy.reset()
     return obs
+
+
+class PolicyEpisode:
+    """One closed-loop episode advanced a chunk at a time (run_policy_episode's loop body), so that many
+    worlds can share one policy call per step (run_policy_episodes). `obs`: what the policy sees next;
+    `done`: the episode has ended; outcome(): its result."""
+
+    def __init__(self, world, seed, execute_steps=None, frames=None, ensemble="none", ensemble_tau=None):
+        if ensemble not in ENSEMBLES:
+            raise SimulationError(f"ensemble must be one of {ENSEMBLES}, got {ensemble!r}")
+        self.world, self.seed, self.execute_steps, self.frames = world, seed, execute_steps, frames
+        self.ensemble, self.ensemble_tau = ensemble, ensemble_tau
+        self.obs = _start(world, None, seed, execute_steps)
+        self.chunks = []  # (first frame, chunk) of the chunks that still predict a frame to come (ensemble)
+        self.error, self.done = None, world.frame >= world.cfg.max_frames
+
+    def act(self, chunk, plan):
+        """Execute the first execute_steps actions of the policy's chunk (H, d_a) for self.obs (None: all H)."""
+        world = self.world
+        chunk, self.error = check_chunk(chunk, world.frame)
+        if self.error:
+            self.done = True
+            return
+        t = world.frame
+        if self.ensemble == "arm":
+            self.chunks = [(s, c) for s, c in self.chunks if s + len(c) > t] + [(t, chunk)]
+        k = len(chunk) if self.execute_steps is None else min(self.execute_steps, len(chunk))
+        for h in range(k):
+            if self.frames is not None:
+                text = "" if plan is None else conveyor.PHASES[int(plan[h])]
+                obs = self.obs
+                self.frames.append({"head": obs["head"], "wrist": obs["wrist"], "plan": plan, "h": h, "text": text})
+            f = t + h
+            action = chunk[h]
+            if self.ensemble == "arm":
+                live = [(f - s, c[f - s]) for s, c in self.chunks if f - s < len(c)]  # (age, prediction for f)
+                tau = self.ensemble_tau
+                w = [1.0 if tau is None else np.exp(-age / tau) for age, _ in live]
+                mean = np.average([a for _, a in live], axis=0, weights=w)  # (d_a,)
+                action = np.append(mean[:-1], chunk[h, -1])  # the hand command: the newest chunk's
+            self.obs = world.step(action)
+            if world.frame >= world.cfg.max_frames:
+                break
+        self.done = world.task_done() or world.red_lost() or world.frame >= world.cfg.max_frames
+
+    def outcome(self) -> dict:
+        out = self.world.outcome()
+        out.update(seed=self.seed, belt_speed=self.world.episode.belt_speed, error=self.error)
+        if self.error:
+            out["success"], out["failure"] = False, "policy error"
+        return out
 
 
 def run_policy_episode(
@@ -116,40 +187,176 @@ def run_policy_episode(
     chunk as it is. The episode ends when the task is done (ConveyorWorld.task_done, the one success
     rule), when the red package is lost, after max_frames, or at a non-finite action (a failure with a
     message, not an exception)."""
-    if ensemble not in ENSEMBLES:
-        raise SimulationError(f"ensemble must be one of {ENSEMBLES}, got {ensemble!r}")
-    obs, error = _start(world, policy, seed, execute_steps), None
-    chunks = []  # (first frame, chunk) of the chunks that still predict a frame to come (ensemble)
-    while world.frame < world.cfg.max_frames:
-        chunk, plan = policy.predict(obs)
-        chunk, error = check_chunk(chunk, world.frame)
-        if error:
-            break
-        t = world.frame
-        if ensemble == "arm":
-            chunks = [(s, c) for s, c in chunks if s + len(c) > t] + [(t, chunk)]
-        k = len(chunk) if execute_steps is None else min(execute_steps, len(chunk))
-        for h in range(k):
-            if frames is not None:
-                text = "" if plan is None else conveyor.PHASES[int(plan[h])]
-                frames.append({"head": obs["head"], "wrist": obs["wrist"], "plan": plan, "h": h, "text": text})
-            f = t + h
-            action = chunk[h]
-            if ensemble == "arm":
-                live = [(f - s, c[f - s]) for s, c in chunks if f - s < len(c)]  # (age, prediction for f)
-                w = [1.0 if ensemble_tau is None else np.exp(-age / ensemble_tau) for age, _ in live]
-                mean = np.average([a for _, a in live], axis=0, weights=w)  # (d_a,)
-                action = np.append(mean[:-1], chunk[h, -1])  # the hand command: the newest chunk's
-            obs = world.step(action)
-            if world.frame >= world.cfg.max_frames:
-                break
-        if world.task_done() or world.red_lost():
-            break
-    out = world.outcome()
-    out.update(seed=seed, belt_speed=world.episode.belt_speed, error=error)
-    if error:
-        out["success"], out["failure"] = False, "policy error"
-    return out
+    episode = PolicyEpisode(world, seed, execute_steps, frames, ensemble, ensemble_tau)
+    if hasattr(policy, "reset"):
+        policy.reset()
+    while not episode.done:
+        episode.act(*policy.predict(episode.obs))
+    return episode.outcome()
+
+
+class LocalWorlds:
+    """Worlds of run_policy_episodes stepped in this process. submit(requests) runs each request at once:
+    (slot, None, PolicyEpisode's arguments but the world) starts an episode in world `slot`, (slot, (chunk,
+    plan), None) executes a chunk there; collect() returns their replies."""
+
+    def __init__(self, worlds: list):
+        self.worlds, self.episodes, self.replies = worlds, {}, []
+
+    def __len__(self):
+        return len(self.worlds)
+
+    def submit(self, requests: list):
+        self.replies = _serve_requests(self.worlds, self.episodes, requests)
+
+    def collect(self) -> list:
+        replies, self.replies = self.replies, []
+        return replies
+
+
+def _serve_requests(worlds, episodes, requests) -> list:
+    """Per request: (slot, the next obs, done, the outcome or None, the frames or None)."""
+    replies = []
+    for slot, act, start in requests:
+        if start is not None:
+            episodes[slot] = PolicyEpisode(worlds[slot], *start)
+        else:
+            episodes[slot].act(*act)
+        e = episodes[slot]
+        replies.append((slot, e.obs, e.done, e.outcome() if e.done else None, e.frames if e.done else None))
+    return replies
+
+
+def _world_process(conn, cfg: WorldConfig, n: int):
+    """WorldProcess's loop: n worlds of its own (a renderer cannot move between processes)."""
+    try:
+        worlds, episodes = make_worlds(cfg, n), {}
+    except Exception as err:  # no renderer here: the caller raises it
+        conn.send(err)
+        return
+    conn.send(len(worlds))  # ready
+    while (requests := conn.recv()) is not None:
+        try:
+            conn.send(_serve_requests(worlds, episodes, requests))
+        except Exception as err:  # the world's own errors (SimulationError, ...) go back to the caller
+            conn.send(err)
+
+
+class WorldProcess:
+    """n worlds of run_policy_episodes stepped in a process of their own, so that they use another
+    core while this process runs the policy on the other worlds' observations (LocalWorlds' submit and
+    collect, over a pipe); close() ends it. multiprocessing's spawn: a script that starts one needs
+    the `if __name__ == "__main__":` guard."""
+
+    def __init__(self, cfg: WorldConfig, n: int):
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no renderer or torch threads inherited
+        self.conn, child = ctx.Pipe()
+        self.n, self.process = n, ctx.Process(target=_world_process, args=(child, cfg, n), daemon=True)
+        self.process.start()
+        child.close()  # the process's end: a process that dies closes the pipe
+        self.collect()  # its worlds are built
+
+    def __len__(self):
+        return self.n
+
+    def submit(self, requests: list):
+        self.conn.send(requests)
+
+    def collect(self) -> list:
+        try:
+            replies = self.conn.recv()
+        except EOFError:
+            raise SimulationError(f"a world process ended (exit code {self.process.exitcode})") from None
+        if isinstance(replies, Exception):
+            raise replies
+        return replies
+
+    def close(self):
+        if self.process.is_alive():
+            self.conn.send(None)
+            self.process.join(30)
+
+
+def run_policy_episodes(
+    groups, policy, seeds, execute_steps=None, frames=None, ensemble="none", ensemble_tau=None, report=None
+) -> list[dict]:
+    """run_policy_episode for every seed of `seeds`, on the worlds of `groups` (LocalWorlds, WorldProcess)
+    side by side. In turn per group: the observations of its worlds that need a new chunk go through one
+    call policy.predict_many(observations, generators), and the group executes the chunks while the
+    next group's are predicted; an ended episode's world starts the next seed. Each episode draws its
+    flow noise from its own generator (policy.new_generator(), the one run_policy_episode's reset
+    starts), so the episodes are the same as one after another, up to the float rounding of batched
+    matrix products. `frames`: None, or a list per seed that gets its episode's frames; report(i,
+    result) as episode i ends. Returns the results in the order of `seeds`."""
+    results, queue = [None] * len(seeds), iter(range(len(seeds)))
+    running = [{} for _ in groups]  # per group: slot -> (episode i, its noise generator)
+
+    def start(g, slot) -> list:
+        i = next(queue, None)
+        if i is None:
+            return []
+        running[g][slot] = i, policy.new_generator()
+        grab = None if frames is None else []
+        return [(slot, None, (seeds[i], execute_steps, grab, ensemble, ensemble_tau))]
+
+    for g, group in enumerate(groups):
+        requests = [r for slot in range(len(group)) for r in start(g, slot)]
+        if requests:
+            group.submit(requests)
+    while any(running):
+        for g, group in enumerate(groups):
+            if not running[g]:
+                continue
+            ready, requests = [], []
+            for slot, obs, done, outcome, episode_frames in group.collect():
+                if not done:
+                    ready.append((slot, obs))
+                    continue
+                i, _ = running[g].pop(slot)
+                results[i] = outcome
+                if frames is not None:
+                    frames[i][:] = episode_frames
+                if report is not None:
+                    report(i, outcome)
+                requests += start(g, slot)
+            if ready:
+                generators = [running[g][slot][1] for slot, _ in ready]
+                replies = policy.predict_many([obs for _, obs in ready], generators)
+                requests = [(slot, reply, None) for (slot, _), reply in zip(ready, replies)] + requests
+            if requests:  # none: the group has no episode left to run
+                group.submit(requests)
+    return results
+
+
+def world_processes(n_envs: int, wanted: int | None = None) -> int:
+    """--world-processes for n_envs worlds: `wanted`, or one per core this process may use (0 on one
+    core: the policy needs it), at most one per world and none for a single world."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    wanted = (cores if cores > 1 else 0) if wanted is None else wanted
+    return min(wanted, n_envs) if n_envs > 1 else 0
+
+
+def make_worlds(cfg: WorldConfig, n: int) -> list:
+    """n worlds drawing with one renderer (one GL context: switching between many costs more than drawing)."""
+    first = ConveyorWorld(cfg)
+    return [first] + [ConveyorWorld(cfg, share_renderer=first) for _ in range(n - 1)]
+
+
+def world_groups(cfg: WorldConfig, n_envs: int, processes: int = 0) -> list:
+    """n_envs worlds for run_policy_episodes: in this process (processes 0), or split evenly over
+    `processes` WorldProcess'es (at most one per world)."""
+    if processes == 0:
+        return [LocalWorlds(make_worlds(cfg, n_envs))]
+    k = min(processes, n_envs)
+    return [WorldProcess(cfg, n_envs // k + (j < n_envs % k)) for j in range(k)]
+
+
+def close_groups(groups: list):
+    for group in groups:
+        if hasattr(group, "close"):
+            group.close()
 
 
 def run_replay_episode(world, policy, seed, head, wrist, demo_state, execute_steps=None) -> dict:
@@ -319,12 +526,20 @@ class TrainedPolicy:
         self.name, self.H = f"{self.cfg.method}/{Path(folder).name}", self.cfg.H
         self.reset()
 
+    def new_generator(self):
+        """An episode's noise generator: the same noise every episode (run_policy_episodes: one per world)."""
+        return self.served.new_generator()
+
     def reset(self):
-        self.generator = self.served.new_generator()  # the same noise every episode
+        self.generator = self.new_generator()
 
     def predict(self, obs):
-        reply = self.served.infer(serve.to_request(obs), self.generator)
-        return reply["actions"], reply.get("phase_plan")  # (H, d_a) unnormalized, (H,) or None
+        return self.predict_many([obs], [self.generator])[0]  # (H, d_a) unnormalized, (H,) or None
+
+    def predict_many(self, observations: list, generators: list) -> list:
+        """One batched call: observation b's noise from generators[b]; per observation (chunk, plan or None)."""
+        replies = self.served.infer_many([serve.to_request(obs) for obs in observations], generators)
+        return [(reply["actions"], reply.get("phase_plan")) for reply in replies]
 
 
 def check_execute_steps(execute_steps, policies):
@@ -398,35 +613,61 @@ def _fmt(x):
     return "-" if x is None else f"{x:.2f}"
 
 
+def _episodes(c: SimulateConfig, n: str, policy, world, groups: list, grab: bool, tau) -> tuple[list, list]:
+    """Policy `n`'s episodes on the seeds seed, seed + 1, ...: (results, frames per episode or None).
+    A learned policy in process runs on the worlds side by side; the expert and a served policy one at a time."""
+    seeds = [c.seed + i for i in range(c.episodes)]
+    frames = [[] if grab else None for _ in seeds]
+
+    def report(i, r):
+        note = f"  error: {r['error']}" if r.get("error") else ""
+        print(
+            f"{n:<12} episode {i:3d}  seed {seeds[i]:6d}  success={int(r['success'])}  wrong_picks={r['wrong_picks']}  "
+            f"drops={r['drops']}  frames={r['frames']:3d}  grasp={_fmt(r['time_to_first_grasp_s'])}s{note}",
+            flush=True,
+        )
+
+    horizon = None if policy is None else closed_loop_horizon(c.execute_steps, policy)
+    if hasattr(policy, "predict_many"):
+        results = run_policy_episodes(groups, policy, seeds, horizon, frames if grab else None, c.ensemble, tau, report)
+        return results, frames
+    results = []
+    for i, seed in enumerate(seeds):
+        if policy is None:
+            r = conveyor.run_expert_episode(world, seed, frames=frames[i], operator=c.operator)
+            frames[i] = [{"head": h, "wrist": w, "text": ph} for h, w, ph in (frames[i] or [])] if grab else None
+        else:
+            r = run_policy_episode(world, policy, seed, horizon, frames[i], ensemble=c.ensemble, ensemble_tau=tau)
+        results.append(r)
+        report(i, r)
+    return results, frames
+
+
 def _closed_loop(c: SimulateConfig, cfg: WorldConfig) -> dict:
     """Every policy of --policy on the same seeds; one table; one video of the first policy."""
-    world = ConveyorWorld(cfg)
     names = [n for n in c.policy.split(",") if n]
     policies = {n: make_policy(n, c, cfg) for n in names}
     check_execute_steps(c.execute_steps, [p for p in policies.values() if p is not None])
     horizon = {n: closed_loop_horizon(c.execute_steps, p) for n, p in policies.items() if p is not None}
     video = Path(c.video) if c.video else c.out_dir / f"rollout_{Path(names[0]).name}.mp4"
     tau = None if np.isinf(c.ensemble_tau) else c.ensemble_tau  # None: the plain mean
-    frames, results = [], {}
-    for n, policy in policies.items():
-        results[n] = []
-        for i in range(c.episodes):
-            seed = c.seed + i
-            grab = [] if n == names[0] and c.video != "none" else None
-            if policy is None:
-                r = conveyor.run_expert_episode(world, seed, frames=grab, operator=c.operator)
-                grab = [{"head": h, "wrist": w, "text": ph} for h, w, ph in (grab or [])]
-            else:
-                r = run_policy_episode(world, policy, seed, horizon[n], grab, ensemble=c.ensemble, ensemble_tau=tau)
-            tag = "success" if r["success"] else "failure"
-            frames += [dict(f, text=f"{n} seed {seed}  {f['text']}  [{tag}]") for f in grab or []]
-            results[n].append(r)
-            note = f"  error: {r['error']}" if r.get("error") else ""
-            print(
-                f"{n:<12} episode {i:3d}  seed {seed:6d}  success={int(r['success'])}  wrong_picks={r['wrong_picks']}  "
-                f"drops={r['drops']}  frames={r['frames']:3d}  grasp={_fmt(r['time_to_first_grasp_s'])}s{note}",
-                flush=True,
-            )
+    batched = any(hasattr(p, "predict_many") for p in policies.values())
+    n_envs = min(c.episodes, MAX_ENVS if c.num_envs is None else c.num_envs) if batched else 1
+    processes = world_processes(n_envs, c.world_processes) if batched else 0
+    world, groups = ConveyorWorld(cfg), world_groups(cfg, n_envs, processes) if batched else []
+    frames, results, threads = [], {}, torch.get_num_threads()
+    if processes:  # the worlds have the other cores: the policy's threads would only contend with them
+        torch.set_num_threads(1)
+    try:
+        for n, policy in policies.items():
+            grab = n == names[0] and c.video != "none"
+            results[n], grabbed = _episodes(c, n, policy, world, groups, grab, tau)
+            for i, (r, episode_frames) in enumerate(zip(results[n], grabbed)):
+                tag, seed = "success" if r["success"] else "failure", c.seed + i
+                frames += [dict(f, text=f"{n} seed {seed}  {f['text']}  [{tag}]") for f in episode_frames or []]
+    finally:
+        close_groups(groups)
+        torch.set_num_threads(threads)
     summaries = {}
     for n, rs in results.items():
         summaries[n] = summarize(rs)
@@ -442,6 +683,8 @@ def _closed_loop(c: SimulateConfig, cfg: WorldConfig) -> dict:
         "execute_steps": horizon,  # per learned policy: actions executed per chunk
         "ensemble": c.ensemble,
         "ensemble_tau": tau,
+        "num_envs": n_envs,  # worlds side by side for the learned policies in process
+        "world_processes": processes,
         "noise_scale": {n: p.metadata.get("noise_scale") for n, p in policies.items() if p is not None},
         "summary": summaries,
         "episodes": results,

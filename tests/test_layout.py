@@ -28,6 +28,7 @@ PIPELINE = [
     "reproduce",
     "serve",
     "simulate",
+    "diagnose",
 ]  # the order a reader walks: world -> ... -> execution
 
 

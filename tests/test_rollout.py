@@ -6,6 +6,7 @@ import json
 import av
 import numpy as np
 import pytest
+import torch
 
 import conveyor
 import simulate as sim
@@ -79,3 +80,98 @@ def test_policy_returning_nan_ends_the_episode_not_the_evaluation(reproduced):
     policy.predict = lambda obs: (real(obs)[0] * np.nan, None)
     r = sim.run_policy_episode(world, policy, 3)
     assert not r["success"] and "non-finite" in r["error"] and r["frames"] == 0
+
+
+def test_batched_and_sequential_episodes_draw_the_same_noise_and_agree_on_the_first_chunk(reproduced):
+    """predict_many with one generator per episode draws each episode's noise as predict after reset
+    does, chunk after chunk; the chunks agree up to the rounding of batched matrix products."""
+    folder = reproduced[0] / "actions" / "phaseplan" / "seed0"
+    world = conveyor.ConveyorWorld()
+    policy = sim.TrainedPolicy(folder, world.cfg)
+    noises, real = [], policy.served.model.sample_actions
+    policy.served.model.sample_actions = lambda batch, noise, **kw: (
+        noises.append(noise.clone()) or real(batch, noise=noise, **kw)
+    )
+    observations = [world.reset(seed) for seed in (7, 8, 9)]
+    alone = []  # per episode: its first two chunks and their noises, one episode after another
+    for obs in observations:
+        policy.reset()
+        alone.append([(policy.predict(obs)[0], noises[-1][0]) for _ in range(2)])
+    generators = [policy.new_generator() for _ in observations]
+    together = [(policy.predict_many(observations, generators), noises[-1]) for _ in range(2)]
+    for k, (replies, noise) in enumerate(together):  # k: the episode's k-th chunk
+        assert noise.shape[0] == len(observations)
+        for b, (chunk, _) in enumerate(replies):
+            assert torch.equal(noise[b], alone[b][k][1])  # the same noise, bit for bit
+            np.testing.assert_allclose(chunk, alone[b][k][0], rtol=0, atol=1e-4)
+    assert not np.allclose(alone[0][0][0], alone[0][1][0])  # the second chunk drew new noise
+
+
+def test_episodes_side_by_side_are_the_episodes_one_after_another(reproduced):
+    """run_policy_episodes on 2 worlds for 3 seeds (a world starts the next seed when its episode ends),
+    and on 3 worlds in 2 processes of their own: the results in seed order, each the same episode as
+    run_policy_episode's."""
+    folder = reproduced[0] / "actions" / "phaseplan" / "seed0"
+    cfg = conveyor.WorldConfig(max_frames=24)
+    worlds = sim.make_worlds(cfg, 2)  # one renderer for both
+    policy = sim.TrainedPolicy(folder, cfg)
+    seeds, ended = [11, 12, 13], []
+    frames = [[] for _ in seeds]
+    groups = [sim.LocalWorlds(worlds)]
+    together = sim.run_policy_episodes(groups, policy, seeds, 4, frames, "arm", 4.0, lambda i, r: ended.append(i))
+    alone = [sim.run_policy_episode(worlds[0], policy, s, 4, ensemble="arm", ensemble_tau=4.0) for s in seeds]
+    groups = sim.world_groups(cfg, 3, processes=2)  # 2 worlds in one process, 1 in another
+    try:
+        assert [len(g) for g in groups] == [2, 1]
+        elsewhere = sim.run_policy_episodes(groups, policy, seeds, 4, None, "arm", 4.0)
+    finally:
+        sim.close_groups(groups)
+    assert sorted(ended) == [0, 1, 2] and [r["seed"] for r in together] == seeds
+    for a, b, c, f in zip(together, alone, elsewhere, frames):
+        assert (
+            a["frames"] == b["frames"] == c["frames"] == len(f) == 24 and a["success"] == b["success"] == c["success"]
+        )
+        assert a["belt_speed"] == b["belt_speed"] == c["belt_speed"]
+
+
+def test_the_command_line_runs_the_episodes_side_by_side_unless_num_envs_is_1(reproduced, tmp_path):
+    runs = []
+    for n in ([], ["--num-envs", "1"]):
+        argv = _args(reproduced[0], "--episodes", "2", "--seed", "600", "--video", "none", *n)
+        runs.append(sim.main(argv + ["--out", str(tmp_path / str(len(runs)))]))
+    assert [out["num_envs"] for out in runs] == [2, 1]
+    batched, sequential = (out["episodes"]["phaseplan"] for out in runs)
+    assert [r["seed"] for r in batched] == [r["seed"] for r in sequential] == [600, 601]
+
+
+def test_the_diagnosis_records_each_commitment_and_probes_the_encoder(reproduced, tmp_path):
+    """diagnose.py on the tiny runs: per run the closed loop and its recoloured twin on the same seeds,
+    each episode's commitment read from the world's trace, and the probes of E scored on held-out seeds."""
+    import diagnose
+
+    argv = ["--runs", str(reproduced[0].parent), "--preset", "tiny", "--policy", "phaseplan", "--policy-seed", "0"]
+    argv += ["--episodes", "4", "--seed", "900", "--recolour", "blue"]
+    report = diagnose.main([*argv, "--out", str(tmp_path / "d.json")])
+    assert json.loads((tmp_path / "d.json").read_text()) == json.loads(json.dumps(report))
+    run = report["runs"]["phaseplan/seed0"]
+    assert run["world"]["episodes"] == run["white_as_blue"]["episodes"] == 4
+    assert sum(run["world"]["failures"].values()) == 4
+    probe = report["probe"]
+    assert probe["frames_train"] > 0 and probe["frames_test"] > 0 and probe["features"] > 0
+    assert 0.5 <= probe["red_past_line_majority"] <= 1 and -1e9 < probe["red_belt_y_r2"] <= 1
+
+
+def test_a_commitment_is_read_at_the_frame_the_arm_left_home():
+    """diagnose.commitment on a hand-made trace: a distractor just past the line, the red one 0.2 m short."""
+    import diagnose
+
+    cfg = conveyor.WorldConfig()
+    y = cfg.actionable_y
+    packages = [np.array([[cfg.belt_x, y - 0.5], [cfg.belt_x, y + 0.2]])] * 3
+    packages.append(np.array([[cfg.belt_x, y - 0.2], [cfg.belt_x, y + 0.05]]))  # frame 3
+    trace = {"packages": packages, "tcp": [np.array([0.3, 0.0])] * 4, "plans": {3: 1}, "grasps": [(9, 1)]}
+    outcome = {"start_frame": 3, "start_delay_s": None, "belt_speed": 0.1}
+    c = diagnose.commitment(trace, outcome, cfg)
+    assert c["red_to_line_s"] == pytest.approx(2.0) and c["first_grasp"] == "distractor"
+    assert c["distractor_just_past_line"] and c["nearest_line"] == "distractor" and c["plan_at_start"] == "ACT"
+    assert diagnose.commitment(trace, dict(outcome, start_frame=None), cfg) is None

@@ -146,6 +146,17 @@ def test_healthz_metadata_and_replies_match_the_in_process_policy(server, local)
             np.testing.assert_array_equal(got["phase_plan"], got["phase_probs"].argmax(-1))
 
 
+def test_a_batch_of_observations_gets_the_replies_each_would_get_alone(local):
+    """infer_many (simulate's batched closed loop): observation b's noise from generator b; the same
+    answers as one at a time, up to the rounding of batched matrix products."""
+    obs = [observation(k) for k in range(3)]
+    together = local.infer_many(obs, [local.new_generator() for _ in obs])
+    for o, got in zip(obs, together):
+        want = local.infer(o, local.new_generator())
+        np.testing.assert_allclose(got["actions"], want["actions"], rtol=0, atol=1e-4)
+        np.testing.assert_allclose(got["phase_probs"], want["phase_probs"], rtol=0, atol=1e-5)
+
+
 class Recorded:
     """A policy that keeps every chunk and plan it hands to the world."""
 
@@ -336,9 +347,21 @@ def test_a_negative_noise_seed_is_refused_with_one_line(tmp_path):
 
 
 def test_simulate_cli_runs_closed_loop_through_the_server(server, runs, tmp_path):
-    """`simulate.py --policy ws://...`: the same outcomes as the in-process run, side by side."""
+    """`simulate.py --policy ws://...`: the same outcomes as the in-process run at --num-envs 1 (batch 1,
+    as the server answers), side by side."""
     local_run = str(runs / "phaseplan" / "seed0")
-    argv = ["--policy", f"{local_run},{server}", "--episodes", "2", "--seed", "700", "--video", "none"]
+    argv = [
+        "--policy",
+        f"{local_run},{server}",
+        "--episodes",
+        "2",
+        "--seed",
+        "700",
+        "--video",
+        "none",
+        "--num-envs",
+        "1",
+    ]
     out = simulate.main([*argv, "--out", str(tmp_path)])
     here, there = (out["episodes"][name] for name in (local_run, server))
     keys = ("success", "frames", "wrong_picks", "drops")

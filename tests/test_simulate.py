@@ -35,6 +35,32 @@ def test_image_size_is_configurable():
     assert w.reset(0)["head"].shape == (32, 32, 3)
 
 
+def test_worlds_sharing_one_renderer_draw_what_each_would_draw_with_its_own():
+    """simulate.make_worlds: one GL context for many worlds; a world holding another package (a weld in its
+    own model) in another episode renders the same pixels as a world of its own renderer."""
+    cfg = conveyor.WorldConfig()
+    first, second = sim.make_worlds(cfg, 2)
+    own = conveyor.ConveyorWorld(cfg)
+    assert second.renderer is first.renderer and own.renderer is not first.renderer
+    first.reset(3)
+    a, b = second.reset(4), own.reset(4)
+    for _ in range(5):
+        first.step(np.r_[conveyor.HOME_Q, 1.0])
+        a, b = second.step(np.r_[conveyor.HOME_Q + 0.2, 0.0]), own.step(np.r_[conveyor.HOME_Q + 0.2, 0.0])
+    assert np.array_equal(a["head"], b["head"]) and np.array_equal(a["wrist"], b["wrist"])
+    assert not np.array_equal(a["head"], first.observe()["head"])  # the scenes differ
+    with pytest.raises(conveyor.SimulationError, match="same WorldConfig"):
+        conveyor.ConveyorWorld(conveyor.WorldConfig(image_size=32), share_renderer=first)
+
+
+def test_the_worlds_get_a_process_per_core_unless_there_is_one_core_or_one_world(monkeypatch):
+    monkeypatch.setattr(sim.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    assert [sim.world_processes(n) for n in (1, 2, 50)] == [0, 2, 2]
+    assert sim.world_processes(50, 0) == 0 and sim.world_processes(3, 8) == 3
+    monkeypatch.setattr(sim.os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    assert sim.world_processes(50) == 0
+
+
 def _segmentation_boxes(world):
     """Pixel boxes of each package from MuJoCo's segmentation render of the head camera."""
     m = world.model
@@ -148,6 +174,24 @@ def test_a_negative_world_or_noise_seed_is_refused_with_one_line_before_anything
     assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-2000:]
     assert result.stderr.strip().splitlines()[-1] == f"error: {flag} must be >= 0, got -5"
     assert not out.exists()
+
+
+@pytest.mark.parametrize("value", ["0", "-3"])
+def test_num_envs_below_1_is_refused_with_one_line_before_anything_is_written(tmp_path, value):
+    out = tmp_path / "sim"
+    argv = ["simulate.py", "--policy", "expert", "--episodes", "1", "--num-envs", value, "--out", str(out)]
+    result = subprocess.run([sys.executable, *argv], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    assert result.stderr.strip().splitlines()[-1] == f"error: --num-envs must be >= 1, got {value}"
+    assert not out.exists()
+
+
+def test_the_expert_runs_one_world_and_the_default_num_envs_is_bounded(tmp_path):
+    out = sim.main(["--policy", "expert", "--episodes", "2", "--seed", "5", "--video", "none", "--out", str(tmp_path)])
+    assert out["num_envs"] == 1 and [r["seed"] for r in out["episodes"]["expert"]] == [5, 6]
+    assert sim.parse_config([]).num_envs is None and sim.MAX_ENVS >= 1
+    with pytest.raises(conveyor.SimulationError, match="--world-processes must be >= 0, got -1"):
+        sim.parse_config(["--world-processes", "-1"])
 
 
 class _ReplayPolicy:

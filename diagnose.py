@@ -1,0 +1,262 @@
+"""Closed-loop failure diagnosis: what the scene held when a learned policy committed to a package.
+
+For every closed-loop episode of the given runs this records, at the frame the arm first leaves home
+(the commitment), each package's colour and belt position, which package was nearest the actionable
+line and nearest the hand, how long until the red package reached the line, which package the hand
+grasped first, and the plan the policy had predicted for that frame. Then two direct questions:
+
+  * probe: can a linear read-out (ridge) of the frozen encoder's tokens X_t, on the frames the policy
+    saw, tell the red package's place along the belt and whether it has crossed the actionable line
+    (the cue to leave home), as well as it tells the white packages'?
+  * recolour: the same worlds with the white packages in another colour (blue: in no dataset; green: a
+    target of the pretraining mixture): does the policy still grasp a distractor?
+
+Usage:
+    python diagnose.py --policy phaseplan,original --policy-seed 0,1,2 --episodes 50 --seed 200000
+"""
+
+import json
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import conveyor
+import flags
+import serve
+import simulate
+import trainer
+from conveyor import ConveyorWorld, WorldConfig
+from flags import opt
+
+
+@dataclass
+class DiagnoseConfig:
+    """diagnose.py's flags."""
+
+    runs: str = opt("runs", "root of the run folders")
+    preset: str = opt("default", "preset folder under --runs")
+    policy: str = opt("phaseplan,original", "comma-separated stage-2 methods")
+    policy_seed: str = opt("0,1,2", "comma-separated training seeds")
+    episodes: int = opt(50, "episodes per run")
+    seed: int = opt(200_000, "episode i uses world seed seed + i (simulate.py's selection seeds by default)")
+    recolour: str = opt("blue,green", "comma-separated: the white packages' colour in each recoloured twin world")
+    out: str = opt("", "where the report is written (default: <runs>/<preset>/diagnose.json)")
+
+
+FLAG_RULES = {
+    "episodes": (lambda v: v >= 2, ">= 2 (the probes train on even seeds, score on odd)"),
+    "seed": serve.SEED_RULE,
+    "recolour": (
+        lambda v: all(k in conveyor.COLORS and k not in ("white", "red") for k in v.split(",") if k),
+        f"comma-separated colours of {sorted(set(conveyor.COLORS) - {'white', 'red'})}",
+    ),
+}
+
+
+class TracedWorld(ConveyorWorld):
+    """A ConveyorWorld that keeps, per episode (in traces[seed]), every package's (x, y) and the TCP at each
+    observed frame, the grasps, and the plan the policy predicted for each frame (PlanRecorder)."""
+
+    def __init__(self, cfg: WorldConfig, traces: dict, share_renderer=None):
+        super().__init__(cfg, share_renderer=share_renderer)
+        self.traces = traces
+
+    def reset(self, seed: int) -> dict:
+        self.trace = self.traces[seed] = {"packages": [], "tcp": [], "plans": {}, "grasps": [], "probe": []}
+        return super().reset(seed)
+
+    def observe(self) -> dict:
+        tr = self.trace
+        tr["packages"].append(np.array([self.package_pos(k)[:2] for k in range(self.n_packages)]))  # (n, 2)
+        tr["tcp"].append(self.tcp()[0][:2])
+        tr["grasps"] = list(self.events["grasps"])
+        return super().observe() | {"trace": tr, "frame": self.frame}
+
+
+class PlanRecorder:
+    """A TrainedPolicy that writes each chunk's plan into the trace of the observation it answers, and
+    with `probe`, E's flattened tokens X_t (N * D,) of the observation."""
+
+    def __init__(self, policy, probe: bool):
+        self.policy, self.probe = policy, probe
+        self.name, self.H, self.metadata = policy.name, policy.H, policy.metadata
+
+    def new_generator(self):
+        return self.policy.new_generator()
+
+    def predict_many(self, observations, generators):
+        replies = self.policy.predict_many(observations, generators)
+        if self.probe:
+            served = self.policy.served
+            with torch.inference_mode():
+                X_t, _ = served.model.encoder(served.batch([serve.to_request(o) for o in observations]))
+            for obs, x in zip(observations, X_t.flatten(1).float().cpu().numpy()):
+                obs["trace"]["probe"].append((obs["frame"], x))
+        for obs, (_, plan) in zip(observations, replies):
+            for h, z in enumerate([] if plan is None else plan):
+                obs["trace"]["plans"][obs["frame"] + h] = int(z)
+        return replies
+
+
+def commitment(trace: dict, outcome: dict, cfg: WorldConfig) -> dict | None:
+    """The scene at the frame the arm first left home (None: it never left)."""
+    s, speed = outcome["start_frame"], outcome["belt_speed"]
+    if s is None:
+        return None
+    pos = trace["packages"][s]  # (n, 2) x, y
+    kind = lambda k: "red" if k == 0 else "distractor"  # noqa: E731
+    to_line = cfg.actionable_y - pos[:, 1]  # metres still to go to the line; negative: past it
+    on_belt = np.abs(pos[:, 0] - cfg.belt_x) < cfg.belt_half_width
+    hand = np.linalg.norm(pos - trace["tcp"][s], axis=1)
+    first = trace["grasps"][0][1] if trace["grasps"] else None
+    past = [k for k in range(len(pos)) if on_belt[k] and -0.15 < to_line[k] <= 0.0]  # within 0.15 m past the line
+    return {
+        "start_frame": s,
+        "start_delay_s": outcome["start_delay_s"],
+        "red_to_line_s": float(to_line[0] / speed),  # > 0: the red package had not reached the line
+        "nearest_line": kind(int(np.argmin(np.where(on_belt, np.abs(to_line), np.inf)))),
+        "nearest_hand": kind(int(np.argmin(hand))),
+        "distractor_just_past_line": any(k != 0 for k in past),
+        "first_grasp": None if first is None else kind(first),
+        "first_grasp_to_line_s": None if first is None else float(to_line[first] / speed),
+        "plan_at_start": conveyor.PHASES[trace["plans"][s]] if s in trace["plans"] else None,
+    }
+
+
+def closed_loop(folder: Path, cfg: WorldConfig, seeds: list, probe: bool = False) -> tuple[list, dict]:
+    """Every seed's episode, simulate.py's closed loop on TracedWorlds side by side: (results, traces)."""
+    policy, traces = PlanRecorder(simulate.TrainedPolicy(folder, cfg), probe), {}
+    worlds = [TracedWorld(cfg, traces)]
+    worlds += [TracedWorld(cfg, traces, worlds[0]) for _ in range(min(len(seeds), simulate.MAX_ENVS) - 1)]
+    ensemble = (simulate.ENSEMBLE, simulate.ENSEMBLE_TAU)
+    groups = [simulate.LocalWorlds(worlds)]  # in this process: the traces stay here
+    results = simulate.run_policy_episodes(groups, policy, seeds, simulate.EXECUTE_STEPS, None, *ensemble)
+    for r in results:
+        r["commit"] = commitment(traces[r["seed"]], r, cfg)
+        del r["closings"]
+    return results, traces
+
+
+def _share(rows, test):
+    return None if not rows else round(sum(bool(test(c)) for c in rows) / len(rows), 3)
+
+
+def describe(rows: list[dict]) -> dict:
+    """What the commitments of `rows` looked like: shares and medians."""
+    delays = [c["start_delay_s"] for c in rows if c["start_delay_s"] is not None]
+    return {
+        "n": len(rows),
+        "left_before_red_reached_line": _share(rows, lambda c: c["red_to_line_s"] > 0),
+        "distractor_within_0.15m_past_line": _share(rows, lambda c: c["distractor_just_past_line"]),
+        "nearest_line_is_distractor": _share(rows, lambda c: c["nearest_line"] == "distractor"),
+        "nearest_hand_is_distractor": _share(rows, lambda c: c["nearest_hand"] == "distractor"),
+        "first_grasp_is_distractor": _share(rows, lambda c: c["first_grasp"] == "distractor"),
+        "plan_said_ACT_at_start": _share(rows, lambda c: c["plan_at_start"] == "ACT"),
+        "red_to_line_s_median": None if not rows else round(float(np.median([c["red_to_line_s"] for c in rows])), 2),
+        "start_delay_s_median": None if not delays else round(float(np.median(delays)), 2),
+    }
+
+
+def tally(results: list[dict]) -> dict:
+    """Failures, and the commitments of the wrong-package episodes beside those of the successes."""
+    failures = {}
+    for r in results:
+        failures[r["failure"]] = failures.get(r["failure"], 0) + 1
+    pick = lambda test: [r["commit"] for r in results if test(r) and r["commit"] is not None]  # noqa: E731
+    return {
+        "episodes": len(results),
+        "successes": sum(r["success"] for r in results),
+        "failures": failures,
+        "wrong_package": describe(pick(lambda r: r["failure"] == "wrong package")),
+        "success": describe(pick(lambda r: r["success"])),
+    }
+
+
+# ------------------------------------------------------------------------------------------ probes of E
+def ridge(X_train, y_train, X_test, lam: float) -> np.ndarray:
+    """Ridge regression on standardized features (bias unpenalized): predictions for X_test."""
+    mu, sd = X_train.mean(0), X_train.std(0) + 1e-6
+    A, B = (X_train - mu) / sd, (X_test - mu) / sd
+    w = np.linalg.solve(A.T @ A + lam * np.eye(A.shape[1]), A.T @ (y_train - y_train.mean()))
+    return B @ w + y_train.mean()
+
+
+def probe(traces: dict, cfg: WorldConfig) -> dict:
+    """Linear read-outs from X_t on the frames the policy saw (even seeds train, odd seeds score; the ridge
+    weight chosen on a held-out quarter of the training episodes): R^2 of a package's belt position for the
+    red package and for the white package nearest the line, and accuracy of "past the line" for each
+    (the share of the commonest answer beside it)."""
+    rows = []  # (seed, features, red y, white y, red past, white past)
+    for seed, tr in traces.items():
+        for frame, x in tr["probe"]:
+            pos = tr["packages"][frame]
+            white = 1 + int(np.argmin(np.abs(cfg.actionable_y - pos[1:, 1])))  # the white package nearest the line
+            rows.append((seed, x, pos[0, 1], pos[white, 1]))
+    seeds = np.array([r[0] for r in rows])
+    X = np.stack([r[1] for r in rows]).astype(np.float64)
+    targets = {"red": np.array([r[2] for r in rows]), "white": np.array([r[3] for r in rows])}
+    train, test = seeds % 2 == 0, seeds % 2 == 1
+    fit, held = train & (seeds % 8 != 6), train & (seeds % 8 == 6)
+    out = {"frames_train": int(train.sum()), "frames_test": int(test.sum()), "features": int(X.shape[1])}
+    for name, y in targets.items():
+        past = (y >= cfg.actionable_y).astype(np.float64)
+        for what, t in (("belt_y_r2", y), ("past_line_accuracy", past)):
+            lams = [10.0**k for k in range(-1, 5)]
+            errs = [np.mean((ridge(X[fit], t[fit], X[held], lam) - t[held]) ** 2) for lam in lams]
+            lam = lams[int(np.argmin(errs))]
+            pred = ridge(X[train], t[train], X[test], lam)
+            if what == "belt_y_r2":
+                score = 1 - np.mean((pred - t[test]) ** 2) / np.var(t[test])
+            else:
+                score = np.mean((pred > 0.5) == (t[test] > 0.5))
+                out[f"{name}_past_line_majority"] = round(float(max(t[test].mean(), 1 - t[test].mean())), 3)
+            out[f"{name}_{what}"] = round(float(score), 3)
+    return out
+
+
+def main(argv=None) -> dict:
+    c = flags.parse_config(DiagnoseConfig, None, argv, __doc__)
+    flags.check(c, FLAG_RULES)
+    methods = [m for m in c.policy.split(",") if m]
+    try:
+        training_seeds = [int(k) for k in c.policy_seed.split(",") if k]
+    except ValueError:
+        raise flags.FlagError(f"--policy-seed must be comma-separated integers, got {c.policy_seed!r}") from None
+    root = Path(c.runs) / c.preset
+    folders = {(m, k): serve.run_folder(m, Path(c.runs), c.preset, k) for m in methods for k in training_seeds}
+    for folder in folders.values():  # every run exists before anything runs
+        trainer.load_run(folder, "cpu")
+    out_path = Path(c.out) if c.out else root / "diagnose.json"
+    cfg = WorldConfig()
+    recolours = [k for k in c.recolour.split(",") if k]
+    seeds = [c.seed + i for i in range(c.episodes)]
+    report = {"seeds": [seeds[0], seeds[-1]], "recolour": c.recolour, "runs": {}}
+    all_results = {m: [] for m in methods}
+    for (m, k), folder in folders.items():
+        results, traces = closed_loop(folder, cfg, seeds, probe=(m, k) == next(iter(folders)))
+        if traces[seeds[0]]["probe"]:
+            report["probe"] = {"run": str(folder), **probe(traces, cfg)}
+            print(f"probe of E on {folder}: {report['probe']}", flush=True)
+        all_results[m] += results
+        episodes = [{"seed": r["seed"], "failure": r["failure"], **(r["commit"] or {})} for r in results]
+        report["runs"][f"{m}/seed{k}"] = {"world": tally(results), "episodes": episodes}
+        for colour in recolours:  # the same worlds, the distractors in another colour
+            twin = replace(cfg, colors=("red",) + (colour,) * (len(cfg.colors) - 1))
+            report["runs"][f"{m}/seed{k}"][f"white_as_{colour}"] = tally(closed_loop(folder, twin, seeds)[0])
+        print(f"{m} seed {k}: {json.dumps(report['runs'][f'{m}/seed{k}'])}", flush=True)
+    report["pooled"] = {m: tally(rs) for m, rs in all_results.items()}
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(report, indent=1))
+    print(f"wrote {out_path}")
+    return report
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (flags.FlagError, simulate.SimulationError, trainer.StageError, serve.ServeError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
