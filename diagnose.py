@@ -246,7 +246,8 @@ def main(argv=None) -> dict:
         for colour in recolours:  # the same worlds, the distractors in another colour
             twin = replace(cfg, colors=("red",) + (colour,) * (len(cfg.colors) - 1))
             report["runs"][f"{m}/seed{k}"][f"white_as_{colour}"] = tally(closed_loop(folder, twin, seeds)[0])
-        print(f"{m} seed {k}: {json.dumps(report['runs'][f'{m}/seed{k}'])}", flush=True)
+        tallies = {w: t for w, t in report["runs"][f"{m}/seed{k}"].items() if w != "episodes"}
+        print(f"{m} seed {k}: {json.dumps(tallies)}", flush=True)
     report["pooled"] = {m: tally(rs) for m, rs in all_results.items()}
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(report, indent=1))

@@ -2,6 +2,9 @@
 side by side, video, bad input. Uses the tiny runs reproduced once for the whole session."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import av
 import numpy as np
@@ -10,6 +13,8 @@ import torch
 
 import conveyor
 import simulate as sim
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _args(root, *extra):
@@ -175,3 +180,23 @@ def test_a_commitment_is_read_at_the_frame_the_arm_left_home():
     assert c["red_to_line_s"] == pytest.approx(2.0) and c["first_grasp"] == "distractor"
     assert c["distractor_just_past_line"] and c["nearest_line"] == "distractor" and c["plan_at_start"] == "ACT"
     assert diagnose.commitment(trace, dict(outcome, start_frame=None), cfg) is None
+
+
+@pytest.mark.parametrize(
+    "flag, value, message",
+    [
+        ("--recolour", "purple", "error: --recolour must be comma-separated colours of"),
+        ("--recolour", "blue,white", "error: --recolour must be comma-separated colours of"),
+        ("--policy-seed", "0,x", "error: --policy-seed must be comma-separated integers, got '0,x'"),
+        ("--episodes", "1", "error: --episodes must be >= 2"),
+        ("--runs", "/nonexistent/runs", "error: "),
+    ],
+)
+def test_a_bad_diagnosis_flag_or_a_missing_run_is_one_line_and_writes_nothing(tmp_path, flag, value, message):
+    out = tmp_path / "d.json"
+    argv = [sys.executable, "diagnose.py", flag, value, "--out", str(out)]
+    result = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(message), lines
+    assert not out.exists()
