@@ -2,6 +2,7 @@
 side by side, video, bad input. Uses the tiny runs reproduced once for the whole session."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -186,10 +187,7 @@ def test_a_commitment_is_read_at_the_frame_the_arm_left_home():
     "flag, value, message",
     [
         ("--recolour", "purple", "error: --recolour must be comma-separated colours of"),
-        ("--recolour", "blue,white", "error: --recolour must be comma-separated colours of"),
-        ("--policy-seed", "0,x", "error: --policy-seed must be comma-separated integers, got '0,x'"),
-        ("--episodes", "1", "error: --episodes must be >= 2"),
-        ("--runs", "/nonexistent/runs", "error: "),
+        ("--runs", "/nonexistent/runs", "error: no finished run in /nonexistent/runs/default/actions/phaseplan/seed0"),
     ],
 )
 def test_a_bad_diagnosis_flag_or_a_missing_run_is_one_line_and_writes_nothing(tmp_path, flag, value, message):
@@ -200,3 +198,19 @@ def test_a_bad_diagnosis_flag_or_a_missing_run_is_one_line_and_writes_nothing(tm
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(message), lines
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "flag, value, message",
+    [
+        ("--recolour", "blue,white", "--recolour must be comma-separated colours of"),
+        ("--policy-seed", "0,x", "--policy-seed must be comma-separated integers, got '0,x'"),
+        ("--episodes", "1", "--episodes must be >= 2"),
+    ],
+)
+def test_every_diagnosis_flag_is_checked_before_anything_runs(flag, value, message):
+    import diagnose
+    import flags
+
+    with pytest.raises(flags.FlagError, match=re.escape(message)):
+        diagnose.main([flag, value, "--runs", "/nonexistent/runs"])
