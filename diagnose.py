@@ -65,14 +65,15 @@ class TracedWorld(ConveyorWorld):
         self.traces = traces
 
     def reset(self, seed: int) -> dict:
-        self.trace = self.traces[seed] = {"packages": [], "tcp": [], "plans": {}, "grasps": [], "probe": []}
-        return super().reset(seed)
+        self.trace = self.traces[seed] = {"packages": [], "tcp": [], "plans": {}, "probe": []}
+        obs = super().reset(seed)
+        self.trace["grasps"] = self.events["grasps"]  # the episode's own list: (frame, package) per grasp
+        return obs
 
     def observe(self) -> dict:
         tr = self.trace
         tr["packages"].append(np.array([self.package_pos(k)[:2] for k in range(self.n_packages)]))  # (n, 2)
         tr["tcp"].append(self.tcp()[0][:2])
-        tr["grasps"] = list(self.events["grasps"])
         return super().observe() | {"trace": tr, "frame": self.frame}
 
 
@@ -176,20 +177,21 @@ def tally(results: list[dict]) -> dict:
 
 
 # ------------------------------------------------------------------------------------------ probes of E
-def ridge(X_train, y_train, X_test, lam: float) -> np.ndarray:
-    """Ridge regression on standardized features (bias unpenalized): predictions for X_test."""
-    mu, sd = X_train.mean(0), X_train.std(0) + 1e-6
+def ridge(X_train, Y_train, X_test, lams: list) -> list:
+    """Ridge regression on standardized features (bias unpenalized), every column of Y_train (n, k) at once:
+    per weight of `lams`, the predictions for X_test (m, k). The Gram matrix is formed once."""
+    mu, sd, y0 = X_train.mean(0), X_train.std(0) + 1e-6, Y_train.mean(0)
     A, B = (X_train - mu) / sd, (X_test - mu) / sd
-    w = np.linalg.solve(A.T @ A + lam * np.eye(A.shape[1]), A.T @ (y_train - y_train.mean()))
-    return B @ w + y_train.mean()
+    G, R = A.T @ A, A.T @ (Y_train - y0)  # (F, F), (F, k)
+    return [B @ np.linalg.solve(G + lam * np.eye(len(G)), R) + y0 for lam in lams]
 
 
 def probe(traces: dict, cfg: WorldConfig) -> dict:
     """Linear read-outs from X_t on the frames the policy saw (even seeds train, odd seeds score; the ridge
-    weight chosen on a held-out quarter of the training episodes): R^2 of a package's belt position for the
-    red package and for the white package nearest the line, and accuracy of "past the line" for each
-    (the share of the commonest answer beside it)."""
-    rows = []  # (seed, features, red y, white y, red past, white past)
+    weight chosen per read-out on a held-out quarter of the training episodes): R^2 of a package's belt
+    position for the red package and for the white package nearest the line, and accuracy of "past the
+    line" for each (the share of the commonest answer beside it)."""
+    rows = []  # (seed, features, red y, white y)
     for seed, tr in traces.items():
         for frame, x in tr["probe"]:
             pos = tr["packages"][frame]
@@ -197,23 +199,24 @@ def probe(traces: dict, cfg: WorldConfig) -> dict:
             rows.append((seed, x, pos[0, 1], pos[white, 1]))
     seeds = np.array([r[0] for r in rows])
     X = np.stack([r[1] for r in rows]).astype(np.float64)
-    targets = {"red": np.array([r[2] for r in rows]), "white": np.array([r[3] for r in rows])}
+    y = {"red": np.array([r[2] for r in rows]), "white": np.array([r[3] for r in rows])}
+    columns = [(n, w) for n in y for w in ("belt_y_r2", "past_line_accuracy")]  # the read-outs, in T's order
+    T = np.stack([y[n] if w == "belt_y_r2" else (y[n] >= cfg.actionable_y).astype(np.float64) for n, w in columns], 1)
     train, test = seeds % 2 == 0, seeds % 2 == 1
     fit, held = train & (seeds % 8 != 6), train & (seeds % 8 == 6)
+    lams = [10.0**k for k in range(-1, 5)]
+    errs = np.array([((P - T[held]) ** 2).mean(0) for P in ridge(X[fit], T[fit], X[held], lams)])  # (lams, k)
+    best = sorted({lams[i] for i in errs.argmin(0)})
+    preds = dict(zip(best, ridge(X[train], T[train], X[test], best)))
     out = {"frames_train": int(train.sum()), "frames_test": int(test.sum()), "features": int(X.shape[1])}
-    for name, y in targets.items():
-        past = (y >= cfg.actionable_y).astype(np.float64)
-        for what, t in (("belt_y_r2", y), ("past_line_accuracy", past)):
-            lams = [10.0**k for k in range(-1, 5)]
-            errs = [np.mean((ridge(X[fit], t[fit], X[held], lam) - t[held]) ** 2) for lam in lams]
-            lam = lams[int(np.argmin(errs))]
-            pred = ridge(X[train], t[train], X[test], lam)
-            if what == "belt_y_r2":
-                score = 1 - np.mean((pred - t[test]) ** 2) / np.var(t[test])
-            else:
-                score = np.mean((pred > 0.5) == (t[test] > 0.5))
-                out[f"{name}_past_line_majority"] = round(float(max(t[test].mean(), 1 - t[test].mean())), 3)
-            out[f"{name}_{what}"] = round(float(score), 3)
+    for j, (name, what) in enumerate(columns):
+        pred, t = preds[lams[errs[:, j].argmin()]][:, j], T[test, j]
+        if what == "belt_y_r2":
+            score = 1 - np.mean((pred - t) ** 2) / np.var(t)
+        else:
+            score = np.mean((pred > 0.5) == (t > 0.5))
+            out[f"{name}_past_line_majority"] = round(float(max(t.mean(), 1 - t.mean())), 3)
+        out[f"{name}_{what}"] = round(float(score), 3)
     return out
 
 
