@@ -493,20 +493,26 @@ class PhasePlanModel(nn.Module):
         planner = self.planner if self.planner is not None else self.hist_planner
         return None if planner is None else planner(X_t, X_mask)
 
-    def plan_modulation(self, batch, X_t, X_mask, plan=None):
-        """Eq. (5)-(6): (gamma, beta) (B, n, expert_layers, D) or (None, None); plan: (Q, logits) if computed."""
+    def plan_modulation(self, batch, X_t, X_mask, plan=None, p=None):
+        """Eq. (5)-(6): (gamma, beta) (B, n, expert_layers, D) or (None, None); plan: (Q, logits) if computed;
+        p: (B, H, K) another plan in place of the method's plan_input (diagnose_plan.py), or None."""
         if self.plan_cond is None:
             return None, None
         Q, logits = self.plan(X_t, X_mask) if plan is None else plan  # Eq. (3)  (B, H, D), (B, H, K)
-        p = plan_input(self.method.plan_input, Q, logits, batch)  # p = softmax(W_z Q + b_z)  (B, H, K)
+        if p is None:
+            p = plan_input(self.method.plan_input, Q, logits, batch)  # p = softmax(W_z Q + b_z)  (B, H, K)
         return self.plan_cond(Q, p)  # Eq. (5)-(6)
 
     # -- inference, Eq. (8)
     @torch.no_grad()
-    def sample_actions(self, batch, noise=None, cached=True, generator=None, with_plan=False, noise_scale=1.0):
+    def sample_actions(
+        self, batch, noise=None, cached=True, generator=None, with_plan=False, noise_scale=1.0, plan_p=None
+    ):
         """Eq. (8): o_t -> (Q_{t,1:H}, p_{t,1:H}) -> A_t (B, H, d_a), Euler steps from eps ~ N(0, I) (or `noise`)
         times noise_scale (1: the paper's sampler, 0: deterministic). cached: X_t, the prefix keys/values and
-        (gamma, beta) once per chunk, else every step. with_plan: also p (B, n, K) from the same pass, or None."""
+        (gamma, beta) once per chunk, else every step. with_plan: also p (B, n, K) from the same pass, or None.
+        plan_p: (B, H, K) a plan that conditions the expert in place of its own (cached path; diagnostics)."""
+        assert plan_p is None or cached, "plan_p conditions the cached path only"
         s = batch["state"]  # (B, d_s)
         if noise is None:
             noise = torch.randn((len(s), self.cfg.H, self.cfg.d_a), generator=generator, device=s.device, dtype=s.dtype)
@@ -518,7 +524,7 @@ class PhasePlanModel(nn.Module):
             p = plan[1].softmax(-1) if plan is not None else None
         if cached:
             kv = self.expert.prefix_kv(X_t)  # once per chunk
-            gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan)  # once per chunk
+            gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan, plan_p)  # once per chunk
             steps = iter(self.time_modulations(eps))  # once per batch size: euler_sample's taus are fixed
             velocity = lambda x, tau: self.expert(x, tau, kv, X_mask, gamma, beta, next(steps))[0]  # noqa: E731
         else:

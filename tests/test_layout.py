@@ -26,6 +26,7 @@ PIPELINE = [
     "train_actions",
     "evaluate",
     "reproduce",
+    "diagnose_plan",
     "serve",
     "simulate",
     "diagnose",

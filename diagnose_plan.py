@@ -1,0 +1,538 @@
+"""Why the ordered plan changes the actions so little here: six diagnostics of Table 1's runs (paper
+Sec. 3.2's metrics and baselines, Sec. 4.1's result, Sec. 4.3's oracle phases).
+
+Usage:
+    python diagnose_plan.py [--preset tiny|default|paper] [--runs runs] [--seeds 3] [--shifts 1,2,4]
+
+Reads the finished runs evaluate.py scores (planner, actions/{original,phaseplan,oracle}/seed<k>, their
+predictions.npz) and the same full validation windows and flow-noise draws as Table 1; trains nothing
+but linear probes. Writes <root>/diagnose_plan.json and diagnose_plan.md:
+
+  probe      Is the plan already in what the expert reads? A multinomial logistic read-out of the H
+             future phases z_{t+1..t+H} from E's prefix tokens X_t, and from Original's final
+             action-expert tokens x (the last Euler step), fit on the training windows (its L2 weight
+             chosen on the last training episodes), scored on the validation windows, beside the planner.
+  overtrust  The planner's accuracy on the training windows stage 2 learns from, and on validation.
+  split      PhasePlan - Original and Oracle - Original per window, by how right the plan was (every
+             position / the transition types / wrong) and by single- or cross-phase window.
+  shifted    A degraded oracle: the Oracle's expert on the true future phases with every boundary moved
+             by s = +-k steps (the sign drawn per window), k in --shifts; then on the planner's plan.
+  swapped    The Oracle's expert (trained on the true phases) on the planner's plan, argmax and soft;
+             PhasePlan's expert (trained on the planner's plan) on the true phases.
+  timing     How much of the WAIT -> ACT boundary the scene fixes: the operator's delay from the red
+             package's cue (it reaches the actionable line, conveyor.ConveyorWorld) to the labelled
+             boundary varies per episode; the best guess given the cue and "not started yet" (the
+             median of the training episodes' delays past that point) sets a floor on any planner's
+             timing error, compared with the planner's own on the same windows.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+import conveyor
+import data
+import evaluate
+import metrics
+import phaseplan as pp
+import trainer
+from evaluate import md_table
+from flags import check, opt
+from trainer import StageError, run_root
+
+# ---- Configuration ----------------------------------------------------------------------------
+
+
+@dataclass
+class DiagnosePlanConfig(evaluate.EvalConfig):
+    """evaluate.py's fields (runs, windows, noise draws) and the diagnostics' own."""
+
+    shifts: str = opt("1,2,4", "boundary shifts k (steps) of the degraded oracle, comma-separated")
+    shift_seed: int = opt(0, "seed of the per-window sign of each shift")
+    probe_iters: int = opt(100, "L-BFGS iterations of each logistic probe fit")
+    probe_l2: str = opt("1e-4,1e-3,1e-2", "L2 weights a probe chooses from on the last training episodes")
+    probe_holdout: int = opt(10, "training episodes held out to choose the probe's L2 weight")
+
+
+PRESETS = {"tiny": dict(batch_size=128, probe_iters=10, probe_holdout=1), "default": dict(), "paper": dict()}
+
+RULES = {
+    "shifts": (lambda v: all(k.isdigit() and int(k) >= 1 for k in v.split(",")), "comma-separated steps >= 1"),
+    "probe_l2": (lambda v: all(_positive(x) for x in v.split(",")), "comma-separated numbers > 0"),
+    "probe_iters": trainer.POSITIVE,
+    "probe_holdout": trainer.POSITIVE,
+    "shift_seed": trainer.NATURAL,
+}
+# the methods every diagnostic compares: the reference, the paper's method, the one reading the true phases
+ORIGINAL, PROPOSED = evaluate.TABLE1_REFERENCES[0], pp.PROPOSED
+ORACLE = next(m.name for m in pp.METHOD_TABLE if m.needs_ground_truth)
+RUNS = (ORIGINAL, PROPOSED, ORACLE)
+
+
+def _positive(x):
+    try:
+        return float(x) > 0
+    except ValueError:
+        return False
+
+
+def parse_config(argv=None) -> DiagnosePlanConfig:
+    cfg = trainer.parse_config(DiagnosePlanConfig, PRESETS, argv, __doc__.split("\n\n")[0])
+    check(cfg, evaluate.EVAL_RULES | RULES)
+    return cfg
+
+
+# ---- Shared pieces: windows, per-window errors, inference with a given plan ---------------------
+
+
+def window_errors(actions, target, hand) -> np.ndarray:
+    """Joint MAE of each window (N,) from chunks (..., N, H, d_a) in radians (full windows: every position)."""
+    J = metrics.joint_dims(target.shape[-1], hand)
+    return np.abs(actions[..., J] - target[..., J]).mean((-1, -2))
+
+
+def transition_list(z_n) -> list:
+    """The ordered (from, to, boundary) list of one window's labels (metrics.transitions, all valid)."""
+    return metrics.transitions(z_n, np.ones(len(z_n), bool))
+
+
+def plan_category(z, z_hat) -> np.ndarray:
+    """Per window: "exact" (every position), "types" (the transition types, not every position), "wrong"."""
+    out = []
+    for a, b in zip(z, z_hat):
+        ta, tb = transition_list(a), transition_list(b)
+        same_types = [x[:2] for x in ta] == [x[:2] for x in tb]
+        out.append("exact" if (a == b).all() else "types" if same_types else "wrong")
+    return np.array(out)
+
+
+@torch.no_grad()
+def chunks_with_plan(model, ds, cfg, device, noises, D, plan=None) -> np.ndarray:
+    """(draws, N, H, d_a) radians: the model's chunks on every noise draw, its expert conditioned on
+    `plan` (N, H, K) in place of its own (phaseplan.PhasePlanModel.sample_actions' plan_p), or its own."""
+    out = []
+    for eps_all in noises.values():
+        A = []
+        for n0, batch in evaluate.batches(ds, cfg.batch_size):
+            batch = trainer.to_device(batch, device)
+            B = len(batch["state"])
+            p = None if plan is None else torch.as_tensor(plan[n0 : n0 + B], dtype=torch.float32, device=device)
+            A.append(model.sample_actions(batch, noise=eps_all[n0 : n0 + B].to(device), plan_p=p).cpu())
+        out.append(D.normalizer.unnormalize(torch.cat(A).double().numpy(), "action"))
+    return np.stack(out)
+
+
+def shifted_phases(labels, episode, frame, H, shift) -> np.ndarray:
+    """(N, H) the true phases of each window (episode position, frame t) with every boundary moved by
+    shift[n] steps (> 0 later, < 0 earlier): position h reads the episode's label at t + h - shift[n],
+    held at the episode's ends, so boundaries beyond the window move in as well."""
+    rows = [np.clip(t + np.arange(H) - s, 0, len(labels[i]) - 1) for i, t, s in zip(episode, frame, shift)]
+    return np.stack([labels[i][r] for i, r in zip(episode, rows)])
+
+
+def one_hot(z, K) -> np.ndarray:
+    return np.eye(K, dtype=np.float32)[z]  # (N, H, K)
+
+
+def action_row(chunks, W, hand) -> dict:
+    """Overall and cross-phase joint MAE, mean and sample std over (run, draw) chunks (R, D, N, H, d_a)."""
+    cross = metrics.cross_phase(W["phase"], W["valid"])  # (N,)
+    e = window_errors(chunks, W["target"], hand)  # (R, D, N)
+    overall = e.mean(-1).ravel()
+    cp = e[..., cross].mean(-1).ravel()
+    return {
+        "joint_mae": list(metrics.mean_and_spread(overall)),
+        "cross_phase_joint_mae": list(metrics.mean_and_spread(cp)),
+    }
+
+
+# ---- 1. probe: the future phases read linearly from frozen features ----------------------------
+
+
+@torch.no_grad()
+def features(model, ds, cfg, device, what, noise=None) -> torch.Tensor:
+    """(N, F) frozen features of each window: "prefix" E's X_t (padding tokens zeroed), flattened;
+    "expert" the final action-expert tokens x (B, H, D) of the last Euler step, flattened."""
+    out, captured = [], {}
+    hook = model.expert.register_forward_hook(lambda m, i, o: captured.__setitem__("x", o[1]))
+    try:
+        for n0, batch in evaluate.batches(ds, cfg.batch_size):
+            batch = trainer.to_device(batch, device)
+            if what == "prefix":
+                X_t, X_mask = model.encoder(batch)  # (B, N, D), (B, N)
+                out.append((X_t * X_mask[..., None]).flatten(1).cpu())
+            else:
+                B = len(batch["state"])
+                model.sample_actions(batch, noise=noise[n0 : n0 + B].to(device))
+                out.append(captured["x"].flatten(1).cpu())  # the last call: the final Euler step's tokens
+    finally:
+        hook.remove()
+    return torch.cat(out)
+
+
+def fit_probe(X, z, l2, iters) -> tuple[torch.Tensor, torch.Tensor]:
+    """Multinomial logistic regression of z (N, H) on X (N, F), standardized: W (F, H*K), b; L-BFGS on
+    mean cross-entropy over the H positions + l2 * |W|^2."""
+    K, H = len(data.PHASES), z.shape[1]
+    W = torch.zeros(X.shape[1], H * K, requires_grad=True)
+    b = torch.zeros(H * K, requires_grad=True)
+    opt_ = torch.optim.LBFGS([W, b], max_iter=iters, line_search_fn="strong_wolfe", history_size=20)
+
+    def closure():
+        opt_.zero_grad()
+        logits = (X @ W + b).view(len(X), H, K)
+        loss = F.cross_entropy(logits.reshape(-1, K), z.reshape(-1)) + l2 * (W * W).sum()
+        loss.backward()
+        return loss
+
+    opt_.step(closure)
+    return W.detach(), b.detach()
+
+
+def probe(X_train, z_train, ep_train, X_val, cfg) -> tuple[np.ndarray, float]:
+    """The probe's p (N_val, H, K) on validation, its L2 weight chosen on the last --probe-holdout
+    training episodes (accuracy there), then refit on every training window."""
+    mu, sd = X_train.mean(0), X_train.std(0).clamp_min(1e-6)
+    Xs, Xv = (X_train - mu) / sd, (X_val - mu) / sd
+    held = torch.as_tensor(np.isin(ep_train, np.unique(ep_train)[-cfg.probe_holdout :]))
+    K, H = len(data.PHASES), z_train.shape[1]
+    scores = {}
+    for l2 in (float(x) for x in cfg.probe_l2.split(",")):
+        W, b = fit_probe(Xs[~held], z_train[~held], l2, cfg.probe_iters)
+        scores[l2] = float(((Xs[held] @ W + b).view(-1, H, K).argmax(-1) == z_train[held]).float().mean())
+    l2 = max(scores, key=scores.get)
+    W, b = fit_probe(Xs, z_train, l2, cfg.probe_iters)
+    return (Xv @ W + b).view(-1, H, K).softmax(-1).double().numpy(), l2
+
+
+def phase_row(z, p, valid) -> dict:
+    """Per-position accuracy, macro-F1 and transition type (cross-phase windows) of p on z."""
+    m = metrics.phase_metrics(z, p, valid, len(data.PHASES))
+    return {k: m[k] for k in ("accuracy", "macro_f1", "transition_type_accuracy")}
+
+
+# ---- 6. timing: the WAIT -> ACT boundary given the scene ------------------------------------------
+
+
+def cue_frames(D) -> dict:
+    """Episode position i -> (cue frame, labelled WAIT -> ACT boundary frame) from replaying each
+    episode's world seed with its operator (the cue is a fact of the world, not of the operator's log);
+    an episode whose replay does not match the recording's length is left out."""
+    meta = data.read_episode_meta(D.root)
+    worlds, out = {}, {}
+    for i, ep in enumerate(D.demos.episodes):
+        m = meta.get(ep.episode_index)
+        act = np.flatnonzero(D.demos.labels[i] == data.ACT)
+        if m is None or not len(act) or m.get("task", conveyor.TASK.name) != conveyor.TASK.name:
+            continue
+        size = ep.images[D.demos.image_keys[0]].shape[1]
+        world = worlds.get(size) or worlds.setdefault(size, conveyor.ConveyorWorld(conveyor.TASK.world_config(size)))
+        r = conveyor.run_expert_episode(world, int(m["seed"]), operator=m.get("operator", "human"))
+        if r["frames"] == len(ep) and r["cue_frame"] is not None:
+            out[i] = (int(r["cue_frame"]), int(act[0]))
+    return out
+
+
+def timing_floor(D, W, p) -> dict:
+    """The floor on the WAIT -> ACT timing error given the cue, against the planner's, on the cross-phase
+    validation windows whose true transitions are WAIT -> ACT (with the planner's types matching)."""
+    frames = cue_frames(D)
+    train = set(D.split["train"])
+    delays = np.array([b - c for i, (c, b) in frames.items() if i in train])  # the training episodes' delays
+    rows, z_hat = [], p.argmax(-1)
+    for n, (i, t) in enumerate(zip(W["episode"], W["frame"])):
+        tr = transition_list(W["phase"][n])
+        if [x[:2] for x in tr] != [(data.WAIT, data.ACT)] or int(i) not in frames:
+            continue
+        cue, b = frames[int(i)]
+        later = delays[delays >= t + 1 - cue]  # the delays still possible: the arm has not started by frame t
+        guess = cue + (np.median(later) if len(later) else delays.max())
+        floor = abs(guess - b)
+        pr = transition_list(z_hat[n])
+        planner = abs(pr[0][2] - tr[0][2]) if [x[:2] for x in pr] == [(data.WAIT, data.ACT)] else None
+        rows.append((floor, planner))
+    matched = [(f, e) for f, e in rows if e is not None]
+    fps = float(W["fps"])
+    return {
+        "episodes": len(frames),
+        "delay_frames": {
+            "median": float(np.median(delays)),
+            "std": float(delays.std(ddof=1)),
+            "min": int(delays.min()),
+            "max": int(delays.max()),
+        },
+        "fps": fps,
+        "windows": len(rows),
+        "floor_all": float(np.mean([f for f, _ in rows])) if rows else float("nan"),
+        "planner_type_accuracy": len(matched) / max(len(rows), 1),
+        "floor_matched": float(np.mean([f for f, _ in matched])) if matched else float("nan"),
+        "planner_matched": float(np.mean([e for _, e in matched])) if matched else float("nan"),
+    }
+
+
+# ---- The diagnostics ---------------------------------------------------------------------------
+
+
+def diagnose(cfg: DiagnosePlanConfig) -> dict:
+    root, d = run_root(cfg), trainer.setup_device(cfg.device)
+    D, mcfg = evaluate.load_runs(cfg, d)
+    seeds = range(cfg.seeds)
+    folders = {(m, s): root / "actions" / m / f"seed{s}" for m in RUNS for s in seeds}
+    missing = [f for f in [root / "planner", *folders.values()] if not trainer.is_finished(f)]
+    missing += [f for f in folders.values() if not evaluate.predictions_file(f).is_file()]
+    if missing:
+        raise StageError(f"{missing[0]} is not a finished, evaluated run: train it, then run evaluate.py")
+    ds = D.windows("val", mcfg, full_only=True)
+    W, noises = evaluate.window_arrays(cfg, D, ds, mcfg), evaluate.noise_tensors(cfg, len(ds), mcfg)
+    hand = int(W["hand"][0]) if len(W["hand"]) else None
+    K, z = len(data.PHASES), W["phase"]
+    P = {ms: dict(np.load(evaluate.predictions_file(f))) for ms, f in folders.items()}
+    for ms, x in P.items():
+        if len(x["frame"]) != len(ds) or (x["frame"] != W["frame"]).any() or len(x["actions"]) != cfg.noise_draws:
+            raise StageError(f"{folders[ms]}'s predictions.npz is of other windows or draws: run evaluate.py again")
+    planner = trainer.load_run(root / "planner", d.device, ("encoder", "planner")).model
+    p_val = evaluate.infer(planner, ds, cfg, d.device, phases=True)["p"]  # (N, H, K)
+    z_hat = p_val.argmax(-1)
+    res = {
+        "windows": len(ds),
+        "seeds": list(seeds),
+        "noise_draws": cfg.noise_draws,
+        "planner": phase_row(z, p_val, W["valid"]),
+    }
+    print(f"{len(ds)} validation windows; planner per position {res['planner']['accuracy']:.1%}", flush=True)
+
+    # 2. overtrust: the planner on the training windows stage 2 trains on
+    train_ds = D.windows("train", mcfg, full_only=True)
+    Wt = evaluate.window_arrays(cfg, D, train_ds, mcfg)
+    p_train = evaluate.infer(planner, train_ds, cfg, d.device, phases=True)["p"]
+    res["overtrust"] = {
+        "train": phase_row(Wt["phase"], p_train, Wt["valid"]),
+        "val": res["planner"],
+        "train_windows": len(train_ds),
+    }
+    print("overtrust:", json.dumps(res["overtrust"]), flush=True)
+
+    # 1. probe: from X_t (E, shared by every method) and from Original's final expert tokens
+    original = trainer.load_run(folders[ORIGINAL, 0], d.device).model
+    zt = torch.as_tensor(Wt["phase"])
+    train_noise = torch.randn(
+        (len(train_ds), mcfg.H, mcfg.d_a), generator=torch.Generator().manual_seed(cfg.noise_seed)
+    )
+    res["probe"] = {}
+    for what in ("prefix", "expert"):
+        Xtr = features(original, train_ds, cfg, d.device, what, train_noise)
+        Xv = features(original, ds, cfg, d.device, what, noises[cfg.noise_seed])
+        p_probe, l2 = probe(Xtr, zt, Wt["episode"], Xv, cfg)
+        res["probe"][what] = {**phase_row(z, p_probe, W["valid"]), "features": int(Xtr.shape[1]), "l2": l2}
+        print(f"probe {what}:", json.dumps(res["probe"][what]), flush=True)
+
+    # 3. split: the per-window gain by how right the plan was and by single / cross phase
+    e = {ms: window_errors(x["actions"], W["target"], hand) for ms, x in P.items()}  # (D, N)
+    gain = {m: np.mean([e[m, s] - e[ORIGINAL, s] for s in seeds], axis=(0, 1)) for m in (PROPOSED, ORACLE)}
+    base = np.mean([e[ORIGINAL, s] for s in seeds], axis=(0, 1))  # (N,)
+    cat, cross = plan_category(z, z_hat), metrics.cross_phase(z, W["valid"])
+    res["split"] = []
+    for part, keep in (("single-phase", ~cross), ("cross-phase", cross)):
+        for c in ("exact", "types", "wrong", "all"):
+            k = keep & ((cat == c) if c != "all" else True)
+            if k.any():
+                rel = {m: float(100 * gain[m][k].sum() / base[k].sum()) for m in gain}
+                res["split"].append({"windows": part, "plan": c, "n": int(k.sum()), **rel})
+    print("split:", json.dumps(res["split"]), flush=True)
+
+    # 4.-5. the experts on other plans: shifted true phases, the planner's plan, the true phases
+    rng = np.random.default_rng(cfg.shift_seed)
+    signs = rng.choice([-1, 1], len(ds))
+    plans = {"true": one_hot(z, K)}
+    shifted_acc = {}
+    for k in (int(x) for x in cfg.shifts.split(",")):
+        zs = shifted_phases(D.demos.labels, W["episode"], W["frame"], mcfg.H, signs * k)  # (N, H)
+        plans[f"shift{k}"] = one_hot(zs, K)
+        shifted_acc[f"shift{k}"] = float((zs == z).mean())
+    plans["planner_argmax"], plans["planner_soft"] = one_hot(z_hat, K), p_val.astype(np.float32)
+    experts = {ORACLE: ["true", *shifted_acc, "planner_argmax", "planner_soft"], PROPOSED: ["true"]}
+    res["experts"] = {}
+    for m, names in experts.items():
+        for name in names:
+            runs = []
+            for s in seeds:
+                model = trainer.load_run(folders[m, s], d.device).model
+                runs.append(chunks_with_plan(model, ds, cfg, d.device, noises, D, plans[name]))
+                if (m, name, s) == (ORACLE, "true", 0):  # the oracle's own plan: its predictions, to the bit
+                    res["oracle_true_matches_predictions"] = float(np.abs(runs[-1] - P[m, s]["actions"]).max())
+            acc = 1.0 if name == "true" else shifted_acc.get(name, float((z_hat == z).mean()))
+            res["experts"][f"{m}:{name}"] = {"plan_accuracy": acc, **action_row(np.stack(runs), W, hand)}
+            print(f"{m} expert on {name}:", json.dumps(res["experts"][f"{m}:{name}"]), flush=True)
+    for m in RUNS:  # the methods as trained and run, from their predictions
+        res["experts"][f"{m}:own"] = {**action_row(np.stack([P[m, s]["actions"] for s in seeds]), W, hand)}
+
+    # 6. timing: the floor the operator's delay after the cue sets on the WAIT -> ACT boundary
+    res["timing"] = timing_floor(D, W, p_val)
+    print("timing:", json.dumps(res["timing"]), flush=True)
+    return res
+
+
+# ---- Report ------------------------------------------------------------------------------------
+
+
+def pct(x):
+    return f"{100 * x:.1f}%"
+
+
+def report(res) -> str:
+    """The diagnostics' tables as Markdown."""
+    ref = res["experts"][f"{ORIGINAL}:own"]["joint_mae"][0]
+    ref_cp = res["experts"][f"{ORIGINAL}:own"]["cross_phase_joint_mae"][0]
+    rel = lambda r: f"{100 * (r['joint_mae'][0] / ref - 1):+.1f}%"  # noqa: E731
+    rel_cp = lambda r: f"{100 * (r['cross_phase_joint_mae'][0] / ref_cp - 1):+.1f}%"  # noqa: E731
+    out = ["### Is the plan already in what the expert reads? (probe)\n"]
+    rows = [
+        [
+            "the planner (stage 1, nonlinear)",
+            pct(res["planner"]["accuracy"]),
+            pct(res["planner"]["macro_f1"]),
+            pct(res["planner"]["transition_type_accuracy"]),
+        ]
+    ]
+    for what, title in (("prefix", "E's prefix tokens X_t"), ("expert", "Original's final action-expert tokens x")):
+        r = res["probe"][what]
+        rows.append(
+            [
+                f"linear probe of {title} ({r['features']} features, L2 {r['l2']:g})",
+                pct(r["accuracy"]),
+                pct(r["macro_f1"]),
+                pct(r["transition_type_accuracy"]),
+            ]
+        )
+    out.append(
+        md_table(["read-out of z_{t+1..t+H}", "per position", "macro-F1", "transition type (cross-phase)"], rows)
+    )
+    o = res["overtrust"]
+    out.append("\n### Does stage 2 see a better plan than it meets? (overtrust)\n")
+    out.append(
+        md_table(
+            ["planner on", "windows", "per position", "macro-F1", "transition type"],
+            [
+                [
+                    "training windows (stage 2's)",
+                    o["train_windows"],
+                    pct(o["train"]["accuracy"]),
+                    pct(o["train"]["macro_f1"]),
+                    pct(o["train"]["transition_type_accuracy"]),
+                ],
+                [
+                    "validation windows",
+                    res["windows"],
+                    pct(o["val"]["accuracy"]),
+                    pct(o["val"]["macro_f1"]),
+                    pct(o["val"]["transition_type_accuracy"]),
+                ],
+            ],
+        )
+    )
+    out.append("\n### Where does the gain sit? (split; joint MAE against Original's on the same windows)\n")
+    out.append(
+        md_table(
+            ["windows", "the planner's plan", "windows (n)", "PhasePlan - Original", "Oracle - Original"],
+            [
+                [
+                    r["windows"],
+                    {
+                        "exact": "every position right",
+                        "types": "transition types right, not every position",
+                        "wrong": "transition types wrong",
+                        "all": "all",
+                    }[r["plan"]],
+                    r["n"],
+                    f"{r[PROPOSED]:+.1f}%",
+                    f"{r[ORACLE]:+.1f}%",
+                ]
+                for r in res["split"]
+            ],
+        )
+    )
+    out.append("\n### How much is plan accuracy worth? Does the expert use a right plan? (shifted, swapped)\n")
+    names = {
+        "true": "the true future phases",
+        "planner_argmax": "the planner's plan (argmax, one-hot)",
+        "planner_soft": "the planner's plan (p, soft)",
+        "own": "its own (as in Table 1)",
+    }
+    rows = []
+    for key, r in res["experts"].items():
+        m, name = key.split(":")
+        label = names.get(name) or f"the true phases, every boundary moved ±{name[5:]} steps (sign per window)"
+        acc = pct(r["plan_accuracy"]) if "plan_accuracy" in r else "—"
+        rows.append(
+            [
+                evaluate.TITLE[m].split(" (")[0],
+                label,
+                acc,
+                evaluate.spread(r["joint_mae"]),
+                rel(r),
+                evaluate.spread(r["cross_phase_joint_mae"]),
+                rel_cp(r),
+            ]
+        )
+    out.append(
+        md_table(
+            [
+                "expert (trained as)",
+                "conditioned on",
+                "plan per position",
+                "joint MAE",
+                "vs Original",
+                "cross-phase MAE",
+                "vs Original",
+            ],
+            rows,
+        )
+    )
+    t = res["timing"]
+    dl = t["delay_frames"]
+    out.append("\n### How predictable is the WAIT -> ACT timing at all? (timing)\n")
+    out.append(
+        md_table(
+            ["", "steps"],
+            [
+                [
+                    f"the operator's delay from the cue to the labelled boundary, {t['episodes']} episodes: "
+                    "median (std, range)",
+                    f"{dl['median']:g} ({dl['std']:.2f}, {dl['min']}–{dl['max']})",
+                ],
+                [
+                    f"floor: the best guess given the cue, all {t['windows']} WAIT -> ACT validation windows",
+                    f"{t['floor_all']:.2f}",
+                ],
+                [
+                    f"floor on the {pct(t['planner_type_accuracy'])} of them whose type the planner gets right",
+                    f"{t['floor_matched']:.2f}",
+                ],
+                ["the planner's timing error on those", f"{t['planner_matched']:.2f}"],
+            ],
+        )
+    )
+    return "\n".join(out) + "\n"
+
+
+def main(argv=None):
+    def run():
+        cfg = parse_config(argv)
+        res = diagnose(cfg)
+        root = run_root(cfg)
+        trainer.atomic_write(evaluate.jsonable(res), root / "diagnose_plan.json")
+        md = report(res)
+        (root / "diagnose_plan.md").write_text(md)
+        print("\n" + md + f"\nwrote {root / 'diagnose_plan.json'}, {root / 'diagnose_plan.md'}")
+        return res
+
+    return evaluate.one_line_errors(run)
+
+
+if __name__ == "__main__":
+    main()
