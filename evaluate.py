@@ -73,7 +73,11 @@ EVAL_RULES = {  # field -> (test, what it must be), checked before anything is r
 
 # Table 1: overall joint MAE (rad), cross-phase joint MAE (rad), hand accuracy (phaseplan.METHOD_TABLE)
 PAPER_TABLE1 = {m.name: m.paper for m in pp.METHOD_TABLE if m.group == "table1"}
-TABLE1_REFERENCES = [m.name for m in pp.METHOD_TABLE if m.group == "table1" and not m.proposed and not m.identical_to]
+# the paper's rows PhasePlan is compared with; a table-1 method of this project (no paper numbers) is compared with them
+TABLE1_REFERENCES = [
+    m.name for m in pp.METHOD_TABLE if m.group == "table1" and m.paper and not m.proposed and not m.identical_to
+]
+TABLE1_OWN = [m.name for m in pp.METHOD_TABLE if m.group == "table1" and not m.paper]
 ABLATIONS = [m.name for m in pp.METHOD_TABLE if m.group in ("ablation", "control")]
 ACTION_COLUMNS = ("joint_mae", "cross_phase_joint_mae", "hand_accuracy")
 TITLE = {  # row names; a method whose plan is the ground truth says that it reads the labels
@@ -95,6 +99,7 @@ FROZEN_VS_UNFROZEN = {  # planner_frozen -> (how the planner is treated in stage
 # The studies reproduce.py runs: <key>.json (its numbers, metrics.json's <key>) and <key>.md in the run root -> title
 STUDIES = {
     "knobs": "Knob sweep (held-out training episodes, never the validation split)",
+    "heldout": "This project's methods against PhasePlan on held-out training episodes",
     "adaptation_data": "Adaptation-data study",
     "design_studies": "Design studies",
 }
@@ -493,7 +498,7 @@ def table1(res):
     rows = []
     for m, P in PAPER_TABLE1.items():
         ours = [cell(ms.get(m), k, pct=k == "hand_accuracy") for k in ACTION_COLUMNS]
-        paper = [f"{P[0]:.6f}", f"{P[1]:.6f}", f"{100 * P[2]:.3f}%"]
+        paper = [f"{P[0]:.6f}", f"{P[1]:.6f}", f"{100 * P[2]:.3f}%"] if P else ["not in the paper", "—", "—"]
         rows.append([TITLE[m], *(c for pair in zip(ours, paper) for c in pair), seeds_cell(res, m)])
     draws = res["eval_config"]["noise_draws"]
     notes = [
@@ -501,11 +506,11 @@ def table1(res):
         f"draws); joint MAE in radians over the 7 joints; {res['windows']['full']} full validation windows, "
         f"{res['windows']['full_cross_phase']} cross-phase"
     ]
-    for ref in (ref for ref in TABLE1_REFERENCES if us in ms and ref in ms):
-        ours = [100 * (ms[us][k][0] - ms[ref][k][0]) / ms[ref][k][0] for k in ACTION_COLUMNS[:2]]
+    for m, ref in ((m, ref) for m in (us, *TABLE1_OWN) for ref in TABLE1_REFERENCES if m in ms and ref in ms):
+        ours = [100 * (ms[m][k][0] - ms[ref][k][0]) / ms[ref][k][0] for k in ACTION_COLUMNS[:2]]
         paper = [100 * (PAPER_TABLE1[us][i] - PAPER_TABLE1[ref][i]) / PAPER_TABLE1[ref][i] for i in (0, 1)]
         notes.append(
-            f"{TITLE[us]} vs {TITLE[ref]}: overall joint MAE {ours[0]:+.1f}% (paper {paper[0]:+.1f}%), "
+            f"{TITLE[m]} vs {TITLE[ref]}: overall joint MAE {ours[0]:+.1f}% (paper, PhasePlan: {paper[0]:+.1f}%), "
             f"cross-phase {ours[1]:+.1f}% (paper {paper[1]:+.1f}%)"
         )
     for m in (m for m in pp.METHOD_TABLE if m.identical_to):

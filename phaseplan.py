@@ -583,7 +583,10 @@ class PhasePlanModel(nn.Module):
             plan = (batch["Q"], batch["logits"])
         else:  # Eq. (3); ours_p's planner is not connected
             plan = self.plan(X_t, X_mask) if self.plan_cond is not None else None
-        gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan)  # Eq. (5)-(6)
+        p = None  # teacher forcing: stage 2 conditions on train_plan_input, inference on plan_input
+        if self.method.train_plan_input is not None and plan is not None:
+            p = plan_input(self.method.train_plan_input, *plan, batch)  # (B, H, K)
+        gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan, p)  # Eq. (5)-(6)
         v_t, x = self.expert(x_tau, tau, self.expert.prefix_kv(X_t), X_mask, gamma, beta)  # Eq. (7) in its norms
         w = position_weights(self.phase_weights, batch["phase"])  # None: every position weighs 1
         out = {"flow": flow_loss(v_t, u_t, batch["valid"].bool(), w)}
@@ -759,6 +762,7 @@ class Method:
     planner: str | None = None  # stage-1 part: "ordered" (H queries, Eq. 3), "window_histogram" (one query) or None
     conditions: str | None = None  # the plan reaches the expert "per_position" (Eq. 5-7), "global" or not at all
     plan_input: str | None = None  # what stands for p in Eq. (5): "p", "argmax_p", "ground_truth", "window_histogram"
+    train_plan_input: str | None = None  # what stands for p in stage 2's Eq. (5) if not plan_input ("ground_truth")
     uses_Q: bool = False  # W_Q Q_{t,h} enters e_{t,h} (Eq. 5); else e = W_P E_z^T p
     planner_frozen: bool = True  # the planner stays fixed in stage 2 (False: L_flow + L_phase train it)
     aux_loss: str | None = None  # stage-2 loss added to L_flow: "histogram_kl" (KL(y || p_hat)), "phase" (L_phase)
@@ -809,6 +813,26 @@ METHOD_TABLE = (
         uses_Q=True,
         paper=(0.034605, 0.041318, 0.93162),
         proposed=True,
+    ),
+    Method(
+        "teacher_forced",
+        "PhasePlan, stage 2 on the true plan",
+        "table1",
+        planner="ordered",
+        conditions="per_position",
+        plan_input="p",
+        train_plan_input="ground_truth",
+        uses_Q=True,
+    ),
+    Method(
+        "teacher_forced_id",
+        "PhasePlan, stage 2 on the true plan, argmax p",
+        "table1",
+        planner="ordered",
+        conditions="per_position",
+        plan_input="argmax_p",
+        train_plan_input="ground_truth",
+        uses_Q=True,
     ),
     Method(
         "phase_id",
@@ -864,6 +888,7 @@ def method_table_markdown() -> str:
     ]
     for m in METHOD_TABLE:
         cond = "no" if m.conditions is None else f"{m.conditions}, from {m.plan_input}".replace("_", " ")
+        cond += f" (stage 2: from {m.train_plan_input.replace('_', ' ')})" if m.train_plan_input else ""
         frozen = "—" if m.planner is None else ("frozen" if m.planner_frozen else "trained")
         cells = (f"`{m.name}`", m.title, m.planner or "—", cond, "yes" if m.uses_Q else "no", frozen, m.aux_loss or "—")
         rows.append("| " + " | ".join(cells) + " |")

@@ -6,6 +6,7 @@ Usage:
         [--no-planner-ablations] [--sizes 10,30] [--docs docs/results.md]
     python reproduce.py --base-data task               # the task-fitted regime, <runs>/<preset>-taskbase
     python reproduce.py --study knobs                  # each extra knob swept on held-out training episodes
+    python reproduce.py --study heldout                # this project's Table 1 methods against PhasePlan, held out
     python reproduce.py --study adaptation-data --sizes 10,30   # PhasePlan - Original vs adaptation episodes
     python reproduce.py --study design                 # inverse-phase-frequency weighting, box supervision
 
@@ -47,7 +48,9 @@ class ReproduceConfig(evaluate.EvalConfig):
     methods: str = opt(",".join(pp.METHODS), "comma-separated stage-2 methods to train, seeds 0..seeds-1 each")
     planner_ablations: bool = opt(True, "train the planner ablations planner_interactive and planner_state_language")
     sizes: str = opt("10,30", "adaptation-data study: training-episode counts, besides the whole training split")
-    study: str = opt("", "run one study alone (see the usage above)", ("", "knobs", "adaptation-data", "design"))
+    study: str = opt(
+        "", "run one study alone (see the usage above)", ("", "knobs", "heldout", "adaptation-data", "design")
+    )
 
     @property
     def method_list(self):
@@ -158,6 +161,8 @@ def reproduce(cfg: ReproduceConfig) -> dict:
     run_jobs(root, jobs, str(d.device))
     # 3. the knob sweep on held-out training episodes, then every method x seed
     chosen = {m: r["chosen"] for m, r in sweep_knobs(cfg)["methods"].items()}
+    if any(m in evaluate.TABLE1_OWN for m in cfg.method_list):
+        study_heldout(cfg)
     jobs = {}
     for m in cfg.method_list:
         knob = ["--aux-weight", repr(chosen[m])] if m in chosen else []
@@ -233,6 +238,55 @@ def knob_table(res) -> str:
         f"chosen value."
     )
     return md_table(["method", "knob", *[f"{v:g}" for v in values], "chosen"], rows) + note
+
+
+# ---- Held-out choice: a method of this project kept only if it beats PhasePlan on held-out episodes --
+
+
+def study_heldout(cfg: ReproduceConfig) -> dict:
+    """The knob sweep's protocol for a method of this project (--study heldout; evaluate.TABLE1_OWN):
+    PhasePlan and each such method of --methods, seed 0, trained on the training split less its last
+    len(val) episodes (--holdout) and scored on those held-out training episodes, never on the
+    validation split; Table 1 reports such a method only where it beats PhasePlan there (lower joint
+    MAE, mean over the noise draws). Writes <root>/heldout.json and heldout.md."""
+    root = run_root(cfg)
+    hcfg = stage_config(cfg, holdout=True)
+    hold, flags = run_root(hcfg), stage_flags(cfg) + ["--holdout"]
+    methods = [pp.PROPOSED, *(m for m in cfg.method_list if m in evaluate.TABLE1_OWN)]
+    jobs = planner_job(pp.METHODS[pp.PROPOSED].planner_run, flags)
+    for m in methods:
+        jobs |= actions_jobs(m, flags, [0], "--method", m)
+    print(f"held-out choice: {len(methods)} runs in {hold}, scored on held-out training episodes", flush=True)
+    run_jobs(hold, jobs, cfg.device)
+    D = trainer.prepare_data(hcfg, trainer.setup_device(cfg.device))
+    folders = {m: hold / "actions" / m / "seed0" for m in methods}
+    scores = score_runs(cfg, D, folders.values())
+    rows = {m: {k: pooled([scores[str(f)]], k) for k in DESIGN_METRICS} for m, f in folders.items()}
+    ref = rows[pp.PROPOSED]["joint_mae"][0]
+    result = {
+        "scored_on": {"episodes": D.split["val"], "what": "held-out training episodes (--holdout)"},
+        "rows": rows,
+        "kept": [m for m in methods[1:] if rows[m]["joint_mae"][0] < ref],
+    }
+    write_study(root, "heldout", result, heldout_table(result))
+    return result
+
+
+def heldout_table(res) -> str:
+    """A row per method: its held-out joint MAE, cross-phase MAE, against PhasePlan's; kept or not."""
+    ref = res["rows"][pp.PROPOSED]["joint_mae"][0]
+    rows = [
+        [TITLE[m], spread(r["joint_mae"]), f"{100 * (r['joint_mae'][0] / ref - 1):+.1f}%"]
+        + [spread(r["cross_phase_joint_mae"]), "reference" if m == pp.PROPOSED else "yes" if m in res["kept"] else "no"]
+        for m, r in res["rows"].items()
+    ]
+    note = (
+        f"\n\nSeed 0 trained on the training split less {len(res['scored_on']['episodes'])} held-out episodes, "
+        f"scored on those (mean ± sample std over the noise draws); a method is kept where its joint MAE is below "
+        f"{TITLE[pp.PROPOSED]}'s."
+    )
+    header = ["method", "held-out joint MAE", f"vs {TITLE[pp.PROPOSED]}", "held-out cross-phase MAE", "kept"]
+    return md_table(header, rows) + note
 
 
 # ---- Adaptation data: PhasePlan - Original against the number of adaptation episodes -------------
@@ -468,7 +522,12 @@ def design_table(res) -> str:
 
 # ---- Command line -------------------------------------------------------------------------------
 
-STUDY_RUNS = {"knobs": sweep_knobs, "adaptation-data": study_adaptation_data, "design": study_design}
+STUDY_RUNS = {
+    "knobs": sweep_knobs,
+    "heldout": study_heldout,
+    "adaptation-data": study_adaptation_data,
+    "design": study_design,
+}
 
 
 def main(argv=None):

@@ -36,6 +36,18 @@ def test_reproduce_writes_report_metrics_and_plots(reproduced):
     assert full == m["planner"]["full"]["windows"] == m["actions"]["original"]["per_seed"]["0"]["windows"] > 0
 
 
+def test_heldout_keeps_only_a_method_that_beats_phaseplan_there(reproduced):
+    """reproduce.study_heldout: this project's Table 1 methods trained and scored on held-out training
+    episodes (never the validation split); kept exactly where their joint MAE is below PhasePlan's."""
+    h = json.loads((reproduced[0] / "heldout.json").read_text())
+    assert set(h["rows"]) == {pp.PROPOSED, *evaluate.TABLE1_OWN}
+    assert h["scored_on"]["what"].startswith("held-out training episodes")
+    split = json.loads((reproduced[0] / "split.json").read_text())
+    assert not set(h["scored_on"]["episodes"]) & set(split["val"])
+    ref = h["rows"][pp.PROPOSED]["joint_mae"][0]
+    assert h["kept"] == [m for m in evaluate.TABLE1_OWN if h["rows"][m]["joint_mae"][0] < ref]
+
+
 def test_ours_p_row_equals_original_exactly(reproduced):
     m = metrics(reproduced[0])["actions"]
     assert m["ours_p"]["mean_spread"] == m["original"]["mean_spread"]

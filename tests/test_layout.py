@@ -107,7 +107,8 @@ def test_tiny_outputs_match_the_recorded_checksums(reproduced):
     if record is None:
         pytest.skip(f"recorded on {[m for e in entries for m in e['machines']]}, this is {here}")
     now = tiny_checksums.summarize(reproduced[0])
-    assert now["weights"] == record["weights"]
-    # every number recorded then is the same now (numbers added since are not compared)
+    assert record["weights"].keys() <= now["weights"].keys(), "a recorded run is no longer made"
+    # every run and number recorded then is the same now (runs and numbers added since are not compared)
+    assert {k: now["weights"][k] for k in record["weights"]} == record["weights"]
     diff = {k: (v, now["metrics"].get(k)) for k, v in record["metrics"].items() if now["metrics"].get(k) != v}
     assert not diff, list(diff.items())[:5]

@@ -248,6 +248,28 @@ def test_ours_p_bit_identical_to_original():
     assert torch.equal(actions["original"], actions["ours_p"])
 
 
+@pytest.mark.parametrize("method", [m.name for m in pp.METHOD_TABLE if m.train_plan_input])
+def test_teacher_forcing_trains_on_the_true_plan_and_samples_from_the_planner(method):
+    """Stage 2's loss is the oracle's (the true phases stand for p in Eq. 5); the chunks read the
+    planner's plan as the method's plan_input says, never the labels."""
+    oracle = build("oracle")
+    randomize_(oracle)
+    model, phaseplan = build(method), build("phaseplan")
+    for m in (model, phaseplan):
+        m.load_state_dict(oracle.state_dict())
+    batch, eps, K = batch_for(model.cfg), noise_for(model.cfg), model.cfg.n_phases
+    losses = []
+    for m in (oracle, model, phaseplan):
+        torch.manual_seed(5)  # the same tau and noise
+        losses.append(m.compute_loss(batch, stage=2)["loss"])
+    assert torch.equal(losses[0], losses[1]) and not torch.equal(losses[1], losses[2])
+    A = model.sample_actions(batch, eps)
+    assert torch.equal(A, model.sample_actions(dict(batch, phase=(batch["phase"] + 1) % K), eps))
+    p = model.predict_phases(batch)
+    plan = p if pp.METHODS[method].plan_input == "p" else torch.nn.functional.one_hot(p.argmax(-1), K).float()
+    assert torch.equal(A, oracle.sample_actions(batch, eps, plan_p=plan))  # the oracle's expert on that plan
+
+
 # 7 ------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("method", ["original", "phaseplan", "histogram_film", "oracle"])
 def test_cached_sampler_equals_naive(method):
