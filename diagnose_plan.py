@@ -259,7 +259,7 @@ def timing_floor(D, W, p) -> dict:
     matched = [(f, e) for f, e in rows if e is not None]
     fps = float(W["fps"])
     return {
-        "episodes": len(frames),
+        "episodes": len(delays),  # the training episodes whose cue the replay found
         "delay_frames": {
             "median": float(np.median(delays)),
             "std": float(delays.std(ddof=1)),

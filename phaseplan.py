@@ -815,16 +815,6 @@ METHOD_TABLE = (
         proposed=True,
     ),
     Method(
-        "teacher_forced",
-        "PhasePlan, stage 2 on the true plan",
-        "table1",
-        planner="ordered",
-        conditions="per_position",
-        plan_input="p",
-        train_plan_input="ground_truth",
-        uses_Q=True,
-    ),
-    Method(
         "teacher_forced_id",
         "PhasePlan, stage 2 on the true plan, argmax p",
         "table1",
