@@ -41,7 +41,7 @@ import evaluate
 import metrics
 import phaseplan as pp
 import trainer
-from evaluate import md_table
+from evaluate import md_table, pct
 from flags import check, opt
 from trainer import StageError, run_root
 
@@ -275,6 +275,62 @@ def timing_floor(D, W, p) -> dict:
     }
 
 
+def gain_split(P, seeds, W, hand, z_hat) -> list:
+    """PhasePlan - Original and Oracle - Original (% of Original's joint MAE, per-window errors averaged
+    over seeds x draws) per single- / cross-phase window and plan_category of the planner's plan."""
+    z = W["phase"]
+    e = {ms: window_errors(x["actions"], W["target"], hand) for ms, x in P.items()}  # (D, N)
+    gain = {m: np.mean([e[m, s] - e[ORIGINAL, s] for s in seeds], axis=(0, 1)) for m in (PROPOSED, ORACLE)}
+    base = np.mean([e[ORIGINAL, s] for s in seeds], axis=(0, 1))  # (N,)
+    cat, cross = plan_category(z, z_hat), metrics.cross_phase(z, W["valid"])
+    rows = []
+    for part, keep in (("single-phase", ~cross), ("cross-phase", cross)):
+        for c in ("exact", "types", "wrong", "all"):
+            k = keep & ((cat == c) if c != "all" else True)
+            if k.any():
+                rel = {m: float(100 * gain[m][k].sum() / base[k].sum()) for m in gain}
+                rows.append({"windows": part, "plan": c, "n": int(k.sum()), **rel})
+    return rows
+
+
+def experts_on_plans(cfg, D, ds, W, noises, folders, P, p_val, device) -> dict:
+    """{"experts": {method:plan: plan accuracy, action_row}, "oracle_true_matches_predictions"}: the
+    Oracle's expert on the true, shifted (--shifts) and planner's plans, PhasePlan's on the true plan,
+    each method on its own (its predictions); every run loaded once."""
+    K, z, H, seeds = len(data.PHASES), W["phase"], ds.H, range(cfg.seeds)
+    signs = np.random.default_rng(cfg.shift_seed).choice([-1, 1], len(ds))
+    plans, accuracy = {"true": one_hot(z, K)}, {"true": 1.0}
+    for k in (int(x) for x in cfg.shifts.split(",")):
+        zs = shifted_phases(D.demos.labels, W["episode"], W["frame"], H, signs * k)  # (N, H)
+        plans[f"shift{k}"], accuracy[f"shift{k}"] = one_hot(zs, K), float((zs == z).mean())
+    z_hat = p_val.argmax(-1)
+    plans["planner_argmax"], plans["planner_soft"] = one_hot(z_hat, K), p_val.astype(np.float32)
+    accuracy["planner_argmax"] = accuracy["planner_soft"] = float((z_hat == z).mean())
+    experts = {ORACLE: list(plans), PROPOSED: ["true"]}
+    chunks, out = {}, {}
+    for m, names in experts.items():
+        for s in seeds:
+            model = trainer.load_run(folders[m, s], device).model
+            for name in names:
+                chunks[m, name, s] = chunks_with_plan(model, ds, cfg, device, noises, D, plans[name])
+    # the oracle's own plan through plan_p: its predictions, to the bit
+    out["oracle_true_matches_predictions"] = float(np.abs(chunks[ORACLE, "true", 0] - P[ORACLE, 0]["actions"]).max())
+    out["experts"] = {}
+    for m, names in experts.items():
+        for name in names:
+            row = action_row(np.stack([chunks[m, name, s] for s in seeds]), W, W_hand(W))
+            out["experts"][f"{m}:{name}"] = {"plan_accuracy": accuracy[name], **row}
+            print(f"{m} expert on {name}:", json.dumps(out["experts"][f"{m}:{name}"]), flush=True)
+    for m in RUNS:  # the methods as trained and run, from their predictions
+        out["experts"][f"{m}:own"] = action_row(np.stack([P[m, s]["actions"] for s in seeds]), W, W_hand(W))
+    return out
+
+
+def W_hand(W):
+    """The hand's action dimension of window_arrays' W, or None."""
+    return int(W["hand"][0]) if len(W["hand"]) else None
+
+
 # ---- The diagnostics ---------------------------------------------------------------------------
 
 
@@ -289,8 +345,7 @@ def diagnose(cfg: DiagnosePlanConfig) -> dict:
         raise StageError(f"{missing[0]} is not a finished, evaluated run: train it, then run evaluate.py")
     ds = D.windows("val", mcfg, full_only=True)
     W, noises = evaluate.window_arrays(cfg, D, ds, mcfg), evaluate.noise_tensors(cfg, len(ds), mcfg)
-    hand = int(W["hand"][0]) if len(W["hand"]) else None
-    K, z = len(data.PHASES), W["phase"]
+    hand, z = W_hand(W), W["phase"]
     P = {ms: dict(np.load(evaluate.predictions_file(f))) for ms, f in folders.items()}
     for ms, x in P.items():
         if len(x["frame"]) != len(ds) or (x["frame"] != W["frame"]).any() or len(x["actions"]) != cfg.noise_draws:
@@ -332,45 +387,11 @@ def diagnose(cfg: DiagnosePlanConfig) -> dict:
         print(f"probe {what}:", json.dumps(res["probe"][what]), flush=True)
 
     # 3. split: the per-window gain by how right the plan was and by single / cross phase
-    e = {ms: window_errors(x["actions"], W["target"], hand) for ms, x in P.items()}  # (D, N)
-    gain = {m: np.mean([e[m, s] - e[ORIGINAL, s] for s in seeds], axis=(0, 1)) for m in (PROPOSED, ORACLE)}
-    base = np.mean([e[ORIGINAL, s] for s in seeds], axis=(0, 1))  # (N,)
-    cat, cross = plan_category(z, z_hat), metrics.cross_phase(z, W["valid"])
-    res["split"] = []
-    for part, keep in (("single-phase", ~cross), ("cross-phase", cross)):
-        for c in ("exact", "types", "wrong", "all"):
-            k = keep & ((cat == c) if c != "all" else True)
-            if k.any():
-                rel = {m: float(100 * gain[m][k].sum() / base[k].sum()) for m in gain}
-                res["split"].append({"windows": part, "plan": c, "n": int(k.sum()), **rel})
+    res["split"] = gain_split(P, seeds, W, hand, z_hat)
     print("split:", json.dumps(res["split"]), flush=True)
 
     # 4.-5. the experts on other plans: shifted true phases, the planner's plan, the true phases
-    rng = np.random.default_rng(cfg.shift_seed)
-    signs = rng.choice([-1, 1], len(ds))
-    plans = {"true": one_hot(z, K)}
-    shifted_acc = {}
-    for k in (int(x) for x in cfg.shifts.split(",")):
-        zs = shifted_phases(D.demos.labels, W["episode"], W["frame"], mcfg.H, signs * k)  # (N, H)
-        plans[f"shift{k}"] = one_hot(zs, K)
-        shifted_acc[f"shift{k}"] = float((zs == z).mean())
-    plans["planner_argmax"], plans["planner_soft"] = one_hot(z_hat, K), p_val.astype(np.float32)
-    experts = {ORACLE: ["true", *shifted_acc, "planner_argmax", "planner_soft"], PROPOSED: ["true"]}
-    res["experts"] = {}
-    for m, names in experts.items():
-        for name in names:
-            runs = []
-            for s in seeds:
-                model = trainer.load_run(folders[m, s], d.device).model
-                runs.append(chunks_with_plan(model, ds, cfg, d.device, noises, D, plans[name]))
-                if (m, name, s) == (ORACLE, "true", 0):  # the oracle's own plan: its predictions, to the bit
-                    res["oracle_true_matches_predictions"] = float(np.abs(runs[-1] - P[m, s]["actions"]).max())
-            acc = 1.0 if name == "true" else shifted_acc.get(name, float((z_hat == z).mean()))
-            res["experts"][f"{m}:{name}"] = {"plan_accuracy": acc, **action_row(np.stack(runs), W, hand)}
-            print(f"{m} expert on {name}:", json.dumps(res["experts"][f"{m}:{name}"]), flush=True)
-    for m in RUNS:  # the methods as trained and run, from their predictions
-        res["experts"][f"{m}:own"] = {**action_row(np.stack([P[m, s]["actions"] for s in seeds]), W, hand)}
-
+    res |= experts_on_plans(cfg, D, ds, W, noises, folders, P, p_val, d.device)
     # 6. timing: the floor the operator's delay after the cue sets on the WAIT -> ACT boundary
     res["timing"] = timing_floor(D, W, p_val)
     print("timing:", json.dumps(res["timing"]), flush=True)
@@ -380,144 +401,93 @@ def diagnose(cfg: DiagnosePlanConfig) -> dict:
 # ---- Report ------------------------------------------------------------------------------------
 
 
-def pct(x):
-    return f"{100 * x:.1f}%"
+def phase_cells(r) -> list:
+    """Per position, macro-F1 and transition type of a phase_row, as percentages."""
+    return [pct(r[k]) for k in ("accuracy", "macro_f1", "transition_type_accuracy")]
+
+
+def probe_tables(res) -> list:
+    """The probe and overtrust sections."""
+    rows = [["the planner (stage 1, nonlinear)", *phase_cells(res["planner"])]]
+    for what, title in (("prefix", "E's prefix tokens X_t"), ("expert", "Original's final action-expert tokens x")):
+        r = res["probe"][what]
+        rows.append([f"linear probe of {title} ({r['features']} features, L2 {r['l2']:g})", *phase_cells(r)])
+    o = res["overtrust"]
+    return [
+        "### Is the plan already in what the expert reads? (probe)\n",
+        md_table(["read-out of z_{t+1..t+H}", "per position", "macro-F1", "transition type (cross-phase)"], rows),
+        "\n### Does stage 2 see a better plan than it meets? (overtrust)\n",
+        md_table(
+            ["planner on", "windows", "per position", "macro-F1", "transition type"],
+            [
+                ["training windows (stage 2's)", o["train_windows"], *phase_cells(o["train"])],
+                ["validation windows", res["windows"], *phase_cells(o["val"])],
+            ],
+        ),
+    ]
+
+
+PLAN_CATEGORIES = {
+    "exact": "every position right",
+    "types": "transition types right, not every position",
+    "wrong": "transition types wrong",
+    "all": "all",
+}
+PLAN_NAMES = {
+    "true": "the true future phases",
+    "planner_argmax": "the planner's plan (argmax, one-hot)",
+    "planner_soft": "the planner's plan (p, soft)",
+    "own": "its own (as in Table 1)",
+}
+
+
+def action_tables(res) -> list:
+    """The split and the shifted / swapped sections, against Original's own joint MAE."""
+    split = [
+        [r["windows"], PLAN_CATEGORIES[r["plan"]], r["n"], f"{r[PROPOSED]:+.1f}%", f"{r[ORACLE]:+.1f}%"]
+        for r in res["split"]
+    ]
+    ref = res["experts"][f"{ORIGINAL}:own"]
+    rel = lambda r, k: f"{100 * (r[k][0] / ref[k][0] - 1):+.1f}%"  # noqa: E731
+    rows = []
+    for key, r in res["experts"].items():
+        m, name = key.split(":")
+        label = PLAN_NAMES.get(name) or f"the true phases, every boundary moved ±{name[5:]} steps (sign per window)"
+        acc = pct(r["plan_accuracy"]) if "plan_accuracy" in r else "—"
+        rows.append([evaluate.TITLE[m].split(" (")[0], label, acc, evaluate.spread(r["joint_mae"])])
+        rows[-1] += [rel(r, "joint_mae"), evaluate.spread(r["cross_phase_joint_mae"]), rel(r, "cross_phase_joint_mae")]
+    header = ["expert (trained as)", "conditioned on", "plan per position", "joint MAE", "vs Original"]
+    return [
+        "\n### Where does the gain sit? (split; joint MAE against Original's on the same windows)\n",
+        md_table(["windows", "the planner's plan", "windows (n)", "PhasePlan - Original", "Oracle - Original"], split),
+        "\n### How much is plan accuracy worth? Does the expert use a right plan? (shifted, swapped)\n",
+        md_table(header + ["cross-phase MAE", "vs Original"], rows),
+    ]
+
+
+def timing_table(res) -> list:
+    """The timing section."""
+    t = res["timing"]
+    dl = t["delay_frames"]
+    delay = f"the operator's delay from the cue to the labelled boundary, {t['episodes']} episodes: median (std, range)"
+    rows = [
+        [delay, f"{dl['median']:g} ({dl['std']:.2f}, {dl['min']}–{dl['max']})"],
+        [
+            f"floor: the best guess given the cue, all {t['windows']} WAIT -> ACT validation windows",
+            f"{t['floor_all']:.2f}",
+        ],
+        [
+            f"floor on the {pct(t['planner_type_accuracy'])} of them whose type the planner gets right",
+            f"{t['floor_matched']:.2f}",
+        ],
+        ["the planner's timing error on those", f"{t['planner_matched']:.2f}"],
+    ]
+    return ["\n### How predictable is the WAIT -> ACT timing at all? (timing)\n", md_table(["", "steps"], rows)]
 
 
 def report(res) -> str:
     """The diagnostics' tables as Markdown."""
-    ref = res["experts"][f"{ORIGINAL}:own"]["joint_mae"][0]
-    ref_cp = res["experts"][f"{ORIGINAL}:own"]["cross_phase_joint_mae"][0]
-    rel = lambda r: f"{100 * (r['joint_mae'][0] / ref - 1):+.1f}%"  # noqa: E731
-    rel_cp = lambda r: f"{100 * (r['cross_phase_joint_mae'][0] / ref_cp - 1):+.1f}%"  # noqa: E731
-    out = ["### Is the plan already in what the expert reads? (probe)\n"]
-    rows = [
-        [
-            "the planner (stage 1, nonlinear)",
-            pct(res["planner"]["accuracy"]),
-            pct(res["planner"]["macro_f1"]),
-            pct(res["planner"]["transition_type_accuracy"]),
-        ]
-    ]
-    for what, title in (("prefix", "E's prefix tokens X_t"), ("expert", "Original's final action-expert tokens x")):
-        r = res["probe"][what]
-        rows.append(
-            [
-                f"linear probe of {title} ({r['features']} features, L2 {r['l2']:g})",
-                pct(r["accuracy"]),
-                pct(r["macro_f1"]),
-                pct(r["transition_type_accuracy"]),
-            ]
-        )
-    out.append(
-        md_table(["read-out of z_{t+1..t+H}", "per position", "macro-F1", "transition type (cross-phase)"], rows)
-    )
-    o = res["overtrust"]
-    out.append("\n### Does stage 2 see a better plan than it meets? (overtrust)\n")
-    out.append(
-        md_table(
-            ["planner on", "windows", "per position", "macro-F1", "transition type"],
-            [
-                [
-                    "training windows (stage 2's)",
-                    o["train_windows"],
-                    pct(o["train"]["accuracy"]),
-                    pct(o["train"]["macro_f1"]),
-                    pct(o["train"]["transition_type_accuracy"]),
-                ],
-                [
-                    "validation windows",
-                    res["windows"],
-                    pct(o["val"]["accuracy"]),
-                    pct(o["val"]["macro_f1"]),
-                    pct(o["val"]["transition_type_accuracy"]),
-                ],
-            ],
-        )
-    )
-    out.append("\n### Where does the gain sit? (split; joint MAE against Original's on the same windows)\n")
-    out.append(
-        md_table(
-            ["windows", "the planner's plan", "windows (n)", "PhasePlan - Original", "Oracle - Original"],
-            [
-                [
-                    r["windows"],
-                    {
-                        "exact": "every position right",
-                        "types": "transition types right, not every position",
-                        "wrong": "transition types wrong",
-                        "all": "all",
-                    }[r["plan"]],
-                    r["n"],
-                    f"{r[PROPOSED]:+.1f}%",
-                    f"{r[ORACLE]:+.1f}%",
-                ]
-                for r in res["split"]
-            ],
-        )
-    )
-    out.append("\n### How much is plan accuracy worth? Does the expert use a right plan? (shifted, swapped)\n")
-    names = {
-        "true": "the true future phases",
-        "planner_argmax": "the planner's plan (argmax, one-hot)",
-        "planner_soft": "the planner's plan (p, soft)",
-        "own": "its own (as in Table 1)",
-    }
-    rows = []
-    for key, r in res["experts"].items():
-        m, name = key.split(":")
-        label = names.get(name) or f"the true phases, every boundary moved ±{name[5:]} steps (sign per window)"
-        acc = pct(r["plan_accuracy"]) if "plan_accuracy" in r else "—"
-        rows.append(
-            [
-                evaluate.TITLE[m].split(" (")[0],
-                label,
-                acc,
-                evaluate.spread(r["joint_mae"]),
-                rel(r),
-                evaluate.spread(r["cross_phase_joint_mae"]),
-                rel_cp(r),
-            ]
-        )
-    out.append(
-        md_table(
-            [
-                "expert (trained as)",
-                "conditioned on",
-                "plan per position",
-                "joint MAE",
-                "vs Original",
-                "cross-phase MAE",
-                "vs Original",
-            ],
-            rows,
-        )
-    )
-    t = res["timing"]
-    dl = t["delay_frames"]
-    out.append("\n### How predictable is the WAIT -> ACT timing at all? (timing)\n")
-    out.append(
-        md_table(
-            ["", "steps"],
-            [
-                [
-                    f"the operator's delay from the cue to the labelled boundary, {t['episodes']} episodes: "
-                    "median (std, range)",
-                    f"{dl['median']:g} ({dl['std']:.2f}, {dl['min']}–{dl['max']})",
-                ],
-                [
-                    f"floor: the best guess given the cue, all {t['windows']} WAIT -> ACT validation windows",
-                    f"{t['floor_all']:.2f}",
-                ],
-                [
-                    f"floor on the {pct(t['planner_type_accuracy'])} of them whose type the planner gets right",
-                    f"{t['floor_matched']:.2f}",
-                ],
-                ["the planner's timing error on those", f"{t['planner_matched']:.2f}"],
-            ],
-        )
-    )
-    return "\n".join(out) + "\n"
+    return "\n".join(probe_tables(res) + action_tables(res) + timing_table(res)) + "\n"
 
 
 def main(argv=None):
