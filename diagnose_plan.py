@@ -19,11 +19,12 @@ but linear probes. Writes <root>/diagnose_plan.json and diagnose_plan.md:
              by s = +-k steps (the sign drawn per window), k in --shifts; then on the planner's plan.
   swapped    The Oracle's expert (trained on the true phases) on the planner's plan, argmax and soft;
              PhasePlan's expert (trained on the planner's plan) on the true phases.
-  timing     How much of the WAIT -> ACT boundary the scene fixes: the operator's delay from the red
+  timing     How much of each boundary's timing the scene fixes: the operator's delay from the red
              package's cue (it reaches the actionable line, conveyor.ConveyorWorld) to the labelled
-             boundary varies per episode; the best guess given the cue and "not started yet" (the
-             median of the training episodes' delays past that point) sets a floor on any planner's
-             timing error, compared with the planner's own on the same windows.
+             WAIT -> ACT boundary varies per episode; the best guess given the cue and "not started
+             yet" (the median of the training episodes' delays past that point) sets a floor on any
+             planner's timing error, compared with the planner's own on the same windows. The same
+             timer for ACT -> RELEASE and RELEASE -> RETURN_HOME, from the labelled start of the phase.
 """
 
 from __future__ import annotations
@@ -238,40 +239,63 @@ def cue_frames(D) -> dict:
     return out
 
 
-def timing_floor(D, W, p) -> dict:
-    """The floor on the WAIT -> ACT timing error given the cue, against the planner's, on the cross-phase
-    validation windows whose true transitions are WAIT -> ACT (with the planner's types matching)."""
-    frames = cue_frames(D)
-    train = set(D.split["train"])
-    delays = np.array([b - c for i, (c, b) in frames.items() if i in train])  # the training episodes' delays
-    rows, z_hat = [], p.argmax(-1)
+# The boundaries of the task's phase order and the event each is timed from: the WAIT -> ACT boundary
+# from the cue (a fact of the world), each later one from the labelled start of the phase it ends
+BOUNDARIES = {
+    (data.WAIT, data.ACT): "the cue (the red package at the actionable line)",
+    (data.ACT, data.RELEASE): "the labelled start of ACT",
+    (data.RELEASE, data.RETURN_HOME): "the labelled start of RELEASE",
+}
+
+
+def boundary_frames(D) -> dict:
+    """(a, b) of BOUNDARIES -> {episode position i: (reference event frame, labelled boundary frame)}."""
+    out = {(data.WAIT, data.ACT): cue_frames(D)}
+    for a, b in list(BOUNDARIES)[1:]:
+        out[a, b] = {}
+        for i, z in enumerate(D.demos.labels):
+            start, end = np.flatnonzero(z == a), np.flatnonzero(z == b)
+            if len(start) and len(end):
+                out[a, b][i] = (int(start[0]), int(end[0]))
+    return out
+
+
+def timer_error(frames, train, W, z_hat, boundary) -> dict:
+    """The error of a timer that knows the reference event and that the boundary has not come yet
+    by the window's frame t (its guess: the median of the training episodes' delays still possible),
+    against the planner's, on the validation windows whose only true transition is `boundary` (the
+    planner's where its transition types match)."""
+    delays = np.array([b - r for i, (r, b) in frames.items() if i in train])  # the training episodes' delays
+    rows = []
     for n, (i, t) in enumerate(zip(W["episode"], W["frame"])):
         tr = transition_list(W["phase"][n])
-        if [x[:2] for x in tr] != [(data.WAIT, data.ACT)] or int(i) not in frames:
+        if not len(delays) or [x[:2] for x in tr] != [boundary] or int(i) not in frames:
             continue
-        cue, b = frames[int(i)]
-        later = delays[delays >= t + 1 - cue]  # the delays still possible: the arm has not started by frame t
-        guess = cue + (np.median(later) if len(later) else delays.max())
-        floor = abs(guess - b)
+        ref, b = frames[int(i)]
+        later = delays[delays >= t + 1 - ref]  # the delays still possible: no boundary by frame t
+        guess = ref + (np.median(later) if len(later) else delays.max())
         pr = transition_list(z_hat[n])
-        planner = abs(pr[0][2] - tr[0][2]) if [x[:2] for x in pr] == [(data.WAIT, data.ACT)] else None
-        rows.append((floor, planner))
+        rows.append((abs(guess - b), abs(pr[0][2] - tr[0][2]) if [x[:2] for x in pr] == [boundary] else None))
     matched = [(f, e) for f, e in rows if e is not None]
-    fps = float(W["fps"])
+    mean = lambda x: float(np.mean(x)) if len(x) else float("nan")  # noqa: E731
+    spread = [np.median(delays), delays.std(ddof=1), delays.min(), delays.max()] if len(delays) > 1 else [np.nan] * 4
     return {
-        "episodes": len(delays),  # the training episodes whose cue the replay found
-        "delay_frames": {
-            "median": float(np.median(delays)),
-            "std": float(delays.std(ddof=1)),
-            "min": int(delays.min()),
-            "max": int(delays.max()),
-        },
-        "fps": fps,
+        "episodes": len(delays),  # the training episodes whose reference event and boundary were found
+        "delay_frames": dict(zip(("median", "std", "min", "max"), map(float, spread))),
         "windows": len(rows),
-        "floor_all": float(np.mean([f for f, _ in rows])) if rows else float("nan"),
+        "floor_all": mean([f for f, _ in rows]),
         "planner_type_accuracy": len(matched) / max(len(rows), 1),
-        "floor_matched": float(np.mean([f for f, _ in matched])) if matched else float("nan"),
-        "planner_matched": float(np.mean([e for _, e in matched])) if matched else float("nan"),
+        "floor_matched": mean([f for f, _ in matched]),
+        "planner_matched": mean([e for _, e in matched]),
+    }
+
+
+def timing_floor(D, W, p) -> dict:
+    """timer_error of each boundary of BOUNDARIES ("A -> B"), the planner's argmax plan beside it."""
+    frames, train, z_hat = boundary_frames(D), set(D.split["train"]), p.argmax(-1)
+    return {
+        f"{data.PHASES[a]} -> {data.PHASES[b]}": timer_error(frames[a, b], train, W, z_hat, (a, b))
+        for a, b in BOUNDARIES
     }
 
 
@@ -392,7 +416,7 @@ def diagnose(cfg: DiagnosePlanConfig) -> dict:
 
     # 4.-5. the experts on other plans: shifted true phases, the planner's plan, the true phases
     res |= experts_on_plans(cfg, D, ds, W, noises, folders, P, p_val, d.device)
-    # 6. timing: the floor the operator's delay after the cue sets on the WAIT -> ACT boundary
+    # 6. timing: what a timer from each boundary's reference event gets, against the planner
     res["timing"] = timing_floor(D, W, p_val)
     print("timing:", json.dumps(res["timing"]), flush=True)
     return res
@@ -466,23 +490,21 @@ def action_tables(res) -> list:
 
 
 def timing_table(res) -> list:
-    """The timing section."""
-    t = res["timing"]
-    dl = t["delay_frames"]
-    delay = f"the operator's delay from the cue to the labelled boundary, {t['episodes']} episodes: median (std, range)"
-    rows = [
-        [delay, f"{dl['median']:g} ({dl['std']:.2f}, {dl['min']}–{dl['max']})"],
-        [
-            f"floor: the best guess given the cue, all {t['windows']} WAIT -> ACT validation windows",
-            f"{t['floor_all']:.2f}",
-        ],
-        [
-            f"floor on the {pct(t['planner_type_accuracy'])} of them whose type the planner gets right",
-            f"{t['floor_matched']:.2f}",
-        ],
-        ["the planner's timing error on those", f"{t['planner_matched']:.2f}"],
-    ]
-    return ["\n### How predictable is the WAIT -> ACT timing at all? (timing)\n", md_table(["", "steps"], rows)]
+    """The timing section: a row per boundary."""
+    rows = []
+    for (name, t), event in zip(res["timing"].items(), BOUNDARIES.values()):
+        dl = t["delay_frames"]
+        delay = f"{dl['median']:g} ({dl['std']:.2f}, {dl['min']:g}–{dl['max']:g})" if t["episodes"] > 1 else "—"
+        rows.append([name, event, f"{t['episodes']}", delay, t["windows"], f"{t['floor_all']:.2f}"])
+        rows[-1] += [pct(t["planner_type_accuracy"]), f"{t['floor_matched']:.2f}", f"{t['planner_matched']:.2f}"]
+    header = ["boundary", "timed from", "training episodes", "delay (frames): median (std, range)"]
+    header += ["validation windows", "timer's error", "planner types it right", "timer's error there", "planner's"]
+    note = (
+        "\n\nA window counts where its only true transition is the boundary; the timer knows the event and that "
+        "the boundary has not come by the window's frame, and guesses the median of the training episodes' delays "
+        "still possible. Errors in steps; the last two columns on the windows whose transition the planner types right."
+    )
+    return ["\n### How predictable is the timing at all? (timing)\n", md_table(header, rows) + note]
 
 
 def report(res) -> str:

@@ -388,7 +388,7 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
     # 1. data, split and normalizer of the runs; every run folder and the docs file checked first
     D, mcfg = load_runs(cfg, d)
     if cfg.docs:
-        docs_blocks(cfg.docs, root)
+        docs_blocks(cfg.docs, root, DOCS_PREFIX[cfg.base_data])
     # 2. the full validation windows: targets in radians, per noise draw one flow noise per window
     ds = D.windows("val", mcfg, full_only=True)
     W, noises = window_arrays(cfg, D, ds, mcfg), noise_tensors(cfg, len(ds), mcfg)
@@ -432,7 +432,8 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
     (root / "metrics.json").write_text(json.dumps(jsonable(results), indent=1) + "\n")
     written = [root / "report.md", root / "metrics.json", *(root / p for p in plots)]
     if cfg.docs:
-        written.append(write_docs(cfg.docs, {name: body for name, _, body in sections}))
+        prefix = DOCS_PREFIX[cfg.base_data]
+        written.append(write_docs(cfg.docs, {prefix + name: body for name, _, body in sections}))
     print("\nwrote " + ", ".join(map(str, written)))
     return results
 
@@ -629,14 +630,18 @@ DOC_TABLES = {
     **{name: f"{name}.md" for name in STUDIES},
     "wall_time": "timings.json",
 }
+# A block of the task-fitted regime's table (--base-data task) is named with this prefix, so that one docs
+# file holds both regimes' tables and each regime's evaluation rewrites only its own blocks
+DOCS_PREFIX = {"mixture": "", "task": "taskbase_"}
 MARKER = re.compile(r"<!-- (/?)evaluate\.py:(\w+) -->")
 BLOCK = re.compile(r"(<!-- evaluate\.py:(\w+) -->).*?(<!-- /evaluate\.py:\2 -->)", re.S)
 
 
-def docs_blocks(path, root=None) -> list[str]:
+def docs_blocks(path, root=None, prefix="") -> list[str]:
     """The table names of a docs file's blocks, in order. Refused (StageError naming the file): no
-    such file, no block, a marker without its pair or inside another block, a name not in DOC_TABLES;
-    with the run root, a block whose table it cannot give (a study not run)."""
+    such file, no block, a marker without its pair or inside another block, a name not in DOC_TABLES
+    (with a DOCS_PREFIX); with the run root, a block of its regime (prefix) whose table it cannot
+    give (a study not run)."""
     path = Path(path)
     if not path.is_file():
         raise StageError(f"--docs {path}: no such file")
@@ -647,17 +652,21 @@ def docs_blocks(path, root=None) -> list[str]:
             f"{path}: needs blocks <!-- evaluate.py:NAME --> ... <!-- /evaluate.py:NAME -->, each closed before "
             f"the next opens (NAME one of {', '.join(DOC_TABLES)})"
         )
-    if unknown := sorted(set(names) - set(DOC_TABLES)):
+    known = {p + t: t for p in DOCS_PREFIX.values() for t in DOC_TABLES}
+    if unknown := sorted(set(names) - set(known)):
         raise StageError(f"{path}: no table {', '.join(unknown)}; evaluate.py makes {', '.join(DOC_TABLES)}")
-    for name in (n for n in names if root is not None and DOC_TABLES[n] and not (root / DOC_TABLES[n]).is_file()):
-        raise StageError(f"{path}: the block {name} needs {root / DOC_TABLES[name]}, which is missing (reproduce.py)")
+    own = {n: DOC_TABLES[t] for n, t in known.items() if n in names and n == prefix + t and root is not None}
+    for name, need in ((n, f) for n, f in own.items() if f and not (root / f).is_file()):
+        raise StageError(f"{path}: the block {name} needs {root / need}, which is missing (reproduce.py)")
     return names
 
 
 def write_docs(path, tables) -> Path:
-    """Replace each block of the docs file with its freshly made table; the rest stays as it is."""
+    """Replace each block of the docs file named in tables {name: table} with its freshly made
+    table; the rest (another regime's blocks too) stays as it is."""
     path = Path(path)
-    text = BLOCK.sub(lambda m: f"{m.group(1)}\n{tables[m.group(2)]}\n{m.group(3)}", path.read_text())
+    fresh = lambda m: f"{m.group(1)}\n{tables[m.group(2)]}\n{m.group(3)}" if m.group(2) in tables else m.group(0)
+    text = BLOCK.sub(fresh, path.read_text())
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)

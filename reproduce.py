@@ -145,7 +145,7 @@ def pooled(per_run, key) -> list[float]:
 def reproduce(cfg: ReproduceConfig) -> dict:
     """Train what the tables need and is missing, in dependency order, timing each stage: the
     dataset, the base, the planners, the knob sweep, every method x seed (a knob at the sweep's
-    choice), the adaptation-data study, the design studies; then evaluate."""
+    choice), the adaptation-data study (with --sizes), the design studies (the mixture base); then evaluate."""
     root, flags = run_root(cfg), stage_flags(cfg)
     stage, d = stage_config(cfg), trainer.setup_device(cfg.device)
     # 1. the dataset (generated when missing), split.json, normalizer.json
@@ -168,9 +168,12 @@ def reproduce(cfg: ReproduceConfig) -> dict:
         knob = ["--aux-weight", repr(chosen[m])] if m in chosen else []
         jobs |= actions_jobs(m, flags, range(cfg.seeds), "--method", m, *knob)
     run_jobs(root, jobs, str(d.device))
-    # 4. the adaptation-data study (its runs in train<N>/; the whole split's are the ones above), the design studies
-    study_adaptation_data(cfg)
-    study_design(cfg)
+    # 4. the adaptation-data study (its runs in train<N>/; the whole split's are the ones above) where --sizes
+    # names a size; the design studies, which are defined on the default (mixture) base
+    if cfg.sizes:
+        study_adaptation_data(cfg)
+    if cfg.base_data == "mixture":
+        study_design(cfg)
     evaluation = {f.name: getattr(cfg, f.name) for f in fields(evaluate.EvalConfig)}
     return evaluate.evaluate_folder(evaluate.EvalConfig(**evaluation))
 
@@ -187,6 +190,8 @@ def sweep_knobs(cfg: ReproduceConfig) -> dict:
     root = run_root(cfg)
     file = root / "knobs.json"
     methods = [m for m in cfg.method_list if pp.METHODS[m].knob]
+    if not methods:  # nothing to sweep: no table, nothing written
+        return {"methods": {}}
     saved = trainer.read_json(file) if file.is_file() else {"methods": {}}
     if all(m in saved["methods"] for m in methods):
         write_study(root, "knobs", saved, knob_table(saved))

@@ -30,7 +30,8 @@ def test_diagnostics_run_on_the_tiny_reproduction(reproduced, tmp_path):
     assert n == res["windows"] > 0
     for what in ("prefix", "expert"):
         assert 0.0 <= res["probe"][what]["accuracy"] <= 1.0
-    assert res["timing"]["episodes"] > 0  # every training episode's cue was found by replaying its seed
+    assert res["timing"]["WAIT -> ACT"]["episodes"] > 0  # the training episodes' cues, found by replaying their seeds
+    assert list(res["timing"]) == ["WAIT -> ACT", "ACT -> RELEASE", "RELEASE -> RETURN_HOME"]
     md = (root / "diagnose_plan.md").read_text()
     assert "linear probe of E's prefix tokens" in md and "every boundary moved ±2 steps" in md
 
@@ -60,6 +61,20 @@ def test_shifted_phases_move_every_boundary():
     assert z[0].tolist() == [0] * 5 + [1] * 3  # unshifted: frames 5..12
     assert z[1].tolist() == [0] * 7 + [1]  # boundary 2 steps later
     assert z[2].tolist() == [1] * 2 + [2] * 6  # frames 18..25, the boundary at 20 three steps earlier, held at the end
+
+
+def test_the_timer_guesses_the_median_delay_still_possible():
+    W, K = 0, 1  # a boundary from phase 0 to phase 1, timed from a reference event
+    frames = {0: (10, 13), 1: (10, 15), 2: (20, 25)}  # episode -> (event frame, boundary frame); 0, 1 train
+    labels = np.array([W] * 25 + [K] * 15)  # episode 2's phases by frame
+    t = np.array([20, 23, 30])  # windows of episode 2: z_{t+1..t+8}; the last has no transition
+    Wd = {"episode": np.array([2, 2, 2]), "frame": t, "phase": np.stack([labels[s + 1 : s + 9] for s in t])}
+    z_hat = Wd["phase"].copy()
+    z_hat[1] = W  # the planner misses the second window's transition
+    r = diagnose_plan.timer_error(frames, {0, 1}, Wd, z_hat, (W, K))
+    # delays 3 and 5; at t = 20 both are possible (guess 20 + 4), at t = 23 only 5 (guess 25)
+    assert r["episodes"] == 2 and r["windows"] == 2 and r["floor_all"] == 0.5
+    assert r["planner_type_accuracy"] == 0.5 and r["floor_matched"] == 1.0 and r["planner_matched"] == 0.0
 
 
 def test_plan_categories():

@@ -358,6 +358,19 @@ def test_docs_blocks_get_the_fresh_tables_and_the_rest_of_the_file_stays(reprodu
     assert doc.read_text() == expected
 
 
+def test_each_regime_checks_and_rewrites_only_its_own_docs_blocks(tmp_path):
+    blocks = {"table1": "the mixture's table", "knobs": "the mixture's sweep", "taskbase_table1": "a stale table"}
+    doc = docs_file(tmp_path / "results.md", blocks)
+    root = tmp_path / "runs"
+    root.mkdir()  # no knobs.md here: only the mixture regime's knobs block needs one
+    assert evaluate.docs_blocks(doc, root, evaluate.DOCS_PREFIX["task"]) == list(blocks)
+    with pytest.raises(evaluate.StageError, match=r"the block knobs needs .*knobs\.md"):
+        evaluate.docs_blocks(doc, root, evaluate.DOCS_PREFIX["mixture"])
+    evaluate.write_docs(doc, {"taskbase_table1": "the task-fitted table"})
+    expected = docs_file(tmp_path / "expected.md", blocks | {"taskbase_table1": "the task-fitted table"})
+    assert doc.read_text() == expected.read_text()
+
+
 @pytest.mark.parametrize(
     "text,error",
     [
