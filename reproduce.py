@@ -168,14 +168,17 @@ def reproduce(cfg: ReproduceConfig) -> dict:
         knob = ["--aux-weight", repr(chosen[m])] if m in chosen else []
         jobs |= actions_jobs(m, flags, range(cfg.seeds), "--method", m, *knob)
     run_jobs(root, jobs, str(d.device))
-    # 4. the adaptation-data study (its runs in train<N>/; the whole split's are the ones above) where --sizes
-    # names a size; the design studies, which are defined on the default (mixture) base
-    if cfg.sizes:
-        study_adaptation_data(cfg)
-    if cfg.base_data == "mixture":
-        study_design(cfg)
+    # 4. the adaptation-data study (its runs in train<N>/; the whole split's are the ones above), the design studies
+    for study in closing_studies(cfg):
+        study(cfg)
     evaluation = {f.name: getattr(cfg, f.name) for f in fields(evaluate.EvalConfig)}
     return evaluate.evaluate_folder(evaluate.EvalConfig(**evaluation))
+
+
+def closing_studies(cfg: ReproduceConfig) -> list:
+    """The studies a whole reproduction ends with: the adaptation-data study where --sizes names a
+    size, the design studies on the mixture base (they are defined on the default base)."""
+    return [study_adaptation_data] * bool(cfg.sizes) + [study_design] * (cfg.base_data == "mixture")
 
 
 # ---- Knob sweep: each baseline's extra knob chosen on held-out training episodes -----------------

@@ -284,6 +284,25 @@ def test_adaptation_data_study_gaps_are_paired_differences(reproduced, tmp_path)
         reproduce.main([*argv[:-1], "ten", "--study", "adaptation-data"])
 
 
+@pytest.mark.parametrize(
+    "argv, studies",
+    [
+        ([], ["study_adaptation_data", "study_design"]),
+        (["--sizes", ""], ["study_design"]),
+        (["--base-data", "task", "--sizes", ""], []),  # the design studies are the default base's
+        (["--base-data", "task"], ["study_adaptation_data"]),
+    ],
+)
+def test_a_reproduction_ends_with_the_studies_its_regime_has(argv, studies):
+    cfg = reproduce.parse_config(["--preset", "tiny", *argv])
+    assert [f.__name__ for f in reproduce.closing_studies(cfg)] == studies
+
+
+def test_no_knob_sweep_without_a_method_that_has_a_knob(tmp_path):
+    cfg = reproduce.parse_config(["--preset", "tiny", "--runs", str(tmp_path), "--methods", "original,phaseplan"])
+    assert reproduce.sweep_knobs(cfg) == {"methods": {}} and not any(tmp_path.iterdir())
+
+
 def test_design_study_compares_weighted_and_plain_phaseplan_on_the_same_draws(reproduced):
     root = reproduced[0]
     res = json.loads((root / "design_studies.json").read_text())["inverse_frequency"]
