@@ -102,12 +102,16 @@ def transition_list(z_n) -> list:
     return metrics.transitions(z_n, np.ones(len(z_n), bool))
 
 
+def transition_types(z_n) -> list:
+    """The ordered (from, to) list of one window's labels."""
+    return [x[:2] for x in transition_list(z_n)]
+
+
 def plan_category(z, z_hat) -> np.ndarray:
     """Per window: "exact" (every position), "types" (the transition types, not every position), "wrong"."""
     out = []
     for a, b in zip(z, z_hat):
-        ta, tb = transition_list(a), transition_list(b)
-        same_types = [x[:2] for x in ta] == [x[:2] for x in tb]
+        same_types = transition_types(a) == transition_types(b)
         out.append("exact" if (a == b).all() else "types" if same_types else "wrong")
     return np.array(out)
 
@@ -267,15 +271,15 @@ def timer_error(frames, train, W, z_hat, boundary) -> dict:
     planner's where its transition types match)."""
     delays = np.array([b - r for i, (r, b) in frames.items() if i in train])  # the training episodes' delays
     rows = []
-    for n, (i, t) in enumerate(zip(W["episode"], W["frame"])):
-        tr = transition_list(W["phase"][n])
-        if not len(delays) or [x[:2] for x in tr] != [boundary] or int(i) not in frames:
+    for n, (i, t) in enumerate(zip(W["episode"], W["frame"]) if len(delays) else []):
+        if transition_types(W["phase"][n]) != [boundary] or int(i) not in frames:
             continue
         ref, b = frames[int(i)]
         later = delays[delays >= t + 1 - ref]  # the delays still possible: no boundary by frame t
         guess = ref + (np.median(later) if len(later) else delays.max())
-        pr = transition_list(z_hat[n])
-        rows.append((abs(guess - b), abs(pr[0][2] - tr[0][2]) if [x[:2] for x in pr] == [boundary] else None))
+        h = transition_list(W["phase"][n])[0][2]  # the boundary's position in the window, and the planner's
+        h_hat = transition_list(z_hat[n])[0][2] if transition_types(z_hat[n]) == [boundary] else None
+        rows.append((abs(guess - b), None if h_hat is None else abs(h_hat - h)))
     matched = [(f, e) for f, e in rows if e is not None]
     mean = lambda x: float(np.mean(x)) if len(x) else float("nan")  # noqa: E731
     spread = [np.median(delays), delays.std(ddof=1), delays.min(), delays.max()] if len(delays) > 1 else [np.nan] * 4

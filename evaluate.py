@@ -387,8 +387,9 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
     root, d = run_root(cfg), trainer.setup_device(cfg.device)
     # 1. data, split and normalizer of the runs; every run folder and the docs file checked first
     D, mcfg = load_runs(cfg, d)
+    prefix = DOCS_PREFIX[cfg.base_data]  # the docs blocks of this regime
     if cfg.docs:
-        docs_blocks(cfg.docs, root, DOCS_PREFIX[cfg.base_data])
+        docs_blocks(cfg.docs, root, prefix)
     # 2. the full validation windows: targets in radians, per noise draw one flow noise per window
     ds = D.windows("val", mcfg, full_only=True)
     W, noises = window_arrays(cfg, D, ds, mcfg), noise_tensors(cfg, len(ds), mcfg)
@@ -432,7 +433,6 @@ def evaluate_folder(cfg: EvalConfig) -> dict:
     (root / "metrics.json").write_text(json.dumps(jsonable(results), indent=1) + "\n")
     written = [root / "report.md", root / "metrics.json", *(root / p for p in plots)]
     if cfg.docs:
-        prefix = DOCS_PREFIX[cfg.base_data]
         written.append(write_docs(cfg.docs, {prefix + name: body for name, _, body in sections}))
     print("\nwrote " + ", ".join(map(str, written)))
     return results
@@ -652,11 +652,11 @@ def docs_blocks(path, root=None, prefix="") -> list[str]:
             f"{path}: needs blocks <!-- evaluate.py:NAME --> ... <!-- /evaluate.py:NAME -->, each closed before "
             f"the next opens (NAME one of {', '.join(DOC_TABLES)})"
         )
-    known = {p + t: t for p in DOCS_PREFIX.values() for t in DOC_TABLES}
-    if unknown := sorted(set(names) - set(known)):
+    known = {p + t for p in DOCS_PREFIX.values() for t in DOC_TABLES}
+    if unknown := sorted(set(names) - known):
         raise StageError(f"{path}: no table {', '.join(unknown)}; evaluate.py makes {', '.join(DOC_TABLES)}")
-    own = {n: DOC_TABLES[t] for n, t in known.items() if n in names and n == prefix + t and root is not None}
-    for name, need in ((n, f) for n, f in own.items() if f and not (root / f).is_file()):
+    own = [(n, DOC_TABLES.get(n[len(prefix) :])) for n in names if n.startswith(prefix)] if root is not None else []
+    for name, need in ((n, f) for n, f in own if f and not (root / f).is_file()):
         raise StageError(f"{path}: the block {name} needs {root / need}, which is missing (reproduce.py)")
     return names
 
