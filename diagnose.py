@@ -10,9 +10,12 @@ grasped first, and the plan the policy had predicted for that frame. Then two di
     (the cue to leave home), as well as it tells the white packages'?
   * recolour: the same worlds with the white packages in another colour (blue: in no dataset; green: a
     target of the pretraining mixture): does the policy still grasp a distractor?
+  * reword: the same worlds with the instruction naming another colour than red ("pick up the white
+    package ..."): does the colour word change which package the policy takes?
 
 Usage:
     python diagnose.py --policy phaseplan,original --policy-seed 0,1,2 --episodes 50 --seed 200000
+    python diagnose.py --recolour "" --reword white,yellow --out runs/default/diagnose_reword.json
 """
 
 import json
@@ -43,6 +46,7 @@ class DiagnoseConfig:
     episodes: int = opt(50, "episodes per run")
     seed: int = opt(200_000, "episode i uses world seed seed + i (simulate.py's selection seeds by default)")
     recolour: str = opt("blue,green", "comma-separated: the white packages' colour in each recoloured twin world")
+    reword: str = opt("", "comma-separated: the colour the instruction names in each reworded twin world")
     out: str = opt("", "where the report is written (default: <runs>/<preset>/diagnose.json)")
 
 
@@ -53,7 +57,16 @@ FLAG_RULES = {
         lambda v: all(k in conveyor.COLORS and k not in ("white", "red") for k in v.split(",") if k),
         f"comma-separated colours of {sorted(set(conveyor.COLORS) - {'white', 'red'})}",
     ),
+    "reword": (
+        lambda v: all(k in conveyor.COLORS and k != "red" for k in v.split(",") if k),
+        f"comma-separated colours of {sorted(set(conveyor.COLORS) - {'red'})}",
+    ),
 }
+
+
+def reworded(cfg: WorldConfig, colour: str) -> WorldConfig:
+    """The same world whose instruction names `colour` instead of red (the task's words otherwise)."""
+    return replace(cfg, instruction=conveyor.Task("reworded", colour, "basket").instruction)
 
 
 class TracedWorld(ConveyorWorld):
@@ -235,8 +248,9 @@ def main(argv=None) -> dict:
     out_path = Path(c.out) if c.out else root / "diagnose.json"
     cfg = WorldConfig()
     recolours = [k for k in c.recolour.split(",") if k]
+    rewords = [k for k in c.reword.split(",") if k]
     seeds = [c.seed + i for i in range(c.episodes)]
-    report = {"seeds": [seeds[0], seeds[-1]], "recolour": c.recolour, "runs": {}}
+    report = {"seeds": [seeds[0], seeds[-1]], "recolour": c.recolour, "reword": c.reword, "runs": {}}
     all_results = {m: [] for m in methods}
     for (m, k), folder in folders.items():
         results, traces = closed_loop(folder, cfg, seeds, probe=(m, k) == next(iter(folders)))
@@ -249,6 +263,9 @@ def main(argv=None) -> dict:
         for colour in recolours:  # the same worlds, the distractors in another colour
             twin = replace(cfg, colors=("red",) + (colour,) * (len(cfg.colors) - 1))
             report["runs"][f"{m}/seed{k}"][f"white_as_{colour}"] = tally(closed_loop(folder, twin, seeds)[0])
+        for colour in rewords:  # the same worlds, the instruction naming another colour
+            twin = reworded(cfg, colour)
+            report["runs"][f"{m}/seed{k}"][f"instruction_says_{colour}"] = tally(closed_loop(folder, twin, seeds)[0])
         tallies = {w: t for w, t in report["runs"][f"{m}/seed{k}"].items() if w != "episodes"}
         print(f"{m} seed {k}: {json.dumps(tallies)}", flush=True)
     report["pooled"] = {m: tally(rs) for m, rs in all_results.items()}

@@ -5,6 +5,7 @@ import json
 import re
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import av
@@ -156,15 +157,25 @@ def test_the_diagnosis_records_each_commitment_and_probes_the_encoder(reproduced
     import diagnose
 
     argv = ["--runs", str(reproduced[0].parent), "--preset", "tiny", "--policy", "phaseplan", "--policy-seed", "0"]
-    argv += ["--episodes", "4", "--seed", "900", "--recolour", "blue"]
+    argv += ["--episodes", "4", "--seed", "900", "--recolour", "blue", "--reword", "white"]
     report = diagnose.main([*argv, "--out", str(tmp_path / "d.json")])
     assert json.loads((tmp_path / "d.json").read_text()) == json.loads(json.dumps(report))
     run = report["runs"]["phaseplan/seed0"]
-    assert run["world"]["episodes"] == run["white_as_blue"]["episodes"] == 4
+    assert [run[w]["episodes"] for w in ("world", "white_as_blue", "instruction_says_white")] == [4, 4, 4]
     assert sum(run["world"]["failures"].values()) == 4
     probe = report["probe"]
     assert probe["frames_train"] > 0 and probe["frames_test"] > 0 and probe["features"] > 0
     assert 0.5 <= probe["red_past_line_majority"] <= 1 and -1e9 < probe["red_belt_y_r2"] <= 1
+
+
+def test_a_reworded_twin_changes_the_colour_word_alone():
+    """diagnose.reworded: the task's instruction with another colour named, the world otherwise the same."""
+    import diagnose
+
+    cfg = conveyor.WorldConfig()
+    twin = diagnose.reworded(cfg, "white")
+    assert twin.instruction == conveyor.INSTRUCTION.replace("red", "white") != cfg.instruction
+    assert replace(twin, instruction=cfg.instruction) == cfg
 
 
 def test_a_commitment_is_read_at_the_frame_the_arm_left_home():
@@ -204,6 +215,7 @@ def test_a_bad_diagnosis_flag_or_a_missing_run_is_one_line_and_writes_nothing(tm
     "flag, value, message",
     [
         ("--recolour", "blue,white", "--recolour must be comma-separated colours of"),
+        ("--reword", "white,red", "--reword must be comma-separated colours of"),
         ("--policy-seed", "0,x", "--policy-seed must be comma-separated integers, got '0,x'"),
         ("--episodes", "1", "--episodes must be >= 2"),
     ],
