@@ -50,23 +50,28 @@ class DiagnoseConfig:
     out: str = opt("", "where the report is written (default: <runs>/<preset>/diagnose.json)")
 
 
+def colour_list_rule(excluded: set) -> tuple:
+    """A FLAG_RULES entry: comma-separated colours of conveyor.COLORS, none of `excluded`."""
+    allowed = sorted(set(conveyor.COLORS) - excluded)
+    return (lambda v: all(k in allowed for k in v.split(",") if k), f"comma-separated colours of {allowed}")
+
+
 FLAG_RULES = {
     "episodes": (lambda v: v >= 2, ">= 2 (the probes train on even seeds, score on odd)"),
     "seed": serve.SEED_RULE,
-    "recolour": (
-        lambda v: all(k in conveyor.COLORS and k not in ("white", "red") for k in v.split(",") if k),
-        f"comma-separated colours of {sorted(set(conveyor.COLORS) - {'white', 'red'})}",
-    ),
-    "reword": (
-        lambda v: all(k in conveyor.COLORS and k != "red" for k in v.split(",") if k),
-        f"comma-separated colours of {sorted(set(conveyor.COLORS) - {'red'})}",
-    ),
+    "recolour": colour_list_rule({"white", "red"}),
+    "reword": colour_list_rule({"red"}),
 }
+
+
+def recoloured(cfg: WorldConfig, colour: str) -> WorldConfig:
+    """The same world with every package but the red one in `colour`."""
+    return replace(cfg, colors=("red",) + (colour,) * (len(cfg.colors) - 1))
 
 
 def reworded(cfg: WorldConfig, colour: str) -> WorldConfig:
     """The same world whose instruction names `colour` instead of red (the task's words otherwise)."""
-    return replace(cfg, instruction=conveyor.Task("reworded", colour, "basket").instruction)
+    return replace(cfg, instruction=replace(conveyor.TASK, target=colour).instruction)
 
 
 class TracedWorld(ConveyorWorld):
@@ -247,8 +252,8 @@ def main(argv=None) -> dict:
         trainer.load_run(folder, "cpu")
     out_path = Path(c.out) if c.out else root / "diagnose.json"
     cfg = WorldConfig()
-    recolours = [k for k in c.recolour.split(",") if k]
-    rewords = [k for k in c.reword.split(",") if k]
+    twins = {f"white_as_{k}": recoloured(cfg, k) for k in c.recolour.split(",") if k}  # the same worlds, changed
+    twins |= {f"instruction_says_{k}": reworded(cfg, k) for k in c.reword.split(",") if k}
     seeds = [c.seed + i for i in range(c.episodes)]
     report = {"seeds": [seeds[0], seeds[-1]], "recolour": c.recolour, "reword": c.reword, "runs": {}}
     all_results = {m: [] for m in methods}
@@ -260,12 +265,8 @@ def main(argv=None) -> dict:
         all_results[m] += results
         episodes = [{"seed": r["seed"], "failure": r["failure"], **(r["commit"] or {})} for r in results]
         report["runs"][f"{m}/seed{k}"] = {"world": tally(results), "episodes": episodes}
-        for colour in recolours:  # the same worlds, the distractors in another colour
-            twin = replace(cfg, colors=("red",) + (colour,) * (len(cfg.colors) - 1))
-            report["runs"][f"{m}/seed{k}"][f"white_as_{colour}"] = tally(closed_loop(folder, twin, seeds)[0])
-        for colour in rewords:  # the same worlds, the instruction naming another colour
-            twin = reworded(cfg, colour)
-            report["runs"][f"{m}/seed{k}"][f"instruction_says_{colour}"] = tally(closed_loop(folder, twin, seeds)[0])
+        for name, twin in twins.items():
+            report["runs"][f"{m}/seed{k}"][name] = tally(closed_loop(folder, twin, seeds)[0])
         tallies = {w: t for w, t in report["runs"][f"{m}/seed{k}"].items() if w != "episodes"}
         print(f"{m} seed {k}: {json.dumps(tallies)}", flush=True)
     report["pooled"] = {m: tally(rs) for m, rs in all_results.items()}
