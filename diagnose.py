@@ -12,10 +12,14 @@ grasped first, and the plan the policy had predicted for that frame. Then two di
     target of the pretraining mixture): does the policy still grasp a distractor?
   * reword: the same worlds with the instruction naming another colour than red ("pick up the white
     package ..."): does the colour word change which package the policy takes?
+  * --words (offline, no closed loop): does a model read the colour word at all? Validation L_flow with
+    each instruction as recorded against the same windows, tau and noise with the package's colour word
+    replaced: the base on each task of the pretraining mixture, each run on the task's validation split.
 
 Usage:
     python diagnose.py --policy phaseplan,original --policy-seed 0,1,2 --episodes 50 --seed 200000
     python diagnose.py --recolour "" --reword white,yellow --out runs/default/diagnose_reword.json
+    python diagnose.py --words                  # writes runs/default/diagnose_words.json
 """
 
 import json
@@ -27,7 +31,10 @@ import numpy as np
 import torch
 
 import conveyor
+import data
 import flags
+import phaseplan as pp
+import pretrain
 import serve
 import simulate
 import trainer
@@ -47,7 +54,8 @@ class DiagnoseConfig:
     seed: int = opt(200_000, "episode i uses world seed seed + i (simulate.py's selection seeds by default)")
     recolour: str = opt("blue,green", "comma-separated: the white packages' colour in each recoloured twin world")
     reword: str = opt("", "comma-separated: the colour the instruction names in each reworded twin world")
-    out: str = opt("", "where the report is written (default: <runs>/<preset>/diagnose.json)")
+    words: bool = opt(False, "only the offline colour-word read-out (the base on the mixture, the runs on the task)")
+    out: str = opt("", "the report ('' = <runs>/<preset>/diagnose.json; with --words diagnose_words.json)")
 
 
 def colour_list_rule(excluded: set) -> tuple:
@@ -238,6 +246,59 @@ def probe(traces: dict, cfg: WorldConfig) -> dict:
     return out
 
 
+# ------------------------------------------------------------------------------------------ the colour word
+WORD_COLOURS = ("red", "green", "yellow", "white")  # the package colours the datasets' instructions name
+
+
+def with_colour(instruction: str, colour: str) -> str:
+    """`instruction` with the package's colour word replaced by `colour` (no package named: unchanged)."""
+    for k in WORD_COLOURS:
+        instruction = instruction.replace(f"the {k} package", f"the {colour} package")
+    return instruction
+
+
+def word_losses(model, demos, episodes, normalizer, stage) -> dict:
+    """Validation L_flow (full windows of `episodes`) with the instructions as recorded and with each colour of
+    WORD_COLOURS named instead; trainer.flow_loss_on's fixed tau and noise, so every entry sees the same draws."""
+    out = {}
+    for colour in ("as_recorded",) + WORD_COLOURS:
+
+        def ids(text, colour=colour):  # (max_tokens,) word ids and mask of the instruction as said
+            said = text if colour == "as_recorded" else with_colour(text, colour)
+            return tuple(x[0] for x in pp.tokenize(said, model.cfg.vocab, model.cfg.max_tokens))
+
+        windows = data.WindowDataset(demos, episodes, normalizer, model.cfg.H, ids, full_only=True)
+        out[colour] = round(trainer.flow_loss_on(model, trainer.Windows(windows), stage, "cpu"), 5)
+    return out
+
+
+def word_readout(c, folders: dict) -> dict:
+    """--words: the base's L_flow per mixture task, each run's on the task, under each colour word."""
+    cfg = flags.make_config(pretrain.PretrainConfig, pretrain.PRESETS, c.preset, runs=c.runs, device="cpu")
+    if not (trainer.mixture_dataset(cfg) / "meta" / "info.json").is_file():
+        make = f"python data.py --mixture --runs {c.runs} --preset {c.preset}"
+        raise trainer.StageError(f"no pretraining mixture in {trainer.mixture_dataset(cfg)}: run: {make}")
+    if not trainer.is_finished(trainer.base_folder(cfg)):
+        raise trainer.StageError(f"no finished base in {trainer.base_folder(cfg)}: run: python train_planner.py")
+    d = trainer.setup_device("cpu")
+    M = pretrain.prepare_mixture(cfg, d)  # its own split and normalizer, as the base was pretrained
+    made = trainer.read_json(trainer.base_folder(cfg) / "config.json")["dataset"]["fingerprint"]
+    base = pp.PhasePlanModel(trainer.model_config(cfg, M, method="original"))
+    base.load_parts(trainer.read_weights(trainer.base_folder(cfg) / "weights.pt"))
+    base.eval()
+    report = {"mixture_is_the_bases": made == M.fingerprint, "base": {}, "runs": {}}
+    for task in sorted({M.demos.episodes[i].task for i in M.split["val"]}):
+        episodes = [i for i in M.split["val"] if M.demos.episodes[i].task == task]
+        report["base"][task] = {"episodes": len(episodes), **word_losses(base, M.demos, episodes, M.normalizer, 0)}
+        print(f"base, {task!r}: {report['base'][task]}", flush=True)
+    D = trainer.prepare_data(cfg, d)
+    for (m, k), folder in folders.items():
+        run = trainer.load_run(folder, "cpu")
+        report["runs"][f"{m}/seed{k}"] = word_losses(run.model, D.demos, D.split["val"], run.normalizer, 2)
+        print(f"{m} seed {k}, the task: {report['runs'][f'{m}/seed{k}']}", flush=True)
+    return report
+
+
 def main(argv=None) -> dict:
     c = flags.parse_config(DiagnoseConfig, None, argv, __doc__)
     flags.check(c, FLAG_RULES)
@@ -250,7 +311,13 @@ def main(argv=None) -> dict:
     folders = {(m, k): serve.run_folder(m, Path(c.runs), c.preset, k) for m in methods for k in training_seeds}
     for folder in folders.values():  # every run exists before anything runs
         trainer.load_run(folder, "cpu")
-    out_path = Path(c.out) if c.out else root / "diagnose.json"
+    out_path = Path(c.out) if c.out else root / ("diagnose_words.json" if c.words else "diagnose.json")
+    if c.words:
+        report = word_readout(c, folders)
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        out_path.write_text(json.dumps(report, indent=1))
+        print(f"wrote {out_path}")
+        return report
     cfg = WorldConfig()
     twins = {f"white_as_{k}": recoloured(cfg, k) for k in c.recolour.split(",") if k}  # the same worlds, changed
     twins |= {f"instruction_says_{k}": reworded(cfg, k) for k in c.reword.split(",") if k}

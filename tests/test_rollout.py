@@ -178,6 +178,52 @@ def test_a_reworded_twin_changes_the_colour_word_alone():
     assert replace(twin, instruction=cfg.instruction) == cfg
 
 
+def test_the_colour_word_is_replaced_in_the_package_alone():
+    import diagnose
+
+    said = diagnose.with_colour(conveyor.INSTRUCTION, "white")
+    assert said == conveyor.INSTRUCTION.replace("the red package", "the white package") and "blue basket" in said
+    other_word = "put the green package by the red mark"
+    assert diagnose.with_colour(other_word, "white") == "put the white package by the red mark"
+    assert diagnose.with_colour("stay at the home position", "white") == "stay at the home position"
+
+
+def test_the_word_readout_scores_every_colour_word_on_the_same_draws(reproduced, tmp_path):
+    """diagnose.py --words on the tiny runs: naming the colour a window was recorded with is the recorded
+    instruction itself, so its L_flow is the same number (the same tau and noise); another colour is another
+    prefix, so some loss moves."""
+    import diagnose
+
+    argv = ["--runs", str(reproduced[0].parent), "--preset", "tiny", "--policy", "phaseplan", "--policy-seed", "0"]
+    report = diagnose.main([*argv, "--words", "--out", str(tmp_path / "w.json")])
+    assert json.loads((tmp_path / "w.json").read_text()) == json.loads(json.dumps(report))
+    rows = list(report["base"].items())
+    assert rows and all(row["episodes"] >= 1 for _, row in rows)
+    for task, row in rows:
+        named = [k for k in diagnose.WORD_COLOURS if f"the {k} package" in task]
+        for k in named:
+            assert row[k] == row["as_recorded"], task
+    assert any(row[k] != row["as_recorded"] for _, row in rows for k in diagnose.WORD_COLOURS)
+    run = report["runs"]["phaseplan/seed0"]
+    assert run["red"] == run["as_recorded"] != run["yellow"]
+
+
+def test_the_word_readout_without_a_mixture_is_one_line_and_writes_nothing(reproduced, tmp_path):
+    root = tmp_path / "runs" / "tiny"
+    root.mkdir(parents=True)
+    for entry in reproduced[0].iterdir():  # the tiny runs, less the pretraining mixture
+        if entry.name != "mixture":
+            (root / entry.name).symlink_to(entry)
+    out = tmp_path / "w.json"
+    argv = [sys.executable, "diagnose.py", "--runs", str(root.parent), "--preset", "tiny", "--words"]
+    argv += ["--policy", "phaseplan", "--policy-seed", "0", "--out", str(out)]
+    result = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: no pretraining mixture in {root / 'mixture'}"), lines
+    assert not out.exists()
+
+
 def test_a_commitment_is_read_at_the_frame_the_arm_left_home():
     """diagnose.commitment on a hand-made trace: a distractor just past the line, the red one 0.2 m short."""
     import diagnose
