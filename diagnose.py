@@ -22,6 +22,7 @@ Usage:
     python diagnose.py --words                  # writes runs/default/diagnose_words.json
 """
 
+import functools
 import json
 import sys
 from dataclasses import dataclass, replace
@@ -263,6 +264,7 @@ def word_losses(model, demos, episodes, normalizer, stage) -> dict:
     out = {}
     for colour in ("as_recorded",) + WORD_COLOURS:
 
+        @functools.cache  # one instruction per episode: tokenized once, not per window
         def ids(text, colour=colour):  # (max_tokens,) word ids and mask of the instruction as said
             said = text if colour == "as_recorded" else with_colour(text, colour)
             return tuple(x[0] for x in pp.tokenize(said, model.cfg.vocab, model.cfg.max_tokens))
@@ -278,13 +280,14 @@ def word_readout(c, folders: dict) -> dict:
     if not (trainer.mixture_dataset(cfg) / "meta" / "info.json").is_file():
         make = f"python data.py --mixture --runs {c.runs} --preset {c.preset}"
         raise trainer.StageError(f"no pretraining mixture in {trainer.mixture_dataset(cfg)}: run: {make}")
-    if not trainer.is_finished(trainer.base_folder(cfg)):
-        raise trainer.StageError(f"no finished base in {trainer.base_folder(cfg)}: run: python train_planner.py")
+    base_dir = trainer.base_folder(cfg)
+    if not trainer.is_finished(base_dir):
+        raise trainer.StageError(f"no finished base in {base_dir}: run: python train_planner.py")
     d = trainer.setup_device("cpu")
     M = pretrain.prepare_mixture(cfg, d)  # its own split and normalizer, as the base was pretrained
-    made = trainer.read_json(trainer.base_folder(cfg) / "config.json")["dataset"]["fingerprint"]
+    made = trainer.read_json(base_dir / "config.json")["dataset"]["fingerprint"]
     base = pp.PhasePlanModel(trainer.model_config(cfg, M, method="original"))
-    base.load_parts(trainer.read_weights(trainer.base_folder(cfg) / "weights.pt"))
+    base.load_parts(trainer.read_weights(base_dir / "weights.pt"))
     base.eval()
     report = {"mixture_is_the_bases": made == M.fingerprint, "base": {}, "runs": {}}
     for task in sorted({M.demos.episodes[i].task for i in M.split["val"]}):
@@ -313,11 +316,7 @@ def main(argv=None) -> dict:
         trainer.load_run(folder, "cpu")
     out_path = Path(c.out) if c.out else root / ("diagnose_words.json" if c.words else "diagnose.json")
     if c.words:
-        report = word_readout(c, folders)
-        out_path.parent.mkdir(parents=True, exist_ok=True)
-        out_path.write_text(json.dumps(report, indent=1))
-        print(f"wrote {out_path}")
-        return report
+        return write_report(word_readout(c, folders), out_path)
     cfg = WorldConfig()
     twins = {f"white_as_{k}": recoloured(cfg, k) for k in c.recolour.split(",") if k}  # the same worlds, changed
     twins |= {f"instruction_says_{k}": reworded(cfg, k) for k in c.reword.split(",") if k}
@@ -337,9 +336,13 @@ def main(argv=None) -> dict:
         tallies = {w: t for w, t in report["runs"][f"{m}/seed{k}"].items() if w != "episodes"}
         print(f"{m} seed {k}: {json.dumps(tallies)}", flush=True)
     report["pooled"] = {m: tally(rs) for m, rs in all_results.items()}
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.write_text(json.dumps(report, indent=1))
-    print(f"wrote {out_path}")
+    return write_report(report, out_path)
+
+
+def write_report(report: dict, path: Path) -> dict:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=1))
+    print(f"wrote {path}")
     return report
 
 
