@@ -263,12 +263,8 @@ def word_losses(model, demos, episodes, normalizer, stage) -> dict:
     WORD_COLOURS named instead; trainer.flow_loss_on's fixed tau and noise, so every entry sees the same draws."""
     out = {}
     for colour in ("as_recorded",) + WORD_COLOURS:
-
-        @functools.cache  # one instruction per episode: tokenized once, not per window
-        def ids(text, colour=colour):  # (max_tokens,) word ids and mask of the instruction as said
-            said = text if colour == "as_recorded" else with_colour(text, colour)
-            return tuple(x[0] for x in pp.tokenize(said, model.cfg.vocab, model.cfg.max_tokens))
-
+        say = (lambda text: text) if colour == "as_recorded" else functools.partial(with_colour, colour=colour)
+        ids = trainer.instruction_ids(model.cfg, say)
         windows = data.WindowDataset(demos, episodes, normalizer, model.cfg.H, ids, full_only=True)
         out[colour] = round(trainer.flow_loss_on(model, trainer.Windows(windows), stage, "cpu"), 5)
     return out

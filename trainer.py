@@ -505,8 +505,14 @@ class Data:
     box_masks: list | None = None  # per episode (T, N_v) head tokens inside boxes (box-level supervision)
 
     def windows(self, part, mcfg, full_only=False):
-        ids = functools.cache(lambda text: tuple(x[0] for x in pp.tokenize(text, mcfg.vocab, mcfg.max_tokens)))
+        ids = instruction_ids(mcfg)
         return data.WindowDataset(self.demos, self.split[part], self.normalizer, mcfg.H, ids, full_only, self.box_masks)
+
+
+def instruction_ids(mcfg, say=lambda text: text):
+    """A window's instruction -> its (max_tokens,) word ids and mask, of what `say` makes of it; each distinct
+    instruction tokenized once (an episode has one), not once per window."""
+    return functools.cache(lambda text: tuple(x[0] for x in pp.tokenize(say(text), mcfg.vocab, mcfg.max_tokens)))
 
 
 _DEMOS = {}  # (dataset folder, mapping) -> (demonstrations, fingerprint): stages in one process load once
