@@ -112,8 +112,8 @@ class PlanRecorder:
         self.policy, self.probe = policy, probe
         self.name, self.H, self.metadata = policy.name, policy.H, policy.metadata
 
-    def new_generator(self):
-        return self.policy.new_generator()
+    def new_generator(self, episode=None):
+        return self.policy.new_generator(episode)
 
     def predict_many(self, observations, generators):
         replies = self.policy.predict_many(observations, generators)

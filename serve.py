@@ -7,7 +7,8 @@ unmodified `openpi-client` drives it. Keys, types and limits in full: docs/servi
   * errors         one text frame "error: <field>: <what is wrong>", then the connection closes
                    (1008 bad request, 1009 too big, 1011 internal); the server goes on serving
   * GET /healthz   200 OK
-  * noise          each connection's generator is seeded by --seed, as simulate.TrainedPolicy's after reset()
+  * noise          each connection's generator is seeded by --seed (simulate.py seeds each episode's by
+                   --seed and its world seed: noise_seed)
 
 Usage:
     python serve.py --run runs/default/actions/phaseplan/seed0 [--port 8000] [--host 127.0.0.1]
@@ -161,6 +162,13 @@ def run_folder(name: str, runs: Path, preset: str, seed: int) -> Path:
     return path if path.exists() or "/" in name else runs / preset / "actions" / name / f"seed{seed}"
 
 
+def noise_seed(seed: int, episode: int | None = None) -> int:
+    """The flow-noise seed of a policy at --seed `seed`: for a connection, the seed itself; for a
+    closed-loop episode, mixed with its world seed, so that every episode draws its own noise and an
+    episode draws the same noise in any run of the same worlds (alone, batched, in any order)."""
+    return seed if episode is None else (seed * 1_000_003 + episode) % 2**63
+
+
 class ServedPolicy:
     """A finished stage-2 run (trainer.load_run) answering openpi-style observation dicts: the
     fields checked, the images resized as in training (data.resize_with_pad), the state normalized,
@@ -210,9 +218,10 @@ class ServedPolicy:
             "noise_scale": self.noise_scale,
         }
 
-    def new_generator(self) -> torch.Generator:
-        """One per connection (and per simulate episode): the same noise stream for the same seed."""
-        return torch.Generator().manual_seed(self.seed)
+    def new_generator(self, episode: int | None = None) -> torch.Generator:
+        """One per connection (episode None: seeded by --seed) or per simulate episode (its world seed):
+        the same stream for the same seeds."""
+        return torch.Generator().manual_seed(noise_seed(self.seed, episode))
 
     def check(self, obs) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
         """(head, wrist (S, S, 3) uint8, state (d_s,), prompt) or a RequestError naming the field."""
@@ -377,9 +386,9 @@ class WebsocketPolicy:
         self.reset()  # connects: the metadata comes first
         self.name, self.H = f"{self.metadata['method']}@{url}", int(self.metadata["action_horizon"])
 
-    def reset(self):
+    def reset(self, episode: int | None = None):
         """A fresh connection once the current one has answered anything: the server's noise restarts
-        at its --seed every episode, as TrainedPolicy's generator does."""
+        at its --seed every episode (the server does not see the episode's world seed)."""
         if not self.used:
             return
         self.close()

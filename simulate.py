@@ -55,7 +55,7 @@ class SimulateConfig(serve.PolicyFlags):
     run: str = opt("phaseplan", "replay mode: the policy to replay (method name or folder)")
     data: str = opt("", "replay mode: the LeRobot dataset ('' = the run's own, with its recorded mapping)")
     operator: str = opt("human", "the expert's operator, and whose data the runs learned from", conveyor.OPERATORS)
-    policy_seed: int = opt(0, "training seed of the run to load; also its noise seed")
+    policy_seed: int = opt(0, "training seed of the run to load; also its noise seed (mixed with each world seed)")
     episodes: int = opt(5, "episodes per policy")
     num_envs: int | None = opt(
         None,
@@ -111,12 +111,12 @@ def check_chunk(chunk, frame: int):
 
 
 def _start(world: ConveyorWorld, policy, seed: int, execute_steps: int | None) -> dict:
-    """An episode's first observation, with the policy reset (its noise restarts; None: no policy to reset)."""
+    """An episode's first observation, with the policy reset (its noise stream of this world seed)."""
     if execute_steps is not None and execute_steps < 1:
         raise SimulationError(f"execute_steps must be >= 1, got {execute_steps}")
     obs = world.reset(seed)
     if hasattr(policy, "reset"):
-        policy.reset()
+        policy.reset(seed)
     return obs
 
 
@@ -189,7 +189,7 @@ def run_policy_episode(
     message, not an exception)."""
     episode = PolicyEpisode(world, seed, execute_steps, frames, ensemble, ensemble_tau)
     if hasattr(policy, "reset"):
-        policy.reset()
+        policy.reset(seed)
     while not episode.done:
         episode.act(*policy.predict(episode.obs))
     return episode.outcome()
@@ -286,8 +286,8 @@ def run_policy_episodes(
     side by side. In turn per group: the observations of its worlds that need a new chunk go through one
     call policy.predict_many(observations, generators), and the group executes the chunks while the
     next group's are predicted; an ended episode's world starts the next seed. Each episode draws its
-    flow noise from its own generator (policy.new_generator(), the one run_policy_episode's reset
-    starts), so the episodes are the same as one after another, up to the float rounding of batched
+    flow noise from its own generator (policy.new_generator(world seed), the one run_policy_episode's
+    reset starts), so the episodes are the same as one after another, up to the float rounding of batched
     matrix products. `frames`: None, or a list per seed that gets its episode's frames; report(i,
     result) as episode i ends. Returns the results in the order of `seeds`."""
     results, queue = [None] * len(seeds), iter(range(len(seeds)))
@@ -297,7 +297,7 @@ def run_policy_episodes(
         i = next(queue, None)
         if i is None:
             return []
-        running[g][slot] = i, policy.new_generator()
+        running[g][slot] = i, policy.new_generator(seeds[i])
         grab = None if frames is None else []
         return [(slot, None, (seeds[i], execute_steps, grab, ensemble, ensemble_tau))]
 
@@ -526,12 +526,13 @@ class TrainedPolicy:
         self.name, self.H = f"{self.cfg.method}/{Path(folder).name}", self.cfg.H
         self.reset()
 
-    def new_generator(self):
-        """An episode's noise generator: the same noise every episode (run_policy_episodes: one per world)."""
-        return self.served.new_generator()
+    def new_generator(self, episode: int | None = None):
+        """The noise generator of the episode on world seed `episode` (serve.noise_seed: its own stream
+        per world seed; run_policy_episodes makes one per episode, reset the one predict draws from)."""
+        return self.served.new_generator(episode)
 
-    def reset(self):
-        self.generator = self.new_generator()
+    def reset(self, episode: int | None = None):
+        self.generator = self.new_generator(episode)
 
     def predict(self, obs):
         return self.predict_many([obs], [self.generator])[0]  # (H, d_a) unnormalized, (H,) or None

@@ -91,7 +91,8 @@ def test_policy_returning_nan_ends_the_episode_not_the_evaluation(reproduced):
 
 def test_batched_and_sequential_episodes_draw_the_same_noise_and_agree_on_the_first_chunk(reproduced):
     """predict_many with one generator per episode draws each episode's noise as predict after reset
-    does, chunk after chunk; the chunks agree up to the rounding of batched matrix products."""
+    does, chunk after chunk (a stream per world seed); the chunks agree up to the rounding of batched
+    matrix products."""
     folder = reproduced[0] / "actions" / "phaseplan" / "seed0"
     world = conveyor.ConveyorWorld()
     policy = sim.TrainedPolicy(folder, world.cfg)
@@ -99,12 +100,13 @@ def test_batched_and_sequential_episodes_draw_the_same_noise_and_agree_on_the_fi
     policy.served.model.sample_actions = lambda batch, noise, **kw: (
         noises.append(noise.clone()) or real(batch, noise=noise, **kw)
     )
-    observations = [world.reset(seed) for seed in (7, 8, 9)]
+    seeds = (7, 8, 9)
+    observations = [world.reset(seed) for seed in seeds]
     alone = []  # per episode: its first two chunks and their noises, one episode after another
-    for obs in observations:
-        policy.reset()
+    for seed, obs in zip(seeds, observations):
+        policy.reset(seed)
         alone.append([(policy.predict(obs)[0], noises[-1][0]) for _ in range(2)])
-    generators = [policy.new_generator() for _ in observations]
+    generators = [policy.new_generator(seed) for seed in seeds]
     together = [(policy.predict_many(observations, generators), noises[-1]) for _ in range(2)]
     for k, (replies, noise) in enumerate(together):  # k: the episode's k-th chunk
         assert noise.shape[0] == len(observations)
@@ -112,6 +114,10 @@ def test_batched_and_sequential_episodes_draw_the_same_noise_and_agree_on_the_fi
             assert torch.equal(noise[b], alone[b][k][1])  # the same noise, bit for bit
             np.testing.assert_allclose(chunk, alone[b][k][0], rtol=0, atol=1e-4)
     assert not np.allclose(alone[0][0][0], alone[0][1][0])  # the second chunk drew new noise
+    assert not torch.equal(alone[0][0][1], alone[1][0][1])  # each world seed its own stream
+    policy.reset(seeds[0])
+    policy.predict(observations[0])
+    assert torch.equal(noises[-1][0], alone[0][0][1])  # and the same one when the episode runs again
 
 
 def test_episodes_side_by_side_are_the_episodes_one_after_another(reproduced):

@@ -163,8 +163,8 @@ class Recorded:
     def __init__(self, policy):
         self.policy, self.chunks = policy, []
 
-    def reset(self):
-        self.policy.reset()
+    def reset(self, episode=None):
+        self.policy.reset()  # each episode on the stream at --seed alone, as a connection's (no world seed)
 
     def predict(self, obs):
         chunk, plan = self.policy.predict(obs)

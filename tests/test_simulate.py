@@ -201,7 +201,7 @@ class _ReplayPolicy:
     def __init__(self, actions, H=16, nan_at=None):
         self.actions, self.H, self.nan_at, self.t = actions, H, nan_at, 0
 
-    def reset(self):
+    def reset(self, episode=None):
         self.t = 0
 
     def predict(self, obs):
