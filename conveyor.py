@@ -966,7 +966,6 @@ def performs_the_task(task: Task) -> bool:
 MIXTURE = (
     Task("green_to_basket", "green", "basket", belt_speed=(0.04, 0.10)),
     Task("yellow_to_shifted_basket", "yellow", "basket", belt_speed=(0.04, 0.10), basket_pos=(0.08, 0.56)),
-    Task("white_to_basket", "white", "basket", belt_speed=(0.04, 0.10), n_distractors=(0, 3)),
     Task("red_to_table", "red", "table", belt_speed=(0.04, 0.10)),
     Task("green_to_table", "green", "table", belt_speed=(0.04, 0.10)),
     Task("yellow_from_stopped_belt_to_basket", "yellow", "basket", belt_speed=(0.0, 0.0), n_distractors=(0, 3)),
