@@ -963,6 +963,8 @@ def performs_the_task(task: Task) -> bool:
 # The mixture the base policy (the pi0.5 stand-in) is pretrained on. Same scene, cameras, arm and
 # objects; other colours, places, belt speeds and basket positions; never the red package into the
 # basket (performs_the_task is False for every entry: checked here, and tested in the world).
+# White, the task's distractor colour, is in the scenes but never the target: a base taught to pick
+# a colour starts for a package of it at the line, whatever colour the instruction names.
 MIXTURE = (
     Task("green_to_basket", "green", "basket", belt_speed=(0.04, 0.10)),
     Task("yellow_to_shifted_basket", "yellow", "basket", belt_speed=(0.04, 0.10), basket_pos=(0.08, 0.56)),
