@@ -66,9 +66,9 @@ def test_mixture_dataset_lists_its_tasks_and_never_the_evaluated_instruction(mix
 
 
 def test_mixture_shares_are_kept():
-    plan = data.mixture_plan(data.DataConfig(mixture_episodes=170))
+    plan = data.mixture_plan(data.DataConfig(mixture_episodes=165))
     counts = {t.name: n for t, n, _ in plan}
-    assert counts["green_to_basket"] == 2 * counts["hover_red"] and sum(counts.values()) == 170
+    assert counts["green_to_basket"] == 2 * counts["hover_red"] and sum(counts.values()) == 165
     assert len({s for _, _, s in plan}) == len(plan)
 
 
