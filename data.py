@@ -708,6 +708,7 @@ class WindowDataset:
     episode, frame, task_index
     tokens, token_mask   when a `tokenize(text) -> (ids, mask)` function is given
     box_mask      (N_v,) bool when `box_masks` are given (box-level supervision)
+    head_past, wrist_past   (3, S, S) the views `history` frames earlier (the first frame's before it)
     """
 
     def __init__(
@@ -719,8 +720,10 @@ class WindowDataset:
         tokenize=None,
         full_only: bool = False,
         box_masks: list[np.ndarray] | None = None,
+        history: int = 0,
     ):
         self.demos, self.norm, self.H, self.tokenize = demos, normalizer, H, tokenize
+        self.history = history
         self.box_masks = box_masks  # per episode (T, N_v) bool (box_token_masks), or None
         self.index = window_index(demos, episodes, H)
         if full_only:
@@ -755,6 +758,9 @@ class WindowDataset:
         for key, name in zip(self.demos.image_keys, ("head", "wrist")):
             img = torch.from_numpy(ep.images[key][t]).permute(2, 0, 1)  # (3, S, S) uint8
             item[name] = img.float() / 127.5 - 1.0
+            if self.history:
+                past = torch.from_numpy(ep.images[key][max(t - self.history, 0)]).permute(2, 0, 1)
+                item[f"{name}_past"] = past.float() / 127.5 - 1.0
         if self.box_masks is not None:
             item["box_mask"] = torch.from_numpy(self.box_masks[i][t])  # (N_v,) head tokens inside boxes at t
         if self.tokenize is not None:

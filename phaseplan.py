@@ -81,12 +81,14 @@ class ModelConfig:
     time_max_period: float = 4.0  # sinusoidal time embedding, largest period (pi0.5)
     hist_weight: float = 1.0  # weight of KL(y || p_hat) added to L_flow (`histogram`, stage 2)
     phase_weight: float = 1.0  # weight of L_phase added to L_flow (`unfrozen`, stage 2)
+    history: int = 0  # frames back of an earlier head and wrist view whose E tokens the expert also reads (0: o_t)
 
     def __post_init__(self):
         assert self.method in METHODS, f"unknown method {self.method!r}"
         assert self.planner_queries in ("independent", "interactive"), self.planner_queries
         assert self.planner_inputs in ("full", "state_language"), self.planner_inputs
         assert self.proprio in PROPRIO, self.proprio
+        assert self.history >= 0, self.history
         assert self.image_size % 2**self.cnn_downsample == 0 and self.d_model % (2 * self.n_heads) == 0
 
 
@@ -485,8 +487,23 @@ class PhasePlanModel(nn.Module):
             self.planner = OrderedPlanner(cfg) if m.planner == "ordered" else None  # Eq. (3)
             self.hist_planner, self.hist_aux = histogram_parts(cfg, m)  # (None, None) for the ordered plan
             self.plan_cond = PlanConditioner(cfg, m.uses_Q) if m.conditions is not None else None  # Eq. (5)-(6)
+        # the earlier view's tokens: E(o_{t-k}) image tokens + a learned embedding that marks them as past
+        self.past = nn.Parameter(torch.zeros(cfg.d_model)) if cfg.history else None  # (D,)
         self.phase_weights = None  # (K,) stage-2 flow-loss weight per phase (inverse_frequency_weights), or None
         self.box_weight = 0.0  # stage-1 weight of box_loss (train_planner.py --box-weight); 0 = no box supervision
+
+    def expert_prefix(self, batch, X_t, X_mask):
+        """What the expert cross-attends to: X_t, and with history k the image tokens of E at frame t - k
+        (batch "X_past" from the feature cache, else E of "head_past", "wrist_past") + the past embedding."""
+        if self.past is None:
+            return X_t, X_mask
+        if "X_past" in batch:
+            X_p = batch["X_past"]  # (B, N_v2, D)
+        else:
+            X_p = self.encoder({**batch, "head": batch["head_past"], "wrist": batch["wrist_past"]})[0]
+            X_p = X_p[:, : n_image_tokens(self.cfg)]  # (B, N_v2, D)
+        ones = torch.ones(X_p.shape[:2], dtype=torch.bool, device=X_p.device)
+        return torch.cat([X_t, X_p + self.past], 1), torch.cat([X_mask, ones], 1)  # (B, N + N_v2, D)
 
     def plan(self, X_t, X_mask):
         """Eq. (3): Q (B, H, D) and logits W_z Q + b_z (B, H, K) (histogram_film's head: n = 1), or None."""
@@ -523,10 +540,11 @@ class PhasePlanModel(nn.Module):
             plan = self.plan(X_t, X_mask)  # Eq. (3), once per chunk
             p = plan[1].softmax(-1) if plan is not None else None
         if cached:
-            kv = self.expert.prefix_kv(X_t)  # once per chunk
             gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan, plan_p)  # once per chunk
+            X_e, M_e = self.expert_prefix(batch, X_t, X_mask)
+            kv = self.expert.prefix_kv(X_e)  # once per chunk
             steps = iter(self.time_modulations(eps))  # once per batch size: euler_sample's taus are fixed
-            velocity = lambda x, tau: self.expert(x, tau, kv, X_mask, gamma, beta, next(steps))[0]  # noqa: E731
+            velocity = lambda x, tau: self.expert(x, tau, kv, M_e, gamma, beta, next(steps))[0]  # noqa: E731
         else:
             velocity = lambda x, tau: self.velocity(batch, x, tau)  # noqa: E731
         A = euler_sample(velocity, eps, self.cfg.num_steps)
@@ -550,7 +568,8 @@ class PhasePlanModel(nn.Module):
         """v_θ(x_tau, tau, o_t), recomputing X_t, the prefix keys/values and the plan."""
         X_t, X_mask = self.encoder(batch)
         gamma, beta = self.plan_modulation(batch, X_t, X_mask)
-        return self.expert(x_tau, tau, self.expert.prefix_kv(X_t), X_mask, gamma, beta)[0]
+        X_e, M_e = self.expert_prefix(batch, X_t, X_mask)
+        return self.expert(x_tau, tau, self.expert.prefix_kv(X_e), M_e, gamma, beta)[0]
 
     # -- training: one loss per stage, each a dict with "loss" (the total to minimise) and its terms
     def pretrain_loss(self, batch, generator=None):
@@ -587,7 +606,8 @@ class PhasePlanModel(nn.Module):
         if self.method.train_plan_input is not None and plan is not None:
             p = plan_input(self.method.train_plan_input, *plan, batch)  # (B, H, K)
         gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan, p)  # Eq. (5)-(6)
-        v_t, x = self.expert(x_tau, tau, self.expert.prefix_kv(X_t), X_mask, gamma, beta)  # Eq. (7) in its norms
+        X_e, M_e = self.expert_prefix(batch, X_t, X_mask)
+        v_t, x = self.expert(x_tau, tau, self.expert.prefix_kv(X_e), M_e, gamma, beta)  # Eq. (7) in its norms
         w = position_weights(self.phase_weights, batch["phase"])  # None: every position weighs 1
         out = {"flow": flow_loss(v_t, u_t, batch["valid"].bool(), w)}
         return with_auxiliary_loss(self, out, batch, x, plan)
@@ -609,7 +629,7 @@ class PhasePlanModel(nn.Module):
             return BASE_PARTS
         if stage == 1:
             return tuple(p for p in ("planner", "hist_planner") if getattr(self, p) is not None)
-        parts = ["expert"] + [p for p in ("plan_cond", "hist_aux") if getattr(self, p) is not None]
+        parts = ["expert"] + [p for p in ("plan_cond", "hist_aux", "past") if getattr(self, p) is not None]
         return tuple(parts + (["planner"] if self.method.trains_planner_in_stage2 else []))
 
     def set_stage(self, stage):
@@ -641,6 +661,9 @@ class PhasePlanModel(nn.Module):
         assert stage in (1, 2), "E trains in stage 0: nothing to cache"
         X_t, X_mask = self.encoder(batch)  # (B, N, D), (B, N)
         out = {"X_t": X_t, "X_mask": X_mask}
+        if stage == 2 and self.past is not None:  # the earlier view's image tokens
+            past = {**batch, "head": batch["head_past"], "wrist": batch["wrist_past"]}
+            out["X_past"] = self.encoder(past)[0][:, : n_image_tokens(self.cfg)]  # (B, N_v2, D)
         if stage == 2 and self.method.reads_frozen_plan:
             out["Q"], out["logits"] = self.plan(X_t, X_mask)  # (B, n, D), (B, n, K)
         return out

@@ -47,6 +47,7 @@ from flags import FlagError, opt
 
 HEAD, WRIST, STATE, PROMPT = "observation/head_image", "observation/wrist_image", "observation/state", "prompt"
 OBSERVATION_KEYS = (HEAD, WRIST, STATE, PROMPT)
+HEAD_PAST, WRIST_PAST = "observation/head_image_past", "observation/wrist_image_past"  # ModelConfig.history > 0
 # The flow's starting noise eps ~ N(0, I) is scaled by this when a policy drives a robot: 1 samples the
 # learned distribution, as the paper; below 1 the flow starts nearer the noise's mean (0: deterministic).
 NOISE_SCALE = 1.0
@@ -223,15 +224,17 @@ class ServedPolicy:
         the same stream for the same seeds."""
         return torch.Generator().manual_seed(noise_seed(self.seed, episode))
 
-    def check(self, obs) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
-        """(head, wrist (S, S, 3) uint8, state (d_s,), prompt) or a RequestError naming the field."""
+    def check(self, obs) -> tuple:
+        """(head, wrist (S, S, 3) uint8, state (d_s,), prompt[, head_past, wrist_past]) or a RequestError
+        naming the field."""
         if not isinstance(obs, dict):
             raise RequestError(f"expected a map of observation keys, got a msgpack {type(obs).__name__}")
-        missing = [k for k in OBSERVATION_KEYS if k not in obs]
+        keys = OBSERVATION_KEYS + ((HEAD_PAST, WRIST_PAST) if self.cfg.history else ())
+        missing = [k for k in keys if k not in obs]
         if missing:
-            raise RequestError(f"missing key {missing[0]!r} (an observation has {', '.join(OBSERVATION_KEYS)})")
+            raise RequestError(f"missing key {missing[0]!r} (an observation has {', '.join(keys)})")
         images = []
-        for key in (HEAD, WRIST):
+        for key in (HEAD, WRIST) + keys[len(OBSERVATION_KEYS) :]:
             x = obs[key]
             if not isinstance(x, np.ndarray) or x.dtype != np.uint8 or x.ndim != 3 or x.shape[2] != 3 or 0 in x.shape:
                 got = f"{x.dtype} array {x.shape}" if isinstance(x, np.ndarray) else type(x).__name__
@@ -247,7 +250,7 @@ class ServedPolicy:
             raise RequestError(f"{STATE}: {bad} non-finite value(s) (NaN or inf)")
         if not isinstance(obs[PROMPT], str):
             raise RequestError(f"{PROMPT}: expected a str, got {type(obs[PROMPT]).__name__}")
-        return images[0], images[1], state, obs[PROMPT]
+        return images[0], images[1], state, obs[PROMPT], *images[2:]
 
     def infer(self, obs: dict, generator: torch.Generator) -> dict:
         """One observation dict -> the reply dict (docs/serving.md), the noise from `generator`."""
@@ -266,6 +269,9 @@ class ServedPolicy:
             "tokens": tokens,
             "token_mask": token_mask,
         }
+        if self.cfg.history:  # the views ModelConfig.history frames earlier
+            batch["head_past"] = torch.cat([image(o[4]) for o in checked])
+            batch["wrist_past"] = torch.cat([image(o[5]) for o in checked])
         return {k: v.to(self.device) for k, v in batch.items()}
 
     def infer_many(self, observations: list, generators: list) -> list[dict]:
@@ -374,7 +380,10 @@ def serve_in_thread(policy: ServedPolicy, host: str = "127.0.0.1", port: int = 0
 # ----------------------------------------------------------------------------- the client
 def to_request(obs: dict) -> dict:
     """conveyor.ConveyorWorld.observe()'s dict (head, wrist, state, instruction) -> the wire's keys."""
-    return {HEAD: obs["head"], WRIST: obs["wrist"], STATE: np.asarray(obs["state"]), PROMPT: obs["instruction"]}
+    request = {HEAD: obs["head"], WRIST: obs["wrist"], STATE: np.asarray(obs["state"]), PROMPT: obs["instruction"]}
+    if "head_past" in obs:  # simulate.PolicyEpisode's earlier views, for a policy with history
+        request |= {HEAD_PAST: obs["head_past"], WRIST_PAST: obs["wrist_past"]}
+    return request
 
 
 class WebsocketPolicy:

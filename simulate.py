@@ -125,12 +125,13 @@ class PolicyEpisode:
     worlds can share one policy call per step (run_policy_episodes). `obs`: what the policy sees next;
     `done`: the episode has ended; outcome(): its result."""
 
-    def __init__(self, world, seed, execute_steps=None, frames=None, ensemble="none", ensemble_tau=None):
+    def __init__(self, world, seed, execute_steps=None, frames=None, ensemble="none", ensemble_tau=None, history=0):
         if ensemble not in ENSEMBLES:
             raise SimulationError(f"ensemble must be one of {ENSEMBLES}, got {ensemble!r}")
         self.world, self.seed, self.execute_steps, self.frames = world, seed, execute_steps, frames
-        self.ensemble, self.ensemble_tau = ensemble, ensemble_tau
-        self.obs = _start(world, None, seed, execute_steps)
+        self.ensemble, self.ensemble_tau, self.history = ensemble, ensemble_tau, history
+        self.views = []  # (head, wrist) of every frame so far, for a policy with history
+        self.obs = self._seen(_start(world, None, seed, execute_steps))
         self.chunks = []  # (first frame, chunk) of the chunks that still predict a frame to come (ensemble)
         self.error, self.done = None, world.frame >= world.cfg.max_frames
 
@@ -158,10 +159,18 @@ class PolicyEpisode:
                 w = [1.0 if tau is None else np.exp(-age / tau) for age, _ in live]
                 mean = np.average([a for _, a in live], axis=0, weights=w)  # (d_a,)
                 action = np.append(mean[:-1], chunk[h, -1])  # the hand command: the newest chunk's
-            self.obs = world.step(action)
+            self.obs = self._seen(world.step(action))
             if world.frame >= world.cfg.max_frames:
                 break
         self.done = world.task_done() or world.red_lost() or world.frame >= world.cfg.max_frames
+
+    def _seen(self, obs) -> dict:
+        """obs with, for a policy with history k, the views of k frames earlier (the first frame's before it)."""
+        if not self.history:
+            return obs
+        self.views.append((obs["head"], obs["wrist"]))
+        head, wrist = self.views[max(len(self.views) - 1 - self.history, 0)]
+        return {**obs, "head_past": head, "wrist_past": wrist}
 
     def outcome(self) -> dict:
         out = self.world.outcome()
@@ -187,7 +196,7 @@ def run_policy_episode(
     chunk as it is. The episode ends when the task is done (ConveyorWorld.task_done, the one success
     rule), when the red package is lost, after max_frames, or at a non-finite action (a failure with a
     message, not an exception)."""
-    episode = PolicyEpisode(world, seed, execute_steps, frames, ensemble, ensemble_tau)
+    episode = PolicyEpisode(world, seed, execute_steps, frames, ensemble, ensemble_tau, getattr(policy, "history", 0))
     if hasattr(policy, "reset"):
         policy.reset(seed)
     while not episode.done:
@@ -299,7 +308,7 @@ def run_policy_episodes(
             return []
         running[g][slot] = i, policy.new_generator(seeds[i])
         grab = None if frames is None else []
-        return [(slot, None, (seeds[i], execute_steps, grab, ensemble, ensemble_tau))]
+        return [(slot, None, (seeds[i], execute_steps, grab, ensemble, ensemble_tau, getattr(policy, "history", 0)))]
 
     for g, group in enumerate(groups):
         requests = [r for slot in range(len(group)) for r in start(g, slot)]
@@ -523,7 +532,7 @@ class TrainedPolicy:
                     f"{folder} was trained for {name} {theirs}, this world has {name} {ours} "
                     f"({fix}use a run of this world)"
                 )
-        self.name, self.H = f"{self.cfg.method}/{Path(folder).name}", self.cfg.H
+        self.name, self.H, self.history = f"{self.cfg.method}/{Path(folder).name}", self.cfg.H, self.cfg.history
         self.reset()
 
     def new_generator(self, episode: int | None = None):

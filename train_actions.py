@@ -43,6 +43,7 @@ class ActionsConfig(StageConfig):
     method: str = opt(pp.PROPOSED, "the method or ablation (phaseplan.METHOD_TABLE)", tuple(pp.METHODS))
     base: str = opt("", "base policy run folder ('' = <runs>/<preset>/base)")
     planner: str = opt("", "stage-1 run folder ('' = <runs>/<preset>/planner; histogram_film: planner_histogram)")
+    history: int = opt(0, "the expert also reads E's image tokens of the views this many frames earlier (0: o_t)")
     cache: bool = opt(True, "train from X_t (and the frozen Q, p) computed once; --no-cache runs E every step")
     aux_weight: float = opt(
         1.0,
@@ -65,7 +66,9 @@ PRESETS = {
 
 # ModelConfig fields a stage-1 planner must share with this run
 PLANNER_MODEL_FIELDS = tuple(
-    f.name for f in fields(pp.ModelConfig) if f.name not in ("method", "hist_weight", "phase_weight", "num_steps")
+    f.name
+    for f in fields(pp.ModelConfig)
+    if f.name not in ("method", "hist_weight", "phase_weight", "num_steps", *trainer.STAGE2_MODEL_FIELDS)
 )
 
 
@@ -107,7 +110,8 @@ def main(argv=None):
     D = trainer.prepare_data(cfg, d)
     # 2. the frozen stage-1 planner the method reads (its ablation settings carry over), the base
     planner_dir, make_planner, ablation = find_planner(cfg)
-    mcfg = trainer.model_config(cfg, D, method=cfg.method, **ablation, **({knob: cfg.aux_weight} if knob else {}))
+    extra = {knob: cfg.aux_weight} if knob else {}
+    mcfg = trainer.model_config(cfg, D, method=cfg.method, history=cfg.history, **ablation, **extra)
     planner_weights = None
     if planner_dir:
         planner_weights = trainer.load_parent(planner_dir, "planner", make_planner, mcfg, PLANNER_MODEL_FIELDS, D)[1]

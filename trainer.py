@@ -94,7 +94,7 @@ FINITE_POSITIVE = (lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
 FINITE_NONNEGATIVE = (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 FLAG_RULES = {  # field -> (test, what it must be); checked before anything is read, written or deleted
     **dict.fromkeys(("steps", "batch_size", "log_every", "eval_every", "ckpt_every"), POSITIVE),
-    **dict.fromkeys(("warmup", "workers", "seed", "train_episodes"), NATURAL),
+    **dict.fromkeys(("warmup", "workers", "seed", "train_episodes", "history"), NATURAL),
     **dict.fromkeys(("lr", "grad_clip"), FINITE_POSITIVE),
     **dict.fromkeys(("weight_decay", "aux_weight", "box_weight"), FINITE_NONNEGATIVE),
     "name": (lambda v: v == "" or (re.fullmatch(r"[A-Za-z0-9_.=+-]+", v) and v.strip(".")), "a plain folder name"),
@@ -474,9 +474,12 @@ def parent(folder) -> dict:
     return {"folder": str(folder), "weights_sha256": file_digest(Path(folder) / "weights.pt")}
 
 
-# ModelConfig fields that shape E and the action expert (the others belong to the plan path)
+# ModelConfig fields that shape E and the action expert (the others belong to the plan path or to stage 2 alone)
 PLAN_MODEL_FIELDS = ("method", "planner_queries", "planner_inputs", "planner_layers", "hist_weight", "phase_weight")
-BASE_MODEL_FIELDS = tuple(f.name for f in fields(pp.ModelConfig) if f.name not in (*PLAN_MODEL_FIELDS, "num_steps"))
+STAGE2_MODEL_FIELDS = ("history",)
+BASE_MODEL_FIELDS = tuple(
+    f.name for f in fields(pp.ModelConfig) if f.name not in (*PLAN_MODEL_FIELDS, *STAGE2_MODEL_FIELDS, "num_steps")
+)
 
 
 def load_base(folder, mcfg, D, make_it):
@@ -506,7 +509,9 @@ class Data:
 
     def windows(self, part, mcfg, full_only=False):
         ids = instruction_ids(mcfg)
-        return data.WindowDataset(self.demos, self.split[part], self.normalizer, mcfg.H, ids, full_only, self.box_masks)
+        return data.WindowDataset(
+            self.demos, self.split[part], self.normalizer, mcfg.H, ids, full_only, self.box_masks, mcfg.history
+        )
 
 
 def instruction_ids(mcfg, say=lambda text: text):
@@ -649,7 +654,7 @@ class Windows:
         if self.cache is not None:
             return {k: v[torch.as_tensor(idx, device=v.device)] for k, v in self.cache.items()}
         items = [self.dataset[int(i)] for i in idx]
-        keys = MODEL_KEYS + (("box_mask",) if "box_mask" in items[0] else ())
+        keys = MODEL_KEYS + tuple(k for k in ("box_mask", "head_past", "wrist_past") if k in items[0])
         return {k: torch.stack([it[k] for it in items]) for k in keys}
 
     def chunks(self, device, size=256):
