@@ -915,7 +915,8 @@ def random_batch(cfg, batch_size=2, generator=None):
     tokens, token_mask = tokenize([texts[b % 2] for b in range(B)], cfg.vocab, cfg.max_tokens)
     valid = torch.ones(B, cfg.H, dtype=torch.bool)
     valid[0, cfg.H // 2 :] = False
-    return {
+    past = {k: torch.rand(B, 3, S, S, generator=g) * 2 - 1 for k in ("head_past", "wrist_past") if cfg.history}
+    return past | {
         "head": torch.rand(B, 3, S, S, generator=g) * 2 - 1,
         "wrist": torch.rand(B, 3, S, S, generator=g) * 2 - 1,
         "state": torch.rand(B, cfg.d_s, generator=g) * 2 - 1,

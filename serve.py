@@ -193,9 +193,16 @@ class ServedPolicy:
         except trainer.StageError as err:
             raise ServeError(str(err)) from None
 
+    @property
+    def past_keys(self) -> tuple:
+        """The earlier views a policy with ModelConfig.history reads, else none."""
+        return (HEAD_PAST, WRIST_PAST) if self.cfg.history else ()
+
     def _metadata(self) -> dict:
         cfg, S = self.cfg, self.cfg.image_size
         image = f"uint8 (h, w, 3) RGB, any size: resized with padding to {S}x{S}"
+        past = f"the same camera's image of {cfg.history} frames earlier (the episode's first before it)"
+        keys, spec = OBSERVATION_KEYS + self.past_keys, {HEAD_PAST: past, WRIST_PAST: past} if cfg.history else {}
         return {
             "method": self.run.method.name,
             "title": self.run.method.title,
@@ -207,12 +214,13 @@ class ServedPolicy:
             "fps": self.run.record["dataset"]["fps"],  # the training data's control rate
             "phases": list(data.PHASES),
             "planner": self.run.method.planner,
-            "observation_keys": list(OBSERVATION_KEYS),
+            "observation_keys": list(keys),
             "observation_spec": {
                 HEAD: image,
                 WRIST: image,
                 STATE: f"({cfg.d_s},) numbers, unnormalized (as the dataset's observation.state)",
                 PROMPT: "str, the task instruction",
+                **spec,
             },
             "reply_keys": ["actions", *PLAN_KEYS[self.run.method.planner], "server_timing"],
             "noise_seed": self.seed,
@@ -229,7 +237,7 @@ class ServedPolicy:
         naming the field."""
         if not isinstance(obs, dict):
             raise RequestError(f"expected a map of observation keys, got a msgpack {type(obs).__name__}")
-        keys = OBSERVATION_KEYS + ((HEAD_PAST, WRIST_PAST) if self.cfg.history else ())
+        keys = OBSERVATION_KEYS + self.past_keys
         missing = [k for k in keys if k not in obs]
         if missing:
             raise RequestError(f"missing key {missing[0]!r} (an observation has {', '.join(keys)})")

@@ -8,11 +8,13 @@ The objective is the base policy's flow-matching loss L_flow. For a given --seed
 sees the same windows in the same order, the same noise and tau, and the same step budget,
 so differences come from the conditioning alone. E (and a frozen planner) do not change, so
 X_t (and Q, p) are computed once for every window and training reads them from that cache
-(--no-cache runs E and the planner every step).
+(--no-cache runs E and the planner every step). With --history k the expert also cross-attends to
+E's image tokens of the views k frames earlier, which o_t does not hold: one frame shows no motion
+of the belt (the planner reads X_t alone).
 
 Usage:
     python train_actions.py [--preset tiny|default|paper] [--method phaseplan|original|histogram|
-        histogram_film|ours_p|phase_id|unfrozen|oracle] [--seed 0] [--steps N] [--no-cache]
+        histogram_film|ours_p|phase_id|unfrozen|oracle] [--seed 0] [--steps N] [--history K] [--no-cache]
         [--base PATH] [--planner PATH] [--device auto|cpu|cuda] [--resume] [--overwrite]
 
 Needs <runs>/<preset>/base and, for the planner methods, <runs>/<preset>/planner

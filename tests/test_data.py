@@ -5,6 +5,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 
 import data
 import lerobot_io
@@ -117,6 +118,16 @@ def test_windows_follow_the_index_convention(tiny):
     assert item["head"].shape == (3, 64, 64) and -1.0 <= item["head"].min() and item["head"].max() <= 1.0
     back = norm.unnormalize(item["actions"].numpy(), "action")
     np.testing.assert_allclose(back, item["actions_raw"].numpy(), atol=1e-5)
+
+
+def test_windows_with_history_hold_the_views_k_frames_earlier(tiny):
+    demos = data.load_demonstrations(tiny)
+    norm = data.QuantileNormalizer.fit(demos, [0])
+    plain, ds = (data.WindowDataset(demos, [0], norm, H=16, history=k) for k in (0, 3))
+    assert "head_past" not in plain[5]
+    for t, earlier in ((5, 2), (3, 0), (1, 0)):  # before frame k: the episode's first frame
+        for view in ("head", "wrist"):
+            assert torch.equal(ds[t][f"{view}_past"], plain[earlier][view]) and torch.equal(ds[t][view], plain[t][view])
 
 
 def test_window_index_on_hand_made_labels():

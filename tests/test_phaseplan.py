@@ -281,6 +281,33 @@ def test_cached_sampler_equals_naive(method):
     assert torch.allclose(cached, naive, atol=1e-5)
 
 
+@pytest.mark.parametrize("method", ["original", "phaseplan"])
+def test_the_earlier_views_reach_the_expert_alone_and_train_in_stage_2(method):
+    """history k: the expert cross-attends to E's image tokens of the views k frames earlier (+ a learned
+    past embedding); the plan does not read them; the cached sampler and the feature cache agree with
+    running E on the views; stage 2 trains the embedding, E stays frozen."""
+    model = build(method, history=2)
+    randomize_(model)
+    with torch.no_grad():
+        model.past.copy_(0.3 * torch.randn(model.cfg.d_model, generator=torch.Generator().manual_seed(3)))
+    batch, eps = batch_for(model.cfg), noise_for(model.cfg)
+    other = {**batch, "head_past": batch["head"], "wrist_past": batch["wrist"]}
+    A = model.sample_actions(batch, eps)
+    assert not torch.allclose(A, model.sample_actions(other, eps), atol=1e-4)
+    assert torch.allclose(A, model.sample_actions(batch, eps, cached=False), atol=1e-5)
+    if model.planner is not None:
+        assert torch.equal(model.predict_phases(batch), model.predict_phases(other))
+    cache = {**model.frozen_features(batch, 2), **{k: batch[k] for k in ("actions", "phase", "valid")}}
+    raw, cached = (model.stage2_loss(b, torch.Generator().manual_seed(5))["flow"] for b in (batch, cache))
+    assert torch.allclose(raw, cached, atol=1e-6)
+    assert "past" in model.trainable_parts(2) and build(method).past is None
+    before = snapshot(model)
+    opt = torch.optim.Adam(model.set_stage(2), lr=1e-2)
+    model.compute_loss(batch, 2)["loss"].backward()
+    opt.step()
+    assert changed(before, model, "past") and not changed(before, model, "encoder")
+
+
 def test_noise_scale_scales_the_starting_noise_and_zero_is_the_flow_from_zeros():
     model = build("phaseplan")
     randomize_(model)

@@ -174,6 +174,23 @@ def test_the_diagnosis_records_each_commitment_and_probes_the_encoder(reproduced
     assert 0.5 <= probe["red_past_line_majority"] <= 1 and -1e9 < probe["red_belt_y_r2"] <= 1
 
 
+def test_the_speed_readout_scores_one_frame_and_two_on_the_other_episodes(reproduced, tmp_path):
+    """diagnose.py --speed on the tiny runs: every read-out of the belt speed scored on held-out episodes;
+    a gap that is no frame gap is refused before anything is read."""
+    import diagnose
+
+    argv = ["--runs", str(reproduced[0].parent), "--preset", "tiny", "--policy", "phaseplan", "--policy-seed", "0"]
+    report = diagnose.main([*argv, "--speed", "3", "--out", str(tmp_path / "s.json")])
+    assert json.loads((tmp_path / "s.json").read_text()) == json.loads(json.dumps(report))
+    out = report["k=3"]
+    assert out["frames_train"] > 0 and out["frames_test"] > 0
+    for name in ("tokens_t", "tokens_t_and_t-k", "tokens_t_minus_t-k", "pixels_t", "pixels_t_and_t-k"):
+        assert -1e9 < out[f"{name}_r2"] <= 1
+    with pytest.raises(diagnose.flags.FlagError, match="--speed"):
+        diagnose.main([*argv, "--speed", "0", "--out", str(tmp_path / "t.json")])
+    assert not (tmp_path / "t.json").exists()
+
+
 def test_a_reworded_twin_changes_the_colour_word_alone():
     """diagnose.reworded: the task's instruction with another colour named, the world otherwise the same."""
     import diagnose

@@ -3,6 +3,7 @@ frames, /healthz), the unmodified openpi-client from PyPI, the same closed-loop 
 in-process policy, bad input, concurrent clients, and shutting down on SIGTERM / SIGINT. Every
 wait is bounded; the server runs as `python serve.py` in a subprocess."""
 
+import dataclasses
 import itertools
 import json
 import os
@@ -22,6 +23,7 @@ import torch
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
+import phaseplan as pp
 import serve
 import simulate
 from conveyor import INSTRUCTION, ConveyorWorld, WorldConfig
@@ -144,6 +146,22 @@ def test_healthz_metadata_and_replies_match_the_in_process_policy(server, local)
             assert_same_reply(got, want)
             assert got["actions"].shape == (cfg.H, cfg.d_a) and got["phase_probs"].shape == (cfg.H, cfg.n_phases)
             np.testing.assert_array_equal(got["phase_plan"], got["phase_probs"].argmax(-1))
+
+
+def test_a_policy_with_history_asks_for_the_earlier_views_and_reads_them(local):
+    """A run with ModelConfig.history names the two earlier views in its metadata, refuses a request
+    without them (naming the key) and answers another chunk for other earlier views."""
+    model = pp.PhasePlanModel(dataclasses.replace(local.cfg, history=2))
+    model.load_state_dict(local.model.state_dict(), strict=False)  # all but the past embedding (0)
+    policy = serve.ServedPolicy(dataclasses.replace(local.run, model=model.eval()))
+    assert policy.metadata["observation_keys"] == [*serve.OBSERVATION_KEYS, serve.HEAD_PAST, serve.WRIST_PAST]
+    obs, other = observation(1), observation(2)
+    with pytest.raises(serve.RequestError, match=serve.HEAD_PAST):
+        policy.infer(obs, policy.new_generator())
+    still = {**obs, serve.HEAD_PAST: obs[serve.HEAD], serve.WRIST_PAST: obs[serve.WRIST]}
+    moved = {**obs, serve.HEAD_PAST: other[serve.HEAD], serve.WRIST_PAST: other[serve.WRIST]}
+    a, b = (policy.infer(o, policy.new_generator())["actions"] for o in (still, moved))
+    assert not np.array_equal(a, b)  # the tiny run's expert barely weighs them, but reads them
 
 
 def test_a_batch_of_observations_gets_the_replies_each_would_get_alone(local):

@@ -395,3 +395,34 @@ def test_the_closed_loop_ensembles_the_joint_targets_by_default_and_inf_means_eq
     out = sim.main(flags + ["--ensemble-tau", "inf", "--out", str(tmp_path / "b")])
     assert (out["ensemble"], out["ensemble_tau"]) == ("arm", None)
     assert sim.main(flags + ["--ensemble", "none", "--out", str(tmp_path / "c")])["ensemble"] == "none"
+
+
+class Recording(Hold):
+    """Hold, keeping each observation it is asked about; with `history`, as a policy that reads earlier views."""
+
+    def __init__(self, history):
+        super().__init__(0.0)
+        self.history, self.seen = history, []
+
+    def predict(self, obs):
+        self.seen.append(obs)
+        return super().predict(obs)
+
+
+def test_a_policy_with_history_sees_the_views_k_frames_earlier(world):
+    """PolicyEpisode keeps every frame's views: the observation at frame t carries those of frame t - k
+    (frame 0's before frame k), for a policy whose `history` is k; none for the others."""
+    saved = world.cfg.max_frames
+    world.cfg.max_frames = 12
+    try:
+        frames, plain = [], Recording(0)
+        sim.run_policy_episode(world, plain, seed=2, execute_steps=1, frames=frames)
+        policy = Recording(3)
+        sim.run_policy_episode(world, policy, seed=2, execute_steps=1)
+    finally:
+        world.cfg.max_frames = saved
+    assert "head_past" not in plain.seen[0] and len(policy.seen) == len(frames) == 12
+    for t, obs in enumerate(policy.seen):
+        for view in ("head", "wrist"):
+            assert np.array_equal(obs[f"{view}_past"], frames[max(t - 3, 0)][view])
+            assert np.array_equal(obs[view], frames[t][view])
