@@ -24,7 +24,9 @@ Equation map:
 
 Batch (dict of tensors): "head", "wrist" (B, 3, S, S) in [-1, 1]; "state" (B, d_s) and "actions"
 (B, H, d_a) normalized; "tokens" (B, L) long and "token_mask" (B, L) bool (tokenize); "phase" (B, H)
-long, the labels z_{t+h}; "valid" (B, H) bool, False past the episode end.
+long, the labels z_{t+h}; "valid" (B, H) bool, False past the episode end; with ModelConfig.history k,
+"head_past", "wrist_past" (B, 3, S, S), the views k frames earlier, which the expert alone reads
+(expert_prefix; beyond the paper's o_t).
 
 Stages (set_stage; compute_loss(batch, stage)): 0 pretrain_loss, the base (E + expert, L_flow, no plan);
 1 stage1_loss, the planner (L_phase); 2 stage2_loss, the actions (L_flow + auxiliary loss); E frozen in 1, 2.
