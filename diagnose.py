@@ -316,7 +316,7 @@ def speed_readout(c, folder: Path, gaps: list) -> dict:
             f"{D.root}: no per-episode belt speeds ({data.EPISODES_FILE}): a conveyor dataset only"
         )
     run = trainer.load_run(folder, "cpu", parts=("encoder",))
-    E, mcfg, n_img = run.model.encoder, run.model.cfg, pp.n_image_tokens(run.model.cfg)
+    model, mcfg, n_img = run.model, run.model.cfg, pp.n_image_tokens(run.model.cfg)
     episodes = list(range(len(D.demos.episodes)))
     report = {"run": str(folder), "episodes": len(episodes)}
     for k in gaps:
@@ -326,10 +326,8 @@ def speed_readout(c, folder: Path, gaps: list) -> dict:
         with torch.inference_mode():
             for s in range(0, len(rows), 256):
                 b = trainer.Windows(ds).batch(rows[s : s + 256])
-                feats["now"].append(E(b)[0][:, :n_img].flatten(1))  # (B, N_v2 * D)
-                feats["past"].append(
-                    E({**b, "head": b["head_past"], "wrist": b["wrist_past"]})[0][:, :n_img].flatten(1)
-                )
+                feats["now"].append(model.encoder(b)[0][:, :n_img].flatten(1))  # (B, N_v2 * D)
+                feats["past"].append(model.past_tokens(b).flatten(1))
                 for name, key in (("pixels_now", ""), ("pixels_past", "_past")):
                     views = torch.cat([b["head" + key], b["wrist" + key]], 1)  # (B, 6, S, S)
                     feats[name].append(torch.nn.functional.avg_pool2d(views, 4).flatten(1))

@@ -499,13 +499,14 @@ class PhasePlanModel(nn.Module):
         (batch "X_past" from the feature cache, else E of "head_past", "wrist_past") + the past embedding."""
         if self.past is None:
             return X_t, X_mask
-        if "X_past" in batch:
-            X_p = batch["X_past"]  # (B, N_v2, D)
-        else:
-            X_p = self.encoder({**batch, "head": batch["head_past"], "wrist": batch["wrist_past"]})[0]
-            X_p = X_p[:, : n_image_tokens(self.cfg)]  # (B, N_v2, D)
+        X_p = batch["X_past"] if "X_past" in batch else self.past_tokens(batch)  # (B, N_v2, D)
         ones = torch.ones(X_p.shape[:2], dtype=torch.bool, device=X_p.device)
         return torch.cat([X_t, X_p + self.past], 1), torch.cat([X_mask, ones], 1)  # (B, N + N_v2, D)
+
+    def past_tokens(self, batch):
+        """E's image tokens of the earlier views "head_past", "wrist_past" (beside the batch's state and words)."""
+        past = {**batch, "head": batch["head_past"], "wrist": batch["wrist_past"]}
+        return self.encoder(past)[0][:, : n_image_tokens(self.cfg)]  # (B, N_v2, D)
 
     def plan(self, X_t, X_mask):
         """Eq. (3): Q (B, H, D) and logits W_z Q + b_z (B, H, K) (histogram_film's head: n = 1), or None."""
@@ -664,8 +665,7 @@ class PhasePlanModel(nn.Module):
         X_t, X_mask = self.encoder(batch)  # (B, N, D), (B, N)
         out = {"X_t": X_t, "X_mask": X_mask}
         if stage == 2 and self.past is not None:  # the earlier view's image tokens
-            past = {**batch, "head": batch["head_past"], "wrist": batch["wrist_past"]}
-            out["X_past"] = self.encoder(past)[0][:, : n_image_tokens(self.cfg)]  # (B, N_v2, D)
+            out["X_past"] = self.past_tokens(batch)  # (B, N_v2, D)
         if stage == 2 and self.method.reads_frozen_plan:
             out["Q"], out["logits"] = self.plan(X_t, X_mask)  # (B, n, D), (B, n, K)
         return out

@@ -202,7 +202,6 @@ class ServedPolicy:
         cfg, S = self.cfg, self.cfg.image_size
         image = f"uint8 (h, w, 3) RGB, any size: resized with padding to {S}x{S}"
         past = f"the same camera's image of {cfg.history} frames earlier (the episode's first before it)"
-        keys, spec = OBSERVATION_KEYS + self.past_keys, {HEAD_PAST: past, WRIST_PAST: past} if cfg.history else {}
         return {
             "method": self.run.method.name,
             "title": self.run.method.title,
@@ -214,13 +213,13 @@ class ServedPolicy:
             "fps": self.run.record["dataset"]["fps"],  # the training data's control rate
             "phases": list(data.PHASES),
             "planner": self.run.method.planner,
-            "observation_keys": list(keys),
+            "observation_keys": list(OBSERVATION_KEYS + self.past_keys),
             "observation_spec": {
                 HEAD: image,
                 WRIST: image,
                 STATE: f"({cfg.d_s},) numbers, unnormalized (as the dataset's observation.state)",
                 PROMPT: "str, the task instruction",
-                **spec,
+                **dict.fromkeys(self.past_keys, past),
             },
             "reply_keys": ["actions", *PLAN_KEYS[self.run.method.planner], "server_timing"],
             "noise_seed": self.seed,
@@ -242,7 +241,7 @@ class ServedPolicy:
         if missing:
             raise RequestError(f"missing key {missing[0]!r} (an observation has {', '.join(keys)})")
         images = []
-        for key in (HEAD, WRIST) + keys[len(OBSERVATION_KEYS) :]:
+        for key in (HEAD, WRIST) + self.past_keys:
             x = obs[key]
             if not isinstance(x, np.ndarray) or x.dtype != np.uint8 or x.ndim != 3 or x.shape[2] != 3 or 0 in x.shape:
                 got = f"{x.dtype} array {x.shape}" if isinstance(x, np.ndarray) else type(x).__name__

@@ -22,6 +22,7 @@ import json
 import os
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -130,7 +131,7 @@ class PolicyEpisode:
             raise SimulationError(f"ensemble must be one of {ENSEMBLES}, got {ensemble!r}")
         self.world, self.seed, self.execute_steps, self.frames = world, seed, execute_steps, frames
         self.ensemble, self.ensemble_tau, self.history = ensemble, ensemble_tau, history
-        self.views = []  # (head, wrist) of every frame so far, for a policy with history
+        self.views = deque(maxlen=history + 1)  # (head, wrist) of the last history + 1 frames
         self.obs = self._seen(_start(world, None, seed, execute_steps))
         self.chunks = []  # (first frame, chunk) of the chunks that still predict a frame to come (ensemble)
         self.error, self.done = None, world.frame >= world.cfg.max_frames
@@ -169,7 +170,7 @@ class PolicyEpisode:
         if not self.history:
             return obs
         self.views.append((obs["head"], obs["wrist"]))
-        head, wrist = self.views[max(len(self.views) - 1 - self.history, 0)]
+        head, wrist = self.views[0]  # k frames back, or the episode's first
         return {**obs, "head_past": head, "wrist_past": wrist}
 
     def outcome(self) -> dict:
