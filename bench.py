@@ -162,7 +162,8 @@ def bench_infer(c: BenchConfig) -> dict:
     print(f"infer   {c.model_preset} model, batch 1, 10 Euler steps, {r['threads']} thread(s)")
     for method in ("original", "phaseplan"):
         torch.manual_seed(0)
-        model = pp.PhasePlanModel(pp.make_config(c.model_preset, method=method)).eval()
+        history = train_actions.PRESETS.get(c.model_preset, {}).get("history", 0)  # as the preset's stage 2 trains it
+        model = pp.PhasePlanModel(pp.make_config(c.model_preset, method=method, history=history)).eval()
         batch = pp.random_batch(model.cfg, 1, torch.Generator().manual_seed(0))
         noise = torch.randn(1, model.cfg.H, model.cfg.d_a)
         for path, cached in (("cached", True), ("naive", False)):
@@ -248,7 +249,10 @@ def bench_serve(c: BenchConfig) -> dict:
     thread of this process (msgpack, the socket, the server's checks), same run and observation."""
     r = {"run": c.policy_run, "requests": c.requests, "threads": threads()}
     policy = serve.ServedPolicy.load(Path(c.policy_run))
-    request = serve.to_request(conveyor.ConveyorWorld(conveyor.WorldConfig(image_size=policy.cfg.image_size)).reset(0))
+    obs = conveyor.ConveyorWorld(conveyor.WorldConfig(image_size=policy.cfg.image_size)).reset(0)
+    if policy.past_keys:  # a run whose expert reads earlier views: the first frame's, as at an episode's start
+        obs |= {"head_past": obs["head"], "wrist_past": obs["wrist"]}
+    request = serve.to_request(obs)
     paths = {"in_process": times_ms(policy.infer, c.requests, 10, request, policy.new_generator())}
     url, stop = serve.serve_in_thread(policy)
     try:

@@ -169,7 +169,7 @@ def measure_steps_per_second(preset="default", cached=True, steps=30):
         cfg = make_config(ActionsConfig, PRESETS, preset, runs=tmp, data=str(root), device="cpu", cache=cached, **every)
         d = trainer.setup_device("cpu")
         D = trainer.prepare_data(cfg, d)
-        mcfg = trainer.model_config(cfg, D, method=cfg.method)
+        mcfg = trainer.model_config(cfg, D, method=cfg.method, history=cfg.history)
         torch.manual_seed(0)
         model = pp.PhasePlanModel(mcfg).to(d.device)
         windows = trainer.make_windows(model, D, mcfg, 2, d, cached)
