@@ -270,7 +270,9 @@ def word_losses(model, demos, episodes, normalizer, stage) -> dict:
     for colour in ("as_recorded",) + WORD_COLOURS:
         say = (lambda text: text) if colour == "as_recorded" else functools.partial(with_colour, colour=colour)
         ids = trainer.instruction_ids(model.cfg, say)
-        windows = data.WindowDataset(demos, episodes, normalizer, model.cfg.H, ids, full_only=True)
+        windows = data.WindowDataset(
+            demos, episodes, normalizer, model.cfg.H, ids, full_only=True, history=model.cfg.history
+        )
         out[colour] = round(trainer.flow_loss_on(model, trainer.Windows(windows), stage, "cpu"), 5)
     return out
 

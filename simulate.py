@@ -377,11 +377,12 @@ def run_replay_episode(world, policy, seed, head, wrist, demo_state, execute_ste
     obs, T = _start(world, policy, seed, execute_steps), len(demo_state)
     q_sim = np.zeros((T, ACTION_WIDTH), np.float32)
     plan_at = np.full(T, -1, np.int64)
-    t, error = 0, None
+    t, error, k_past = 0, None, getattr(policy, "history", 0)
     while t < T:
-        chunk, plan = policy.predict(
-            {"head": head[t], "wrist": wrist[t], "state": obs["state"], "instruction": obs["instruction"]}
-        )
+        views = {"head": head[t], "wrist": wrist[t]}
+        if k_past:  # the recording's views k frames earlier (its first frame's before frame k)
+            views |= {"head_past": head[max(t - k_past, 0)], "wrist_past": wrist[max(t - k_past, 0)]}
+        chunk, plan = policy.predict(views | {"state": obs["state"], "instruction": obs["instruction"]})
         chunk, error = check_chunk(chunk, t)
         if error:
             break

@@ -231,6 +231,22 @@ def test_the_word_readout_scores_every_colour_word_on_the_same_draws(reproduced,
     assert run["red"] == run["as_recorded"] != run["yellow"]
 
 
+def test_the_word_readout_gives_a_model_with_history_its_earlier_views(reproduced):
+    """The default preset's expert reads the views k frames earlier: its L_flow under each colour word runs
+    on windows that carry them, and naming the recorded colour is still the recorded instruction."""
+    import data
+    import diagnose
+    import phaseplan as pp
+    import trainer
+
+    run = trainer.load_run(reproduced[0] / "actions" / "phaseplan" / "seed0")
+    model = pp.PhasePlanModel(replace(run.model.cfg, history=2)).eval()
+    model.load_state_dict(run.model.state_dict(), strict=False)  # the run's weights; `past` stays as initialised
+    demos = data.load_demonstrations(reproduced[0] / "dataset")
+    losses = diagnose.word_losses(model, demos, [0], run.normalizer, 2)
+    assert losses["red"] == losses["as_recorded"] != losses["yellow"]
+
+
 def test_the_word_readout_without_a_mixture_is_one_line_and_writes_nothing(reproduced, tmp_path):
     root = tmp_path / "runs" / "tiny"
     root.mkdir(parents=True)

@@ -426,3 +426,16 @@ def test_a_policy_with_history_sees_the_views_k_frames_earlier(world):
         for view in ("head", "wrist"):
             assert np.array_equal(obs[f"{view}_past"], frames[max(t - 3, 0)][view])
             assert np.array_equal(obs[view], frames[t][view])
+
+
+def test_replay_gives_a_policy_with_history_the_recordings_views_k_frames_earlier(world):
+    """Replay (Sec. 4.2) feeds the recorded images: the past views are the recording's of frame t - k."""
+    T, S = 9, world.cfg.image_size
+    head = np.arange(T, dtype=np.uint8)[:, None, None, None] * np.ones((T, S, S, 3), np.uint8)
+    wrist = head + 100
+    policy = Recording(2)
+    sim.run_replay_episode(world, policy, 3, head, wrist, np.zeros((T, 8), np.float32), execute_steps=1)
+    assert len(policy.seen) == T
+    for t, obs in enumerate(policy.seen):
+        assert obs["head"][0, 0, 0] == t and obs["head_past"][0, 0, 0] == max(t - 2, 0)
+        assert obs["wrist_past"][0, 0, 0] == max(t - 2, 0) + 100
