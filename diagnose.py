@@ -116,6 +116,7 @@ class PlanRecorder:
     def __init__(self, policy, probe: bool):
         self.policy, self.probe = policy, probe
         self.name, self.H, self.metadata = policy.name, policy.H, policy.metadata
+        self.history = policy.history  # PolicyEpisode then hands over the earlier views
 
     def new_generator(self, episode=None):
         return self.policy.new_generator(episode)

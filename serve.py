@@ -214,6 +214,7 @@ class ServedPolicy:
             "phases": list(data.PHASES),
             "planner": self.run.method.planner,
             "observation_keys": list(OBSERVATION_KEYS + self.past_keys),
+            "history": cfg.history,  # how many frames before the current views the *_past views are (0: none)
             "observation_spec": {
                 HEAD: image,
                 WRIST: image,
@@ -401,6 +402,7 @@ class WebsocketPolicy:
         self.url, self.timeout, self.ws, self.used = url, timeout, None, True
         self.reset()  # connects: the metadata comes first
         self.name, self.H = f"{self.metadata['method']}@{url}", int(self.metadata["action_horizon"])
+        self.history = int(self.metadata.get("history", 0))  # the closed loop then sends the earlier views
 
     def reset(self, episode: int | None = None):
         """A fresh connection once the current one has answered anything: the server's noise restarts

@@ -311,3 +311,14 @@ def test_every_diagnosis_flag_is_checked_before_anything_runs(flag, value, messa
 
     with pytest.raises(flags.FlagError, match=re.escape(message)):
         diagnose.main([flag, value, "--runs", "/nonexistent/runs"])
+
+
+def test_the_diagnosis_hands_a_policy_with_history_its_earlier_views():
+    """diagnose.py's PlanRecorder wraps the policy for the closed loop; PolicyEpisode reads `history` off the
+    wrapper, so the wrapper carries the policy's, or a run with earlier views gets none."""
+    import diagnose
+
+    class Policy:
+        name, H, metadata, history = "p", 16, {}, 2
+
+    assert diagnose.PlanRecorder(Policy(), probe=False).history == 2

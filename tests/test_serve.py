@@ -162,6 +162,20 @@ def test_a_policy_with_history_asks_for_the_earlier_views_and_reads_them(local):
     moved = {**obs, serve.HEAD_PAST: other[serve.HEAD], serve.WRIST_PAST: other[serve.WRIST]}
     a, b = (policy.infer(o, policy.new_generator())["actions"] for o in (still, moved))
     assert not np.array_equal(a, b)  # the tiny run's expert barely weighs them, but reads them
+    url, stop = serve.serve_in_thread(policy)
+    try:  # over the socket, the closed loop's client learns k from the metadata and sends the views
+        client = serve.WebsocketPolicy(url)
+        assert client.history == policy.metadata["history"] == 2
+        world_obs = {"head": obs[serve.HEAD], "wrist": obs[serve.WRIST], "state": obs[serve.STATE]}
+        world_obs |= {
+            "instruction": obs[serve.PROMPT],
+            "head_past": other[serve.HEAD],
+            "wrist_past": other[serve.WRIST],
+        }
+        np.testing.assert_array_equal(client.predict(world_obs)[0], b)
+        client.close()
+    finally:
+        stop()
 
 
 def test_a_batch_of_observations_gets_the_replies_each_would_get_alone(local):
