@@ -313,13 +313,17 @@ def first_difference(saved, current, prefix=""):
 
 
 def comparable(record, ignore=()):
-    """What two runs must share to be the same run: stage, script config (less RUNTIME_FIELDS, `ignore`), model,
-    the dataset's content, the normalizer and the weights of the runs it started from."""
+    """What two runs must share to be the same run: stage, script config (less RUNTIME_FIELDS, `ignore`), model
+    (a base's or a planner's less STAGE2_MODEL_FIELDS, which a run made before them lacks), the dataset's
+    content, the normalizer and the weights of the runs it started from."""
     try:
         script = {k: v for k, v in record["script"].items() if k not in RUNTIME_FIELDS + tuple(ignore)}
         dataset = {"fingerprint": record["dataset"]["fingerprint"], "keys": record["dataset"]["keys"]}
         parents = {k: v["weights_sha256"] for k, v in record.get("parents", {}).items()}  # a base has none
-        made = {"stage": record["stage"], "script": script, "model": record["model"], "dataset": dataset}
+        model = record["model"]
+        if record["stage"] != "actions":  # a base or a planner: stage 2's own fields shape nothing of it
+            model = {k: v for k, v in model.items() if k not in STAGE2_MODEL_FIELDS}
+        made = {"stage": record["stage"], "script": script, "model": model, "dataset": dataset}
         return made | {"normalizer": record["normalizer"], "parents": parents}
     except (KeyError, TypeError, AttributeError) as err:
         raise StageError(f"a config.json lacks the field {err}: not a run of this project") from None

@@ -288,6 +288,28 @@ def test_a_run_made_before_a_field_existed_is_refused_naming_it(runs, dataset):
         train_actions.main(flags(runs, dataset, "--method", "original", "--name", "older"))
 
 
+def test_a_planner_made_before_the_stage2_fields_is_reused_and_an_actions_run_is_not(runs, dataset, capsys):
+    """A base's or a planner's config.json made before ModelConfig.history existed is the same run (stage 2's
+    fields shape nothing of it); an actions run made before it is refused, naming the field."""
+    config = runs / "tiny" / "planner" / "config.json"
+    kept = config.read_text()
+    record = json.loads(kept)
+    del record["model"]["history"]
+    config.write_text(json.dumps(record))
+    try:
+        train_planner.main(flags(runs, dataset, "--resume"))
+        assert "finished planner: reusing it" in capsys.readouterr().out
+    finally:
+        config.write_text(kept)
+    train_actions.main(flags(runs, dataset, "--method", "original", "--name", "before-history"))
+    config = runs / "tiny" / "actions" / "before-history" / "seed0" / "config.json"
+    record = json.loads(config.read_text())
+    del record["model"]["history"]
+    config.write_text(json.dumps(record))
+    with pytest.raises(StageError, match="model.history = None, this run has model.history = 0"):
+        train_actions.main(flags(runs, dataset, "--method", "original", "--name", "before-history"))
+
+
 def test_the_released_base_is_intact_and_fits_the_default_model():
     """bases/default (what the stages start from when no base is there): its weights match the
     digest the code pins, it is a pretrain run of the generalist regime on the human operator's
