@@ -21,6 +21,7 @@ Usage:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import time
@@ -733,6 +734,14 @@ class WindowDataset:
 
     def __len__(self) -> int:
         return len(self.index)
+
+    def with_history(self, k: int) -> WindowDataset:
+        """The same windows, with the views k frames earlier: what a model of ModelConfig.history k reads."""
+        if k == self.history:
+            return self
+        other = copy.copy(self)  # the index, the episodes and the normalizer are shared, not copied
+        other.history = k
+        return other
 
     def __getitem__(self, n: int) -> dict:
         import torch

@@ -120,7 +120,7 @@ def plan_category(z, z_hat) -> np.ndarray:
 def chunks_with_plan(model, ds, cfg, device, noises, D, plan=None) -> np.ndarray:
     """(draws, N, H, d_a) radians: the model's chunks on every noise draw, its expert conditioned on
     `plan` (N, H, K) in place of its own (phaseplan.PhasePlanModel.sample_actions' plan_p), or its own."""
-    out = []
+    out, ds = [], ds.with_history(model.cfg.history)  # the earlier views the run's expert reads, if any
     for eps_all in noises.values():
         A = []
         for n0, batch in evaluate.batches(ds, cfg.batch_size):
@@ -163,7 +163,7 @@ def action_row(chunks, W, hand) -> dict:
 def features(model, ds, cfg, device, what, noise=None) -> torch.Tensor:
     """(N, F) frozen features of each window: "prefix" E's X_t (padding tokens zeroed), flattened;
     "expert" the final action-expert tokens x (B, H, D) of the last Euler step, flattened."""
-    out, captured = [], {}
+    out, captured, ds = [], {}, ds.with_history(model.cfg.history)
     hook = model.expert.register_forward_hook(lambda m, i, o: captured.__setitem__("x", o[1]))
     try:
         for n0, batch in evaluate.batches(ds, cfg.batch_size):

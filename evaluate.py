@@ -157,13 +157,15 @@ def load_runs(cfg, d) -> tuple[trainer.Data, pp.ModelConfig]:
 def batches(ds, size, perm=None):
     """(first window, batch) in order; with perm (N,), window n gets window perm[n]'s images (shuffled RGB)."""
     keys = trainer.MODEL_KEYS + ("actions_raw",) + (("box_mask",) if ds.box_masks is not None else ())
+    views = ("head", "wrist") + (("head_past", "wrist_past") if ds.history else ())
+    keys += views[2:]
     for n0 in range(0, len(ds), size):
         idx = range(n0, min(n0 + size, len(ds)))
         items = [ds[n] for n in idx]
         batch = {k: torch.stack([it[k] for it in items]) for k in keys}
         if perm is not None:
             other = [ds[int(perm[n])] for n in idx]
-            batch["head"], batch["wrist"] = (torch.stack([it[v] for it in other]) for v in ("head", "wrist"))
+            batch |= {v: torch.stack([it[v] for it in other]) for v in views}
         yield n0, batch
 
 
@@ -171,6 +173,7 @@ def batches(ds, size, perm=None):
 def infer(model, ds, cfg, device, noise=None, phases=False, perm=None):
     """One pass: chunks (N, H, d_a) normalized, sampled from `noise`, and/or the planner's p (N, H, K)."""
     out = {"actions": [], "p": []}
+    ds = ds.with_history(model.cfg.history)  # the earlier views the run's expert reads, if any
     for n0, batch in batches(ds, cfg.batch_size, perm):
         batch = trainer.to_device(batch, device)
         if noise is not None:

@@ -3,6 +3,7 @@ method and study, the report and its files, Table 1's Ours-P = Original, spreads
 noise draws, shared noise, predictions.npz, missing runs, the tables written into a docs file,
 bad input."""
 
+import dataclasses
 import json
 import math
 import shutil
@@ -12,10 +13,12 @@ import numpy as np
 import pytest
 import torch
 
+import data
 import evaluate
 import phaseplan as pp
 import reproduce
 import train_actions
+import trainer
 
 
 def metrics(root):
@@ -424,3 +427,26 @@ def test_a_docs_block_of_a_study_not_run_is_refused_before_anything_is_written(r
         evaluate.main(["--preset", "tiny", "--runs", str(tmp_path), "--device", "cpu", "--docs", str(doc)])
     assert doc.read_text() == text and not (root / "report.md").exists() and not (root / "metrics.json").exists()
     assert npz.stat().st_mtime_ns == stamp
+
+
+def test_the_evaluation_windows_carry_the_earlier_views_a_run_reads(reproduced):
+    """The windows are built once for every run; a run whose expert reads the views k frames earlier
+    (the default preset's) is scored on the same windows with them: the chunks equal those from windows
+    built with k, and a run without them reads the windows as they were."""
+    run = trainer.load_run(reproduced[0] / "actions" / "phaseplan" / "seed0")
+    model = pp.PhasePlanModel(dataclasses.replace(run.model.cfg, history=2)).eval()
+    model.load_state_dict(run.model.state_dict(), strict=False)  # the run's weights; `past` as initialised
+    demos, ids = data.load_demonstrations(reproduced[0] / "dataset"), trainer.instruction_ids(model.cfg)
+    plain = data.WindowDataset(demos, [0], run.normalizer, model.cfg.H, ids, full_only=True)
+    built = data.WindowDataset(demos, [0], run.normalizer, model.cfg.H, ids, full_only=True, history=2)
+    assert plain.with_history(0) is plain and len(plain.with_history(2)) == len(built)
+    late = len(plain) - 1  # a window past frame 2, whose earlier views differ from its own
+    assert torch.equal(plain.with_history(2)[late]["head_past"], built[late]["head_past"])
+    assert not torch.equal(built[late]["head_past"], built[late]["head"])
+    cfg, noise = evaluate.EvalConfig(batch_size=4), torch.randn(len(plain), model.cfg.H, model.cfg.d_a)
+    got = evaluate.infer(model, plain, cfg, "cpu", noise)["actions"]
+    np.testing.assert_array_equal(got, evaluate.infer(model, built, cfg, "cpu", noise)["actions"])
+    np.testing.assert_array_equal(
+        evaluate.infer(run.model, built, cfg, "cpu", noise)["actions"],
+        evaluate.infer(run.model, plain, cfg, "cpu", noise)["actions"],
+    )
