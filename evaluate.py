@@ -156,16 +156,12 @@ def load_runs(cfg, d) -> tuple[trainer.Data, pp.ModelConfig]:
 
 def batches(ds, size, perm=None):
     """(first window, batch) in order; with perm (N,), window n gets window perm[n]'s images (shuffled RGB)."""
-    keys = trainer.MODEL_KEYS + ("actions_raw",) + (("box_mask",) if ds.box_masks is not None else ())
-    views = ("head", "wrist") + (("head_past", "wrist_past") if ds.history else ())
-    keys += views[2:]
     for n0 in range(0, len(ds), size):
         idx = range(n0, min(n0 + size, len(ds)))
-        items = [ds[n] for n in idx]
-        batch = {k: torch.stack([it[k] for it in items]) for k in keys}
+        batch = trainer.collate([ds[n] for n in idx], ("actions_raw",))
         if perm is not None:
-            other = [ds[int(perm[n])] for n in idx]
-            batch |= {v: torch.stack([it[v] for it in other]) for v in views}
+            other = trainer.collate([ds[int(perm[n])] for n in idx])
+            batch |= {v: other[v] for v in ("head", "wrist", "head_past", "wrist_past") if v in batch}
         yield n0, batch
 
 

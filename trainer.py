@@ -657,14 +657,18 @@ class Windows:
     def batch(self, idx):
         if self.cache is not None:
             return {k: v[torch.as_tensor(idx, device=v.device)] for k, v in self.cache.items()}
-        items = [self.dataset[int(i)] for i in idx]
-        keys = MODEL_KEYS + tuple(k for k in ("box_mask", "head_past", "wrist_past") if k in items[0])
-        return {k: torch.stack([it[k] for it in items]) for k in keys}
+        return collate([self.dataset[int(i)] for i in idx])
 
     def chunks(self, device, size=256):
         """Every window once, in order, as batches on `device` (caches, validation)."""
         for start in range(0, len(self), size):
             yield to_device(self.batch(list(range(start, min(start + size, len(self))))), device)
+
+
+def collate(items, extra=()) -> dict:
+    """WindowDataset items -> one batch of the model's keys, `extra` and the optional ones the items hold."""
+    keys = MODEL_KEYS + tuple(extra) + tuple(k for k in ("box_mask", "head_past", "wrist_past") if k in items[0])
+    return {k: torch.stack([it[k] for it in items]) for k in keys}
 
 
 def to_device(batch, device):
