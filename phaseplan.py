@@ -84,7 +84,6 @@ class ModelConfig:
     hist_weight: float = 1.0  # weight of KL(y || p_hat) added to L_flow (`histogram`, stage 2)
     phase_weight: float = 1.0  # weight of L_phase added to L_flow (`unfrozen`, stage 2)
     history: int = 0  # frames back of an earlier head and wrist view whose E tokens the expert also reads (0: o_t)
-    motion: bool = False  # the expert also reads MotionEncoder's tokens of (view, view - view k frames earlier)
 
     def __post_init__(self):
         assert self.method in METHODS, f"unknown method {self.method!r}"
@@ -92,7 +91,6 @@ class ModelConfig:
         assert self.planner_inputs in ("full", "state_language"), self.planner_inputs
         assert self.proprio in PROPRIO, self.proprio
         assert self.history >= 0, self.history
-        assert self.history or not self.motion, "motion reads the views history frames earlier: history > 0"
         assert self.image_size % 2**self.cnn_downsample == 0 and self.d_model % (2 * self.n_heads) == 0
 
 
@@ -240,32 +238,6 @@ class ObservationEncoder(nn.Module):
         for block in self.blocks:
             X_t = block(X_t, X_mask)
         return self.norm(X_t), X_mask
-
-
-class MotionEncoder(nn.Module):
-    """Stage-2 tokens of the belt's motion, trained with the expert (E stays frozen): per view, a small CNN over
-    (I_t, I_t - I_{t-k}) at 8x8 tokens, finer than E's grid, so a displacement of a pixel or two can show."""
-
-    def __init__(self, cfg):
-        super().__init__()
-        D, grid = cfg.d_model, min(8, cfg.image_size)
-        n = (cfg.image_size // grid).bit_length() - 1  # stride-2 convs from S down to the grid
-        chans = [6] + [16 * 2 ** min(i, 1) for i in range(n)]  # 6 -> 16 -> 32 -> 32 ...
-        layers = []
-        for i in range(n):
-            layers += [nn.Conv2d(chans[i], chans[i + 1], 3, stride=2, padding=1), nn.GELU()]
-        self.cnn = nn.Sequential(*layers)
-        self.proj = nn.Linear(chans[-1], D)
-        self.pos = nn.Parameter(0.02 * torch.randn(grid**2, D))
-        self.view_emb = nn.Parameter(0.02 * torch.randn(2, D))  # 0 = head, 1 = wrist
-
-    def forward(self, batch):
-        tokens = []
-        for view, key in enumerate(("head", "wrist")):
-            now, past = batch[key], batch[key + "_past"]  # (B, 3, S, S) each
-            x = self.cnn(torch.cat([now, now - past], 1)).flatten(2).transpose(1, 2)  # (B, grid^2, c)
-            tokens.append(self.proj(x) + self.pos + self.view_emb[view])
-        return torch.cat(tokens, 1)  # (B, 2 grid^2, D)
 
 
 # ----------------------------------------------------------------------------- planner, Eq. (3)-(4)
@@ -519,7 +491,6 @@ class PhasePlanModel(nn.Module):
             self.plan_cond = PlanConditioner(cfg, m.uses_Q) if m.conditions is not None else None  # Eq. (5)-(6)
         # the earlier view's tokens: E(o_{t-k}) image tokens + a learned embedding that marks them as past
         self.past = nn.Parameter(torch.zeros(cfg.d_model)) if cfg.history else None  # (D,)
-        self.motion = MotionEncoder(cfg) if cfg.motion else None
         self.phase_weights = None  # (K,) stage-2 flow-loss weight per phase (inverse_frequency_weights), or None
         self.box_weight = 0.0  # stage-1 weight of box_loss (train_planner.py --box-weight); 0 = no box supervision
 
@@ -529,11 +500,8 @@ class PhasePlanModel(nn.Module):
         if self.past is None:
             return X_t, X_mask
         X_p = batch["X_past"] if "X_past" in batch else self.past_tokens(batch)  # (B, N_v2, D)
-        X_p = X_p + self.past
-        if self.motion is not None:
-            X_p = torch.cat([X_p, self.motion(batch)], 1)  # (B, N_v2 + N_m, D)
         ones = torch.ones(X_p.shape[:2], dtype=torch.bool, device=X_p.device)
-        return torch.cat([X_t, X_p], 1), torch.cat([X_mask, ones], 1)  # (B, N + N_v2 (+ N_m), D)
+        return torch.cat([X_t, X_p + self.past], 1), torch.cat([X_mask, ones], 1)  # (B, N + N_v2, D)
 
     def past_tokens(self, batch):
         """E's image tokens of the earlier views "head_past", "wrist_past" (beside the batch's state and words)."""
@@ -664,7 +632,7 @@ class PhasePlanModel(nn.Module):
             return BASE_PARTS
         if stage == 1:
             return tuple(p for p in ("planner", "hist_planner") if getattr(self, p) is not None)
-        parts = ["expert"] + [p for p in ("plan_cond", "hist_aux", "past", "motion") if getattr(self, p) is not None]
+        parts = ["expert"] + [p for p in ("plan_cond", "hist_aux", "past") if getattr(self, p) is not None]
         return tuple(parts + (["planner"] if self.method.trains_planner_in_stage2 else []))
 
     def set_stage(self, stage):
@@ -698,8 +666,6 @@ class PhasePlanModel(nn.Module):
         out = {"X_t": X_t, "X_mask": X_mask}
         if stage == 2 and self.past is not None:  # the earlier view's image tokens
             out["X_past"] = self.past_tokens(batch)  # (B, N_v2, D)
-        if stage == 2 and self.motion is not None:  # MotionEncoder trains: its input images are cached
-            out |= {k: batch[k] for k in ("head", "wrist", "head_past", "wrist_past")}
         if stage == 2 and self.method.reads_frozen_plan:
             out["Q"], out["logits"] = self.plan(X_t, X_mask)  # (B, n, D), (B, n, K)
         return out

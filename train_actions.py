@@ -10,13 +10,12 @@ so differences come from the conditioning alone. E (and a frozen planner) do not
 X_t (and Q, p) are computed once for every window and training reads them from that cache
 (--no-cache runs E and the planner every step). With --history k the expert also cross-attends to
 E's image tokens of the views k frames earlier, which o_t does not hold: one frame shows no motion
-of the belt (the planner reads X_t alone). --motion adds the tokens of a small CNN over each view and
-its change since frame t - k (phaseplan.MotionEncoder), trained in stage 2 beside the expert.
+of the belt (the planner reads X_t alone).
 
 Usage:
     python train_actions.py [--preset tiny|default|paper] [--method phaseplan|original|histogram|
-        histogram_film|ours_p|phase_id|unfrozen|oracle] [--seed 0] [--steps N] [--history K] [--motion]
-        [--no-cache] [--base PATH] [--planner PATH] [--device auto|cpu|cuda] [--resume] [--overwrite]
+        histogram_film|ours_p|phase_id|unfrozen|oracle] [--seed 0] [--steps N] [--history K] [--no-cache]
+        [--base PATH] [--planner PATH] [--device auto|cpu|cuda] [--resume] [--overwrite]
 
 Needs <runs>/<preset>/base and, for the planner methods, <runs>/<preset>/planner
 (histogram_film: planner_histogram); train_planner.py makes them. Writes
@@ -47,7 +46,6 @@ class ActionsConfig(StageConfig):
     base: str = opt("", "base policy run folder ('' = <runs>/<preset>/base)")
     planner: str = opt("", "stage-1 run folder ('' = <runs>/<preset>/planner; histogram_film: planner_histogram)")
     history: int = opt(0, "the expert also reads E's image tokens of the views this many frames earlier (0: o_t)")
-    motion: bool = opt(False, "with --history: the expert also reads a stage-2 CNN's tokens of the views' change")
     cache: bool = opt(True, "train from X_t (and the frozen Q, p) computed once; --no-cache runs E every step")
     aux_weight: float = opt(
         1.0,
@@ -109,15 +107,13 @@ def main(argv=None):
     knob = pp.METHODS[cfg.method].knob
     if knob is None and cfg.aux_weight != 1.0:
         raise StageError(f"--aux-weight: --method {cfg.method} has no auxiliary loss to weight")
-    if cfg.motion and not cfg.history:
-        raise StageError("--motion reads the change since the views --history frames earlier: give --history K >= 1")
     # 1. device, dataset, split, normalizer
     d = trainer.setup_device(cfg.device)
     D = trainer.prepare_data(cfg, d)
     # 2. the frozen stage-1 planner the method reads (its ablation settings carry over), the base
     planner_dir, make_planner, ablation = find_planner(cfg)
     extra = {knob: cfg.aux_weight} if knob else {}
-    mcfg = trainer.model_config(cfg, D, method=cfg.method, history=cfg.history, motion=cfg.motion, **ablation, **extra)
+    mcfg = trainer.model_config(cfg, D, method=cfg.method, history=cfg.history, **ablation, **extra)
     planner_weights = None
     if planner_dir:
         planner_weights = trainer.load_parent(planner_dir, "planner", make_planner, mcfg, PLANNER_MODEL_FIELDS, D)[1]
@@ -173,7 +169,7 @@ def measure_steps_per_second(preset="default", cached=True, steps=30):
         cfg = make_config(ActionsConfig, PRESETS, preset, runs=tmp, data=str(root), device="cpu", cache=cached, **every)
         d = trainer.setup_device("cpu")
         D = trainer.prepare_data(cfg, d)
-        mcfg = trainer.model_config(cfg, D, method=cfg.method, history=cfg.history, motion=cfg.motion)
+        mcfg = trainer.model_config(cfg, D, method=cfg.method, history=cfg.history)
         torch.manual_seed(0)
         model = pp.PhasePlanModel(mcfg).to(d.device)
         windows = trainer.make_windows(model, D, mcfg, 2, d, cached)

@@ -480,7 +480,7 @@ def parent(folder) -> dict:
 
 # ModelConfig fields that shape E and the action expert (the others belong to the plan path or to stage 2 alone)
 PLAN_MODEL_FIELDS = ("method", "planner_queries", "planner_inputs", "planner_layers", "hist_weight", "phase_weight")
-STAGE2_MODEL_FIELDS = ("history", "motion")
+STAGE2_MODEL_FIELDS = ("history",)
 BASE_MODEL_FIELDS = tuple(
     f.name for f in fields(pp.ModelConfig) if f.name not in (*PLAN_MODEL_FIELDS, *STAGE2_MODEL_FIELDS, "num_steps")
 )

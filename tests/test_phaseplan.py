@@ -308,31 +308,6 @@ def test_the_earlier_views_reach_the_expert_alone_and_train_in_stage_2(method):
     assert changed(before, model, "past") and not changed(before, model, "encoder")
 
 
-def test_the_motion_tokens_read_the_change_between_the_views_and_train_in_stage_2():
-    """motion: MotionEncoder's tokens of (I_t, I_t - I_{t-k}) join the expert's prefix; the plan does not read
-    them; the feature cache (which keeps the views) and the raw batch agree; stage 2 trains them, E stays frozen."""
-    model = build("phaseplan", history=2, motion=True)
-    randomize_(model)
-    batch, eps = batch_for(model.cfg), noise_for(model.cfg)
-    X_t, X_mask = model.encoder(batch)
-    prefix, mask = model.expert_prefix(batch, X_t, X_mask)
-    assert prefix.shape[1] == mask.shape[1] == X_t.shape[1] + pp.n_image_tokens(model.cfg) + 2 * 8**2
-    # the same E tokens of the past views, other pixels: only the motion tokens can tell the two apart
-    moved = {**batch, "head_past": batch["head_past"].roll(1, -1), "X_past": model.past_tokens(batch)}
-    assert not torch.allclose(model.sample_actions(batch, eps), model.sample_actions(moved, eps), atol=1e-4)
-    assert torch.equal(model.predict_phases(batch), model.predict_phases(moved))
-    cache = {**model.frozen_features(batch, 2), **{k: batch[k] for k in ("actions", "phase", "valid")}}
-    raw, cached = (model.stage2_loss(b, torch.Generator().manual_seed(5))["flow"] for b in (batch, cache))
-    assert torch.allclose(raw, cached, atol=1e-6)
-    before = snapshot(model)
-    opt = torch.optim.Adam(model.set_stage(2), lr=1e-2)
-    model.compute_loss(cache, 2)["loss"].backward()
-    opt.step()
-    assert changed(before, model, "motion") and not changed(before, model, "encoder")
-    with pytest.raises(AssertionError, match="history > 0"):
-        tiny("phaseplan", motion=True)
-
-
 def test_noise_scale_scales_the_starting_noise_and_zero_is_the_flow_from_zeros():
     model = build("phaseplan")
     randomize_(model)

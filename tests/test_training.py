@@ -288,19 +288,6 @@ def test_a_run_made_before_a_field_existed_is_refused_naming_it(runs, dataset):
         train_actions.main(flags(runs, dataset, "--method", "original", "--name", "older"))
 
 
-def test_the_motion_tokens_train_from_the_cache_and_need_earlier_views(runs, dataset):
-    """--motion: stage 2 trains MotionEncoder from a feature cache that keeps the views; without --history
-    there is no earlier view to take the change from, refused before anything is written."""
-    with pytest.raises(StageError, match="--motion reads the change since the views --history frames earlier"):
-        train_actions.main(flags(runs, dataset, "--motion", "--name", "motion-alone"))
-    assert not (runs / "tiny" / "actions" / "motion-alone").exists()
-    train_actions.main(flags(runs, dataset, "--history", "2", "--motion", "--name", "motion"))
-    folder = runs / "tiny" / "actions" / "motion" / "seed0"
-    assert json.loads((folder / "config.json").read_text())["model"]["motion"] is True
-    weights = torch.load(folder / "weights.pt", weights_only=True)
-    assert any(k.startswith("motion.") for k in weights)
-
-
 def test_a_planner_made_before_the_stage2_fields_is_reused_and_an_actions_run_is_not(runs, dataset, capsys):
     """A base's or a planner's config.json made before ModelConfig.history existed is the same run (stage 2's
     fields shape nothing of it); an actions run made before it is refused, naming the field."""
