@@ -30,20 +30,17 @@ COMMAND = ["reproduce.py", "--preset", "tiny", "--device", "cpu", "--seeds", "1"
 
 
 def machine() -> dict:
-    """What decides whether float results can be bit-identical: CPU model, torch build, threads."""
-    cpu = (
-        next(
-            (
-                ln.split(":", 1)[1].strip()
-                for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                if ln.startswith("model name")
-            ),
-            platform.processor(),
-        )
-        if Path("/proc/cpuinfo").is_file()
-        else ""
-    )
-    return {"cpu": cpu, "torch": torch.__version__, "python": platform.python_version(), "threads": 1}
+    """What decides whether float results can be bit-identical: CPU model (one marketing name, e.g. "AMD EPYC",
+    covers generations whose vector units round differently, so its family and model number too), torch build,
+    threads."""
+    info = {}
+    if Path("/proc/cpuinfo").is_file():
+        for ln in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = ln.partition(":")
+            info.setdefault(key.strip(), value.strip())
+    cpu = info.get("model name", platform.processor())
+    kind = {"cpu_family": info.get("cpu family", ""), "cpu_model": info.get("model", "")}
+    return {"cpu": cpu, **kind, "torch": torch.__version__, "python": platform.python_version(), "threads": 1}
 
 
 def numbers(x, prefix=""):
