@@ -160,9 +160,9 @@ def bench_infer(c: BenchConfig) -> dict:
     """Median latency of one chunk at batch 1: prefix keys/values and plan once per chunk, or every step."""
     r = {"preset": c.model_preset, "threads": threads()}
     print(f"infer   {c.model_preset} model, batch 1, 10 Euler steps, {r['threads']} thread(s)")
+    history = train_actions.PRESETS.get(c.model_preset, {}).get("history", 0)  # as the preset's stage 2 trains it
     for method in ("original", "phaseplan"):
         torch.manual_seed(0)
-        history = train_actions.PRESETS.get(c.model_preset, {}).get("history", 0)  # as the preset's stage 2 trains it
         model = pp.PhasePlanModel(pp.make_config(c.model_preset, method=method, history=history)).eval()
         batch = pp.random_batch(model.cfg, 1, torch.Generator().manual_seed(0))
         noise = torch.randn(1, model.cfg.H, model.cfg.d_a)

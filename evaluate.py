@@ -154,14 +154,17 @@ def load_runs(cfg, d) -> tuple[trainer.Data, pp.ModelConfig]:
     return D, mcfg
 
 
+VIEWS = ("head", "wrist", "head_past", "wrist_past")  # the images of a window (the past ones with history)
+
+
 def batches(ds, size, perm=None):
     """(first window, batch) in order; with perm (N,), window n gets window perm[n]'s images (shuffled RGB)."""
     for n0 in range(0, len(ds), size):
         idx = range(n0, min(n0 + size, len(ds)))
         batch = trainer.collate([ds[n] for n in idx], ("actions_raw",))
         if perm is not None:
-            other = trainer.collate([ds[int(perm[n])] for n in idx])
-            batch |= {v: other[v] for v in ("head", "wrist", "head_past", "wrist_past") if v in batch}
+            other = [ds[int(perm[n])] for n in idx]  # only their views are taken
+            batch |= {v: torch.stack([it[v] for it in other]) for v in VIEWS if v in batch}
         yield n0, batch
 
 
