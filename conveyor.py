@@ -348,16 +348,21 @@ class ConveyorWorld:
             ev["start_frame"] = self.frame
         return self.observe()
 
+    def red_offset(self) -> tuple[np.ndarray, np.ndarray]:
+        """The red package's centre from the TCP in the hand frame (3,), as the grasp rule reads it, and per
+        world axis x, y, z (across the belt, along it, height) its size over the grasp tolerance (3,)."""
+        p_tcp, R = self.tcp()
+        rel = R.T @ (self.package_pos(0) - p_tcp)  # (3,) in the hand frame
+        axes = [int(np.argmax(np.abs(R[i]))) for i in range(3)]  # hand axis nearest world x, y, z
+        return rel, np.array([abs(rel[a]) / GRASP_TOL[a] for a in axes])
+
     def _closing(self) -> dict:
         """Where the red package is as the hand starts to close (failure diagnosis): its offset from the TCP
         in world x, y, z and in the hand frame, and per axis (across, along, height) over the grasp tolerance."""
-        p_tcp, R = self.tcp()
-        rel = R.T @ (self.package_pos(0) - p_tcp)  # (3,) in the hand frame, as the grasp rule reads it
-        axes = [int(np.argmax(np.abs(R[i]))) for i in range(3)]  # hand axis nearest world x, y, z
+        rel, over = self.red_offset()
         mm = lambda v: [round(float(x), 4) for x in v]  # metres to 0.1 mm
-        over = [round(float(abs(rel[a]) / GRASP_TOL[a]), 2) for a in axes]
-        out = {"frame": self.frame, "offset_m": mm(self.package_pos(0) - p_tcp), "hand_offset_m": mm(rel)}
-        return out | {"over_tolerance": over}
+        out = {"frame": self.frame, "offset_m": mm(self.package_pos(0) - self.tcp()[0]), "hand_offset_m": mm(rel)}
+        return out | {"over_tolerance": [round(float(x), 2) for x in over]}
 
     def _drive_belt(self):
         """The belt: every unheld package resting on it moves with the belt speed."""

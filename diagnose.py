@@ -12,6 +12,10 @@ grasped first, and the plan the policy had predicted for that frame. Then two di
     target of the pretraining mixture): does the policy still grasp a distractor?
   * reword: the same worlds with the instruction naming another colour than red ("pick up the white
     package ..."): does the colour word change which package the policy takes?
+  * descent: for every first closing, the hand's way down onto the red package: did the package pass
+    inside the grasp tolerance before the hand closed, how far along the belt was it when the hand reached
+    its height, and how fast did the hand go along the belt as it came down; per outcome, beside the human
+    operator model's on the same worlds.
   * --speed (offline): can a linear read-out (ridge) of E's image tokens tell the episode's belt speed,
     from one frame or from two (t and t - k)? One frame shows no motion; the grasp must lead the package
     by its speed.
@@ -97,7 +101,7 @@ class TracedWorld(ConveyorWorld):
         self.traces = traces
 
     def reset(self, seed: int) -> dict:
-        self.trace = self.traces[seed] = {"packages": [], "tcp": [], "plans": {}, "probe": []}
+        self.trace = self.traces[seed] = {"packages": [], "tcp": [], "over": [], "plans": {}, "probe": []}
         obs = super().reset(seed)
         self.trace["grasps"] = self.events["grasps"]  # the episode's own list: (frame, package) per grasp
         return obs
@@ -106,6 +110,7 @@ class TracedWorld(ConveyorWorld):
         tr = self.trace
         tr["packages"].append(np.array([self.package_pos(k)[:2] for k in range(self.n_packages)]))  # (n, 2)
         tr["tcp"].append(self.tcp()[0][:2])
+        tr["over"].append(self.red_offset()[1])  # (3,) the red package from the hand over the grasp tolerance
         return super().observe() | {"trace": tr, "frame": self.frame}
 
 
@@ -160,9 +165,35 @@ def commitment(trace: dict, outcome: dict, cfg: WorldConfig) -> dict | None:
     }
 
 
-def closed_loop(folder: Path, cfg: WorldConfig, seeds: list, probe: bool = False) -> tuple[list, dict]:
-    """Every seed's episode, simulate.py's closed loop on TracedWorlds side by side: (results, traces)."""
-    policy, traces = PlanRecorder(simulate.TrainedPolicy(folder, cfg), probe), {}
+def descent(trace: dict, outcome: dict, cfg: WorldConfig) -> dict | None:
+    """The hand's way down onto the red package up to its first closing (None: it never closed): how many
+    frames before it had the package inside the grasp tolerance on every axis (a closing then would have
+    grasped it), the package's along-belt offset from the hand (> 0: downstream) when the hand first came
+    within the height tolerance, and the hand's speed along the belt over the belt's while it came down the
+    last three tolerances of height (1: it goes with the package; 0: it comes straight down)."""
+    if not outcome["closings"]:
+        return None
+    F = outcome["closings"][0]["frame"]
+    over = np.array(trace["over"][: F + 1])  # (F + 1, 3) across, along, height over the tolerance
+    y_hand = np.array(trace["tcp"][: F + 1])[:, 1]  # (F + 1,) the hand's place along the belt (world y, m)
+    y_red = np.array(trace["packages"][: F + 1])[:, 0, 1]  # (F + 1,) the red package's
+    low = np.flatnonzero(over[:, 2] < 1)
+    at = int(low[0]) if len(low) else F  # the first frame within the height tolerance (else the closing's)
+    high = np.flatnonzero(over[:at, 2] >= 3)
+    top = int(high[-1]) if len(high) else 0  # the last frame three tolerances or more above it
+    pace = (y_hand[at] - y_hand[top]) / max(at - top, 1) * cfg.control_hz / outcome["belt_speed"]
+    return {
+        "window_frames": int((over[:F] < 1).all(1).sum()),
+        "along_at_height_m": round(float(y_red[at] - y_hand[at]), 4),
+        "descent_frames": at - top,
+        "hand_pace": round(float(pace), 3),
+    }
+
+
+def closed_loop(folder: Path, cfg: WorldConfig, seeds: list, policy_seed: int, probe=False) -> tuple[list, dict]:
+    """Every seed's episode, simulate.py's closed loop on TracedWorlds side by side, with the noise stream
+    simulate.py gives training seed `policy_seed`'s run: (results, traces)."""
+    policy, traces = PlanRecorder(simulate.TrainedPolicy(folder, cfg, seed=policy_seed), probe), {}
     worlds = [TracedWorld(cfg, traces)]
     worlds += [TracedWorld(cfg, traces, worlds[0]) for _ in range(min(len(seeds), simulate.MAX_ENVS) - 1)]
     ensemble = (simulate.ENSEMBLE, simulate.ENSEMBLE_TAU)
@@ -170,6 +201,7 @@ def closed_loop(folder: Path, cfg: WorldConfig, seeds: list, probe: bool = False
     results = simulate.run_policy_episodes(groups, policy, seeds, simulate.EXECUTE_STEPS, None, *ensemble)
     for r in results:
         r["commit"] = commitment(traces[r["seed"]], r, cfg)
+        r["descent"] = descent(traces[r["seed"]], r, cfg)
         del r["closings"]
     return results, traces
 
@@ -194,8 +226,34 @@ def describe(rows: list[dict]) -> dict:
     }
 
 
+DESCENT_CLASSES = ("success", "missed: closed too late", "missed: closed too early")
+
+
+def describe_descent(results: list[dict]) -> dict:
+    """What the hand's way down (descent) looked like in `results`: the share that passed a grasp window
+    before closing, medians, and the least-squares slope of the along-belt offset at the grasp height on
+    the belt speed (s; over the descents that ended within 10 cm along the belt, as simulate's slope)."""
+    rows = [r for r in results if r.get("descent")]
+    if not rows:
+        return {"n": 0}
+    med = lambda k: round(float(np.median([r["descent"][k] for r in rows])), 3)  # noqa: E731
+    near = [r for r in rows if abs(r["descent"]["along_at_height_m"]) < 0.1]
+    v = np.array([r["belt_speed"] for r in near])
+    off = np.array([r["descent"]["along_at_height_m"] for r in near])
+    slope = float(np.polyfit(v, off, 1)[0]) if len(near) >= 3 and np.ptp(v) > 0 else None
+    return {
+        "n": len(rows),
+        "window_before_closing": _share(rows, lambda r: r["descent"]["window_frames"] > 0),
+        "along_at_height_m_median": med("along_at_height_m"),
+        "hand_pace_median": med("hand_pace"),
+        "descent_frames_median": med("descent_frames"),
+        "along_at_height_per_speed_s": None if slope is None else round(slope, 3),
+    }
+
+
 def tally(results: list[dict]) -> dict:
-    """Failures, and the commitments of the wrong-package episodes beside those of the successes."""
+    """Failures, the commitments of the wrong-package episodes beside those of the successes, and the
+    hand's way down onto the package (descent) over all first closings and per outcome."""
     failures = {}
     for r in results:
         failures[r["failure"]] = failures.get(r["failure"], 0) + 1
@@ -206,7 +264,20 @@ def tally(results: list[dict]) -> dict:
         "failures": failures,
         "wrong_package": describe(pick(lambda r: r["failure"] == "wrong package")),
         "success": describe(pick(lambda r: r["success"])),
+        "descent": {k: describe_descent([r for r in results if r["failure"] == k]) for k in DESCENT_CLASSES}
+        | {"all": describe_descent(results)},
     }
+
+
+def operator_loop(cfg: WorldConfig, seeds: list, operator: str) -> list:
+    """The teleoperator on TracedWorlds, one seed after another: each episode's outcome with its descent."""
+    traces, results = {}, []
+    world = TracedWorld(cfg, traces)
+    for seed in seeds:
+        r = conveyor.run_expert_episode(world, seed, operator=operator)
+        r["commit"], r["descent"] = commitment(traces[seed], r, cfg), descent(traces[seed], r, cfg)
+        results.append(r)
+    return results
 
 
 # ------------------------------------------------------------------------------------------ probes of E
@@ -391,18 +462,22 @@ def main(argv=None) -> dict:
     report = {"seeds": [seeds[0], seeds[-1]], "recolour": c.recolour, "reword": c.reword, "runs": {}}
     all_results = {m: [] for m in methods}
     for (m, k), folder in folders.items():
-        results, traces = closed_loop(folder, cfg, seeds, probe=(m, k) == next(iter(folders)))
+        results, traces = closed_loop(folder, cfg, seeds, k, probe=(m, k) == next(iter(folders)))
         if traces[seeds[0]]["probe"]:
             report["probe"] = {"run": str(folder), **probe(traces, cfg)}
             print(f"probe of E on {folder}: {report['probe']}", flush=True)
         all_results[m] += results
-        episodes = [{"seed": r["seed"], "failure": r["failure"], **(r["commit"] or {})} for r in results]
+        episodes = [
+            {"seed": r["seed"], "failure": r["failure"], **(r["commit"] or {}), "descent": r["descent"]}
+            for r in results
+        ]
         report["runs"][f"{m}/seed{k}"] = {"world": tally(results), "episodes": episodes}
         for name, twin in twins.items():
-            report["runs"][f"{m}/seed{k}"][name] = tally(closed_loop(folder, twin, seeds)[0])
+            report["runs"][f"{m}/seed{k}"][name] = tally(closed_loop(folder, twin, seeds, k)[0])
         tallies = {w: t for w, t in report["runs"][f"{m}/seed{k}"].items() if w != "episodes"}
         print(f"{m} seed {k}: {json.dumps(tallies)}", flush=True)
     report["pooled"] = {m: tally(rs) for m, rs in all_results.items()}
+    report["pooled"]["expert"] = tally(operator_loop(cfg, seeds, "human"))  # the human operator model's
     return write_report(report, out_path)
 
 

@@ -169,6 +169,11 @@ def test_the_diagnosis_records_each_commitment_and_probes_the_encoder(reproduced
     run = report["runs"]["phaseplan/seed0"]
     assert [run[w]["episodes"] for w in ("world", "white_as_blue", "instruction_says_white")] == [4, 4, 4]
     assert sum(run["world"]["failures"].values()) == 4
+    descents, failures = run["world"]["descent"], run["world"]["failures"]
+    assert descents["all"]["n"] == sum(e["descent"] is not None for e in run["episodes"])
+    assert all(descents[k]["n"] <= failures.get(k, 0) for k in diagnose.DESCENT_CLASSES)
+    operator = report["pooled"]["expert"]  # the human operator model on the same worlds closes on the package
+    assert operator["successes"] == 4 and operator["descent"]["success"]["window_before_closing"] == 1.0
     probe = report["probe"]
     assert probe["frames_train"] > 0 and probe["frames_test"] > 0 and probe["features"] > 0
     assert 0.5 <= probe["red_past_line_majority"] <= 1 and -1e9 < probe["red_belt_y_r2"] <= 1
@@ -322,3 +327,44 @@ def test_the_diagnosis_hands_a_policy_with_history_its_earlier_views():
         name, H, metadata, history = "p", 16, {}, 2
 
     assert diagnose.PlanRecorder(Policy(), probe=False).history == 2
+
+
+def test_the_descent_tells_a_hand_that_comes_straight_down_from_one_that_goes_with_the_package():
+    """diagnose.descent on made-up traces (10 Hz, belt 0.1 m/s): the hand comes down 1 tolerance a frame
+    from 5 tolerances high, the package 4 cm upstream of it at the start; straight down, the package is
+    1 cm downstream when the hand reaches its height, inside the grasp window for the two frames before
+    the closing; going with the package, the hand keeps it 4 cm upstream, never inside the window."""
+    import diagnose
+
+    cfg, v, n = conveyor.WorldConfig(), 0.1, 8
+    for pace, along, window in ((0.0, 0.01, 2), (1.0, -0.04, 0)):
+        y_red = -0.04 + v / cfg.control_hz * np.arange(n)  # (n,) the package along the belt
+        y_hand = pace * v / cfg.control_hz * np.arange(n)  # (n,) the hand
+        height = np.maximum(5.0 - np.arange(n), 0.5)  # (n,) tolerances above the package
+        over = np.stack([np.full(n, 0.1), np.abs(y_red - y_hand) / conveyor.GRASP_TOL[1], height], 1)
+        trace = {"over": list(over), "tcp": [np.array([0.0, y]) for y in y_hand]}
+        trace["packages"] = [np.array([[0.0, y]]) for y in y_red]
+        outcome = {"closings": [{"frame": n - 1}], "belt_speed": v}
+        got = diagnose.descent(trace, outcome, cfg)
+        assert got["along_at_height_m"] == pytest.approx(along, abs=1e-9), pace
+        assert got["hand_pace"] == pytest.approx(pace, abs=1e-9) and got["descent_frames"] == 3
+        assert got["window_frames"] == window, pace
+    assert diagnose.descent(trace, {"closings": [], "belt_speed": v}, cfg) is None
+
+
+def test_the_diagnosis_draws_the_flow_noise_of_the_training_seed_it_diagnoses(reproduced, monkeypatch):
+    """diagnose.py's closed loop of training seed k runs simulate.py's episodes of that seed: the policy
+    draws its noise stream from seed k (serve.noise_seed), not from seed 0's."""
+    import diagnose
+
+    seeds_drawn, policy_class = [], sim.TrainedPolicy
+
+    def recording(*args, **kwargs):
+        policy = policy_class(*args, **kwargs)
+        seeds_drawn.append(policy.metadata["noise_seed"])
+        return policy
+
+    monkeypatch.setattr(diagnose.simulate, "TrainedPolicy", recording)
+    folder = reproduced[0] / "actions" / "phaseplan" / "seed0"
+    results, _ = diagnose.closed_loop(folder, conveyor.WorldConfig(), [900], 7)
+    assert seeds_drawn == [7] and len(results) == 1
