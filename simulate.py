@@ -39,7 +39,7 @@ from flags import FlagError, opt
 
 EXPERT = "expert"  # the --policy name of the teleoperator (--operator: human or scripted)
 ENSEMBLES = ("none", "arm")  # --ensemble: each chunk as predicted, or its joint targets averaged (run_policy_episode)
-ENSEMBLE, ENSEMBLE_TAU = "arm", 4.0  # closed loop: temporal ensembling of the joint targets, weights exp(-age / 4)
+ENSEMBLE, ENSEMBLE_TAU = "arm", 2.0  # closed loop: temporal ensembling of the joint targets, weights exp(-age / 2)
 # Closed loop: actions of each chunk executed before the policy is asked again (fewer than the paper's whole
 # chunk, so the policy sees the belt move more often); replay executes whole chunks, the paper's check.
 EXECUTE_STEPS = 4

@@ -391,7 +391,7 @@ def test_the_closed_loop_ensembles_the_joint_targets_by_default_and_inf_means_eq
     inf is the plain mean (run_policy_episode's None)."""
     flags = ["--policy", "expert", "--episodes", "1", "--video", "none"]
     out = sim.main(flags + ["--out", str(tmp_path / "a")])
-    assert (out["ensemble"], out["ensemble_tau"]) == ("arm", 4.0) == (sim.ENSEMBLE, sim.ENSEMBLE_TAU)
+    assert (out["ensemble"], out["ensemble_tau"]) == ("arm", 2.0) == (sim.ENSEMBLE, sim.ENSEMBLE_TAU)
     out = sim.main(flags + ["--ensemble-tau", "inf", "--out", str(tmp_path / "b")])
     assert (out["ensemble"], out["ensemble_tau"]) == ("arm", None)
     assert sim.main(flags + ["--ensemble", "none", "--out", str(tmp_path / "c")])["ensemble"] == "none"
