@@ -232,15 +232,13 @@ DESCENT_CLASSES = ("success", "missed: closed too late", "missed: closed too ear
 def describe_descent(results: list[dict]) -> dict:
     """What the hand's way down (descent) looked like in `results`: the share that passed a grasp window
     before closing, medians, and the least-squares slope of the along-belt offset at the grasp height on
-    the belt speed (s; over the descents that ended within 10 cm along the belt, as simulate's slope)."""
+    the belt speed (s; over the descents within simulate.NEAR_M along the belt, as simulate's slope)."""
     rows = [r for r in results if r.get("descent")]
     if not rows:
         return {"n": 0}
     med = lambda k: round(float(np.median([r["descent"][k] for r in rows])), 3)  # noqa: E731
-    near = [r for r in rows if abs(r["descent"]["along_at_height_m"]) < 0.1]
-    v = np.array([r["belt_speed"] for r in near])
-    off = np.array([r["descent"]["along_at_height_m"] for r in near])
-    slope = float(np.polyfit(v, off, 1)[0]) if len(near) >= 3 and np.ptp(v) > 0 else None
+    offsets = [(r["belt_speed"], r["descent"]["along_at_height_m"]) for r in rows]
+    slope = simulate.slope_on_speed([(v, a) for v, a in offsets if abs(a) <= simulate.NEAR_M])
     return {
         "n": len(rows),
         "window_before_closing": _share(rows, lambda r: r["descent"]["window_frames"] > 0),

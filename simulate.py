@@ -446,7 +446,11 @@ def offset_along(result: dict) -> float | None:
 def along_per_speed(results: list[dict]) -> float | None:
     """The least-squares slope (s) of offset_along against the belt speed: how far a hand that moves as
     for one belt speed ends up from the package per m/s it does not know (near 0 for the operators)."""
-    pairs = [(r["belt_speed"], a) for r in results if (a := offset_along(r)) is not None]
+    return slope_on_speed([(r["belt_speed"], a) for r in results if (a := offset_along(r)) is not None])
+
+
+def slope_on_speed(pairs: list) -> float | None:
+    """The least-squares slope (s) of (belt speed m/s, along-belt offset m) pairs; None under 3 or one speed."""
     if len(pairs) < 3 or np.ptp([v for v, _ in pairs]) == 0:
         return None
     return float(np.polyfit(*np.array(pairs).T, 1)[0])
