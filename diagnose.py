@@ -200,10 +200,15 @@ def closed_loop(folder: Path, cfg: WorldConfig, seeds: list, policy_seed: int, p
     groups = [simulate.LocalWorlds(worlds)]  # in this process: the traces stay here
     results = simulate.run_policy_episodes(groups, policy, seeds, simulate.EXECUTE_STEPS, None, *ensemble)
     for r in results:
-        r["commit"] = commitment(traces[r["seed"]], r, cfg)
-        r["descent"] = descent(traces[r["seed"]], r, cfg)
+        annotate(r, traces[r["seed"]], cfg)
         del r["closings"]
     return results, traces
+
+
+def annotate(result: dict, trace: dict, cfg: WorldConfig) -> dict:
+    """An episode's outcome with what its trace tells: the commitment and the hand's way down (descent)."""
+    result["commit"], result["descent"] = commitment(trace, result, cfg), descent(trace, result, cfg)
+    return result
 
 
 def _share(rows, test):
@@ -272,9 +277,7 @@ def operator_loop(cfg: WorldConfig, seeds: list, operator: str) -> list:
     traces, results = {}, []
     world = TracedWorld(cfg, traces)
     for seed in seeds:
-        r = conveyor.run_expert_episode(world, seed, operator=operator)
-        r["commit"], r["descent"] = commitment(traces[seed], r, cfg), descent(traces[seed], r, cfg)
-        results.append(r)
+        results.append(annotate(conveyor.run_expert_episode(world, seed, operator=operator), traces[seed], cfg))
     return results
 
 
