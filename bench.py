@@ -160,10 +160,9 @@ def bench_infer(c: BenchConfig) -> dict:
     """Median latency of one chunk at batch 1: prefix keys/values and plan once per chunk, or every step."""
     r = {"preset": c.model_preset, "threads": threads()}
     print(f"infer   {c.model_preset} model, batch 1, 10 Euler steps, {r['threads']} thread(s)")
-    history = train_actions.PRESETS.get(c.model_preset, {}).get("history", 0)  # as the preset's stage 2 trains it
     for method in ("original", "phaseplan"):
         torch.manual_seed(0)
-        model = pp.PhasePlanModel(pp.make_config(c.model_preset, method=method, history=history)).eval()
+        model = pp.PhasePlanModel(pp.make_config(c.model_preset, method=method)).eval()
         batch = pp.random_batch(model.cfg, 1, torch.Generator().manual_seed(0))
         noise = torch.randn(1, model.cfg.H, model.cfg.d_a)
         for path, cached in (("cached", True), ("naive", False)):
@@ -250,8 +249,8 @@ def bench_serve(c: BenchConfig) -> dict:
     r = {"run": c.policy_run, "requests": c.requests, "threads": threads()}
     policy = serve.ServedPolicy.load(Path(c.policy_run))
     obs = conveyor.ConveyorWorld(conveyor.WorldConfig(image_size=policy.cfg.image_size)).reset(0)
-    if policy.past_keys:  # a run whose expert reads earlier views: the first frame's, as at an episode's start
-        obs |= {"head_past": obs["head"], "wrist_past": obs["wrist"]}
+    if policy.past_keys:  # the belt speed's earlier head view: the first frame's, as at an episode's start
+        obs |= {"head_past": obs["head"]}
     request = serve.to_request(obs)
     paths = {"in_process": times_ms(policy.infer, c.requests, 10, request, policy.new_generator())}
     url, stop = serve.serve_in_thread(policy)

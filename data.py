@@ -249,6 +249,39 @@ def episode_boxes(boxes: dict, root: str | Path, ep: LeRobotEpisode) -> list[lis
     return [boxes[(ep.episode_index, t)] for t in range(len(ep))]
 
 
+# ---- The belt speed, from the boxes (what the expert reads beyond the paper's o_t) ---------------
+
+PACKAGE_LABELS = ("target_package", "package")  # the boxes belt_speed follows
+
+
+def belt_speed(frames: list[list[dict]], size: tuple[int, int], fps: float) -> float:
+    """One episode's belt speed in head-view widths per second from its boxes (episode_boxes): the length of
+    the median frame-to-frame shift of the packages' box centres, over the packages boxed in two frames in a
+    row and clear of the image's edges (an edge clips a box and slows its centre); size (width, height) of
+    the image the boxes are in. 0 when no package is boxed so twice in a row (no belt seen moving)."""
+    W, Hgt = size
+    inside = lambda b: b[0] > 0 and b[1] > 0 and b[2] < W and b[3] < Hgt  # noqa: E731
+    shifts = []  # (n, 2) pixels per frame
+    for before, after in zip(frames, frames[1:]):
+        seen = {o["id"]: o["bbox"] for o in before if o["label"] in PACKAGE_LABELS and o.get("bbox")}
+        for o in after:
+            a, b = seen.get(o["id"]), o.get("bbox") if o["label"] in PACKAGE_LABELS else None
+            if a and b and inside(a) and inside(b):
+                shifts.append(((b[0] + b[2] - a[0] - a[2]) / 2, (b[1] + b[3] - a[1] - a[3]) / 2))
+    if not shifts:
+        return 0.0
+    return float(np.linalg.norm(np.median(np.array(shifts), 0)) * fps / W)
+
+
+def episode_speeds(root: str | Path, data: LeRobotData, head_key: str) -> list[float]:
+    """belt_speed of every episode, in the images as stored (before any resize); 0 for all without boxes."""
+    if not (Path(root) / BOXES_FILE).is_file():
+        return [0.0] * len(data.episodes)
+    boxes = read_boxes(root)
+    sizes = [ep.images[head_key].shape[2:0:-1] for ep in data.episodes]  # (width, height) of (T, h, w, 3)
+    return [belt_speed(episode_boxes(boxes, root, ep), wh, data.fps) for ep, wh in zip(data.episodes, sizes)]
+
+
 # ---- Phase labels (Sec. 3.1): boxes + hand state + joint state + temporal rules -------------
 
 
@@ -560,6 +593,7 @@ class Demonstrations:
     label_status: list[str]  # per episode: "ok", a rule's note, or the phase column used
     image_keys: tuple
     keys: DataKeys = DataKeys()
+    speed: list[float] | None = None  # per episode the belt speed from the boxes (belt_speed), or zeros
 
     @property
     def episodes(self) -> list[LeRobotEpisode]:
@@ -598,6 +632,7 @@ def load_demonstrations(
                 f"{root}: episode {ep.episode_index}: {keys.state_key} has width {ep.state.shape[1]}; "
                 f"label construction needs 7 joints + hand state (or pass --phase-key)"
             )
+    speed = episode_speeds(root, data, keys.image_keys[0])
     resize_cameras(data, keys.image_size)
     labels, status = [], []
     if keys.phase_key:
@@ -621,7 +656,7 @@ def load_demonstrations(
             status.append(st)
     blend = max(1, round(0.5 * data.fps))  # 5 frames at 10 Hz
     actions = [preprocess_actions(ep.action, lab, blend, keys.hand_dim) for ep, lab in zip(data.episodes, labels)]
-    return Demonstrations(data, labels, actions, status, tuple(keys.image_keys), keys)
+    return Demonstrations(data, labels, actions, status, tuple(keys.image_keys), keys, speed)
 
 
 def load_unlabelled(root: str | Path, keys: DataKeys = DataKeys()) -> Demonstrations:
@@ -629,10 +664,11 @@ def load_unlabelled(root: str | Path, keys: DataKeys = DataKeys()) -> Demonstrat
     column): the recorded actions as they are (the task's preprocessing needs phases) and label
     -1 on every frame. Enough for the base policy's L_flow, which reads no phase."""
     raw = load_lerobot_dataset(root, tuple(keys.image_keys), keys.state_key, keys.action_key)
+    speed = episode_speeds(root, raw, keys.image_keys[0])
     resize_cameras(raw, keys.image_size)
     labels = [np.full(len(ep), -1, np.int64) for ep in raw.episodes]  # -1: no phase
     actions, status = [ep.action for ep in raw.episodes], ["no labels"] * len(labels)
-    return Demonstrations(raw, labels, actions, status, tuple(keys.image_keys), keys)
+    return Demonstrations(raw, labels, actions, status, tuple(keys.image_keys), keys, speed)
 
 
 def phase_position_counts(demos: Demonstrations, episodes: list[int], H: int, K: int) -> np.ndarray:
@@ -709,7 +745,8 @@ class WindowDataset:
     episode, frame, task_index
     tokens, token_mask   when a `tokenize(text) -> (ids, mask)` function is given
     box_mask      (N_v,) bool when `box_masks` are given (box-level supervision)
-    head_past, wrist_past   (3, S, S) the views `history` frames earlier (the first frame's before it)
+    head_past     (3, S, S) the head view `history` frames earlier (the first frame's before it)
+    speed         () float32 the episode's belt speed from the boxes (Demonstrations.speed; 0 without)
     """
 
     def __init__(
@@ -721,7 +758,7 @@ class WindowDataset:
         tokenize=None,
         full_only: bool = False,
         box_masks: list[np.ndarray] | None = None,
-        history: int = 0,
+        history: int = 20,
     ):
         self.demos, self.norm, self.H, self.tokenize = demos, normalizer, H, tokenize
         self.history = history
@@ -736,7 +773,7 @@ class WindowDataset:
         return len(self.index)
 
     def with_history(self, k: int) -> WindowDataset:
-        """The same windows, with the views k frames earlier: what a model of ModelConfig.history k reads."""
+        """The same windows, with the head view k frames earlier: what a model of ModelConfig.history k reads."""
         if k == self.history:
             return self
         other = copy.copy(self)  # the index, the episodes and the normalizer are shared, not copied
@@ -767,9 +804,9 @@ class WindowDataset:
         for key, name in zip(self.demos.image_keys, ("head", "wrist")):
             img = torch.from_numpy(ep.images[key][t]).permute(2, 0, 1)  # (3, S, S) uint8
             item[name] = img.float() / 127.5 - 1.0
-            if self.history:
-                past = torch.from_numpy(ep.images[key][max(t - self.history, 0)]).permute(2, 0, 1)
-                item[f"{name}_past"] = past.float() / 127.5 - 1.0
+        past = ep.images[self.demos.image_keys[0]][max(t - self.history, 0)]  # (S, S, 3) uint8
+        item["head_past"] = torch.from_numpy(past).permute(2, 0, 1).float() / 127.5 - 1.0
+        item["speed"] = torch.tensor(self.demos.speed[i] if self.demos.speed else 0.0, dtype=torch.float32)
         if self.box_masks is not None:
             item["box_mask"] = torch.from_numpy(self.box_masks[i][t])  # (N_v,) head tokens inside boxes at t
         if self.tokenize is not None:

@@ -16,9 +16,6 @@ grasped first, and the plan the policy had predicted for that frame. Then two di
     inside the grasp tolerance before the hand closed, how far along the belt was it when the hand reached
     its height, and how fast did the hand go along the belt as it came down; per outcome, beside the human
     operator model's on the same worlds.
-  * --speed (offline): can a linear read-out (ridge) of E's image tokens tell the episode's belt speed,
-    from one frame or from two (t and t - k)? One frame shows no motion; the grasp must lead the package
-    by its speed.
   * --words (offline, no closed loop): does a model read the colour word at all? Validation L_flow with
     each instruction as recorded against the same windows, tau and noise with the package's colour word
     replaced: the base on each task of the pretraining mixture, each run on the task's validation split.
@@ -27,7 +24,6 @@ Usage:
     python diagnose.py --policy phaseplan,original --policy-seed 0,1,2 --episodes 50 --seed 200000
     python diagnose.py --recolour "" --reword white,yellow --out runs/default/diagnose_reword.json
     python diagnose.py --words                  # writes runs/default/diagnose_words.json
-    python diagnose.py --speed 2,5 --policy phaseplan --policy-seed 0   # runs/default/diagnose_speed.json
 """
 
 import functools
@@ -64,8 +60,7 @@ class DiagnoseConfig:
     recolour: str = opt("blue,green", "comma-separated: the white packages' colour in each recoloured twin world")
     reword: str = opt("", "comma-separated: the colour the instruction names in each reworded twin world")
     words: bool = opt(False, "only the offline colour-word read-out (the base on the mixture, the runs on the task)")
-    speed: str = opt("", "only the offline belt-speed read-out from E's tokens, for these frame gaps k (e.g. 2,5)")
-    out: str = opt("", "the report ('' = <runs>/<preset>/diagnose.json; diagnose_words.json, diagnose_speed.json)")
+    out: str = opt("", "the report ('' = <runs>/<preset>/diagnose.json; diagnose_words.json)")
 
 
 def colour_list_rule(excluded: set) -> tuple:
@@ -346,7 +341,8 @@ def word_losses(model, demos, episodes, normalizer, stage) -> dict:
         windows = data.WindowDataset(
             demos, episodes, normalizer, model.cfg.H, ids, full_only=True, history=model.cfg.history
         )
-        out[colour] = round(trainer.flow_loss_on(model, trainer.Windows(windows), stage, "cpu"), 5)
+        told = trainer.Windows(windows, extra=("speed",))  # the boxes' belt speed, as in training's validation
+        out[colour] = round(trainer.flow_loss_on(model, told, stage, "cpu"), 5)
     return out
 
 
@@ -378,60 +374,6 @@ def word_readout(c, folders: dict) -> dict:
     return report
 
 
-def speed_readout(c, folder: Path, gaps: list) -> dict:
-    """--speed: R^2 of a ridge read-out of the belt speed on the WAIT and ACT frames of the task's episodes
-    (every other frame from frame k on), from E's image tokens at t, at t and t - k, their difference, and
-    the pooled pixels (4 x 4 means) at t and at t and t - k. Fit on the even episodes (the weight chosen on
-    a quarter of them), scored on the odd ones."""
-    cfg = flags.make_config(pretrain.PretrainConfig, pretrain.PRESETS, c.preset, runs=c.runs, device="cpu")
-    D = trainer.prepare_data(cfg, trainer.setup_device("cpu"))
-    meta = data.read_episode_meta(D.root)
-    if not meta:
-        raise trainer.StageError(
-            f"{D.root}: no per-episode belt speeds ({data.EPISODES_FILE}): a conveyor dataset only"
-        )
-    run = trainer.load_run(folder, "cpu", parts=("encoder",))
-    model, mcfg, n_img = run.model, run.model.cfg, pp.n_image_tokens(run.model.cfg)
-    episodes = list(range(len(D.demos.episodes)))
-    report = {"run": str(folder), "episodes": len(episodes)}
-    for k in gaps:
-        ds = data.WindowDataset(D.demos, episodes, run.normalizer, mcfg.H, trainer.instruction_ids(mcfg), history=k)
-        rows = [n for n, (i, t, _, _) in enumerate(ds.index) if t >= k and D.demos.labels[i][t] in (0, 1)][::2]
-        feats, speed, ep = {n: [] for n in ("now", "past", "pixels_now", "pixels_past")}, [], []
-        with torch.inference_mode():
-            for s in range(0, len(rows), 256):
-                b = trainer.Windows(ds).batch(rows[s : s + 256])
-                feats["now"].append(model.encoder(b)[0][:, :n_img].flatten(1))  # (B, N_v2 * D)
-                feats["past"].append(model.past_tokens(b).flatten(1))
-                for name, key in (("pixels_now", ""), ("pixels_past", "_past")):
-                    views = torch.cat([b["head" + key], b["wrist" + key]], 1)  # (B, 6, S, S)
-                    feats[name].append(torch.nn.functional.avg_pool2d(views, 4).flatten(1))
-        for n in rows:
-            i = int(ds.index[n][0])
-            speed.append(meta[D.demos.episodes[i].episode_index]["belt_speed"])
-            ep.append(i)
-        F = {n: torch.cat(v).double().numpy() for n, v in feats.items()}
-        y, ep = np.array(speed)[:, None], np.array(ep)
-        train, test = ep % 2 == 0, ep % 2 == 1
-        fit, held = train & (ep % 4 == 0), train & (ep % 4 == 2)
-        sets = {
-            "tokens_t": F["now"],
-            "tokens_t_and_t-k": np.hstack([F["now"], F["past"]]),
-            "tokens_t_minus_t-k": F["now"] - F["past"],
-            "pixels_t": F["pixels_now"],
-            "pixels_t_and_t-k": np.hstack([F["pixels_now"], F["pixels_past"]]),
-        }
-        out = {"frames_train": int(train.sum()), "frames_test": int(test.sum())}
-        lams = [10.0**j for j in range(-1, 6)]
-        for name, X in sets.items():
-            errs = [np.mean((P - y[held]) ** 2) for P in ridge(X[fit], y[fit], X[held], lams)]
-            P = ridge(X[train], y[train], X[test], [lams[int(np.argmin(errs))]])[0]
-            out[f"{name}_r2"] = round(float(1 - np.mean((P - y[test]) ** 2) / np.var(y[test])), 3)
-        report[f"k={k}"] = out
-        print(f"belt speed from E, k = {k}: {out}", flush=True)
-    return report
-
-
 def main(argv=None) -> dict:
     c = flags.parse_config(DiagnoseConfig, None, argv, __doc__)
     flags.check(c, FLAG_RULES)
@@ -440,20 +382,12 @@ def main(argv=None) -> dict:
         training_seeds = [int(k) for k in c.policy_seed.split(",") if k]
     except ValueError:
         raise flags.FlagError(f"--policy-seed must be comma-separated integers, got {c.policy_seed!r}") from None
-    try:
-        gaps = [int(k) for k in c.speed.split(",") if k]
-    except ValueError:
-        raise flags.FlagError(f"--speed must be comma-separated frame gaps >= 1, got {c.speed!r}") from None
-    if any(k < 1 for k in gaps):
-        raise flags.FlagError(f"--speed must be comma-separated frame gaps >= 1, got {c.speed!r}")
     root = Path(c.runs) / c.preset
     folders = {(m, k): serve.run_folder(m, Path(c.runs), c.preset, k) for m in methods for k in training_seeds}
     for folder in folders.values():  # every run exists before anything runs
         trainer.load_run(folder, "cpu")
-    what = "words" if c.words else "speed" if c.speed else ""
+    what = "words" if c.words else ""
     out_path = Path(c.out) if c.out else root / f"diagnose{'_' * bool(what)}{what}.json"
-    if c.speed:
-        return write_report(speed_readout(c, next(iter(folders.values())), gaps), out_path)
     if c.words:
         return write_report(word_readout(c, folders), out_path)
     cfg = WorldConfig()

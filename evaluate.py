@@ -154,7 +154,7 @@ def load_runs(cfg, d) -> tuple[trainer.Data, pp.ModelConfig]:
     return D, mcfg
 
 
-VIEWS = ("head", "wrist", "head_past", "wrist_past")  # the images of a window (the past ones with history)
+VIEWS = ("head", "wrist", "head_past")  # the images of a window (the head view `history` frames earlier too)
 
 
 def batches(ds, size, perm=None):

@@ -24,12 +24,14 @@ Equation map:
 
 Batch (dict of tensors): "head", "wrist" (B, 3, S, S) in [-1, 1]; "state" (B, d_s) and "actions"
 (B, H, d_a) normalized; "tokens" (B, L) long and "token_mask" (B, L) bool (tokenize); "phase" (B, H)
-long, the labels z_{t+h}; "valid" (B, H) bool, False past the episode end; with ModelConfig.history k,
-"head_past", "wrist_past" (B, 3, S, S), the views k frames earlier, which the expert alone reads
-(expert_prefix; beyond the paper's o_t).
+long, the labels z_{t+h}; "valid" (B, H) bool, False past the episode end; "head_past" (B, 3, S, S), the head
+view ModelConfig.history frames earlier, which the belt-speed estimator alone reads; in training, "speed" (B,)
+the belt speed measured from the boxes (data.belt_speed). The belt speed the expert reads (expert_prefix,
+SpeedEstimator) is beyond the paper's o_t: one frame shows no motion of the belt.
 
 Stages (set_stage; compute_loss(batch, stage)): 0 pretrain_loss, the base (E + expert, L_flow, no plan);
-1 stage1_loss, the planner (L_phase); 2 stage2_loss, the actions (L_flow + auxiliary loss); E frozen in 1, 2.
+1 stage1_loss, the planner (L_phase); 2 stage2_loss, the actions (L_flow + auxiliary loss); E frozen in 1, 2;
+SPEED_STAGE speed_loss, the belt-speed estimator alone.
 """
 
 from __future__ import annotations
@@ -83,14 +85,19 @@ class ModelConfig:
     time_max_period: float = 4.0  # sinusoidal time embedding, largest period (pi0.5)
     hist_weight: float = 1.0  # weight of KL(y || p_hat) added to L_flow (`histogram`, stage 2)
     phase_weight: float = 1.0  # weight of L_phase added to L_flow (`unfrozen`, stage 2)
-    history: int = 0  # frames back of an earlier head and wrist view whose E tokens the expert also reads (0: o_t)
+    history: int = 20  # frames back of the earlier head view the belt-speed estimator reads (2 s at 10 Hz)
+    # the belt speed s the expert reads (expert_prefix), in head-view widths per second (data.belt_speed),
+    # normalized (v - speed_mean) / speed_std by the conveyor world's belt speeds; a stopped belt is v = 0
+    speed_mean: float = 0.045
+    speed_std: float = 0.0074
+    speed_noise: float = 0.46  # std of the noise on the normalized training speed: about the estimator's error
 
     def __post_init__(self):
         assert self.method in METHODS, f"unknown method {self.method!r}"
         assert self.planner_queries in ("independent", "interactive"), self.planner_queries
         assert self.planner_inputs in ("full", "state_language"), self.planner_inputs
         assert self.proprio in PROPRIO, self.proprio
-        assert self.history >= 0, self.history
+        assert self.history >= 1 and self.speed_std > 0, (self.history, self.speed_std)
         assert self.image_size % 2**self.cnn_downsample == 0 and self.d_model % (2 * self.n_heads) == 0
 
 
@@ -424,9 +431,11 @@ class ActionExpert(nn.Module):
         blocks = [tuple(norm.modulation(c) for norm in (b.norm1, b.norm2, b.norm3)) for b in self.blocks]
         return blocks + [self.final_norm.modulation(c)]
 
-    def forward(self, x_tau, tau, kv, X_mask, gamma=None, beta=None, modulations=None):
-        """modulations: time_modulations(tau), computed before (sampling), else computed here from tau."""
+    def forward(self, x_tau, tau, kv, X_mask, gamma=None, beta=None, modulations=None, x_speed=None):
+        """modulations: time_modulations(tau), computed before (sampling), else computed here from tau;
+        x_speed: (B, H, D) the belt speed's term of each action token (PhasePlanModel.expert_prefix), or None."""
         x = self.action_in(x_tau) + self.pos_emb  # (B, H, D) action tokens x_{t,h}
+        x = x if x_speed is None else x + x_speed
         c = self.time_condition(tau) if modulations is None else None  # (B, D)
         for l, block in enumerate(self.blocks):
             g_l = None if gamma is None else gamma[:, :, l]  # (B, H or 1, D)
@@ -435,6 +444,26 @@ class ActionExpert(nn.Module):
         final = self.final_norm.modulation(c) if modulations is None else modulations[-1]
         v_t = self.action_out(self.final_norm.modulated(x, final)[0])  # (B, H, d_a)
         return v_t, x
+
+
+# ----------------------------------------------------------------------------- the belt speed (beyond the paper)
+class SpeedEstimator(nn.Module):
+    """s_hat: the normalized belt speed from the head views at t and t - history, a small CNN over both frames
+    and their difference (E encodes o_t alone, one frame, which shows no motion). speed.py fits it to the
+    speed measured from the boxes (data.belt_speed); it is frozen in every other stage."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        c, side = cfg.cnn_channels, cfg.image_size // 16
+        convs = [(9, c, 1), (c, c, 2), (c, 2 * c, 2), (2 * c, 2 * c, 2), (2 * c, 2 * c, 2)]  # (in, out, stride)
+        layers = [m for i, o, st in convs for m in (nn.Conv2d(i, o, 3, st, 1), nn.GELU())]
+        self.net = nn.Sequential(*layers, nn.Flatten(), nn.Linear(2 * c * side * side, 2 * c), nn.GELU())
+        self.out = nn.Linear(2 * c, 1)
+
+    def forward(self, head, head_past):
+        """head, head_past (B, 3, S, S) in [-1, 1] -> s_hat (B,)."""
+        x = torch.cat([head, head_past, head - head_past], 1)  # (B, 9, S, S)
+        return self.out(self.net(x))[:, 0]
 
 
 # ----------------------------------------------------------------------------- flow matching
@@ -471,7 +500,9 @@ def euler_sample(velocity, eps, num_steps=10):
 
 
 # ------------------------------------------------------------- the model: one-pass sampling (Eq. 8), one loss per stage
-BASE_PARTS = ("encoder", "expert")  # E + action expert: the same key names in every method
+BASE_PARTS = ("encoder", "expert", "speed_tok", "speed_x")  # E + action expert (with how it reads the speed)
+SPEED_PARTS = ("speed_est",)  # the belt-speed estimator, fitted by speed.py
+SPEED_STAGE = 3  # speed.py's stage: the estimator alone
 
 
 class PhasePlanModel(nn.Module):
@@ -484,29 +515,40 @@ class PhasePlanModel(nn.Module):
         self.method = m = METHODS[cfg.method]
         self.encoder = ObservationEncoder(cfg)
         self.expert = ActionExpert(cfg)
+        # the belt speed s: one prefix token W_s s, and a term per action token (zero at the start)
+        self.speed_tok = nn.Linear(1, cfg.d_model)
+        self.speed_x = nn.Linear(1, cfg.H * cfg.d_model)
+        nn.init.zeros_(self.speed_x.weight), nn.init.zeros_(self.speed_x.bias)
+        self.speed_est = SpeedEstimator(cfg)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(torch.randint(0, 2**62, ())) + 1)
             self.planner = OrderedPlanner(cfg) if m.planner == "ordered" else None  # Eq. (3)
             self.hist_planner, self.hist_aux = histogram_parts(cfg, m)  # (None, None) for the ordered plan
             self.plan_cond = PlanConditioner(cfg, m.uses_Q) if m.conditions is not None else None  # Eq. (5)-(6)
-        # the earlier view's tokens: E(o_{t-k}) image tokens + a learned embedding that marks them as past
-        self.past = nn.Parameter(torch.zeros(cfg.d_model)) if cfg.history else None  # (D,)
         self.phase_weights = None  # (K,) stage-2 flow-loss weight per phase (inverse_frequency_weights), or None
         self.box_weight = 0.0  # stage-1 weight of box_loss (train_planner.py --box-weight); 0 = no box supervision
 
-    def expert_prefix(self, batch, X_t, X_mask):
-        """What the expert cross-attends to: X_t, and with history k the image tokens of E at frame t - k
-        (batch "X_past" from the feature cache, else E of "head_past", "wrist_past") + the past embedding."""
-        if self.past is None:
-            return X_t, X_mask
-        X_p = batch["X_past"] if "X_past" in batch else self.past_tokens(batch)  # (B, N_v2, D)
-        ones = torch.ones(X_p.shape[:2], dtype=torch.bool, device=X_p.device)
-        return torch.cat([X_t, X_p + self.past], 1), torch.cat([X_mask, ones], 1)  # (B, N + N_v2, D)
+    def belt_speed(self, batch, generator=None):
+        """s (B,), the normalized belt speed: in training the batch's "speed" measured from the boxes (plus
+        N(0, speed_noise^2) while gradients flow, the estimator's error); else the estimator's s_hat of the
+        head views at t and t - history ("speed_hat" when the feature cache holds it)."""
+        if "speed" in batch:
+            s = (batch["speed"] - self.cfg.speed_mean) / self.cfg.speed_std  # (B,)
+            if torch.is_grad_enabled():  # the noise from `generator`, after the loss's tau and eps
+                s = s + self.cfg.speed_noise * torch.randn(s.shape, generator=generator, device=s.device, dtype=s.dtype)
+            return s
+        if "speed_hat" in batch:
+            return batch["speed_hat"]
+        return self.speed_est(batch["head"], batch["head_past"])  # (B,)
 
-    def past_tokens(self, batch):
-        """E's image tokens of the earlier views "head_past", "wrist_past" (beside the batch's state and words)."""
-        past = {**batch, "head": batch["head_past"], "wrist": batch["wrist_past"]}
-        return self.encoder(past)[0][:, : n_image_tokens(self.cfg)]  # (B, N_v2, D)
+    def expert_prefix(self, batch, X_t, X_mask, generator=None):
+        """What the expert reads beside the plan: X_t and the speed token W_s s (B, N + 1, D) with their mask,
+        and the speed's term of each action token (B, H, D)."""
+        s = self.belt_speed(batch, generator)[:, None].to(X_t.dtype)  # (B, 1)
+        tok = self.speed_tok(s)[:, None]  # (B, 1, D)
+        ones = torch.ones(tok.shape[:2], dtype=torch.bool, device=X_t.device)
+        x_speed = self.speed_x(s).unflatten(-1, (self.cfg.H, -1))  # (B, H, D)
+        return torch.cat([X_t, tok], 1), torch.cat([X_mask, ones], 1), x_speed
 
     def plan(self, X_t, X_mask):
         """Eq. (3): Q (B, H, D) and logits W_z Q + b_z (B, H, K) (histogram_film's head: n = 1), or None."""
@@ -544,10 +586,10 @@ class PhasePlanModel(nn.Module):
             p = plan[1].softmax(-1) if plan is not None else None
         if cached:
             gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan, plan_p)  # once per chunk
-            X_e, M_e = self.expert_prefix(batch, X_t, X_mask)
+            X_e, M_e, x_s = self.expert_prefix(batch, X_t, X_mask)
             kv = self.expert.prefix_kv(X_e)  # once per chunk
             steps = iter(self.time_modulations(eps))  # once per batch size: euler_sample's taus are fixed
-            velocity = lambda x, tau: self.expert(x, tau, kv, M_e, gamma, beta, next(steps))[0]  # noqa: E731
+            velocity = lambda x, tau: self.expert(x, tau, kv, M_e, gamma, beta, next(steps), x_s)[0]  # noqa: E731
         else:
             velocity = lambda x, tau: self.velocity(batch, x, tau)  # noqa: E731
         A = euler_sample(velocity, eps, self.cfg.num_steps)
@@ -571,8 +613,8 @@ class PhasePlanModel(nn.Module):
         """v_θ(x_tau, tau, o_t), recomputing X_t, the prefix keys/values and the plan."""
         X_t, X_mask = self.encoder(batch)
         gamma, beta = self.plan_modulation(batch, X_t, X_mask)
-        X_e, M_e = self.expert_prefix(batch, X_t, X_mask)
-        return self.expert(x_tau, tau, self.expert.prefix_kv(X_e), M_e, gamma, beta)[0]
+        X_e, M_e, x_s = self.expert_prefix(batch, X_t, X_mask)
+        return self.expert(x_tau, tau, self.expert.prefix_kv(X_e), M_e, gamma, beta, x_speed=x_s)[0]
 
     # -- training: one loss per stage, each a dict with "loss" (the total to minimise) and its terms
     def pretrain_loss(self, batch, generator=None):
@@ -582,7 +624,8 @@ class PhasePlanModel(nn.Module):
         tau = sample_tau(A.shape[0], generator, A.device)  # (B,)
         eps = torch.randn(A.shape, generator=generator, device=A.device, dtype=A.dtype)  # tau, then eps
         x_tau, u_t = flow_interpolate(A, eps, tau)
-        v_t = self.expert(x_tau, tau, self.expert.prefix_kv(X_t), X_mask)[0]  # (B, H, d_a)
+        X_e, M_e, x_s = self.expert_prefix(batch, X_t, X_mask, generator)  # X_t and the belt speed
+        v_t = self.expert(x_tau, tau, self.expert.prefix_kv(X_e), M_e, x_speed=x_s)[0]  # (B, H, d_a)
         L_flow = flow_loss(v_t, u_t, batch["valid"].bool())
         return {"flow": L_flow, "loss": L_flow}
 
@@ -609,15 +652,23 @@ class PhasePlanModel(nn.Module):
         if self.method.train_plan_input is not None and plan is not None:
             p = plan_input(self.method.train_plan_input, *plan, batch)  # (B, H, K)
         gamma, beta = self.plan_modulation(batch, X_t, X_mask, plan, p)  # Eq. (5)-(6)
-        X_e, M_e = self.expert_prefix(batch, X_t, X_mask)
-        v_t, x = self.expert(x_tau, tau, self.expert.prefix_kv(X_e), M_e, gamma, beta)  # Eq. (7) in its norms
+        X_e, M_e, x_s = self.expert_prefix(batch, X_t, X_mask, generator)
+        v_t, x = self.expert(x_tau, tau, self.expert.prefix_kv(X_e), M_e, gamma, beta, x_speed=x_s)  # Eq. (7)
         w = position_weights(self.phase_weights, batch["phase"])  # None: every position weighs 1
         out = {"flow": flow_loss(v_t, u_t, batch["valid"].bool(), w)}
         return with_auxiliary_loss(self, out, batch, x, plan)
 
+    def speed_loss(self, batch, generator=None):
+        """The speed estimator (speed.py): squared error of s_hat against the boxes' normalized speed."""
+        s = (batch["speed"] - self.cfg.speed_mean) / self.cfg.speed_std  # (B,)
+        L_speed = ((self.speed_est(batch["head"], batch["head_past"]) - s) ** 2).mean()
+        return {"loss": L_speed, "speed": L_speed}
+
     def compute_loss(self, batch, stage, generator=None):
-        """The loss of a stage: 0 pretrain_loss, 1 stage1_loss, 2 stage2_loss (the trainer's one entry)."""
-        return {0: self.pretrain_loss, 1: self.stage1_loss, 2: self.stage2_loss}[stage](batch, generator)
+        """The loss of a stage (the trainer's one entry): 0 pretrain_loss, 1 stage1_loss, 2 stage2_loss, and
+        SPEED_STAGE speed_loss."""
+        losses = {0: self.pretrain_loss, 1: self.stage1_loss, 2: self.stage2_loss, SPEED_STAGE: self.speed_loss}
+        return losses[stage](batch, generator)
 
     def prefix(self, batch):
         """X_t (B, N, D) and X_mask (B, N): the cached frozen_features if the batch has them, else E(o_t)."""
@@ -627,12 +678,15 @@ class PhasePlanModel(nn.Module):
 
     # -- parameter groups, loading and the feature cache
     def trainable_parts(self, stage):
-        """Top-level parts trained in a stage: 0 = base pretraining, 1 = planner, 2 = actions."""
+        """Top-level parts trained in a stage: 0 = base pretraining, 1 = planner, 2 = actions, SPEED_STAGE."""
         if stage == 0:
             return BASE_PARTS
+        if stage == SPEED_STAGE:
+            return SPEED_PARTS
         if stage == 1:
             return tuple(p for p in ("planner", "hist_planner") if getattr(self, p) is not None)
-        parts = ["expert"] + [p for p in ("plan_cond", "hist_aux", "past") if getattr(self, p) is not None]
+        parts = ["expert", "speed_tok", "speed_x"]
+        parts += [p for p in ("plan_cond", "hist_aux") if getattr(self, p) is not None]
         return tuple(parts + (["planner"] if self.method.trains_planner_in_stage2 else []))
 
     def set_stage(self, stage):
@@ -664,8 +718,8 @@ class PhasePlanModel(nn.Module):
         assert stage in (1, 2), "E trains in stage 0: nothing to cache"
         X_t, X_mask = self.encoder(batch)  # (B, N, D), (B, N)
         out = {"X_t": X_t, "X_mask": X_mask}
-        if stage == 2 and self.past is not None:  # the earlier view's image tokens
-            out["X_past"] = self.past_tokens(batch)  # (B, N_v2, D)
+        if stage == 2:  # the belt speed the expert reads outside training (belt_speed)
+            out["speed_hat"] = self.speed_est(batch["head"], batch["head_past"])  # (B,)
         if stage == 2 and self.method.reads_frozen_plan:
             out["Q"], out["logits"] = self.plan(X_t, X_mask)  # (B, n, D), (B, n, K)
         return out
@@ -917,8 +971,8 @@ def random_batch(cfg, batch_size=2, generator=None):
     tokens, token_mask = tokenize([texts[b % 2] for b in range(B)], cfg.vocab, cfg.max_tokens)
     valid = torch.ones(B, cfg.H, dtype=torch.bool)
     valid[0, cfg.H // 2 :] = False
-    past = {k: torch.rand(B, 3, S, S, generator=g) * 2 - 1 for k in ("head_past", "wrist_past") if cfg.history}
-    return past | {
+    return {
+        "head_past": torch.rand(B, 3, S, S, generator=g) * 2 - 1,
         "head": torch.rand(B, 3, S, S, generator=g) * 2 - 1,
         "wrist": torch.rand(B, 3, S, S, generator=g) * 2 - 1,
         "state": torch.rand(B, cfg.d_s, generator=g) * 2 - 1,

@@ -9,10 +9,13 @@ mixture) it learns from the pretraining mixture, conveyor.MIXTURE: instruction-c
 in the same world (other colours, places, belts, basket positions, hovering, holding home) that
 never perform the evaluated task, recorded by the same teleoperator into <runs>/<preset>/mixture
 (generated when missing). With --base-data task it learns from the task's own training split
-instead, the second regime (runs in <runs>/<preset>-taskbase).
+instead, the second regime (runs in <runs>/<preset>-taskbase). Beyond the paper, the expert also
+reads the belt speed measured from the boxes (phaseplan.PhasePlanModel.expert_prefix), noised as its
+estimator errs (speed.py fits that estimator for stage 2). --init PATH starts from another base's
+weights (E and the expert; its speed parts when it has them) instead of the seed's.
 
 Usage:
-    python pretrain.py [--preset tiny|default|paper] [--base-data mixture|task] [--steps N] [--resume]
+    python pretrain.py [--preset tiny|default|paper] [--base-data mixture|task] [--steps N] [--init PATH] [--resume]
     torchrun --nproc_per_node=2 pretrain.py --preset tiny          # the same, DistributedDataParallel
 
 Writes <runs>/<preset>/base/ (config.json, weights.pt = E + action expert, metrics.jsonl,
@@ -30,6 +33,7 @@ import torch
 import data
 import phaseplan as pp
 import trainer
+from flags import opt
 from trainer import Data, StageConfig, cli
 
 
@@ -37,8 +41,10 @@ from trainer import Data, StageConfig, cli
 class PretrainConfig(StageConfig):
     """Base-policy pretraining (stage 0): E + action expert, L_flow, on the mixture or the task's training split."""
 
+    init: str = opt("", "a finished base folder to start from (E, the expert, its speed parts if any); '' = the seed's")
 
-# default: the schedule the released base (bases/default) was pretrained with
+
+# default: the schedule of the released base's first 16,000 steps (bases/default: then --init, 6,000 at lr 3e-4)
 PRESETS = {
     "tiny": dict(steps=8, batch_size=8, warmup=2, log_every=2, eval_every=4, ckpt_every=4),
     "default": dict(steps=16000, batch_size=32, lr=1e-3, warmup=100, eval_every=1000, ckpt_every=500),
@@ -65,6 +71,19 @@ def prepare_mixture(cfg, d: trainer.Dist) -> Data:
     return Data(root, demos, split, norm, dcfg, fingerprint, digest)
 
 
+INIT_PARTS = ("encoder", "expert")  # what --init's base must hold; its speed parts are taken when it has them
+# ModelConfig fields that shape E and the expert (a base without the speed has no speed_* fields)
+INIT_FIELDS = tuple(f for f in trainer.BASE_MODEL_FIELDS if not f.startswith("speed_"))
+
+
+def initial_weights(cfg, mcfg) -> dict | None:
+    """--init's weights, checked before anything is written: a finished base of E and an expert of this shape."""
+    if not cfg.init:
+        return None
+    how = "pass a finished base folder (one holding config.json, weights.pt and summary.json)"
+    return trainer.load_parent(cfg.init, "base to start from", how, mcfg, INIT_FIELDS, None, same_data=False)[1]
+
+
 def run_pretraining(cfg: PretrainConfig) -> dict:
     """Pretrain (or reuse) the base policy (trainer.base_folder); returns its summary."""
     # 1. device, dataset (the mixture, or the task's), split, normalizer
@@ -74,12 +93,17 @@ def run_pretraining(cfg: PretrainConfig) -> dict:
     D = prepare_mixture(cfg, d) if cfg.base_data == "mixture" else trainer.prepare_data(cfg, d)
     mcfg = trainer.model_config(cfg, D, method="original")
     record = trainer.config_record("pretrain", cfg, mcfg, D)
+    init = initial_weights(cfg, mcfg)
+    record |= {"parents": {"init": trainer.parent(cfg.init)}} if init else {}
     run = trainer.Run(trainer.base_folder(cfg), record, d, cfg.resume, cfg.overwrite)
     if run.finished:
         return run.reuse("base policy")
-    # 2. the base policy: E and the action expert, initialised from the seed
+    # 2. the base policy: E and the action expert, initialised from the seed (or --init's base)
     torch.manual_seed(cfg.seed)
-    model = pp.PhasePlanModel(mcfg).to(d.device)
+    model = pp.PhasePlanModel(mcfg)
+    if init:
+        model.load_parts(init, tuple(p for p in pp.BASE_PARTS if f"{p}.weight" in init or p in INIT_PARTS))
+    model.to(d.device)
     train_w = trainer.make_windows(model, D, mcfg, 0, d, cache=False)
     val_w = trainer.make_windows(model, D, mcfg, 0, d, cache=False, full_only=True, part="val")
     n_params = sum(p.numel() for p in model.parameters())

@@ -10,7 +10,7 @@ Usage:
     python reproduce.py --study adaptation-data --sizes 10,30   # PhasePlan - Original vs adaptation episodes
     python reproduce.py --study design                 # inverse-phase-frequency weighting, box supervision
 
-Calls pretrain.py, train_planner.py and train_actions.py with --resume, so finished runs are
+Calls pretrain.py, speed.py, train_planner.py and train_actions.py with --resume, so finished runs are
 reused and the same command continues an interrupted reproduction; wall times go to
 <root>/timings.json. Each study writes <study>.json and <study>.md into the run root
 (evaluate.STUDIES); then evaluate.evaluate_folder writes the tables (and --docs).
@@ -31,6 +31,7 @@ import evaluate
 import metrics
 import phaseplan as pp
 import pretrain
+import speed
 import train_actions
 import train_planner
 import trainer
@@ -153,7 +154,7 @@ def reproduce(cfg: ReproduceConfig) -> dict:
     D = timed(root, "dataset", str(d.device), have, trainer.prepare_data, stage, d)
     # 2. the base (the mixture regime's is shared; where none is there, the released one), the planners
     trainer.install_released_base(stage, trainer.model_config(stage, D, method="original"), d)
-    jobs = {"base": (pretrain.main, flags), "planner": (train_planner.main, flags)}
+    jobs = {"base": (pretrain.main, flags), "speed": (speed.main, flags), "planner": (train_planner.main, flags)}
     ablations = [PLANNERS[v] for v in ("interactive", "state_language")] if cfg.planner_ablations else []
     jobs |= {folder: (train_planner.main, flags + list(extra)) for folder, _, _, extra in ablations}
     for m in (m for m in cfg.method_list if pp.METHODS[m].planner_run):
@@ -201,7 +202,7 @@ def sweep_knobs(cfg: ReproduceConfig) -> dict:
         return saved
     hcfg = stage_config(cfg, holdout=True)
     hold, flags = run_root(hcfg), stage_flags(cfg) + ["--holdout"]
-    jobs, folders = {}, {}
+    jobs, folders = {"speed": (speed.main, flags)}, {}  # the speed estimator of the held-in episodes
     for m in methods:
         M = pp.METHODS[m]
         if M.planner_run:  # the planner it reads, trained on the held-in episodes too
@@ -261,7 +262,7 @@ def study_heldout(cfg: ReproduceConfig) -> dict:
     hcfg = stage_config(cfg, holdout=True)
     hold, flags = run_root(hcfg), stage_flags(cfg) + ["--holdout"]
     methods = [pp.PROPOSED, *(m for m in cfg.method_list if m in evaluate.TABLE1_OWN)]
-    jobs = planner_job(pp.METHODS[pp.PROPOSED].planner_run, flags)
+    jobs = {"speed": (speed.main, flags), **planner_job(pp.METHODS[pp.PROPOSED].planner_run, flags)}
     for m in methods:
         jobs |= actions_jobs(m, flags, [0], "--method", m)
     print(f"held-out choice: {len(methods)} runs in {hold}, scored on held-out training episodes", flush=True)
@@ -314,7 +315,7 @@ def study_adaptation_data(cfg: ReproduceConfig) -> dict:
     rows = []
     for n in sizes:
         r, sub = (root, []) if n == full else (root / f"train{n}", ["--train-episodes", str(n)])
-        jobs = {"planner": (train_planner.main, flags + sub)}
+        jobs = {"speed": (speed.main, flags + sub), "planner": (train_planner.main, flags + sub)}
         for m in methods:
             jobs |= actions_jobs(m, flags + sub, seeds, "--method", m)
         run_jobs(r, jobs, str(d.device), root)

@@ -47,7 +47,7 @@ from flags import FlagError, opt
 
 HEAD, WRIST, STATE, PROMPT = "observation/head_image", "observation/wrist_image", "observation/state", "prompt"
 OBSERVATION_KEYS = (HEAD, WRIST, STATE, PROMPT)
-HEAD_PAST, WRIST_PAST = "observation/head_image_past", "observation/wrist_image_past"  # ModelConfig.history > 0
+HEAD_PAST = "observation/head_image_past"  # the head view ModelConfig.history frames earlier (the belt speed's)
 # The flow's starting noise eps ~ N(0, I) is scaled by this when a policy drives a robot: 1 samples the
 # learned distribution, as the paper; below 1 the flow starts nearer the noise's mean (0: deterministic).
 NOISE_SCALE = 1.0
@@ -195,8 +195,8 @@ class ServedPolicy:
 
     @property
     def past_keys(self) -> tuple:
-        """The earlier views a policy with ModelConfig.history reads, else none."""
-        return (HEAD_PAST, WRIST_PAST) if self.cfg.history else ()
+        """The earlier view the policy's belt-speed estimator reads (ModelConfig.history frames back)."""
+        return (HEAD_PAST,) if self.cfg.history else ()
 
     def _metadata(self) -> dict:
         cfg, S = self.cfg, self.cfg.image_size
@@ -214,7 +214,7 @@ class ServedPolicy:
             "phases": list(data.PHASES),
             "planner": self.run.method.planner,
             "observation_keys": list(OBSERVATION_KEYS + self.past_keys),
-            "history": cfg.history,  # how many frames before the current views the *_past views are (0: none)
+            "history": cfg.history,  # how many frames before the current head view HEAD_PAST is
             "observation_spec": {
                 HEAD: image,
                 WRIST: image,
@@ -233,7 +233,7 @@ class ServedPolicy:
         return torch.Generator().manual_seed(noise_seed(self.seed, episode))
 
     def check(self, obs) -> tuple:
-        """(head, wrist (S, S, 3) uint8, state (d_s,), prompt[, head_past, wrist_past]) or a RequestError
+        """(head, wrist (S, S, 3) uint8, state (d_s,), prompt, head_past) or a RequestError
         naming the field."""
         if not isinstance(obs, dict):
             raise RequestError(f"expected a map of observation keys, got a msgpack {type(obs).__name__}")
@@ -277,9 +277,8 @@ class ServedPolicy:
             "tokens": tokens,
             "token_mask": token_mask,
         }
-        if self.cfg.history:  # the views ModelConfig.history frames earlier
+        if self.cfg.history:  # the head view ModelConfig.history frames earlier
             batch["head_past"] = torch.cat([image(o[4]) for o in checked])
-            batch["wrist_past"] = torch.cat([image(o[5]) for o in checked])
         return {k: v.to(self.device) for k, v in batch.items()}
 
     def infer_many(self, observations: list, generators: list) -> list[dict]:
@@ -389,8 +388,8 @@ def serve_in_thread(policy: ServedPolicy, host: str = "127.0.0.1", port: int = 0
 def to_request(obs: dict) -> dict:
     """conveyor.ConveyorWorld.observe()'s dict (head, wrist, state, instruction) -> the wire's keys."""
     request = {HEAD: obs["head"], WRIST: obs["wrist"], STATE: np.asarray(obs["state"]), PROMPT: obs["instruction"]}
-    if "head_past" in obs:  # simulate.PolicyEpisode's earlier views, for a policy with history
-        request |= {HEAD_PAST: obs["head_past"], WRIST_PAST: obs["wrist_past"]}
+    if "head_past" in obs:  # simulate.PolicyEpisode's earlier head view, for a policy with history
+        request |= {HEAD_PAST: obs["head_past"]}
     return request
 
 

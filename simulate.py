@@ -131,7 +131,7 @@ class PolicyEpisode:
             raise SimulationError(f"ensemble must be one of {ENSEMBLES}, got {ensemble!r}")
         self.world, self.seed, self.execute_steps, self.frames = world, seed, execute_steps, frames
         self.ensemble, self.ensemble_tau, self.history = ensemble, ensemble_tau, history
-        self.views = deque(maxlen=history + 1)  # (head, wrist) of the last history + 1 frames
+        self.views = deque(maxlen=history + 1)  # the head views of the last history + 1 frames
         self.obs = self._seen(_start(world, None, seed, execute_steps))
         self.chunks = []  # (first frame, chunk) of the chunks that still predict a frame to come (ensemble)
         self.error, self.done = None, world.frame >= world.cfg.max_frames
@@ -166,12 +166,11 @@ class PolicyEpisode:
         self.done = world.task_done() or world.red_lost() or world.frame >= world.cfg.max_frames
 
     def _seen(self, obs) -> dict:
-        """obs with, for a policy with history k, the views of k frames earlier (the first frame's before it)."""
+        """obs with, for a policy with history k, the head view of k frames earlier (the first frame's before it)."""
         if not self.history:
             return obs
-        self.views.append((obs["head"], obs["wrist"]))
-        head, wrist = self.views[0]  # k frames back, or the episode's first
-        return {**obs, "head_past": head, "wrist_past": wrist}
+        self.views.append(obs["head"])
+        return {**obs, "head_past": self.views[0]}  # k frames back, or the episode's first
 
     def outcome(self) -> dict:
         out = self.world.outcome()
@@ -380,8 +379,8 @@ def run_replay_episode(world, policy, seed, head, wrist, demo_state, execute_ste
     t, error, k_past = 0, None, getattr(policy, "history", 0)
     while t < T:
         views = {"head": head[t], "wrist": wrist[t]}
-        if k_past:  # the recording's views k frames earlier (its first frame's before frame k)
-            views |= {"head_past": head[max(t - k_past, 0)], "wrist_past": wrist[max(t - k_past, 0)]}
+        if k_past:  # the recording's head view k frames earlier (its first frame's before frame k)
+            views |= {"head_past": head[max(t - k_past, 0)]}
         chunk, plan = policy.predict(views | {"state": obs["state"], "instruction": obs["instruction"]})
         chunk, error = check_chunk(chunk, t)
         if error:

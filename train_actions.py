@@ -8,17 +8,18 @@ The objective is the base policy's flow-matching loss L_flow. For a given --seed
 sees the same windows in the same order, the same noise and tau, and the same step budget,
 so differences come from the conditioning alone. E (and a frozen planner) do not change, so
 X_t (and Q, p) are computed once for every window and training reads them from that cache
-(--no-cache runs E and the planner every step). With --history k the expert also cross-attends to
-E's image tokens of the views k frames earlier, which o_t does not hold: one frame shows no motion
-of the belt (the planner reads X_t alone).
+(--no-cache runs E and the planner every step). Beyond the paper, the expert also reads the belt
+speed (speed.py): in training the speed measured from the boxes, noised as the estimator errs; the
+fitted estimator is carried along frozen and gives the speed from the head views outside training.
 
 Usage:
     python train_actions.py [--preset tiny|default|paper] [--method phaseplan|original|histogram|
-        histogram_film|ours_p|phase_id|unfrozen|oracle] [--seed 0] [--steps N] [--history K] [--no-cache]
+        histogram_film|ours_p|phase_id|unfrozen|oracle] [--seed 0] [--steps N] [--no-cache]
         [--base PATH] [--planner PATH] [--device auto|cpu|cuda] [--resume] [--overwrite]
 
-Needs <runs>/<preset>/base and, for the planner methods, <runs>/<preset>/planner
-(histogram_film: planner_histogram); train_planner.py makes them. Writes
+Needs <runs>/<preset>/base and, for the planner methods, <runs>/<preset>/planner (histogram_film:
+planner_histogram); train_planner.py makes them. Fits <runs>/<preset>/speed first (speed.py) where
+it is missing. Writes
 <runs>/<preset>/actions/<method>/seed<k>/.
 """
 
@@ -33,6 +34,7 @@ import torch
 
 import data
 import phaseplan as pp
+import speed
 import trainer
 from flags import make_config, opt
 from trainer import StageConfig, StageError, cli, command, run_root
@@ -45,7 +47,6 @@ class ActionsConfig(StageConfig):
     method: str = opt(pp.PROPOSED, "the method or ablation (phaseplan.METHOD_TABLE)", tuple(pp.METHODS))
     base: str = opt("", "base policy run folder ('' = <runs>/<preset>/base)")
     planner: str = opt("", "stage-1 run folder ('' = <runs>/<preset>/planner; histogram_film: planner_histogram)")
-    history: int = opt(0, "the expert also reads E's image tokens of the views this many frames earlier (0: o_t)")
     cache: bool = opt(True, "train from X_t (and the frozen Q, p) computed once; --no-cache runs E every step")
     aux_weight: float = opt(
         1.0,
@@ -92,11 +93,22 @@ def find_planner(cfg):
     return folder, make_it, {k: record["model"][k] for k in ("planner_queries", "planner_inputs")}
 
 
-def build_model(cfg, mcfg, base_weights, planner_weights, device):
-    """The method's model: E + expert from the base, the stage-1 planner, method parts seeded."""
+def speed_estimator(cfg, mcfg, D, d):
+    """(folder, weights) of the run root's speed estimator, fitted first (speed.py) where it is missing."""
+    folder, make_it = speed.speed_folder(cfg), command("speed.py", cfg)
+    if not trainer.is_finished(folder):
+        d.say(f"no finished speed estimator in {folder}: fitting it first ({make_it})")
+        place = {f: getattr(cfg, f) for f in (*trainer.PLACE_FIELDS, "train_episodes")} | {"resume": True}
+        speed.fit_speed(make_config(speed.SpeedConfig, speed.PRESETS, cfg.preset, **place))
+    return folder, trainer.load_parent(folder, "speed estimator", make_it, mcfg, speed.SPEED_MODEL_FIELDS, D)[1]
+
+
+def build_model(cfg, mcfg, base_weights, planner_weights, device, speed_weights):
+    """The method's model: E + expert from the base, the stage-1 planner, the speed estimator, method parts seeded."""
     torch.manual_seed(cfg.seed)
     model = pp.PhasePlanModel(mcfg)
     model.load_parts(base_weights)  # the shared pi0.5 initialization
+    model.load_parts(speed_weights, pp.SPEED_PARTS)
     if planner_weights is not None:
         model.load_parts(planner_weights, ("planner",) if model.planner is not None else ("hist_planner",))
     return model.to(device)
@@ -113,20 +125,22 @@ def main(argv=None):
     # 2. the frozen stage-1 planner the method reads (its ablation settings carry over), the base
     planner_dir, make_planner, ablation = find_planner(cfg)
     extra = {knob: cfg.aux_weight} if knob else {}
-    mcfg = trainer.model_config(cfg, D, method=cfg.method, history=cfg.history, **ablation, **extra)
+    mcfg = trainer.model_config(cfg, D, method=cfg.method, **ablation, **extra)
     planner_weights = None
     if planner_dir:
         planner_weights = trainer.load_parent(planner_dir, "planner", make_planner, mcfg, PLANNER_MODEL_FIELDS, D)[1]
     base = Path(cfg.base) if cfg.base else trainer.base_folder(cfg)
     make_base = command("train_planner.py", cfg) + " (it copies the released base or pretrains one)"
     base_weights = trainer.load_base(base, mcfg, D, make_base)
-    parents = {"base": trainer.parent(base), **({"planner": trainer.parent(planner_dir)} if planner_dir else {})}
+    speed_dir, speed_weights = speed_estimator(cfg, mcfg, D, d)
+    parents = {"base": trainer.parent(base), "speed": trainer.parent(speed_dir)}
+    parents |= {"planner": trainer.parent(planner_dir)} if planner_dir else {}
     record = {**trainer.config_record("actions", cfg, mcfg, D), "base": str(base), "planner": str(planner_dir)}
     folder = run_root(cfg) / "actions" / (cfg.name or cfg.method) / f"seed{cfg.seed}"
     run = trainer.Run(folder, record | {"parents": parents}, d, cfg.resume, cfg.overwrite)
     if run.finished:
         return run.reuse("run")
-    model = build_model(cfg, mcfg, base_weights, planner_weights, d.device)
+    model = build_model(cfg, mcfg, base_weights, planner_weights, d.device, speed_weights)
     if cfg.phase_weighting == "inverse_frequency":
         counts = data.phase_position_counts(D.demos, D.split["train"], mcfg.H, mcfg.n_phases)
         model.phase_weights = pp.inverse_frequency_weights(counts)  # (K,), sum_k f_k w_k = 1
@@ -150,8 +164,8 @@ def main(argv=None):
     summary |= {"train_windows": len(train_w), "val_full_windows": len(val_w)}
     run.finish(model.state_dict(), summary)
     if d.main:  # rank 0 evaluated
-        val, speed = result["val"]["val_flow"], result["steps_per_s"]
-        losses = f"val L_flow {val:.4f}, train L_flow {result['train']['flow']:.4f}, {speed:.1f} steps/s"
+        val, rate = result["val"]["val_flow"], result["steps_per_s"]
+        losses = f"val L_flow {val:.4f}, train L_flow {result['train']['flow']:.4f}, {rate:.1f} steps/s"
         d.say(f"{cfg.method} seed {cfg.seed}: {losses}; wrote {run.folder}")
     return summary
 
@@ -169,7 +183,7 @@ def measure_steps_per_second(preset="default", cached=True, steps=30):
         cfg = make_config(ActionsConfig, PRESETS, preset, runs=tmp, data=str(root), device="cpu", cache=cached, **every)
         d = trainer.setup_device("cpu")
         D = trainer.prepare_data(cfg, d)
-        mcfg = trainer.model_config(cfg, D, method=cfg.method, history=cfg.history)
+        mcfg = trainer.model_config(cfg, D, method=cfg.method)
         torch.manual_seed(0)
         model = pp.PhasePlanModel(mcfg).to(d.device)
         windows = trainer.make_windows(model, D, mcfg, 2, d, cached)

@@ -94,7 +94,7 @@ FINITE_POSITIVE = (lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
 FINITE_NONNEGATIVE = (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 FLAG_RULES = {  # field -> (test, what it must be); checked before anything is read, written or deleted
     **dict.fromkeys(("steps", "batch_size", "log_every", "eval_every", "ckpt_every"), POSITIVE),
-    **dict.fromkeys(("warmup", "workers", "seed", "train_episodes", "history"), NATURAL),
+    **dict.fromkeys(("warmup", "workers", "seed", "train_episodes"), NATURAL),
     **dict.fromkeys(("lr", "grad_clip"), FINITE_POSITIVE),
     **dict.fromkeys(("weight_decay", "aux_weight", "box_weight"), FINITE_NONNEGATIVE),
     "name": (lambda v: v == "" or (re.fullmatch(r"[A-Za-z0-9_.=+-]+", v) and v.strip(".")), "a plain folder name"),
@@ -648,8 +648,8 @@ MODEL_KEYS = ("head", "wrist", "state", "tokens", "token_mask", "actions", "phas
 class Windows:
     """Windows as batches: collated WindowDataset items (E runs every step), or rows of a feature cache."""
 
-    def __init__(self, dataset, cache=None):
-        self.dataset, self.cache = dataset, cache
+    def __init__(self, dataset, cache=None, extra=()):
+        self.dataset, self.cache, self.extra = dataset, cache, extra  # extra: item keys beyond collate's
 
     def __len__(self):
         return len(self.dataset)
@@ -657,7 +657,7 @@ class Windows:
     def batch(self, idx):
         if self.cache is not None:
             return {k: v[torch.as_tensor(idx, device=v.device)] for k, v in self.cache.items()}
-        return collate([self.dataset[int(i)] for i in idx])
+        return collate([self.dataset[int(i)] for i in idx], self.extra)
 
     def chunks(self, device, size=256):
         """Every window once, in order, as batches on `device` (caches, validation)."""
@@ -666,8 +666,9 @@ class Windows:
 
 
 def collate(items, extra=()) -> dict:
-    """WindowDataset items -> one batch of the model's keys, `extra` and the optional ones the items hold."""
-    keys = MODEL_KEYS + tuple(extra) + tuple(k for k in ("box_mask", "head_past", "wrist_past") if k in items[0])
+    """WindowDataset items -> one batch of the model's keys, `extra` and the optional ones the items hold (not
+    "speed", the boxes' belt speed: a batch holds it where a stage trains on it, else the estimator reads it)."""
+    keys = MODEL_KEYS + tuple(extra) + tuple(k for k in ("box_mask", "head_past") if k in items[0])
     return {k: torch.stack([it[k] for it in items]) for k in keys}
 
 
@@ -677,14 +678,15 @@ def to_device(batch, device):
 
 @torch.no_grad()
 def make_windows(model, D, mcfg, stage, d, cache, full_only=False, part="train"):
-    """Windows of a split (one per frame t). With `cache`, what stays frozen in `stage` once (frozen_features):
-    X_t (N, N_x, D), X_mask (N, N_x) [, Q (N, n, D), logits (N, n, K)], with actions, phase and valid."""
-    windows = Windows(D.windows(part, mcfg, full_only))
+    """Windows of a split (one per frame t), with the boxes' belt speed. With `cache`, what stays frozen in
+    `stage` once (frozen_features): X_t (N, N_x, D), X_mask (N, N_x) [, speed_hat (N,), Q (N, n, D), logits
+    (N, n, K)], with actions, phase, valid and speed."""
+    windows = Windows(D.windows(part, mcfg, full_only), extra=("speed",))
     if not cache:
         return windows
     parts = {}
     for batch in windows.chunks(d.device):
-        targets = ("actions", "phase", "valid") + (("box_mask",) if "box_mask" in batch else ())
+        targets = ("actions", "phase", "valid", "speed") + (("box_mask",) if "box_mask" in batch else ())
         out = {**model.frozen_features(batch, stage), **{k: batch[k] for k in targets}}
         for k, v in out.items():
             parts.setdefault(k, []).append(v)

@@ -4,9 +4,10 @@
 Usage:
     .venv-client/bin/python tests/openpi_client_check.py PORT OBS.npz OUT.npz
 
-OBS.npz holds head, wrist, state and prompt. OUT.npz gets: the metadata (as JSON), one
-WebsocketClientPolicy.infer reply, the H + 1 steps of an ActionChunkBroker over a fresh connection
-(stacked), and the RuntimeError text the client raises for an observation without images.
+OBS.npz holds head, wrist, head_past (the head view ModelConfig.history frames earlier), state and
+prompt. OUT.npz gets: the metadata (as JSON), one WebsocketClientPolicy.infer reply, the H + 1 steps
+of an ActionChunkBroker over a fresh connection (stacked), and the RuntimeError text the client
+raises for an observation without images.
 """
 
 import json
@@ -21,6 +22,7 @@ saved = np.load(obs_path)
 obs = {
     "observation/head_image": saved["head"],
     "observation/wrist_image": saved["wrist"],
+    "observation/head_image_past": saved["head_past"],
     "observation/state": saved["state"],
     "prompt": str(saved["prompt"]),
 }

@@ -120,14 +120,36 @@ def test_windows_follow_the_index_convention(tiny):
     np.testing.assert_allclose(back, item["actions_raw"].numpy(), atol=1e-5)
 
 
-def test_windows_with_history_hold_the_views_k_frames_earlier(tiny):
+def test_windows_hold_the_head_view_k_frames_earlier_and_the_belt_speed(tiny):
     demos = data.load_demonstrations(tiny)
     norm = data.QuantileNormalizer.fit(demos, [0])
-    plain, ds = (data.WindowDataset(demos, [0], norm, H=16, history=k) for k in (0, 3))
-    assert "head_past" not in plain[5]
+    plain, ds = (data.WindowDataset(demos, [0, 1], norm, H=16, history=k) for k in (1, 3))
     for t, earlier in ((5, 2), (3, 0), (1, 0)):  # before frame k: the episode's first frame
-        for view in ("head", "wrist"):
-            assert torch.equal(ds[t][f"{view}_past"], plain[earlier][view]) and torch.equal(ds[t][view], plain[t][view])
+        assert torch.equal(ds[t]["head_past"], plain[earlier]["head"]) and torch.equal(ds[t]["head"], plain[t]["head"])
+    assert "wrist_past" not in ds[5]
+    first, second = ds[0]["speed"], ds[len(ds) - 1]["speed"]  # one speed per episode, each its boxes'
+    assert float(first) == pytest.approx(demos.speed[0]) and float(second) == pytest.approx(demos.speed[1])
+    assert 0 < demos.speed[0] and demos.speed[0] != demos.speed[1]
+
+
+def test_the_belt_speed_is_the_median_shift_of_the_packages_boxes():
+    """belt_speed by hand: two packages moving 2 px per frame along x, one moving with the hand (an
+    outlier the median ignores), a box at the image edge (clipped, left out), 10 fps, 40 px wide."""
+
+    def frame(t):
+        return [
+            {"label": "target_package", "id": "p0", "bbox": [5 + 2 * t, 10, 9 + 2 * t, 14]},
+            {"label": "package", "id": "p1", "bbox": [20 + 2 * t, 10, 24 + 2 * t, 14]},
+            {"label": "package", "id": "p2", "bbox": [0, 20, 3 + 5 * t, 24]},  # at the left edge: clipped
+            {"label": "gripper", "id": "g", "bbox": [10, 10 + 6 * t, 14, 14 + 6 * t]},  # not a package
+            {"label": "package", "id": "p3", "bbox": None},  # not seen
+        ]
+
+    frames = [frame(t) for t in range(4)]
+    assert data.belt_speed(frames, (40, 40), 10.0) == pytest.approx(2 * 10 / 40)
+    frames[1][0]["bbox"] = [5, 30, 9, 34]  # one jump of p0 (held and lifted): the median stays 2 px
+    assert data.belt_speed(frames, (40, 40), 10.0) == pytest.approx(2 * 10 / 40)
+    assert data.belt_speed([frame(0)], (40, 40), 10.0) == 0.0  # one frame: no motion seen
 
 
 def test_window_index_on_hand_made_labels():

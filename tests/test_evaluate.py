@@ -3,7 +3,6 @@ method and study, the report and its files, Table 1's Ours-P = Original, spreads
 noise draws, shared noise, predictions.npz, missing runs, the tables written into a docs file,
 bad input."""
 
-import dataclasses
 import json
 import math
 import shutil
@@ -429,24 +428,20 @@ def test_a_docs_block_of_a_study_not_run_is_refused_before_anything_is_written(r
     assert npz.stat().st_mtime_ns == stamp
 
 
-def test_the_evaluation_windows_carry_the_earlier_views_a_run_reads(reproduced):
-    """The windows are built once for every run; a run whose expert reads the views k frames earlier
-    (the default preset's) is scored on the same windows with them: the chunks equal those from windows
-    built with k, and a run without them reads the windows as they were."""
+def test_the_evaluation_reads_the_speed_from_the_views_not_the_boxes(reproduced):
+    """Table 1's chunks come from what the policy sees: the estimator's belt speed from the head views at t and
+    t - history (the windows built with the run's history), never the boxes' speed the windows carry for
+    training; a window set built with another history is read with the run's."""
     run = trainer.load_run(reproduced[0] / "actions" / "phaseplan" / "seed0")
-    model = pp.PhasePlanModel(dataclasses.replace(run.model.cfg, history=2)).eval()
-    model.load_state_dict(run.model.state_dict(), strict=False)  # the run's weights; `past` as initialised
-    demos, ids = data.load_demonstrations(reproduced[0] / "dataset"), trainer.instruction_ids(model.cfg)
-    plain = data.WindowDataset(demos, [0], run.normalizer, model.cfg.H, ids, full_only=True)
-    built = data.WindowDataset(demos, [0], run.normalizer, model.cfg.H, ids, full_only=True, history=2)
-    assert plain.with_history(0) is plain and len(plain.with_history(2)) == len(built)
-    late = len(plain) - 1  # a window past frame 2, whose earlier views differ from its own
-    assert torch.equal(plain.with_history(2)[late]["head_past"], built[late]["head_past"])
-    assert not torch.equal(built[late]["head_past"], built[late]["head"])
-    cfg, noise = evaluate.EvalConfig(batch_size=4), torch.randn(len(plain), model.cfg.H, model.cfg.d_a)
-    got = evaluate.infer(model, plain, cfg, "cpu", noise)["actions"]
-    np.testing.assert_array_equal(got, evaluate.infer(model, built, cfg, "cpu", noise)["actions"])
-    np.testing.assert_array_equal(
-        evaluate.infer(run.model, built, cfg, "cpu", noise)["actions"],
-        evaluate.infer(run.model, plain, cfg, "cpu", noise)["actions"],
-    )
+    demos, ids, k = data.load_demonstrations(reproduced[0] / "dataset"), trainer.instruction_ids(run.model.cfg), 2
+    assert run.model.cfg.history != k
+    ds = data.WindowDataset(demos, [0], run.normalizer, run.model.cfg.H, ids, full_only=True, history=k)
+    cfg, noise = evaluate.EvalConfig(batch_size=4), torch.randn(len(ds), run.model.cfg.H, run.model.cfg.d_a)
+    got = evaluate.infer(run.model, ds, cfg, "cpu", noise)["actions"]
+    items = [ds.with_history(run.model.cfg.history)[n] for n in range(len(ds))]
+    batch = trainer.collate(items)
+    with torch.no_grad():
+        from_views = run.model.sample_actions(batch, noise=noise).double().numpy()
+        told = run.model.sample_actions({**batch, "speed": torch.stack([it["speed"] for it in items])}, noise=noise)
+    np.testing.assert_allclose(got, from_views, atol=1e-5)
+    assert not np.allclose(got, told.double().numpy(), atol=1e-4)

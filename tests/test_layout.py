@@ -23,6 +23,7 @@ PIPELINE = [
     "trainer",
     "pretrain",
     "train_planner",
+    "speed",
     "train_actions",
     "evaluate",
     "reproduce",

@@ -60,7 +60,7 @@ def test_zero_init_modulation_equals_original(method):
     base = build("original", seed=0)
     randomize_(base.expert)  # a "pretrained" base: gates are non-zero
     model = build(method, seed=1)
-    model.load_parts(base.state_dict())
+    model.load_parts(base.state_dict(), pp.BASE_PARTS + pp.SPEED_PARTS)  # E, the expert, the speed
     batch, eps = batch_for(model.cfg), noise_for(model.cfg)
     assert torch.equal(base.sample_actions(batch, eps), model.sample_actions(batch, eps))
     randomize_(model.plan_cond.f_M[-1])  # the path is connected once f_M's last layer is not 0
@@ -282,30 +282,66 @@ def test_cached_sampler_equals_naive(method):
 
 
 @pytest.mark.parametrize("method", ["original", "phaseplan"])
-def test_the_earlier_views_reach_the_expert_alone_and_train_in_stage_2(method):
-    """history k: the expert cross-attends to E's image tokens of the views k frames earlier (+ a learned
-    past embedding); the plan does not read them; the cached sampler and the feature cache agree with
-    running E on the views; stage 2 trains the embedding, E stays frozen."""
-    model = build(method, history=2)
-    randomize_(model)
-    with torch.no_grad():
-        model.past.copy_(0.3 * torch.randn(model.cfg.d_model, generator=torch.Generator().manual_seed(3)))
+def test_the_belt_speed_reaches_the_expert_alone_and_trains_in_stage_2(method):
+    """Without a told speed the expert reads the estimator's, from the head views at t and t - history: a
+    still belt (the same view twice) gives other actions; the plan does not read the speed; the cached
+    sampler and the feature cache (speed_hat) agree with running the estimator; stage 2 trains the speed
+    token and the per-position term, E and the estimator stay frozen."""
+    model = build(method)
+    randomize_(model)  # the per-position term starts at zero
     batch, eps = batch_for(model.cfg), noise_for(model.cfg)
-    other = {**batch, "head_past": batch["head"], "wrist_past": batch["wrist"]}
+    still = {**batch, "head_past": batch["head"]}
     A = model.sample_actions(batch, eps)
-    assert not torch.allclose(A, model.sample_actions(other, eps), atol=1e-4)
+    assert not torch.allclose(A, model.sample_actions(still, eps), atol=1e-4)
     assert torch.allclose(A, model.sample_actions(batch, eps, cached=False), atol=1e-5)
     if model.planner is not None:
-        assert torch.equal(model.predict_phases(batch), model.predict_phases(other))
+        assert torch.equal(model.predict_phases(batch), model.predict_phases(still))
     cache = {**model.frozen_features(batch, 2), **{k: batch[k] for k in ("actions", "phase", "valid")}}
-    raw, cached = (model.stage2_loss(b, torch.Generator().manual_seed(5))["flow"] for b in (batch, cache))
+    with torch.no_grad():
+        raw, cached = (model.stage2_loss(b, torch.Generator().manual_seed(5))["flow"] for b in (batch, cache))
     assert torch.allclose(raw, cached, atol=1e-6)
-    assert "past" in model.trainable_parts(2) and build(method).past is None
+    parts = model.trainable_parts(2)
+    assert "speed_tok" in parts and "speed_x" in parts and "speed_est" not in parts
     before = snapshot(model)
     opt = torch.optim.Adam(model.set_stage(2), lr=1e-2)
-    model.compute_loss(batch, 2)["loss"].backward()
+    model.compute_loss({**batch, "speed": torch.full((3,), 0.05)}, 2)["loss"].backward()
     opt.step()
-    assert changed(before, model, "past") and not changed(before, model, "encoder")
+    assert changed(before, model, "speed_tok") and changed(before, model, "speed_x")
+    assert not changed(before, model, "encoder") and not changed(before, model, "speed_est")
+
+
+def test_a_told_speed_is_normalized_and_noised_only_while_training():
+    """belt_speed: the batch's "speed" as (v - speed_mean) / speed_std; with gradients on, plus noise of
+    standard deviation speed_noise drawn from the generator; without it, exactly the normalized speed; the
+    estimator otherwise."""
+    model = build("original")
+    cfg, v = model.cfg, torch.full((20000,), 0.06)
+    s = (0.06 - cfg.speed_mean) / cfg.speed_std
+    with torch.no_grad():
+        assert torch.allclose(model.belt_speed({"speed": v}), torch.full_like(v, s))
+    noisy = model.belt_speed({"speed": v}, torch.Generator().manual_seed(0)) - s
+    assert abs(float(noisy.mean())) < 0.02 and float(noisy.std()) == pytest.approx(cfg.speed_noise, rel=0.03)
+    again = model.belt_speed({"speed": v}, torch.Generator().manual_seed(0)) - s
+    assert torch.equal(noisy, again)
+    batch = batch_for(cfg)
+    with torch.no_grad():
+        assert torch.equal(model.belt_speed(batch), model.speed_est(batch["head"], batch["head_past"]))
+
+
+def test_the_speed_stage_fits_the_estimator_alone():
+    """SPEED_STAGE: the squared error of s_hat against the normalized told speed; only speed_est trains."""
+    model = build("phaseplan")
+    batch = {**batch_for(model.cfg), "speed": torch.tensor([0.03, 0.05, 0.07])}
+    s = (batch["speed"] - model.cfg.speed_mean) / model.cfg.speed_std
+    with torch.no_grad():
+        want = ((model.speed_est(batch["head"], batch["head_past"]) - s) ** 2).mean()
+        assert torch.allclose(model.compute_loss(batch, pp.SPEED_STAGE)["loss"], want)
+    before = snapshot(model)
+    opt = torch.optim.Adam(model.set_stage(pp.SPEED_STAGE), lr=1e-2)
+    model.compute_loss(batch, pp.SPEED_STAGE)["loss"].backward()
+    opt.step()
+    assert changed(before, model, "speed_est")
+    assert not any(changed(before, model, p) for p in ("encoder", "expert", "speed_tok", "planner"))
 
 
 def test_noise_scale_scales_the_starting_noise_and_zero_is_the_flow_from_zeros():
@@ -348,10 +384,10 @@ def test_stage_parameter_selection(method):
     assert (
         model.trainable_parts(2)
         == {
-            "phaseplan": ("expert", "plan_cond"),
-            "unfrozen": ("expert", "plan_cond", "planner"),
-            "histogram": ("expert", "hist_aux"),
-            "histogram_film": ("expert", "plan_cond"),
+            "phaseplan": ("expert", "speed_tok", "speed_x", "plan_cond"),
+            "unfrozen": ("expert", "speed_tok", "speed_x", "plan_cond", "planner"),
+            "histogram": ("expert", "speed_tok", "speed_x", "hist_aux"),
+            "histogram_film": ("expert", "speed_tok", "speed_x", "plan_cond"),
         }[method]
     )
 
@@ -466,6 +502,7 @@ def toy_batch(cfg, B, g):
     S = cfg.image_size
     return {
         "head": torch.zeros(B, 3, S, S),
+        "head_past": torch.zeros(B, 3, S, S),
         "wrist": torch.zeros(B, 3, S, S),
         "state": state,
         "tokens": tokens,

@@ -104,7 +104,6 @@ def copy_runs(finished, tmp_path):
         ["--lr", "nan"],
         ["--lr", "-1"],
         ["--warmup", "-5"],
-        ["--history", "-1"],
     ],
 )
 def test_overwrite_with_a_bad_flag_keeps_the_finished_run(finished, dataset, tmp_path, bad):

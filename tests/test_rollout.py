@@ -179,23 +179,6 @@ def test_the_diagnosis_records_each_commitment_and_probes_the_encoder(reproduced
     assert 0.5 <= probe["red_past_line_majority"] <= 1 and -1e9 < probe["red_belt_y_r2"] <= 1
 
 
-def test_the_speed_readout_scores_one_frame_and_two_on_the_other_episodes(reproduced, tmp_path):
-    """diagnose.py --speed on the tiny runs: every read-out of the belt speed scored on held-out episodes;
-    a gap that is no frame gap is refused before anything is read."""
-    import diagnose
-
-    argv = ["--runs", str(reproduced[0].parent), "--preset", "tiny", "--policy", "phaseplan", "--policy-seed", "0"]
-    report = diagnose.main([*argv, "--speed", "3", "--out", str(tmp_path / "s.json")])
-    assert json.loads((tmp_path / "s.json").read_text()) == json.loads(json.dumps(report))
-    out = report["k=3"]
-    assert out["frames_train"] > 0 and out["frames_test"] > 0
-    for name in ("tokens_t", "tokens_t_and_t-k", "tokens_t_minus_t-k", "pixels_t", "pixels_t_and_t-k"):
-        assert -1e9 < out[f"{name}_r2"] <= 1
-    with pytest.raises(diagnose.flags.FlagError, match="--speed"):
-        diagnose.main([*argv, "--speed", "0", "--out", str(tmp_path / "t.json")])
-    assert not (tmp_path / "t.json").exists()
-
-
 def test_a_reworded_twin_changes_the_colour_word_alone():
     """diagnose.reworded: the task's instruction with another colour named, the world otherwise the same."""
     import diagnose
@@ -236,20 +219,26 @@ def test_the_word_readout_scores_every_colour_word_on_the_same_draws(reproduced,
     assert run["red"] == run["as_recorded"] != run["yellow"]
 
 
-def test_the_word_readout_gives_a_model_with_history_its_earlier_views(reproduced):
-    """The default preset's expert reads the views k frames earlier: its L_flow under each colour word runs
-    on windows that carry them, and naming the recorded colour is still the recorded instruction."""
+def test_the_word_readout_reads_the_told_speed_as_training_validates(reproduced):
+    """A run's L_flow under each colour word runs on windows with the boxes' belt speed (the estimator's
+    would score another input than the one the validation loss trained on), and naming the recorded colour
+    is still the recorded instruction."""
     import data
     import diagnose
-    import phaseplan as pp
     import trainer
 
     run = trainer.load_run(reproduced[0] / "actions" / "phaseplan" / "seed0")
-    model = pp.PhasePlanModel(replace(run.model.cfg, history=2)).eval()
-    model.load_state_dict(run.model.state_dict(), strict=False)  # the run's weights; `past` stays as initialised
     demos = data.load_demonstrations(reproduced[0] / "dataset")
-    losses = diagnose.word_losses(model, demos, [0], run.normalizer, 2)
+    losses = diagnose.word_losses(run.model, demos, [0], run.normalizer, 2)
     assert losses["red"] == losses["as_recorded"] != losses["yellow"]
+    ids = trainer.instruction_ids(run.model.cfg)
+    windows = data.WindowDataset(demos, [0], run.normalizer, run.model.cfg.H, ids, full_only=True)
+    told = trainer.flow_loss_on(run.model, trainer.Windows(windows, extra=("speed",)), 2, "cpu")
+    assert (
+        losses["as_recorded"]
+        == round(told, 5)
+        != round(trainer.flow_loss_on(run.model, trainer.Windows(windows), 2, "cpu"), 5)
+    )
 
 
 def test_the_word_readout_without_a_mixture_is_one_line_and_writes_nothing(reproduced, tmp_path):

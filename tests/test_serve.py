@@ -3,7 +3,6 @@ frames, /healthz), the unmodified openpi-client from PyPI, the same closed-loop 
 in-process policy, bad input, concurrent clients, and shutting down on SIGTERM / SIGINT. Every
 wait is bounded; the server runs as `python serve.py` in a subprocess."""
 
-import dataclasses
 import itertools
 import json
 import os
@@ -23,7 +22,6 @@ import torch
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-import phaseplan as pp
 import serve
 import simulate
 from conveyor import INSTRUCTION, ConveyorWorld, WorldConfig
@@ -101,6 +99,7 @@ def observation(k=0, size=(64, 64)):
     return {
         serve.HEAD: rng.integers(0, 256, (*size, 3), dtype=np.uint8),
         serve.WRIST: rng.integers(0, 256, (*size, 3), dtype=np.uint8),
+        serve.HEAD_PAST: rng.integers(0, 256, (*size, 3), dtype=np.uint8),
         serve.STATE: (rng.uniform(-0.5, 0.5, 8) + [0, 0, 0, -2, 0, 2, 0.8, 0]).astype(np.float32),
         serve.PROMPT: INSTRUCTION,
     }
@@ -148,30 +147,24 @@ def test_healthz_metadata_and_replies_match_the_in_process_policy(server, local)
             np.testing.assert_array_equal(got["phase_plan"], got["phase_probs"].argmax(-1))
 
 
-def test_a_policy_with_history_asks_for_the_earlier_views_and_reads_them(local):
-    """A run with ModelConfig.history names the two earlier views in its metadata, refuses a request
-    without them (naming the key) and answers another chunk for other earlier views."""
-    model = pp.PhasePlanModel(dataclasses.replace(local.cfg, history=2))
-    model.load_state_dict(local.model.state_dict(), strict=False)  # all but the past embedding (0)
-    policy = serve.ServedPolicy(dataclasses.replace(local.run, model=model.eval()))
-    assert policy.metadata["observation_keys"] == [*serve.OBSERVATION_KEYS, serve.HEAD_PAST, serve.WRIST_PAST]
+def test_the_policy_asks_for_the_earlier_head_view_and_reads_it(local):
+    """The belt speed's estimator reads the head view ModelConfig.history frames earlier: the metadata
+    names it (and no earlier wrist view), a request without it is refused naming the key, another earlier
+    view gives another chunk, and the closed loop's client learns k from the metadata and sends it."""
+    policy = local
+    assert policy.metadata["observation_keys"] == [*serve.OBSERVATION_KEYS, serve.HEAD_PAST]
     obs, other = observation(1), observation(2)
     with pytest.raises(serve.RequestError, match=serve.HEAD_PAST):
-        policy.infer(obs, policy.new_generator())
-    still = {**obs, serve.HEAD_PAST: obs[serve.HEAD], serve.WRIST_PAST: obs[serve.WRIST]}
-    moved = {**obs, serve.HEAD_PAST: other[serve.HEAD], serve.WRIST_PAST: other[serve.WRIST]}
+        policy.infer({k: v for k, v in obs.items() if k != serve.HEAD_PAST}, policy.new_generator())
+    still, moved = {**obs, serve.HEAD_PAST: obs[serve.HEAD]}, {**obs, serve.HEAD_PAST: other[serve.HEAD]}
     a, b = (policy.infer(o, policy.new_generator())["actions"] for o in (still, moved))
-    assert not np.array_equal(a, b)  # the tiny run's expert barely weighs them, but reads them
+    assert not np.array_equal(a, b)
     url, stop = serve.serve_in_thread(policy)
-    try:  # over the socket, the closed loop's client learns k from the metadata and sends the views
+    try:
         client = serve.WebsocketPolicy(url)
-        assert client.history == policy.metadata["history"] == 2
+        assert client.history == policy.metadata["history"] == policy.cfg.history > 0
         world_obs = {"head": obs[serve.HEAD], "wrist": obs[serve.WRIST], "state": obs[serve.STATE]}
-        world_obs |= {
-            "instruction": obs[serve.PROMPT],
-            "head_past": other[serve.HEAD],
-            "wrist_past": other[serve.WRIST],
-        }
+        world_obs |= {"instruction": obs[serve.PROMPT], "head_past": other[serve.HEAD]}
         np.testing.assert_array_equal(client.predict(world_obs)[0], b)
         client.close()
     finally:
@@ -229,7 +222,12 @@ def test_unmodified_openpi_client_and_its_action_chunk_broker(server, local, tmp
         pytest.skip(msg)
     o = observation(3, (224, 224))
     np.savez(
-        tmp_path / "obs.npz", head=o[serve.HEAD], wrist=o[serve.WRIST], state=o[serve.STATE], prompt=o[serve.PROMPT]
+        tmp_path / "obs.npz",
+        head=o[serve.HEAD],
+        wrist=o[serve.WRIST],
+        head_past=o[serve.HEAD_PAST],
+        state=o[serve.STATE],
+        prompt=o[serve.PROMPT],
     )
     port = server.rsplit(":", 1)[1]
     run = subprocess.run(

@@ -398,7 +398,7 @@ def test_the_closed_loop_ensembles_the_joint_targets_by_default_and_inf_means_eq
 
 
 class Recording(Hold):
-    """Hold, keeping each observation it is asked about; with `history`, as a policy that reads earlier views."""
+    """Hold, keeping each observation it is asked about; with `history`, as a policy that reads an earlier view."""
 
     def __init__(self, history):
         super().__init__(0.0)
@@ -409,8 +409,8 @@ class Recording(Hold):
         return super().predict(obs)
 
 
-def test_a_policy_with_history_sees_the_views_k_frames_earlier(world):
-    """PolicyEpisode keeps every frame's views: the observation at frame t carries those of frame t - k
+def test_a_policy_with_history_sees_the_head_view_k_frames_earlier(world):
+    """PolicyEpisode keeps every frame's head view: the observation at frame t carries that of frame t - k
     (frame 0's before frame k), for a policy whose `history` is k; none for the others."""
     saved = world.cfg.max_frames
     world.cfg.max_frames = 12
@@ -423,13 +423,13 @@ def test_a_policy_with_history_sees_the_views_k_frames_earlier(world):
         world.cfg.max_frames = saved
     assert "head_past" not in plain.seen[0] and len(policy.seen) == len(frames) == 12
     for t, obs in enumerate(policy.seen):
+        assert np.array_equal(obs["head_past"], frames[max(t - 3, 0)]["head"]) and "wrist_past" not in obs
         for view in ("head", "wrist"):
-            assert np.array_equal(obs[f"{view}_past"], frames[max(t - 3, 0)][view])
             assert np.array_equal(obs[view], frames[t][view])
 
 
-def test_replay_gives_a_policy_with_history_the_recordings_views_k_frames_earlier(world):
-    """Replay (Sec. 4.2) feeds the recorded images: the past views are the recording's of frame t - k."""
+def test_replay_gives_a_policy_with_history_the_recordings_head_view_k_frames_earlier(world):
+    """Replay (Sec. 4.2) feeds the recorded images: the past head view is the recording's of frame t - k."""
     T, S = 9, world.cfg.image_size
     head = np.arange(T, dtype=np.uint8)[:, None, None, None] * np.ones((T, S, S, 3), np.uint8)
     wrist = head + 100
@@ -438,4 +438,4 @@ def test_replay_gives_a_policy_with_history_the_recordings_views_k_frames_earlie
     assert len(policy.seen) == T
     for t, obs in enumerate(policy.seen):
         assert obs["head"][0, 0, 0] == t and obs["head_past"][0, 0, 0] == max(t - 2, 0)
-        assert obs["wrist_past"][0, 0, 0] == max(t - 2, 0) + 100
+        assert obs["wrist"][0, 0, 0] == t + 100 and "wrist_past" not in obs

@@ -100,6 +100,48 @@ def test_stage2_keeps_frozen_parts_bit_identical(runs, dataset):
         assert identical(part(state, "planner"), part(planner, "planner")) == pp.METHODS[method].planner_frozen
 
 
+def test_stage2_fits_the_speed_estimator_first_and_carries_it_frozen(runs, dataset, capsys):
+    """train_actions.py fits <runs>/<preset>/speed (speed.py) where it is missing, once; every stage-2 run
+    carries that estimator bit for bit and names it among its parents; the speed parts of the expert train."""
+    root = runs / "tiny"
+    train_actions.main(flags(runs, dataset, "--method", "original", "--name", "speed-a"))
+    assert "fitting it first" in capsys.readouterr().out
+    summary = json.loads((root / "speed" / "summary.json").read_text())
+    assert summary["stage"] == "speed" and summary["val"]["val_rmse"] > 0
+    train_actions.main(flags(runs, dataset, "--method", "original", "--name", "speed-b"))
+    assert "fitting it first" not in capsys.readouterr().out
+    fitted, base = weights(root / "speed"), weights(root / "base")
+    assert set(fitted) == set(part(fitted, "speed_est")) and not part(base, "speed_est")
+    for name in ("speed-a", "speed-b"):
+        state = weights(root / "actions" / name / "seed0")
+        assert identical(part(state, "speed_est"), fitted)
+        assert not identical(part(state, "speed_x"), part(base, "speed_x"))  # trained from the base's
+        config = json.loads((root / "actions" / name / "seed0" / "config.json").read_text())
+        assert config["parents"]["speed"]["weights_sha256"] == trainer.file_digest(root / "speed" / "weights.pt")
+
+
+def test_pretraining_from_another_base_starts_at_its_weights(runs, dataset, tmp_path):
+    """pretrain.py --init: E, the expert and the speed parts start from that base (at a vanishing learning
+    rate they stay there), not from the seed; its config names the base it started from."""
+    other = with_mixture(tmp_path / "r", runs / "tiny" / "mixture")
+    base = runs / "tiny" / "base"
+    pretrain.main(flags(other, dataset, "--init", str(base), "--lr", "1e-12", "--seed", "5"))
+    start, now = weights(base), weights(other / "tiny" / "base")
+    assert now.keys() == start.keys() and all(torch.allclose(now[k], start[k], atol=1e-6) for k in start)
+    config = json.loads((other / "tiny" / "base" / "config.json").read_text())
+    assert config["parents"]["init"] == {
+        "folder": str(base),
+        "weights_sha256": trainer.file_digest(base / "weights.pt"),
+    }
+
+
+def test_pretraining_from_a_folder_that_is_no_base_writes_nothing(runs, dataset, tmp_path):
+    other = with_mixture(tmp_path / "r", runs / "tiny" / "mixture")
+    with pytest.raises(StageError, match=r"no finished base to start from in .*planner_not_here"):
+        pretrain.main(flags(other, dataset, "--init", str(tmp_path / "planner_not_here")))
+    assert not (other / "tiny" / "base").exists()
+
+
 def test_ours_p_is_bit_identical_to_original(runs, dataset):
     states, actions = {}, {}
     for method in ("original", "ours_p"):
@@ -306,7 +348,7 @@ def test_a_planner_made_before_the_stage2_fields_is_reused_and_an_actions_run_is
     record = json.loads(config.read_text())
     del record["model"]["history"]
     config.write_text(json.dumps(record))
-    with pytest.raises(StageError, match="model.history = None, this run has model.history = 0"):
+    with pytest.raises(StageError, match="model.history = None, this run has model.history = 20"):
         train_actions.main(flags(runs, dataset, "--method", "original", "--name", "before-history"))
 
 
