@@ -238,7 +238,7 @@ def base_folder(cfg) -> Path:
 # bases/<preset>/ holds what `python pretrain.py --preset <preset>` wrote (the mixture, the human operator): like
 # pi0.5's published weights, the stages start from it instead of pretraining; a base in <runs>/<preset>/base wins.
 RELEASES = Path(__file__).resolve().parent / "bases"
-RELEASED_BASE_DIGEST = {"default": "453c1f7d3e7ce4f3"}  # file_digest of bases/<preset>/weights.pt
+RELEASED_BASE_DIGEST = {"default": "a7681baeaed5dedf"}  # file_digest of bases/<preset>/weights.pt
 RELEASED_FILES = ("config.json", "weights.pt", "summary.json", "metrics.jsonl")
 
 
