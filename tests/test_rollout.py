@@ -101,7 +101,7 @@ def test_batched_and_sequential_episodes_draw_the_same_noise_and_agree_on_the_fi
         noises.append(noise.clone()) or real(batch, noise=noise, **kw)
     )
     seeds = (7, 8, 9)
-    observations = [world.reset(seed) for seed in seeds]
+    observations = [{**(o := world.reset(seed)), "head_past": o["head"]} for seed in seeds]  # as at frame 0
     alone = []  # per episode: its first two chunks and their noises, one episode after another
     for seed, obs in zip(seeds, observations):
         policy.reset(seed)

@@ -133,7 +133,7 @@ def test_healthz_metadata_and_replies_match_the_in_process_policy(server, local)
     assert meta["method"] == local.run.method.name and meta["planner"] == local.run.method.planner
     assert (meta["action_horizon"], meta["action_dim"], meta["image_size"]) == (cfg.H, cfg.d_a, cfg.image_size)
     assert meta["phases"] == ["WAIT", "ACT", "RELEASE", "RETURN_HOME"] and meta["fps"] == 10
-    assert meta["observation_keys"] == list(serve.OBSERVATION_KEYS)
+    assert meta["observation_keys"] == [*serve.OBSERVATION_KEYS, serve.HEAD_PAST]
     assert meta["reply_keys"] == ["actions", "phase_plan", "phase_probs", "server_timing"]
     assert meta["noise_scale"] == local.noise_scale == serve.NOISE_SCALE
     # images of another size are resized as in training; two requests follow one noise stream
@@ -187,6 +187,7 @@ class Recorded:
 
     def __init__(self, policy):
         self.policy, self.chunks = policy, []
+        self.history = policy.history  # the closed loop then hands over the earlier head view
 
     def reset(self, episode=None):
         self.policy.reset()  # each episode on the stream at --seed alone, as a connection's (no world seed)

@@ -104,6 +104,7 @@ def test_stage2_fits_the_speed_estimator_first_and_carries_it_frozen(runs, datas
     """train_actions.py fits <runs>/<preset>/speed (speed.py) where it is missing, once; every stage-2 run
     carries that estimator bit for bit and names it among its parents; the speed parts of the expert train."""
     root = runs / "tiny"
+    shutil.rmtree(root / "speed", ignore_errors=True)  # fitted again from the same seed: the same weights
     train_actions.main(flags(runs, dataset, "--method", "original", "--name", "speed-a"))
     assert "fitting it first" in capsys.readouterr().out
     summary = json.loads((root / "speed" / "summary.json").read_text())
@@ -175,8 +176,11 @@ def test_cached_features_give_the_naive_loss(dataset, tmp_path):
 @pytest.mark.parametrize("script", ["pretrain", "train_actions"])
 def test_resume_reproduces_the_uninterrupted_run(script, runs, dataset, mixture, tmp_path, monkeypatch):
     module = {"pretrain": pretrain, "train_actions": train_actions}[script]
-    for r in ("a", "b") if script == "pretrain" else ():  # train_actions starts from the module's base
-        with_mixture(tmp_path / r, mixture)
+    for r in ("a", "b"):  # train_actions starts from the module's base and its speed estimator
+        if script == "pretrain":
+            with_mixture(tmp_path / r, mixture)
+        else:
+            shutil.copytree(runs / "tiny" / "speed", tmp_path / r / "tiny" / "speed")
     extra = ("--method", "original", "--base", str(runs / "tiny" / "base")) if script == "train_actions" else ()
     argv = lambda r: flags(r, dataset, "--steps", "8", "--ckpt-every", "4", *extra)  # noqa: E731
     folder = lambda r: r / "tiny" / ("base" if script == "pretrain" else "actions/original/seed0")  # noqa: E731
