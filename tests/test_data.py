@@ -134,20 +134,21 @@ def test_windows_hold_the_head_view_k_frames_earlier_and_the_belt_speed(tiny):
 
 def test_the_belt_speed_is_the_median_shift_of_the_packages_boxes():
     """belt_speed by hand: two packages moving 2 px per frame along x, one moving with the hand (an
-    outlier the median ignores), a box at the image edge (clipped, left out), 10 fps, 40 px wide."""
+    outlier the median ignores), two boxes at the image edge (clipped, left out), 10 fps, 40 px wide."""
 
     def frame(t):
         return [
             {"label": "target_package", "id": "p0", "bbox": [5 + 2 * t, 10, 9 + 2 * t, 14]},
             {"label": "package", "id": "p1", "bbox": [20 + 2 * t, 10, 24 + 2 * t, 14]},
             {"label": "package", "id": "p2", "bbox": [0, 20, 3 + 5 * t, 24]},  # at the left edge: clipped
+            {"label": "package", "id": "p4", "bbox": [0, 30, 1 + 5 * t, 34]},  # the same
             {"label": "gripper", "id": "g", "bbox": [10, 10 + 6 * t, 14, 14 + 6 * t]},  # not a package
             {"label": "package", "id": "p3", "bbox": None},  # not seen
         ]
 
     frames = [frame(t) for t in range(4)]
     assert data.belt_speed(frames, (40, 40), 10.0) == pytest.approx(2 * 10 / 40)
-    frames[1][0]["bbox"] = [5, 30, 9, 34]  # one jump of p0 (held and lifted): the median stays 2 px
+    frames[3][0]["bbox"] = [11, 25, 15, 29]  # p0 lifted 15 px in its last frame: the median stays 2 px
     assert data.belt_speed(frames, (40, 40), 10.0) == pytest.approx(2 * 10 / 40)
     assert data.belt_speed([frame(0)], (40, 40), 10.0) == 0.0  # one frame: no motion seen
 
