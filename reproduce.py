@@ -102,6 +102,12 @@ def planner_job(planner_run, flags) -> dict:
     return {folder: (train_planner.main, flags + extra)}
 
 
+def base_job(stage, flags) -> dict:
+    """{"base": job} where the base is missing or unfinished; a finished one (the released base, made by
+    two pretrainings, or a pretraining of this root) is reused as it is: the stages check its weights."""
+    return {} if is_finished(trainer.base_folder(stage)) else {"base": (pretrain.main, flags)}
+
+
 def actions_jobs(name, flags, seeds, *extra) -> dict:
     """{actions/<name>/seed<s>: job} of the stage-2 runs with `flags` and `extra`, one per seed s."""
     return {f"actions/{name}/seed{s}": (train_actions.main, [*flags, *extra, "--seed", str(s)]) for s in seeds}
@@ -154,7 +160,7 @@ def reproduce(cfg: ReproduceConfig) -> dict:
     D = timed(root, "dataset", str(d.device), have, trainer.prepare_data, stage, d)
     # 2. the base (the mixture regime's is shared; where none is there, the released one), the planners
     trainer.install_released_base(stage, trainer.model_config(stage, D, method="original"), d)
-    jobs = {"base": (pretrain.main, flags), "speed": (speed.main, flags), "planner": (train_planner.main, flags)}
+    jobs = base_job(stage, flags) | {"speed": (speed.main, flags), "planner": (train_planner.main, flags)}
     ablations = [PLANNERS[v] for v in ("interactive", "state_language")] if cfg.planner_ablations else []
     jobs |= {folder: (train_planner.main, flags + list(extra)) for folder, _, _, extra in ablations}
     for m in (m for m in cfg.method_list if pp.METHODS[m].planner_run):

@@ -235,7 +235,7 @@ def base_folder(cfg) -> Path:
     return (preset_root(cfg) if cfg.base_data == "mixture" else run_root(cfg)) / "base"
 
 
-# bases/<preset>/ holds what `python pretrain.py --preset <preset>` wrote (the mixture, the human operator): like
+# bases/<preset>/ holds a base that pretrain.py wrote (the mixture, the human operator; its config.json says how): like
 # pi0.5's published weights, the stages start from it instead of pretraining; a base in <runs>/<preset>/base wins.
 RELEASES = Path(__file__).resolve().parent / "bases"
 RELEASED_BASE_DIGEST = {"default": "a7681baeaed5dedf"}  # file_digest of bases/<preset>/weights.pt
@@ -269,7 +269,7 @@ def install_released_base(cfg, mcfg: pp.ModelConfig, d) -> bool:
         shutil.copytree(release, tmp, ignore=lambda _, names: [n for n in names if n not in RELEASED_FILES])
         os.replace(tmp, folder)  # onto an absent or empty folder (checked above)
     d.barrier()
-    d.say(f"base policy: the released one ({release}, made by python pretrain.py) copied to {folder}")
+    d.say(f"base policy: the released one ({release}, made by pretrain.py) copied to {folder}")
     return True
 
 

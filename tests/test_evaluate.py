@@ -38,6 +38,19 @@ def test_reproduce_writes_report_metrics_and_plots(reproduced):
     assert full == m["planner"]["full"]["windows"] == m["actions"]["original"]["per_seed"]["0"]["windows"] > 0
 
 
+def test_a_finished_base_is_reused_whatever_pretraining_made_it(tmp_path):
+    """The released base was made by two pretrainings (the second with --init), so a reproduction's
+    plain pretrain.py would refuse it as another run: a finished base is reused, a missing one trained."""
+    stage = trainer.StageConfig(preset="tiny", runs=str(tmp_path))
+    assert list(reproduce.base_job(stage, [])) == ["base"]
+    base = trainer.base_folder(stage)
+    base.mkdir(parents=True)
+    (base / "weights.pt").write_bytes(b"")
+    assert list(reproduce.base_job(stage, [])) == ["base"]  # an interrupted pretraining goes on
+    (base / "summary.json").write_text("{}")
+    assert reproduce.base_job(stage, []) == {}
+
+
 def test_heldout_keeps_only_a_method_that_beats_phaseplan_there(reproduced):
     """reproduce.study_heldout: this project's Table 1 methods trained and scored on held-out training
     episodes (never the validation split); kept exactly where their joint MAE is below PhasePlan's."""
