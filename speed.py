@@ -24,7 +24,7 @@ import torch
 import data
 import phaseplan as pp
 import trainer
-from trainer import StageConfig, cli, run_root
+from trainer import StageConfig, StageError, cli, run_root
 
 
 @dataclass
@@ -90,13 +90,17 @@ def fit_speed(cfg: SpeedConfig) -> dict:
     d = trainer.setup_device(cfg.device)
     D = trainer.prepare_data(cfg, d)
     mcfg = trainer.model_config(cfg, D)
+    train_w, val_w = SpeedWindows(D, "train", mcfg), SpeedWindows(D, "val", mcfg)
+    for part, w in (("training", train_w), ("validation", val_w)):
+        if not len(w):  # every episode of the split ends before the earlier view exists
+            why = f"no episode of the {part} split is longer than history = {mcfg.history} frames"
+            raise StageError(f"{D.root}: {why}, the earlier head view the speed estimator reads")
     run = trainer.Run(speed_folder(cfg), trainer.config_record("speed", cfg, mcfg, D), d, cfg.resume, cfg.overwrite)
     if run.finished:
         return run.reuse("speed estimator")
     # 2. the estimator, initialised from the seed (the rest of the model is not trained or saved)
     torch.manual_seed(cfg.seed)
     model = pp.PhasePlanModel(mcfg).to(d.device)
-    train_w, val_w = SpeedWindows(D, "train", mcfg), SpeedWindows(D, "val", mcfg)
     n_params = sum(p.numel() for p in model.speed_est.parameters())
     d.say(f"speed estimator: {len(train_w)} windows, {cfg.steps} steps, {n_params:,} parameters, {d.device}")
     # 3. (s_hat(I_head,t, I_head,t-k) - s)^2, s the boxes' belt speed normalized

@@ -10,7 +10,9 @@ import pytest
 
 import data
 import evaluate
+import phaseplan as pp
 import simulate
+import speed
 import train_actions
 import train_planner
 import trainer
@@ -114,6 +116,34 @@ def test_stages_and_evaluation_run_on_another_robots_dataset(own, mixture, tmp_p
         ]
     )
     assert out["summary"]["episodes"] == 1 and np.isfinite(out["summary"]["tracking_mae_rad"])
+
+
+def test_episodes_shorter_than_the_speed_history_are_named(own, tmp_path):
+    """The speed estimator reads a head view `history` frames back: a recording whose episodes all end
+    before that is refused by speed.py with the history named, before anything is written."""
+    root, demos = own
+    T = pp.ModelConfig.history - 2
+    assert min(len(ep) for ep in demos.episodes) > T  # the cut below makes every episode too short
+
+    def episodes():
+        rows = np.arange(48) * 64 // 48
+        for ep, lab in zip(demos.episodes, demos.labels):
+            yield {
+                "task": ep.task,
+                "observation.state": np.zeros((T, 2)),
+                "action": np.zeros((T, 2)),
+                STATE: ep.state[:T],
+                ACTION: ep.action[:T],
+                SKILL: np.asarray(IDS)[lab[:T]],
+                HEAD: ep.images[data.IMAGE_KEYS[0]][:T, rows],
+                WRIST: ep.images[data.IMAGE_KEYS[1]][:T, rows],
+            }
+
+    cut = write_lerobot_dataset(tmp_path / "short", episodes(), fps=15)
+    why = rf"{cut}: no episode of the training split is longer than history = {T + 2} frames"
+    with pytest.raises(StageError, match=why):
+        speed.main(flags(tmp_path / "runs", cut, *MAPPING))
+    assert not (tmp_path / "runs" / "tiny" / "speed").exists()
 
 
 def test_the_hand_dimension_is_a_flag(own):
