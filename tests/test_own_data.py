@@ -45,24 +45,26 @@ def own(dataset, tmp_path_factory):
     cam_right_wrist at 48 x 64, 15 fps, state and action under other names, and a phase column of
     the recording's own ids (the labels the box rules gave)."""
     demos = data.load_demonstrations(dataset)
-    rows = np.arange(48) * 64 // 48  # 64 -> 48 rows: a non-square frame
-
-    def episodes():
-        for ep, lab in zip(demos.episodes, demos.labels):
-            yield {
-                "task": ep.task,
-                "observation.state": np.zeros((len(ep), 2)),
-                "action": np.zeros((len(ep), 2)),
-                STATE: ep.state,
-                ACTION: ep.action,
-                SKILL: np.asarray(IDS)[lab],
-                HEAD: ep.images[data.IMAGE_KEYS[0]][:, rows],
-                WRIST: ep.images[data.IMAGE_KEYS[1]][:, rows],
-            }
-
     root = tmp_path_factory.mktemp("own") / "robot_dataset"
-    write_lerobot_dataset(root, episodes(), fps=15)
+    write_lerobot_dataset(root, recorded(demos), fps=15)
     return root, demos
+
+
+def recorded(demos, T=None):
+    """The episodes of `demos` as that robot records them (the first T frames of each; None = all)."""
+    rows = np.arange(48) * 64 // 48  # 64 -> 48 rows: a non-square frame
+    for ep, lab in zip(demos.episodes, demos.labels):
+        n = len(ep) if T is None else T
+        yield {
+            "task": ep.task,
+            "observation.state": np.zeros((n, 2)),
+            "action": np.zeros((n, 2)),
+            STATE: ep.state[:n],
+            ACTION: ep.action[:n],
+            SKILL: np.asarray(IDS)[lab[:n]],
+            HEAD: ep.images[data.IMAGE_KEYS[0]][:n, rows],
+            WRIST: ep.images[data.IMAGE_KEYS[1]][:n, rows],
+        }
 
 
 def flags(runs, root, *extra):
@@ -124,22 +126,7 @@ def test_episodes_shorter_than_the_speed_history_are_named(own, tmp_path):
     root, demos = own
     T = pp.ModelConfig.history - 2
     assert min(len(ep) for ep in demos.episodes) > T  # the cut below makes every episode too short
-
-    def episodes():
-        rows = np.arange(48) * 64 // 48
-        for ep, lab in zip(demos.episodes, demos.labels):
-            yield {
-                "task": ep.task,
-                "observation.state": np.zeros((T, 2)),
-                "action": np.zeros((T, 2)),
-                STATE: ep.state[:T],
-                ACTION: ep.action[:T],
-                SKILL: np.asarray(IDS)[lab[:T]],
-                HEAD: ep.images[data.IMAGE_KEYS[0]][:T, rows],
-                WRIST: ep.images[data.IMAGE_KEYS[1]][:T, rows],
-            }
-
-    cut = write_lerobot_dataset(tmp_path / "short", episodes(), fps=15)
+    cut = write_lerobot_dataset(tmp_path / "short", recorded(demos, T), fps=15)
     why = rf"{cut}: no episode of the training split is longer than history = {T + 2} frames"
     with pytest.raises(StageError, match=why):
         speed.main(flags(tmp_path / "runs", cut, *MAPPING))
